@@ -1,1 +1,13 @@
-//! Service.
+//! The manikin service: the model, the passive control step of Rennuit et al. (IROS 2005) and the
+//! 1 kHz loop around it. `step` is a pure function of (state, inputs, parameters): no clock, no I/O,
+//! no allocation. Only `ports` and `runloop` touch iceoryx2 and the clock.
+
+pub mod anthropometry;
+pub mod control;
+pub mod integrate;
+pub mod kinematics;
+pub mod lcp;
+pub mod math;
+pub mod model;
+pub mod step;
+pub mod urdf;

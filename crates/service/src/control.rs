@@ -1,0 +1,336 @@
+//! The passive controller of paper §II: control points pulled to their targets by 6-D damped springs
+//! (eq. 9), the first-order manikin dynamics `B_a q' = Γ` (eq. 2), and their combination solved for
+//! the velocity (eq. 10) by a Cholesky factorisation (faer, `Par::Seq`, scratch sized once).
+//!
+//! Also the two projections the paper studies for their effect on passivity: the rest-posture
+//! potential projected into the null space of the external tasks (eq. 12-14) and the prioritised
+//! external tasks (eq. 3). Both are off by default, as in the paper.
+
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::cholesky::llt::{factor, solve};
+use faer::{Mat, Par};
+use nalgebra::{UnitQuaternion, Vector3};
+
+use crate::kinematics::{Kinematics, PointJacobian};
+use crate::math::{pose_error, so3_exp, Vec6};
+use crate::model::{JointKind, Model, Pose};
+
+/// A tracked point of the manikin (paper §II-A): a frame fixed on a link, pulled to its target by
+/// the spring-damper `W = K (x_d - x) + B_c (v_d - v)` (eq. 9), K and B_c diagonal in world axes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControlPointSpec {
+    pub name: String,
+    pub link: String,
+    /// The point's frame in the link frame.
+    pub offset: Pose,
+    /// Diagonal of K: N/m for the first three, N·m/rad for the last three.
+    pub stiffness: Vec6,
+    /// Diagonal of B_c (coupling damping): N·s/m, N·m·s/rad.
+    pub coupling_damping: Vec6,
+}
+
+/// The target of a control point: a pose, its twist `[v; ω]` (world), and a weight in [0, 1] that
+/// scales K and B_c together (0 switches the point off; ramps make fades without force jumps).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Target {
+    pub pose: Pose,
+    pub twist: Vec6,
+    pub weight: f64,
+}
+
+impl Target {
+    /// A target that holds `pose` still at full weight.
+    pub fn hold(pose: Pose) -> Target {
+        Target { pose, twist: Vec6::zeros(), weight: 1.0 }
+    }
+
+    /// An inactive target (weight 0).
+    pub fn off() -> Target {
+        Target { pose: Pose::identity(), twist: Vec6::zeros(), weight: 0.0 }
+    }
+
+    /// True when every number is finite and the weight lies in [0, 1].
+    pub fn is_valid(&self) -> bool {
+        self.pose.translation.vector.iter().all(|x| x.is_finite())
+            && self.pose.rotation.coords.iter().all(|x| x.is_finite())
+            && self.twist.iter().all(|x| x.is_finite())
+            && (0.0..=1.0).contains(&self.weight)
+    }
+
+    /// The target advanced by its own twist over `tau` seconds (targets move inside a step).
+    pub fn advanced(&self, tau: f64) -> (Vector3<f64>, UnitQuaternion<f64>) {
+        let x = self.pose.translation.vector + Vector3::new(self.twist[0], self.twist[1], self.twist[2]) * tau;
+        let w = Vector3::new(self.twist[3], self.twist[4], self.twist[5]) * tau;
+        (x, so3_exp(&w) * self.pose.rotation)
+    }
+}
+
+/// How the joint damping `B_a` (eq. 2) is made: diagonal, each entry scaled by what its joint moves.
+/// A rotational entry is `rate · (Σ_subtree m |c - o|² + floor_kg_m2)`, a translational one
+/// `rate · (Σ_subtree m + floor_kg)`, measured at the neutral configuration. `rate` is in 1/s.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JointDampingSpec {
+    pub rate_per_s: f64,
+    pub floor_kg_m2: f64,
+    pub floor_kg: f64,
+}
+
+impl Default for JointDampingSpec {
+    fn default() -> Self {
+        JointDampingSpec { rate_per_s: 10.0, floor_kg_m2: 0.01, floor_kg: 0.1 }
+    }
+}
+
+/// Which projector eq. 12's internal potential goes through.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NullSpaceProjection {
+    /// The paper's eq. 14: `Π₁ = I - J⁺J` with the Moore-Penrose pseudo-inverse.
+    PaperEq14,
+    /// `Π₁ = I - J⁺_B J` with the `B_a⁻¹`-weighted pseudo-inverse `J⁺_B = B⁻¹Jᵀ(JB⁻¹Jᵀ)⁻¹`:
+    /// `B_a⁻¹Π₁ᵀ` is then symmetric positive semi-definite for every SPD `B_a`.
+    Weighted,
+}
+
+/// The rest-posture potential `U = ½ k |q - q_rest|²` of eq. 12 (scalar joints and spherical
+/// joints by their log map), projected with eq. 14 and scaled by the gain `alpha`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RestPosture {
+    pub alpha: f64,
+    pub stiffness: f64,
+    pub q_rest: Vec<f64>,
+    pub projection: NullSpaceProjection,
+}
+
+/// The diagonal joint damping `B_a`, built once from the model.
+pub fn joint_damping(model: &Model, spec: &JointDampingSpec) -> Vec<f64> {
+    let mut kin = Kinematics::new(model);
+    kin.forward(model, &model.neutral());
+    let coms: Vec<Vector3<f64>> =
+        model.links.iter().zip(&kin.link_poses).map(|(l, t)| t * nalgebra::Point3::from(l.com)).map(|p| p.coords).collect();
+    let mut b = vec![0.0; model.nv];
+    for j in &model.joints {
+        let o = kin.link_poses[j.child_link].translation.vector;
+        let (mut m, mut i) = (0.0, 0.0);
+        for (l, c) in coms.iter().enumerate() {
+            if is_in_subtree(model, l, j.child_link) {
+                m += model.links[l].mass;
+                i += model.links[l].mass * (c - o).norm_squared();
+            }
+        }
+        let rot = spec.rate_per_s * (i + spec.floor_kg_m2);
+        let lin = spec.rate_per_s * (m + spec.floor_kg);
+        let v = j.v_index;
+        match j.kind {
+            JointKind::Fixed => {}
+            JointKind::Prismatic { .. } => b[v] = lin,
+            JointKind::Revolute { .. } | JointKind::Continuous { .. } => b[v] = rot,
+            JointKind::Spherical => b[v..v + 3].fill(rot),
+            JointKind::Floating => {
+                b[v..v + 3].fill(lin);
+                b[v + 3..v + 6].fill(rot);
+            }
+        }
+    }
+    b
+}
+
+fn is_in_subtree(model: &Model, mut link: usize, root: usize) -> bool {
+    loop {
+        if link == root {
+            return true;
+        }
+        match model.links[link].parent_link {
+            Some(p) => link = p,
+            None => return false,
+        }
+    }
+}
+
+/// A control point at run time: its spec resolved to a link index, and its Jacobian storage.
+#[derive(Debug, Clone)]
+pub struct ControlPoint {
+    pub spec: ControlPointSpec,
+    pub jacobian: PointJacobian,
+}
+
+/// What one evaluation of eq. 10 found at one control point.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PointState {
+    pub pose: Pose,
+    /// `J ν`.
+    pub twist: Vec6,
+    /// The coupling wrench on the manikin (eq. 9).
+    pub wrench: Vec6,
+    /// Pose error `[x_d - x; log(R_d Rᵀ)]`.
+    pub error: Vec6,
+}
+
+/// The eq. 10 solver: assembles `H = B_a + Σ JᵀB_cJ` and `Σ Jᵀ(K e + B_c v_d) + Γ_g`, factors H by
+/// Cholesky and solves for ν, all in storage sized at construction.
+pub struct Eq10Solver {
+    pub joint_damping: Vec<f64>,
+    pub gravity: Option<Vector3<f64>>,
+    h: Mat<f64>,
+    rhs: Mat<f64>,
+    stack: MemBuffer,
+    /// Subtree masses and first moments, for the gravity torque.
+    sub_m: Vec<f64>,
+    sub_mc: Vec<Vector3<f64>>,
+}
+
+/// Why eq. 10 could not be solved this evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum SolveError {
+    #[error("the matrix of eq. 10 is not positive definite (pivot {0}); an input is not finite")]
+    NotPositiveDefinite(usize),
+    #[error("the velocity of eq. 10 is not finite")]
+    NonFinite,
+}
+
+impl Eq10Solver {
+    pub fn new(model: &Model, joint_damping: Vec<f64>, gravity: Option<Vector3<f64>>) -> Eq10Solver {
+        let n = model.nv;
+        let req = factor::cholesky_in_place_scratch::<f64>(n, Par::Seq, Default::default())
+            .or(solve::solve_in_place_scratch::<f64>(n, 1, Par::Seq));
+        Eq10Solver {
+            joint_damping,
+            gravity,
+            h: Mat::zeros(n, n),
+            rhs: Mat::zeros(n, 1),
+            stack: MemBuffer::new(req),
+            sub_m: vec![0.0; model.links.len()],
+            sub_mc: vec![Vector3::zeros(); model.links.len()],
+        }
+    }
+
+    /// Evaluates eq. 9-10 at the poses in `kin` (already forward-computed for the configuration) and
+    /// writes ν. `targets[i]` drives `points[i]`, advanced by `tau`; `states[i]` receives the point's
+    /// pose, error and (after the solve) twist and wrench. `extra_tau`, when given, is added to the
+    /// generalized force (the projected internal potential).
+    #[allow(clippy::too_many_arguments)]
+    pub fn solve(
+        &mut self,
+        model: &Model,
+        kin: &Kinematics,
+        points: &mut [ControlPoint],
+        targets: &[Target],
+        tau: f64,
+        states: &mut [PointState],
+        extra_tau: Option<&[f64]>,
+        nu: &mut [f64],
+    ) -> Result<(), SolveError> {
+        let n = model.nv;
+        self.h.fill(0.0);
+        self.rhs.fill(0.0);
+        for i in 0..n {
+            self.h[(i, i)] = self.joint_damping[i];
+        }
+        for ((cp, tg), st) in points.iter_mut().zip(targets).zip(states.iter_mut()) {
+            let pose = kin.link_poses[cp.jacobian.link] * cp.spec.offset;
+            let x = pose.translation.vector;
+            kin.point_jacobian(model, &x, &mut cp.jacobian);
+            let (x_d, r_d) = tg.advanced(tau);
+            st.pose = pose;
+            st.error = pose_error(&x, &pose.rotation, &x_d, &r_d);
+            if tg.weight <= 0.0 {
+                continue;
+            }
+            let k = cp.spec.stiffness * tg.weight;
+            let b = cp.spec.coupling_damping * tg.weight;
+            // Σ Jᵀ B_c J (eq. 10's left side), on the point's non-zero columns only.
+            let jac = &cp.jacobian;
+            for (a, &ia) in jac.cols.iter().zip(&jac.v_indices) {
+                let ba = b.component_mul(a);
+                for (c, &ic) in jac.cols.iter().zip(&jac.v_indices) {
+                    if ic <= ia {
+                        self.h[(ia, ic)] += ba.dot(c);
+                    }
+                }
+            }
+            // Σ Jᵀ (K e + B_c v_d) (eq. 10's right side).
+            let f = k.component_mul(&st.error) + b.component_mul(&tg.twist);
+            for (a, &ia) in jac.cols.iter().zip(&jac.v_indices) {
+                self.rhs[(ia, 0)] += a.dot(&f);
+            }
+        }
+        if let Some(g) = self.gravity {
+            self.add_gravity(model, kin, &g);
+        }
+        if let Some(t) = extra_tau {
+            for i in 0..n {
+                self.rhs[(i, 0)] += t[i];
+            }
+        }
+        let stack = MemStack::new(&mut self.stack);
+        // Only the lower triangle is read by the factorisation.
+        factor::cholesky_in_place(self.h.as_mut(), Default::default(), Par::Seq, stack, Default::default())
+            .map_err(|e| match e {
+                faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index } => {
+                    SolveError::NotPositiveDefinite(index)
+                }
+            })?;
+        solve::solve_in_place(self.h.as_ref(), self.rhs.as_mut(), Par::Seq, stack);
+        let mut finite = true;
+        for i in 0..n {
+            nu[i] = self.rhs[(i, 0)];
+            finite &= nu[i].is_finite();
+        }
+        if !finite {
+            return Err(SolveError::NonFinite);
+        }
+        for ((cp, tg), st) in points.iter().zip(targets).zip(states.iter_mut()) {
+            st.twist = cp.jacobian.twist(nu);
+            st.wrench = if tg.weight > 0.0 {
+                (cp.spec.stiffness * tg.weight).component_mul(&st.error)
+                    + (cp.spec.coupling_damping * tg.weight).component_mul(&(tg.twist - st.twist))
+            } else {
+                Vec6::zeros()
+            };
+        }
+        Ok(())
+    }
+
+    /// Γ_g = Σ_links J_comᵀ m g, by one backward pass of subtree masses and first moments.
+    fn add_gravity(&mut self, model: &Model, kin: &Kinematics, g: &Vector3<f64>) {
+        for (l, link) in model.links.iter().enumerate() {
+            let c = kin.link_poses[l] * nalgebra::Point3::from(link.com);
+            self.sub_m[l] = link.mass;
+            self.sub_mc[l] = c.coords * link.mass;
+        }
+        for l in (1..model.links.len()).rev() {
+            if let Some(p) = model.links[l].parent_link {
+                let (m, mc) = (self.sub_m[l], self.sub_mc[l]);
+                self.sub_m[p] += m;
+                self.sub_mc[p] += mc;
+            }
+        }
+        for j in &model.joints {
+            let l = j.child_link;
+            let t = &kin.link_poses[l];
+            let o = t.translation.vector;
+            let f = g * self.sub_m[l];
+            // Moment of the subtree's weight about the joint: (c - o) × m g = (mc - m o) × g.
+            let moment = (self.sub_mc[l] - o * self.sub_m[l]).cross(g);
+            let v = j.v_index;
+            match j.kind {
+                JointKind::Fixed => {}
+                JointKind::Revolute { axis } | JointKind::Continuous { axis } => {
+                    self.rhs[(v, 0)] += (t.rotation * axis).dot(&moment)
+                }
+                JointKind::Prismatic { axis } => self.rhs[(v, 0)] += (t.rotation * axis).dot(&f),
+                JointKind::Spherical => {
+                    let m = t.rotation.to_rotation_matrix();
+                    for k in 0..3 {
+                        self.rhs[(v + k, 0)] += m.matrix().column(k).dot(&moment);
+                    }
+                }
+                JointKind::Floating => {
+                    for k in 0..3 {
+                        self.rhs[(v + k, 0)] += f[k];
+                        self.rhs[(v + 3 + k, 0)] += moment[k];
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,8 @@
+//! `manikin fk` (being written).
+
+#[derive(clap::Args)]
+pub struct Args {}
+
+pub fn run(_a: Args) -> anyhow::Result<()> {
+    anyhow::bail!("not yet")
+}

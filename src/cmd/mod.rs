@@ -1,0 +1,42 @@
+//! The subcommands of `manikin`, one module each.
+
+pub mod fk;
+pub mod model;
+
+/// Marks an error as caused by bad input (file, argument, sample): exit status 2.
+#[derive(Debug)]
+pub struct BadInput;
+
+impl std::fmt::Display for BadInput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("bad input")
+    }
+}
+
+impl std::error::Error for BadInput {}
+
+/// Exit status for an error: 2 when any cause in its chain is `BadInput`, 1 otherwise.
+pub fn exit_code(e: &anyhow::Error) -> i32 {
+    if e.chain().any(|c| c.is::<BadInput>()) || e.downcast_ref::<BadInputError>().is_some() {
+        2
+    } else {
+        1
+    }
+}
+
+/// An error message that is bad input (exit status 2).
+#[derive(Debug)]
+pub struct BadInputError(pub String);
+
+impl std::fmt::Display for BadInputError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for BadInputError {}
+
+/// Shorthand: a bad-input error with a message.
+pub fn bad_input(msg: impl Into<String>) -> anyhow::Error {
+    anyhow::Error::new(BadInputError(msg.into()))
+}
