@@ -19,6 +19,16 @@ enum Command {
     Fk(cmd::fk::Args),
     /// Write the embedded anthropometric manikin as URDF.
     Model(cmd::model::Args),
+    /// The service alone: the 1 kHz control loop and its iceoryx2 services.
+    Serve(cmd::serve::Args),
+    /// A simulated exoskeleton driver process (1 kHz, its own clock).
+    DeviceSim(cmd::device_sim::Args),
+    /// A mocap bridge process (this build: a SCRIPTED trajectory; motion files come later).
+    Mocap(cmd::mocap::Args),
+    /// Live status of a running service; `--once --json` prints one Diagnostics snapshot.
+    Watch(cmd::watch::Args),
+    /// The main job: service, simulated exoskeleton and mocap as three processes, then a report.
+    Demo(cmd::demo::Args),
 }
 
 fn main() {
@@ -26,6 +36,11 @@ fn main() {
     let result = match cli.command {
         Command::Fk(a) => cmd::fk::run(a),
         Command::Model(a) => cmd::model::run(a),
+        Command::Serve(a) => cmd::serve::run(a),
+        Command::DeviceSim(a) => cmd::device_sim::run(a),
+        Command::Mocap(a) => cmd::mocap::run(a),
+        Command::Watch(a) => cmd::watch::run(a),
+        Command::Demo(a) => cmd::demo::run(a),
     };
     if let Err(e) = result {
         eprintln!("manikin: error: {e:#}");

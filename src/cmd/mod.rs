@@ -1,7 +1,13 @@
 //! The subcommands of `manikin`, one module each.
 
+pub mod common;
+pub mod demo;
+pub mod device_sim;
 pub mod fk;
+pub mod mocap;
 pub mod model;
+pub mod serve;
+pub mod watch;
 
 /// Marks an error as caused by bad input (file, argument, sample): exit status 2.
 #[derive(Debug)]

@@ -5,66 +5,69 @@ use std::io::Write as _;
 use std::path::PathBuf;
 
 use anyhow::Context as _;
-use service::anthropometry::{self, AnthropometryError, DEFAULT_MASS_KG, DEFAULT_STATURE_M};
+use service::anthropometry::{self, AnthropometryError};
 use service::model::Model;
-use service::urdf::{self, LoadOptions};
+use service::urdf;
 
 use crate::cmd::bad_input;
+use crate::cmd::common::ManikinArgs;
 
 #[derive(clap::Args)]
-#[command(after_help = "Examples:\n  manikin model --stature 1.60 --mass 70 --out m.urdf\n  \
-                        manikin model --urdf deepmimic_humanoid.urdf --urdf-scale 0.25 --out small.urdf")]
+#[command(
+    after_help = "Examples:\n  manikin model --stature 1.60 --mass 70 --out m.urdf\n  \
+                        manikin model --urdf deepmimic_humanoid.urdf --urdf-scale 0.25 --out small.urdf"
+)]
 pub struct Args {
-    /// Standing height of the generated manikin, in metres (1.0 to 2.5).
-    #[arg(long, value_name = "M", default_value_t = DEFAULT_STATURE_M, conflicts_with = "urdf")]
-    pub stature: f64,
-    /// Body mass of the generated manikin, in kilograms (30 to 200).
-    #[arg(long, value_name = "KG", default_value_t = DEFAULT_MASS_KG, conflicts_with = "urdf")]
-    pub mass: f64,
-    /// Read this URDF instead of generating the manikin, and write it back as loaded (collision
-    /// shapes, masses, centres of mass, joints and limits; meshes and inertia tensors are dropped).
-    #[arg(long, value_name = "FILE")]
-    pub urdf: Option<PathBuf>,
-    /// Multiply every length of the --urdf file by S on load.
-    #[arg(long, value_name = "S", default_value_t = 1.0, requires = "urdf")]
-    pub urdf_scale: f64,
+    /// The manikin: generated from --stature and --mass, or read from --urdf (and written back as
+    /// loaded: collision shapes, masses, centres of mass, joints and limits; meshes and inertia
+    /// tensors are dropped).
+    #[command(flatten)]
+    pub manikin: ManikinArgs,
     /// Where to write the URDF; standard output when absent or `-`.
     #[arg(long, value_name = "FILE")]
     pub out: Option<PathBuf>,
-    /// Print a JSON summary (links, joints, degrees of freedom, mass, height) instead of the URDF
-    /// when no --out is given, or besides writing it.
+    /// Print a JSON summary (links, joints, degrees of freedom, mass, skin height) instead of the
+    /// URDF when the URDF goes to standard output, or besides writing it to --out.
     #[arg(long)]
     pub summary: bool,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    if !(a.urdf_scale.is_finite() && a.urdf_scale > 0.0) {
-        return Err(bad_input(format!(
-            "--urdf-scale {} is not a positive number; pass e.g. --urdf-scale 0.25",
-            a.urdf_scale
-        )));
-    }
-    let (text, model) = match &a.urdf {
-        Some(path) => {
-            let options = LoadOptions { scale: a.urdf_scale, floating_root: false };
-            let model = urdf::load_urdf_file_with(path, options).map_err(|e| bad_input(e.to_string()))?;
+    let m = &a.manikin;
+    let (text, model) = match &m.urdf {
+        Some(_) => {
+            let model = m.load()?;
             (urdf::write_urdf(&model), model)
         }
         None => {
-            let bad = |e: AnthropometryError| match e {
-                AnthropometryError::Stature(_) | AnthropometryError::Mass(_) => bad_input(e.to_string()),
-                other => anyhow::Error::new(other),
-            };
-            let text = anthropometry::default_manikin_urdf(a.stature, a.mass).map_err(bad)?;
+            if m.urdf_scale != 1.0 {
+                return Err(bad_input(format!(
+                    "--urdf-scale {} scales a --urdf file; for a smaller or larger embedded manikin use --stature",
+                    m.urdf_scale
+                )));
+            }
+            let text =
+                anthropometry::default_manikin_urdf(m.stature, m.mass).map_err(|e| match e {
+                    AnthropometryError::Stature(_) | AnthropometryError::Mass(_) => {
+                        bad_input(e.to_string())
+                    }
+                    other => anyhow::Error::new(other),
+                })?;
             // The manikin as the service uses it (with its floating root), for the summary.
-            let model = anthropometry::default_manikin(a.stature, a.mass).map_err(bad)?;
-            (text, model)
+            (text, m.load()?)
         }
     };
     let to_stdout = a.out.as_ref().is_none_or(|p| p.as_os_str() == "-");
     if to_stdout {
-        let out = if a.summary { format!("{}\n", summary(&model)) } else { text };
-        std::io::stdout().lock().write_all(out.as_bytes()).context("cannot write to standard output")?;
+        let out = if a.summary {
+            format!("{}\n", summary(&model))
+        } else {
+            text
+        };
+        std::io::stdout()
+            .lock()
+            .write_all(out.as_bytes())
+            .context("cannot write to standard output")?;
         return Ok(());
     }
     let path = a.out.as_deref().unwrap_or(std::path::Path::new("-"));
@@ -72,19 +75,19 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if a.summary {
         println!("{}", summary(&model));
     }
-    match &a.urdf {
+    match &m.urdf {
         None => eprintln!(
             "wrote {}: the default manikin, stature {} m, mass {} kg, {} degrees of freedom with its floating root",
             path.display(),
-            a.stature,
-            a.mass,
+            m.stature,
+            m.mass,
             model.nv
         ),
         Some(src) => eprintln!(
             "wrote {}: `{}` scaled by {}, {} links, {} joints, {} degrees of freedom, {} kg",
             path.display(),
             src.display(),
-            a.urdf_scale,
+            m.urdf_scale,
             model.links.len(),
             model.joints.len(),
             model.nv,
@@ -116,7 +119,10 @@ fn skin_height_range(model: &Model) -> (f64, f64) {
     use service::model::SkinShape;
     let mut poses = vec![service::model::Pose::identity(); model.links.len()];
     for j in &model.joints {
-        let parent = poses.get(j.parent_link).copied().unwrap_or_else(service::model::Pose::identity);
+        let parent = poses
+            .get(j.parent_link)
+            .copied()
+            .unwrap_or_else(service::model::Pose::identity);
         if let Some(p) = poses.get_mut(j.child_link) {
             *p = parent * j.origin;
         }
@@ -141,7 +147,10 @@ fn skin_height_range(model: &Model) -> (f64, f64) {
                     see(z - radius);
                     see(z + radius);
                 }
-                SkinShape::Cuboid { pose: bp, half_extents: e } => {
+                SkinShape::Cuboid {
+                    pose: bp,
+                    half_extents: e,
+                } => {
                     for k in 0..8 {
                         let c = Vector3::new(
                             if k & 1 == 0 { -e.x } else { e.x },
@@ -151,7 +160,11 @@ fn skin_height_range(model: &Model) -> (f64, f64) {
                         see((pose * bp).transform_point(&Point3::from(c)).z);
                     }
                 }
-                SkinShape::Cylinder { pose: cp, radius, half_length } => {
+                SkinShape::Cylinder {
+                    pose: cp,
+                    radius,
+                    half_length,
+                } => {
                     let w = pose * cp;
                     let axis = w.rotation * Vector3::z();
                     // The rim's vertical reach is radius * |sin| of the axis tilt.

@@ -9,5 +9,7 @@ pub mod kinematics;
 pub mod lcp;
 pub mod math;
 pub mod model;
+pub mod ports;
+pub mod runloop;
 pub mod step;
 pub mod urdf;

@@ -1,0 +1,148 @@
+//! Micro-benchmarks of the control step: `cargo bench --bench step`. Prints medians and
+//! percentiles (hdrhistogram) of the step and of forward kinematics with all Jacobians, for the
+//! default manikin with 5 control points, and the cost against the number of joints.
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use hdrhistogram::Histogram;
+use nalgebra::{Isometry3, Translation3, Vector3};
+use service::anthropometry::{default_manikin, standing_configuration};
+use service::kinematics::{Kinematics, PointJacobian};
+use service::math::Vec6;
+use service::model::{JointKind, JointLimits, JointSpec, LinkSpec, Model, SkinShape};
+use service::step::{Controller, StepConfig, Target};
+
+fn summary(h: &Histogram<u64>) -> String {
+    let us = |v: u64| v as f64 / 1000.0;
+    format!(
+        "p50 {:7.2} us  p99 {:7.2} us  max {:8.2} us",
+        us(h.value_at_quantile(0.5)),
+        us(h.value_at_quantile(0.99)),
+        us(h.max())
+    )
+}
+
+fn time<F: FnMut()>(n: usize, mut f: F) -> Histogram<u64> {
+    let mut h = Histogram::<u64>::new(3).unwrap();
+    for _ in 0..n / 10 {
+        f();
+    }
+    for _ in 0..n {
+        let t = Instant::now();
+        f();
+        h.record(t.elapsed().as_nanos() as u64).unwrap();
+    }
+    h
+}
+
+/// A synthetic manikin: a floating root and `branches` chains of 3 revolute joints (axes x, y, z)
+/// each, `1 + 3·branches` links deep chains of 0.1 m; dof = 6 + 3·branches·depth.
+fn synthetic(branches: usize, depth: usize) -> Model {
+    let mut links = vec![LinkSpec { name: "root".into(), mass: 10.0, com: Vector3::zeros(), skin: vec![] }];
+    let mut joints = vec![];
+    for b in 0..branches {
+        let mut parent = "root".to_string();
+        for d in 0..depth * 3 {
+            let name = format!("b{b}_{d}");
+            links.push(LinkSpec {
+                name: name.clone(),
+                mass: 1.0,
+                com: Vector3::new(0.05, 0.0, 0.0),
+                skin: vec![SkinShape::Sphere { center: Vector3::zeros(), radius: 0.02 }],
+            });
+            let angle = b as f64 * 0.7;
+            let off = if d == 0 { Vector3::new(angle.cos() * 0.1, angle.sin() * 0.1, 0.0) } else { Vector3::new(0.1, 0.0, 0.0) };
+            joints.push(JointSpec {
+                name: format!("j{b}_{d}"),
+                kind: JointKind::Revolute { axis: Vector3::ith(d % 3, 1.0) },
+                parent: parent.clone(),
+                child: name.clone(),
+                origin: Isometry3::from_parts(Translation3::from(off), Default::default()),
+                limits: JointLimits::None,
+            });
+            parent = name;
+        }
+    }
+    links.insert(0, LinkSpec { name: "world".into(), mass: 0.0, com: Vector3::zeros(), skin: vec![] });
+    joints.push(JointSpec {
+        name: "root".into(),
+        kind: JointKind::Floating,
+        parent: "world".into(),
+        child: "root".into(),
+        origin: Isometry3::identity(),
+        limits: JointLimits::None,
+    });
+    Model::new("synthetic", links, joints).unwrap()
+}
+
+fn step_histogram(model: Model, q0: Vec<f64>, points: StepConfig, n: usize) -> Histogram<u64> {
+    let mut cfg = points;
+    cfg.q0 = Some(q0);
+    let mut c = Controller::new(model, cfg).unwrap();
+    let np = c.point_names().len();
+    let base: Vec<Isometry3<f64>> = (0..np).map(|i| c.point_pose(i)).collect();
+    let mut k = 0u64;
+    time(n, || {
+        k += 1;
+        let s = (k as f64 * 1e-3).sin() * 0.05;
+        let targets: [Target; 8] = std::array::from_fn(|i| {
+            let b = base.get(i).copied().unwrap_or_default();
+            Target {
+                pose: Isometry3::from_parts(Translation3::from(b.translation.vector + Vector3::new(s, s, 0.0)), b.rotation),
+                twist: Vec6::zeros(),
+                weight: 1.0,
+            }
+        });
+        black_box(c.step(&targets[..np]));
+    })
+}
+
+fn main() {
+    let quick = std::env::args().any(|a| a == "--quick");
+    let n = if quick { 2_000 } else { 20_000 };
+    let model = default_manikin(1.75, 75.0).unwrap();
+    let q0 = standing_configuration(&model, 1.75);
+
+    let mut kin = Kinematics::new(&model);
+    let mut jacs: Vec<PointJacobian> = (1..model.links.len()).map(|l| PointJacobian::for_link(&model, l)).collect();
+    let h = time(n * 5, || {
+        kin.forward(&model, black_box(&q0));
+        for j in jacs.iter_mut() {
+            let p = kin.link_poses[j.link].translation.vector;
+            kin.point_jacobian(&model, &p, j);
+        }
+        black_box(&jacs);
+    });
+    println!("fk + all {} link Jacobians, default manikin ({} dof): {}", jacs.len(), model.nv, summary(&h));
+    let h = time(n * 5, || {
+        kin.forward(&model, black_box(&q0));
+        black_box(&kin.link_poses);
+    });
+    println!("fk only, default manikin:                          {}", summary(&h));
+
+    let mut cfg = StepConfig::default_for(&model);
+    cfg.control_points.truncate(5);
+    let h = step_histogram(model.clone(), q0.clone(), cfg, n);
+    println!("step, default manikin, 5 control points, no contacts: {}", summary(&h));
+
+    println!("scaling (synthetic trees, 5 control points at chain tips):");
+    for (branches, depth) in [(2, 2), (3, 3), (5, 3), (5, 6), (6, 8)] {
+        let m = synthetic(branches, depth);
+        let dof = m.nv;
+        let tips: Vec<String> = (0..branches).map(|b| format!("b{b}_{}", depth * 3 - 1)).collect();
+        let mut cfg = StepConfig::default_for(&m);
+        for t in tips.iter().take(5) {
+            cfg.control_points.push(service::control::ControlPointSpec {
+                name: t.clone(),
+                link: t.clone(),
+                offset: Isometry3::identity(),
+                stiffness: Vec6::repeat(500.0),
+                coupling_damping: Vec6::repeat(20.0),
+            });
+        }
+        let q0 = m.neutral();
+        let h = step_histogram(m, q0, cfg, n / 4);
+        println!("  dof {dof:4}: {}", summary(&h));
+    }
+}

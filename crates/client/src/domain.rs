@@ -1,0 +1,297 @@
+//! An instance of manikin: the iceoryx2 domain (`Config.global.prefix`, which starts the name of every
+//! file the instance creates in `/dev/shm` and `/tmp/iceoryx2`) and the root of its service names,
+//! both from one `--prefix`. Services are opened with the shared settings of
+//! [`shm_types::topology`], so processes can start in any order.
+
+use core::fmt::Debug;
+use core::time::Duration;
+
+use iceoryx2::node::Node;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use shm_types::topology;
+
+/// Why attaching to an instance failed.
+#[derive(Debug, thiserror::Error)]
+pub enum AttachError {
+    /// The prefix cannot name files and services.
+    #[error("invalid --prefix {prefix:?}: {reason}")]
+    Prefix {
+        /// The prefix given.
+        prefix: String,
+        /// What is wrong with it.
+        reason: topology::PrefixError,
+    },
+    /// iceoryx2 could not create a node (permissions on /dev/shm or /tmp/iceoryx2?).
+    #[error("cannot create an iceoryx2 node in domain {domain:?}: {detail}")]
+    Node {
+        /// The domain.
+        domain: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// A service could not be opened or created.
+    #[error("cannot open service {service:?}: {detail}")]
+    Service {
+        /// The full service name.
+        service: String,
+        /// iceoryx2's error and a hint.
+        detail: String,
+    },
+    /// A port could not be created on an open service.
+    #[error("cannot create a {port} on service {service:?}: {detail}")]
+    Port {
+        /// `publisher`, `subscriber`, `notifier` or `listener`.
+        port: &'static str,
+        /// The full service name.
+        service: String,
+        /// iceoryx2's error and a hint.
+        detail: String,
+    },
+}
+
+/// A failure while exchanging samples on an attached port.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum IoError {
+    /// No sample could be loaned from the publisher's pool.
+    #[error("cannot loan a sample: {0:?}")]
+    Loan(iceoryx2::port::LoanError),
+    /// A sample could not be delivered.
+    #[error("cannot send a sample: {0:?}")]
+    Send(iceoryx2::port::SendError),
+    /// Receiving failed.
+    #[error("cannot receive a sample: {0:?}")]
+    Receive(iceoryx2::port::ReceiveError),
+    /// An event could not be sent.
+    #[error("cannot notify: {0:?}")]
+    Notify(iceoryx2::port::notifier::NotifierNotifyError),
+    /// Waiting on an event failed.
+    #[error("cannot wait on an event: {0:?}")]
+    Wait(iceoryx2::port::listener::ListenerWaitError),
+    /// More tracked points than a frame holds.
+    #[error("{0} tracked points exceed the capacity of a MocapFrame")]
+    TooManyPoints(usize),
+}
+
+/// One manikin instance, named by its prefix.
+#[derive(Debug, Clone)]
+pub struct Domain {
+    prefix: String,
+    config: Config,
+}
+
+impl Domain {
+    /// The instance named `prefix` (see [`topology::check_prefix`]). Its iceoryx2 files are named
+    /// `PREFIX_...`, its services `PREFIX/...`.
+    pub fn new(prefix: &str) -> Result<Domain, AttachError> {
+        topology::check_prefix(prefix).map_err(|reason| AttachError::Prefix {
+            prefix: prefix.to_string(),
+            reason,
+        })?;
+        set_log_level_from_env_or(LogLevel::Error);
+        let mut config = Config::global_config().clone();
+        let file_prefix = format!("{prefix}_");
+        config.global.prefix =
+            FileName::new(file_prefix.as_bytes()).map_err(|e| AttachError::Prefix {
+                prefix: format!("{prefix} ({e:?})"),
+                reason: topology::PrefixError::BadCharacter,
+            })?;
+        Ok(Domain {
+            prefix: prefix.to_string(),
+            config,
+        })
+    }
+
+    /// The prefix.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// The iceoryx2 configuration of the domain.
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// The full service name of a [`topology`] leaf.
+    pub fn service_name_string(&self, leaf: &str) -> String {
+        format!("{}/{}", self.prefix, leaf)
+    }
+
+    /// A node of this domain named `name`. Signal handling is left to [`crate::signal`].
+    pub fn node(&self, name: &str) -> Result<Node<ipc::Service>, AttachError> {
+        let node_err = |detail: String| AttachError::Node {
+            domain: self.prefix.clone(),
+            detail,
+        };
+        let node_name = NodeName::new(name).map_err(|e| node_err(format!("{e:?}")))?;
+        NodeBuilder::new()
+            .name(&node_name)
+            .config(&self.config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| node_err(format!("{e:?}")))
+    }
+
+    /// Removes the resources of dead nodes of this domain (crashed processes), waiting up to
+    /// `timeout` for a cleanup another process is doing; returns how many were removed.
+    pub fn cleanup_dead_nodes(node: &Node<ipc::Service>, timeout: Duration) -> u64 {
+        node.blocking_cleanup_dead_nodes(timeout).cleanups
+    }
+
+    /// Names of the services of this domain that exist now.
+    pub fn list_services(&self) -> Vec<String> {
+        let mut names = Vec::new();
+        let _ = ipc::Service::list(&self.config, |s| {
+            names.push(s.static_details.name().as_str().to_string());
+            CallbackProgression::Continue
+        });
+        names
+    }
+
+    fn service_name(&self, leaf: &str) -> Result<(String, ServiceName), AttachError> {
+        let full = self.service_name_string(leaf);
+        let name = ServiceName::new(&full).map_err(|e| AttachError::Service {
+            service: full.clone(),
+            detail: format!("{e:?}"),
+        })?;
+        Ok((full, name))
+    }
+
+    /// A publisher on the sample service `leaf`.
+    pub fn publisher<T: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        node: &Node<ipc::Service>,
+        leaf: &str,
+    ) -> Result<Publisher<ipc::Service, T, ()>, AttachError> {
+        let (full, name) = self.service_name(leaf)?;
+        let service = open_pubsub::<T>(node, &full, &name)?;
+        service
+            .publisher_builder()
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| AttachError::Port {
+                port: "publisher",
+                service: full.clone(),
+                detail: match e {
+                    iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers => {
+                        format!("{e:?}: another process already publishes on it (each service has one publisher: is a second driver, bridge or service of prefix {:?} running?)", self.prefix)
+                    }
+                    _ => format!("{e:?}"),
+                },
+            })
+    }
+
+    /// A subscriber on the sample service `leaf` that keeps only the newest sample.
+    pub fn subscriber<T: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        node: &Node<ipc::Service>,
+        leaf: &str,
+    ) -> Result<Subscriber<ipc::Service, T, ()>, AttachError> {
+        let (full, name) = self.service_name(leaf)?;
+        let service = open_pubsub::<T>(node, &full, &name)?;
+        service
+            .subscriber_builder()
+            .buffer_size(topology::SUBSCRIBER_BUFFER_SIZE)
+            .create()
+            .map_err(|e| AttachError::Port {
+                port: "subscriber",
+                service: full,
+                detail: format!("{e:?}"),
+            })
+    }
+
+    /// A notifier on the event service `leaf`.
+    pub fn notifier(
+        &self,
+        node: &Node<ipc::Service>,
+        leaf: &str,
+    ) -> Result<Notifier<ipc::Service>, AttachError> {
+        let (full, name) = self.service_name(leaf)?;
+        let service = open_event(node, &full, &name)?;
+        service
+            .notifier_builder()
+            .default_event_id(EventId::new(topology::EVENT_SAMPLE_SENT))
+            .create()
+            .map_err(|e| AttachError::Port {
+                port: "notifier",
+                service: full,
+                detail: format!("{e:?}"),
+            })
+    }
+
+    /// A listener on the event service `leaf`.
+    pub fn listener(
+        &self,
+        node: &Node<ipc::Service>,
+        leaf: &str,
+    ) -> Result<Listener<ipc::Service>, AttachError> {
+        let (full, name) = self.service_name(leaf)?;
+        let service = open_event(node, &full, &name)?;
+        service
+            .listener_builder()
+            .create()
+            .map_err(|e| AttachError::Port {
+                port: "listener",
+                service: full,
+                detail: format!("{e:?}"),
+            })
+    }
+}
+
+fn open_pubsub<T: Debug + ZeroCopySend + Copy + 'static>(
+    node: &Node<ipc::Service>,
+    full: &str,
+    name: &ServiceName,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, AttachError>
+{
+    node.service_builder(name)
+        .publish_subscribe::<T>()
+        .enable_safe_overflow(true)
+        .history_size(topology::HISTORY_SIZE)
+        .subscriber_max_buffer_size(topology::SUBSCRIBER_BUFFER_SIZE)
+        .subscriber_max_borrowed_samples(topology::SUBSCRIBER_MAX_BORROWED_SAMPLES)
+        .max_publishers(topology::MAX_PUBLISHERS)
+        .max_subscribers(topology::MAX_SUBSCRIBERS)
+        .max_nodes(topology::MAX_NODES)
+        .open_or_create()
+        .map_err(|e| AttachError::Service {
+            service: full.to_string(),
+            detail: format!(
+                "{e:?} (a process built from another version of the wire types, or with other settings, holds it)"
+            ),
+        })
+}
+
+fn open_event(
+    node: &Node<ipc::Service>,
+    full: &str,
+    name: &ServiceName,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, AttachError> {
+    node.service_builder(name)
+        .event()
+        .max_notifiers(topology::MAX_EVENT_PORTS)
+        .max_listeners(topology::MAX_EVENT_PORTS)
+        .max_nodes(topology::MAX_NODES)
+        .open_or_create()
+        .map_err(|e| AttachError::Service {
+            service: full.to_string(),
+            detail: format!("{e:?}"),
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_prefixes_are_refused_with_a_sentence() {
+        let e = Domain::new("a/b").unwrap_err();
+        assert!(e.to_string().contains("--prefix"), "{e}");
+        let d = Domain::new("unit-test").unwrap();
+        assert_eq!(d.service_name_string("x/y"), "unit-test/x/y");
+        assert_eq!(d.config().global.prefix.as_bytes(), b"unit-test_");
+    }
+}

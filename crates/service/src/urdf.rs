@@ -1,0 +1,1179 @@
+//! URDF in and out: reads a URDF (with urdf-rs) into a validated [`Model`], and writes a `Model` back
+//! as URDF text.
+//!
+//! What is read:
+//! - joints `revolute`, `continuous`, `prismatic`, `fixed`, `floating` and Bullet's `spherical`
+//!   (`planar` is refused: the model has no planar joint). A revolute or prismatic joint with a
+//!   `<limit>` gets `JointLimits::Scalar` (URDF 1.2's omitted bounds are infinite; both infinite means
+//!   no limit); without `<limit>` it has no limits. Spherical and continuous joints have no limits.
+//! - each link's mass and centre of mass from `<inertial>` (the inertia tensor is not used: the
+//!   manikin's dynamics are first order), and its skin from its `<collision>` shapes with their
+//!   origins: `sphere`, `box`, `cylinder` and Bullet's `capsule` (along the local z axis, `length`
+//!   being the cylindrical part). Meshes are ignored (`package://` files need not exist).
+//!
+//! Where the root's joint is not given (standard URDF), the root link is welded to the world at
+//! identity. [`UrdfParts::with_floating_root`] (or `LoadOptions::floating_root`) instead inserts a
+//! massless link `world` and a `Floating` joint `root` from it to the old root, so the root link's
+//! pose is the first seven entries of `q`. If the file already has a floating joint, nothing is
+//! added. If the names `world` or `root` are taken, `world_1`, `root_1`, ... are used.
+//!
+//! Errors are sentences naming the file, the element (joint or link) and, when it can be found, the
+//! line. urdf-rs re-serialises the document before deserialising it, so its own positions are not
+//! those of the file: lines come from a scan of the original text that follows RustyXML's tokenizer
+//! (urdf-rs's XML parser), which also finds unknown joint types before urdf-rs does. Nothing here
+//! panics on any input; documents nested deeper than [`MAX_DEPTH`] are refused before parsing, so the
+//! recursive code of urdf-rs and its XML crates cannot exhaust the stack.
+
+use std::fmt;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use thiserror::Error;
+
+use crate::model::{
+    JointKind, JointLimits, JointSpec, Link, LinkSpec, Model, ModelError, Pose, SkinShape,
+};
+
+/// The deepest element nesting accepted (a URDF needs about five levels).
+pub const MAX_DEPTH: usize = 64;
+
+/// Joint types the loader knows, as written in URDF.
+const JOINT_TYPES: [&str; 7] = [
+    "revolute",
+    "continuous",
+    "prismatic",
+    "fixed",
+    "floating",
+    "spherical",
+    "planar",
+];
+
+/// How to load a URDF.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoadOptions {
+    /// Every length is multiplied by this (`--urdf-scale`); must be finite and positive.
+    pub scale: f64,
+    /// Add a floating joint `root` between a massless `world` link and the root link.
+    pub floating_root: bool,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        LoadOptions {
+            scale: 1.0,
+            floating_root: false,
+        }
+    }
+}
+
+/// A place in a file: its name and, when known, a line (1-based).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Location {
+    pub file: String,
+    pub line: Option<usize>,
+}
+
+impl fmt::Display for Location {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.line {
+            Some(l) => write!(f, "`{}`, line {l}", self.file),
+            None => write!(f, "`{}`", self.file),
+        }
+    }
+}
+
+/// Why a URDF could not be loaded. Each message names the file, the element and, when known, the
+/// line.
+#[derive(Debug, Error)]
+pub enum UrdfError {
+    /// The file could not be read.
+    #[error("cannot read the URDF file `{file}`: {cause}; check the path and its permissions")]
+    Io { file: String, cause: std::io::Error },
+    /// The bytes are not UTF-8.
+    #[error("{at}: the file is not UTF-8 text; save it as UTF-8")]
+    NotUtf8 { at: Location },
+    /// The text has no element at all.
+    #[error("{at}: the file holds no XML element; a URDF starts with `<robot name=\"...\">`")]
+    Empty { at: Location },
+    /// The top element is not `<robot>`.
+    #[error("{at}: the top element is `<{found}>`; a URDF's top element is `<robot>`")]
+    NotRobot { at: Location, found: String },
+    /// The XML is not well formed (from the XML parser, with its line where it gives one).
+    #[error("{at}: the XML is not well formed ({reason}); fix the markup")]
+    Xml { at: Location, reason: String },
+    /// Elements nested deeper than [`MAX_DEPTH`].
+    #[error("{at}: elements are nested {depth} deep, more than the {max} a URDF can need; fix the markup")]
+    TooDeep {
+        at: Location,
+        depth: usize,
+        max: usize,
+    },
+    /// A joint without a `type` attribute.
+    #[error("{at}: joint `{joint}` has no `type` attribute; add e.g. type=\"revolute\"")]
+    MissingJointType { at: Location, joint: String },
+    /// A joint type urdf-rs does not know.
+    #[error(
+        "{at}: joint `{joint}` has type `{kind}`, which is not a URDF joint type; use revolute, \
+         continuous, prismatic, fixed, floating or spherical"
+    )]
+    UnknownJointType {
+        at: Location,
+        joint: String,
+        kind: String,
+    },
+    /// A joint type the model does not have.
+    #[error("{at}: joint `{joint}` is `{kind}`, which the manikin does not support; use fixed, revolute, prismatic or spherical joints instead")]
+    UnsupportedJointType {
+        at: Location,
+        joint: String,
+        kind: String,
+    },
+    /// A number that is NaN or infinite where a finite one is needed.
+    #[error("{at}: {element} has a {field} that is not a finite number ({value}); write a finite number")]
+    NonFinite {
+        at: Location,
+        element: String,
+        field: &'static str,
+        value: String,
+    },
+    /// A collision shape with a negative or non-finite size.
+    #[error("{at}: link `{link}` has a collision {shape} whose {what}; sizes must be finite and not negative")]
+    BadGeometry {
+        at: Location,
+        link: String,
+        shape: &'static str,
+        what: String,
+    },
+    /// Any other refusal of urdf-rs (a missing attribute, a malformed number, ...).
+    #[error("{at}: this is not a URDF the loader can read: {what}")]
+    Urdf { at: Location, what: String },
+    /// The links and joints do not make a model (tree shape, duplicates, limits, finiteness).
+    #[error("{at}: {cause}; fix the file")]
+    Model { at: Location, cause: ModelError },
+    /// The scale is not a positive finite number.
+    #[error("the URDF scale {scale} is not a positive finite number; pass e.g. --urdf-scale 0.25")]
+    BadScale { scale: f64 },
+}
+
+/// The links and joints read from a URDF, before they are built into a [`Model`].
+#[derive(Debug, Clone)]
+pub struct UrdfParts {
+    /// `<robot name>`.
+    pub name: String,
+    pub links: Vec<LinkSpec>,
+    pub joints: Vec<JointSpec>,
+    /// The file's name, for messages.
+    pub source: String,
+    lines: Scan,
+}
+
+/// Reads URDF text into a model with default options (scale 1, root welded to the world).
+/// `source` names the text in error messages (usually the file name).
+pub fn load_urdf_str(text: &str, source: &str) -> Result<Model, UrdfError> {
+    load_urdf_str_with(text, source, LoadOptions::default())
+}
+
+/// Reads a URDF file into a model with default options.
+pub fn load_urdf_file(path: &Path) -> Result<Model, UrdfError> {
+    load_urdf_file_with(path, LoadOptions::default())
+}
+
+/// Reads URDF text into a model: parse, optionally add a floating root, build, scale.
+pub fn load_urdf_str_with(
+    text: &str,
+    source: &str,
+    options: LoadOptions,
+) -> Result<Model, UrdfError> {
+    if !(options.scale.is_finite() && options.scale > 0.0) {
+        return Err(UrdfError::BadScale {
+            scale: options.scale,
+        });
+    }
+    let mut parts = parse_urdf(text, source)?;
+    if options.floating_root {
+        parts = parts.with_floating_root();
+    }
+    let model = parts.build()?;
+    Ok(if options.scale == 1.0 {
+        model
+    } else {
+        model.scaled(options.scale)
+    })
+}
+
+/// Reads a URDF file into a model.
+pub fn load_urdf_file_with(path: &Path, options: LoadOptions) -> Result<Model, UrdfError> {
+    let file = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|cause| UrdfError::Io {
+        file: file.clone(),
+        cause,
+    })?;
+    let text = match String::from_utf8(bytes) {
+        Ok(t) => t,
+        Err(e) => {
+            let upto = e.utf8_error().valid_up_to();
+            let line = 1 + e
+                .as_bytes()
+                .iter()
+                .take(upto)
+                .filter(|&&b| b == b'\n')
+                .count();
+            return Err(UrdfError::NotUtf8 {
+                at: Location {
+                    file,
+                    line: Some(line),
+                },
+            });
+        }
+    };
+    load_urdf_str_with(&text, &file, options)
+}
+
+/// Parses URDF text into links and joints, without building the model (so that callers can add or
+/// change parts first). Trailing NUL bytes and whitespace (the DeepMimic file ends with a NUL) and a
+/// leading byte-order mark are ignored.
+pub fn parse_urdf(text: &str, source: &str) -> Result<UrdfParts, UrdfError> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let text = text.trim_end_matches(|c: char| c == '\0' || c.is_whitespace());
+    let at = |line: Option<usize>| Location {
+        file: source.to_string(),
+        line,
+    };
+    let scan = Scan::new(text);
+    if scan.max_depth > MAX_DEPTH {
+        return Err(UrdfError::TooDeep {
+            at: at(scan.deep_line),
+            depth: scan.max_depth,
+            max: MAX_DEPTH,
+        });
+    }
+    if let Some((name, line)) = &scan.root {
+        if name != "robot" {
+            return Err(UrdfError::NotRobot {
+                at: at(Some(*line)),
+                found: name.clone(),
+            });
+        }
+    }
+    for j in &scan.joints {
+        match &j.kind {
+            None => {
+                return Err(UrdfError::MissingJointType {
+                    at: at(Some(j.line)),
+                    joint: j.name.clone(),
+                })
+            }
+            Some(k) if !JOINT_TYPES.contains(&k.as_str()) => {
+                return Err(UrdfError::UnknownJointType {
+                    at: at(Some(j.line)),
+                    joint: j.name.clone(),
+                    kind: k.clone(),
+                })
+            }
+            Some(_) => {}
+        }
+    }
+    let robot = urdf_rs::read_from_string(text)
+        .map_err(|e| classify_urdf_rs(&e.to_string(), &scan, source))?;
+
+    let mut links = Vec::with_capacity(robot.links.len());
+    for l in &robot.links {
+        links.push(convert_link(l, &scan, source)?);
+    }
+    let mut joints = Vec::with_capacity(robot.joints.len());
+    for j in &robot.joints {
+        joints.push(convert_joint(j, &scan, source)?);
+    }
+    Ok(UrdfParts {
+        name: robot.name,
+        links,
+        joints,
+        source: source.to_string(),
+        lines: scan,
+    })
+}
+
+impl UrdfParts {
+    /// Inserts a massless link `world` and a floating joint `root` from it to the root link (see the
+    /// module documentation). Does nothing if a joint is already floating or if there is not exactly
+    /// one root link (building then reports the tree's problem).
+    pub fn with_floating_root(mut self) -> UrdfParts {
+        if self
+            .joints
+            .iter()
+            .any(|j| matches!(j.kind, JointKind::Floating))
+        {
+            return self;
+        }
+        let mut roots = self
+            .links
+            .iter()
+            .filter(|l| !self.joints.iter().any(|j| j.child == l.name));
+        let root = match (roots.next(), roots.next()) {
+            (Some(r), None) => r.name.clone(),
+            _ => return self,
+        };
+        let world = unique_name("world", |n| self.links.iter().any(|l| l.name == n));
+        let joint = unique_name("root", |n| self.joints.iter().any(|j| j.name == n));
+        self.links.insert(
+            0,
+            LinkSpec {
+                name: world.clone(),
+                mass: 0.0,
+                com: Vector3::zeros(),
+                skin: Vec::new(),
+            },
+        );
+        self.joints.insert(
+            0,
+            JointSpec {
+                name: joint,
+                kind: JointKind::Floating,
+                parent: world,
+                child: root,
+                origin: Pose::identity(),
+                limits: JointLimits::None,
+            },
+        );
+        self
+    }
+
+    /// Builds the model (checking the tree, names, numbers and limits).
+    pub fn build(self) -> Result<Model, UrdfError> {
+        let at = |line: Option<usize>| Location {
+            file: self.source.clone(),
+            line,
+        };
+        // Model::new reports "no root" without a name when every link sits below a joint; name a
+        // link on the cycle instead.
+        if let Some(link) = link_on_cycle(&self.links, &self.joints) {
+            let line = self.lines.link_line(&link, 0);
+            return Err(UrdfError::Model {
+                at: at(line),
+                cause: ModelError::Cycle(link),
+            });
+        }
+        Model::new(&self.name, self.links, self.joints).map_err(|cause| {
+            let line = model_error_line(&cause, &self.lines);
+            UrdfError::Model {
+                at: at(line),
+                cause,
+            }
+        })
+    }
+}
+
+/// `base`, or `base_1`, `base_2`, ... whichever is not `taken`.
+fn unique_name(base: &str, taken: impl Fn(&str) -> bool) -> String {
+    if !taken(base) {
+        return base.to_string();
+    }
+    let mut k = 1usize;
+    loop {
+        let n = format!("{base}_{k}");
+        if !taken(&n) {
+            return n;
+        }
+        k += 1;
+    }
+}
+
+/// When every link is some joint's child, a link on one of the cycles this makes.
+fn link_on_cycle(links: &[LinkSpec], joints: &[JointSpec]) -> Option<String> {
+    if links.is_empty()
+        || !links
+            .iter()
+            .all(|l| joints.iter().any(|j| j.child == l.name))
+    {
+        return None;
+    }
+    // Follow parents from the first link: with every link a child, the walk must repeat.
+    let mut seen: Vec<&str> = Vec::new();
+    let mut cur = links.first()?.name.as_str();
+    loop {
+        if seen.contains(&cur) {
+            return Some(cur.to_string());
+        }
+        seen.push(cur);
+        match joints.iter().find(|j| j.child == cur) {
+            Some(j) => cur = j.parent.as_str(),
+            // The parent is not a link: Model::new reports the missing link.
+            None => return None,
+        }
+    }
+}
+
+/// The line of the element a model error is about.
+fn model_error_line(e: &ModelError, lines: &Scan) -> Option<usize> {
+    match e {
+        ModelError::DuplicateLink(n) => lines.link_line(n, 1),
+        ModelError::DuplicateJoint(n) => lines.joint_line(n, 1),
+        ModelError::MissingParent { joint, .. }
+        | ModelError::MissingChild { joint, .. }
+        | ModelError::NonFinite { joint, .. }
+        | ModelError::LimitOrder { joint, .. }
+        | ModelError::ZeroAxis { joint }
+        | ModelError::FloatingNotRoot { joint } => lines.joint_line(joint, 0),
+        ModelError::TwoParents { second, .. } => lines.joint_line(second, 0),
+        ModelError::TwoRoots { second, .. } => lines.link_line(second, 0),
+        ModelError::Cycle(link) | ModelError::BadLink { link, .. } => lines.link_line(link, 0),
+        ModelError::Empty | ModelError::NoRoot => None,
+    }
+}
+
+/// Turns a urdf-rs error message into an error with a line where one can be found.
+fn classify_urdf_rs(msg: &str, scan: &Scan, source: &str) -> UrdfError {
+    let at = |line: Option<usize>| Location {
+        file: source.to_string(),
+        line,
+    };
+    // RustyXML: "Parse error; Line: L, Column: C, Reason: R" (positions in the original text).
+    if let Some(rest) = msg.split("Line: ").nth(1) {
+        let line = rest
+            .split(|c: char| !c.is_ascii_digit())
+            .next()
+            .and_then(|d| d.parse::<usize>().ok());
+        let reason = rest
+            .split("Reason: ")
+            .nth(1)
+            .unwrap_or(msg)
+            .trim()
+            .to_string();
+        let col = rest
+            .split("Column: ")
+            .nth(1)
+            .and_then(|r| r.split(|c: char| !c.is_ascii_digit()).next());
+        let reason = match col {
+            Some(c) if !c.is_empty() => format!("{reason}, at column {c}"),
+            _ => reason,
+        };
+        return UrdfError::Xml {
+            at: at(line),
+            reason,
+        };
+    }
+    if msg.contains("not properly nested") {
+        return UrdfError::Xml {
+            at: at(None),
+            reason: "elements are not properly nested".to_string(),
+        };
+    }
+    if msg.contains("No elements found") {
+        return UrdfError::Empty { at: at(None) };
+    }
+    // urdf-rs's own checks say "joint [NAME]: ...".
+    let line = msg
+        .split("joint [")
+        .nth(1)
+        .and_then(|r| r.split(']').next())
+        .and_then(|name| scan.joint_line(name, 0));
+    UrdfError::Urdf {
+        at: at(line),
+        what: msg.to_string(),
+    }
+}
+
+fn vec3(v: &urdf_rs::Vec3) -> Vector3<f64> {
+    Vector3::new(v[0], v[1], v[2])
+}
+
+fn pose(p: &urdf_rs::Pose) -> Pose {
+    Isometry3::from_parts(
+        Translation3::from(vec3(&p.xyz)),
+        UnitQuaternion::from_euler_angles(p.rpy[0], p.rpy[1], p.rpy[2]),
+    )
+}
+
+fn show3(v: &urdf_rs::Vec3) -> String {
+    format!("{} {} {}", v[0], v[1], v[2])
+}
+
+fn convert_joint(j: &urdf_rs::Joint, scan: &Scan, source: &str) -> Result<JointSpec, UrdfError> {
+    let at = || Location {
+        file: source.to_string(),
+        line: scan.joint_line(&j.name, 0),
+    };
+    let axis = vec3(&j.axis.xyz);
+    let scalar_limits = || -> Result<JointLimits, UrdfError> {
+        // urdf-rs fills an absent <limit> with zeros: only the scan knows whether there was one.
+        if !scan.joint_has_limit(&j.name).unwrap_or(true) {
+            return Ok(JointLimits::None);
+        }
+        let (lower, upper) = (j.limit.lower, j.limit.upper);
+        for (v, field) in [(lower, "lower limit"), (upper, "upper limit")] {
+            if v.is_nan() {
+                return Err(UrdfError::NonFinite {
+                    at: at(),
+                    element: format!("joint `{}`", j.name),
+                    field,
+                    value: v.to_string(),
+                });
+            }
+        }
+        Ok(if lower == f64::NEG_INFINITY && upper == f64::INFINITY {
+            JointLimits::None
+        } else {
+            JointLimits::Scalar { lower, upper }
+        })
+    };
+    let (kind, limits) = match j.joint_type {
+        urdf_rs::JointType::Revolute => (JointKind::Revolute { axis }, scalar_limits()?),
+        urdf_rs::JointType::Prismatic => (JointKind::Prismatic { axis }, scalar_limits()?),
+        urdf_rs::JointType::Continuous => (JointKind::Continuous { axis }, JointLimits::None),
+        urdf_rs::JointType::Fixed => (JointKind::Fixed, JointLimits::None),
+        urdf_rs::JointType::Floating => (JointKind::Floating, JointLimits::None),
+        urdf_rs::JointType::Spherical => (JointKind::Spherical, JointLimits::None),
+        urdf_rs::JointType::Planar => {
+            return Err(UrdfError::UnsupportedJointType {
+                at: at(),
+                joint: j.name.clone(),
+                kind: "planar".to_string(),
+            })
+        }
+    };
+    // Finiteness of the origin and axis is checked by Model::new, which names the field.
+    Ok(JointSpec {
+        name: j.name.clone(),
+        kind,
+        parent: j.parent.link.clone(),
+        child: j.child.link.clone(),
+        origin: pose(&j.origin),
+        limits,
+    })
+}
+
+fn convert_link(l: &urdf_rs::Link, scan: &Scan, source: &str) -> Result<LinkSpec, UrdfError> {
+    let at = || Location {
+        file: source.to_string(),
+        line: scan.link_line(&l.name, 0),
+    };
+    let mut skin = Vec::with_capacity(l.collision.len());
+    for c in &l.collision {
+        for (v, field) in [
+            (&c.origin.xyz, "collision origin xyz"),
+            (&c.origin.rpy, "collision origin rpy"),
+        ] {
+            if !v.iter().all(|x| x.is_finite()) {
+                return Err(UrdfError::NonFinite {
+                    at: at(),
+                    element: format!("link `{}`", l.name),
+                    field,
+                    value: show3(v),
+                });
+            }
+        }
+        let p = pose(&c.origin);
+        let bad = |shape: &'static str, what: String| UrdfError::BadGeometry {
+            at: at(),
+            link: l.name.clone(),
+            shape,
+            what,
+        };
+        let size_ok = |x: f64| x.is_finite() && x >= 0.0;
+        let shape = match &c.geometry {
+            urdf_rs::Geometry::Sphere { radius } => {
+                if !size_ok(*radius) {
+                    return Err(bad("sphere", format!("radius is {radius}")));
+                }
+                SkinShape::Sphere {
+                    center: p.translation.vector,
+                    radius: *radius,
+                }
+            }
+            urdf_rs::Geometry::Box { size } => {
+                if !size.iter().all(|&x| size_ok(x)) {
+                    return Err(bad("box", format!("size is {}", show3(size))));
+                }
+                SkinShape::Cuboid {
+                    pose: p,
+                    half_extents: vec3(size) * 0.5,
+                }
+            }
+            urdf_rs::Geometry::Cylinder { radius, length } => {
+                if !(size_ok(*radius) && size_ok(*length)) {
+                    return Err(bad(
+                        "cylinder",
+                        format!("radius is {radius} and length {length}"),
+                    ));
+                }
+                SkinShape::Cylinder {
+                    pose: p,
+                    radius: *radius,
+                    half_length: 0.5 * length,
+                }
+            }
+            urdf_rs::Geometry::Capsule { radius, length } => {
+                if !(size_ok(*radius) && size_ok(*length)) {
+                    return Err(bad(
+                        "capsule",
+                        format!("radius is {radius} and length {length}"),
+                    ));
+                }
+                let h = Vector3::new(0.0, 0.0, 0.5 * length);
+                SkinShape::Capsule {
+                    a: p.transform_point(&(-h).into()).coords,
+                    b: p.transform_point(&h.into()).coords,
+                    radius: *radius,
+                }
+            }
+            urdf_rs::Geometry::Mesh { .. } => continue,
+        };
+        skin.push(shape);
+    }
+    // Finiteness and sign of mass and centre of mass are checked by Model::new.
+    Ok(LinkSpec {
+        name: l.name.clone(),
+        mass: l.inertial.mass.value,
+        com: vec3(&l.inertial.origin.xyz),
+        skin,
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// Writing
+
+/// Writes a model as URDF text that [`load_urdf_str`] reads back into the same model (origins to
+/// within rounding of the roll-pitch-yaw conversion). Inertia tensors are written as zero, the model
+/// having none; spherical joints' limits, which URDF cannot hold, are written as a comment.
+pub fn write_urdf(model: &Model) -> String {
+    write_urdf_with_inertia(model, |_| None)
+}
+
+/// Like [`write_urdf`], with each link's inertia tensor about its centre of mass, in the link frame,
+/// as `[ixx, iyy, izz, ixy, ixz, iyz]` (kg m²), when `inertia` gives one.
+pub fn write_urdf_with_inertia(
+    model: &Model,
+    inertia: impl Fn(&Link) -> Option<[f64; 6]>,
+) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "<?xml version=\"1.0\"?>");
+    let _ = writeln!(s, "<robot name=\"{}\">", escape(&model.name));
+    for l in &model.links {
+        write_link(&mut s, l, inertia(l));
+    }
+    let name_of = |i: usize| model.links.get(i).map(|l| l.name.as_str()).unwrap_or("");
+    for j in &model.joints {
+        let kind = match j.kind {
+            JointKind::Fixed => "fixed",
+            JointKind::Revolute { .. } => "revolute",
+            JointKind::Continuous { .. } => "continuous",
+            JointKind::Prismatic { .. } => "prismatic",
+            JointKind::Spherical => "spherical",
+            JointKind::Floating => "floating",
+        };
+        let _ = writeln!(s, "  <joint name=\"{}\" type=\"{kind}\">", escape(&j.name));
+        let _ = writeln!(
+            s,
+            "    <parent link=\"{}\"/>",
+            escape(name_of(j.parent_link))
+        );
+        let _ = writeln!(s, "    <child link=\"{}\"/>", escape(name_of(j.child_link)));
+        let _ = writeln!(s, "    {}", origin_tag(&j.origin));
+        match j.kind {
+            JointKind::Revolute { axis }
+            | JointKind::Continuous { axis }
+            | JointKind::Prismatic { axis } => {
+                let _ = writeln!(s, "    <axis xyz=\"{}\"/>", num3(&axis));
+            }
+            _ => {}
+        }
+        match j.limits {
+            JointLimits::Scalar { lower, upper }
+                if !matches!(j.kind, JointKind::Continuous { .. }) =>
+            {
+                let _ = writeln!(
+                    s,
+                    "    <limit lower=\"{}\" upper=\"{}\" effort=\"0\" velocity=\"0\"/>",
+                    num(lower),
+                    num(upper)
+                );
+            }
+            JointLimits::Spherical(l) => {
+                let _ = writeln!(
+                    s,
+                    "    <!-- spherical limits (not URDF): swing <= {} rad about twist axis {}, twist in [{}, {}] rad -->",
+                    num(l.swing_max_rad),
+                    num3(&l.twist_axis),
+                    num(l.twist_lower_rad),
+                    num(l.twist_upper_rad)
+                );
+            }
+            _ => {}
+        }
+        let _ = writeln!(s, "  </joint>");
+    }
+    let _ = writeln!(s, "</robot>");
+    s
+}
+
+fn write_link(s: &mut String, l: &Link, inertia: Option<[f64; 6]>) {
+    let empty =
+        l.skin.is_empty() && l.mass == 0.0 && l.com == Vector3::zeros() && inertia.is_none();
+    if empty {
+        let _ = writeln!(s, "  <link name=\"{}\"/>", escape(&l.name));
+        return;
+    }
+    let _ = writeln!(s, "  <link name=\"{}\">", escape(&l.name));
+    let [ixx, iyy, izz, ixy, ixz, iyz] = inertia.unwrap_or([0.0; 6]);
+    let _ = writeln!(s, "    <inertial>");
+    let _ = writeln!(s, "      <origin xyz=\"{}\" rpy=\"0 0 0\"/>", num3(&l.com));
+    let _ = writeln!(s, "      <mass value=\"{}\"/>", num(l.mass));
+    let _ = writeln!(
+        s,
+        "      <inertia ixx=\"{}\" ixy=\"{}\" ixz=\"{}\" iyy=\"{}\" iyz=\"{}\" izz=\"{}\"/>",
+        num(ixx),
+        num(ixy),
+        num(ixz),
+        num(iyy),
+        num(iyz),
+        num(izz)
+    );
+    let _ = writeln!(s, "    </inertial>");
+    for sh in &l.skin {
+        let (pose, geometry) = match *sh {
+            SkinShape::Capsule { a, b, radius } => {
+                let d = b - a;
+                let len = d.norm();
+                let rot = if len > 0.0 {
+                    UnitQuaternion::rotation_between(&Vector3::z(), &d).unwrap_or_else(|| {
+                        // Antiparallel to z: half a turn about x.
+                        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+                    })
+                } else {
+                    UnitQuaternion::identity()
+                };
+                let p = Isometry3::from_parts(Translation3::from((a + b) * 0.5), rot);
+                (
+                    p,
+                    format!(
+                        "<capsule radius=\"{}\" length=\"{}\"/>",
+                        num(radius),
+                        num(len)
+                    ),
+                )
+            }
+            SkinShape::Sphere { center, radius } => (
+                Isometry3::from_parts(Translation3::from(center), UnitQuaternion::identity()),
+                format!("<sphere radius=\"{}\"/>", num(radius)),
+            ),
+            SkinShape::Cuboid { pose, half_extents } => (
+                pose,
+                format!("<box size=\"{}\"/>", num3(&(half_extents * 2.0))),
+            ),
+            SkinShape::Cylinder {
+                pose,
+                radius,
+                half_length,
+            } => (
+                pose,
+                format!(
+                    "<cylinder radius=\"{}\" length=\"{}\"/>",
+                    num(radius),
+                    num(2.0 * half_length)
+                ),
+            ),
+        };
+        let _ = writeln!(s, "    <collision>");
+        let _ = writeln!(s, "      {}", origin_tag(&pose));
+        let _ = writeln!(s, "      <geometry>{geometry}</geometry>");
+        let _ = writeln!(s, "    </collision>");
+    }
+    let _ = writeln!(s, "  </link>");
+}
+
+/// A number as the shortest text that reads back to the same `f64`.
+fn num(x: f64) -> String {
+    if x == 0.0 {
+        // Also turns -0 into 0.
+        return "0".to_string();
+    }
+    format!("{x:?}")
+}
+
+fn num3(v: &Vector3<f64>) -> String {
+    format!("{} {} {}", num(v.x), num(v.y), num(v.z))
+}
+
+fn origin_tag(p: &Pose) -> String {
+    let (r, pitch, y) = p.rotation.euler_angles();
+    format!(
+        "<origin xyz=\"{}\" rpy=\"{}\"/>",
+        num3(&p.translation.vector),
+        num3(&Vector3::new(r, pitch, y))
+    )
+}
+
+fn escape(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        match c {
+            '&' => out.push_str("&amp;"),
+            '<' => out.push_str("&lt;"),
+            '>' => out.push_str("&gt;"),
+            '"' => out.push_str("&quot;"),
+            '\'' => out.push_str("&apos;"),
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+// ---------------------------------------------------------------------------------------------
+// A tolerant scan of the original text, for lines and for what urdf-rs hides.
+
+/// A `<joint>` seen by the scan.
+#[derive(Debug, Clone)]
+struct ScannedJoint {
+    name: String,
+    line: usize,
+    kind: Option<String>,
+    has_limit: bool,
+}
+
+/// What a pass over the text finds: the top element, the `<link>` and `<joint>` children of the top
+/// element with their lines, and the deepest nesting. It never fails: it stops where the XML parser
+/// would stop with an error.
+///
+/// Its tokenizer follows that of RustyXML (which urdf-rs uses) state for state, so that its depth is
+/// never less than the depth of the tree RustyXML builds: that tree is later walked recursively
+/// (formatting, deserialising, dropping), and the depth check must hold for it. Where the two could
+/// differ (namespaces, entities, end-tag names), the scan keeps counting after RustyXML has stopped,
+/// which can only over-count.
+#[derive(Debug, Clone, Default)]
+struct Scan {
+    root: Option<(String, usize)>,
+    links: Vec<(String, usize)>,
+    joints: Vec<ScannedJoint>,
+    max_depth: usize,
+    deep_line: Option<usize>,
+}
+
+/// RustyXML's parser states (see `RustyXML-0.3.0/src/parser.rs`), with what the scan keeps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum St {
+    Outside,
+    TagOpened,
+    /// Inside `<? ... ?>`; it ends at the first `>` after any `?`.
+    Pi {
+        question: bool,
+    },
+    TagName,
+    CloseTagName,
+    InTag,
+    AttrName {
+        space: bool,
+    },
+    ExpectDelimiter,
+    AttrValue(u8),
+    ExpectClose,
+    ExpectSpaceOrClose,
+    Exclamation,
+    CdataOpening(usize),
+    Cdata(usize),
+    CommentOpening,
+    Comment1(usize),
+    Comment2,
+    Doctype(usize),
+}
+
+fn is_ws(c: u8) -> bool {
+    matches!(c, b' ' | b'\t' | b'\r' | b'\n')
+}
+
+impl Scan {
+    /// Line of the `nth` (0-based) `<link>` named `name`, or of the first one.
+    fn link_line(&self, name: &str, nth: usize) -> Option<usize> {
+        let mut it = self
+            .links
+            .iter()
+            .filter(|(n, _)| n == name)
+            .map(|&(_, l)| l);
+        it.clone().nth(nth).or_else(|| it.next())
+    }
+
+    /// Line of the `nth` (0-based) `<joint>` named `name`, or of the first one.
+    fn joint_line(&self, name: &str, nth: usize) -> Option<usize> {
+        let mut it = self
+            .joints
+            .iter()
+            .filter(|j| j.name == name)
+            .map(|j| j.line);
+        it.clone().nth(nth).or_else(|| it.next())
+    }
+
+    /// Whether the first `<joint>` named `name` has a `<limit>` child; `None` if the scan did not
+    /// see that joint.
+    fn joint_has_limit(&self, name: &str) -> Option<bool> {
+        self.joints
+            .iter()
+            .find(|j| j.name == name)
+            .map(|j| j.has_limit)
+    }
+
+    fn new(text: &str) -> Scan {
+        let mut scan = Scan::default();
+        let mut st = St::Outside;
+        let mut line = 1usize;
+        let mut tag_line = 1usize;
+        let mut depth = 0usize;
+        let mut open_joint: Option<usize> = None;
+        let mut name: Vec<u8> = Vec::new();
+        let mut attr_name: Vec<u8> = Vec::new();
+        let mut value: Vec<u8> = Vec::new();
+        let mut attrs: Vec<(Vec<u8>, Vec<u8>)> = Vec::new();
+        // Bytes, not chars: every delimiter is ASCII, and UTF-8 continuation bytes are never ASCII.
+        for &c in text.as_bytes() {
+            if c == b'\n' {
+                line += 1;
+            }
+            st = match st {
+                St::Outside if c == b'<' => {
+                    tag_line = line;
+                    St::TagOpened
+                }
+                St::Outside => St::Outside,
+                St::TagOpened => match c {
+                    b'?' => St::Pi { question: false },
+                    b'!' => St::Exclamation,
+                    b'/' => {
+                        name.clear();
+                        St::CloseTagName
+                    }
+                    _ => {
+                        name.clear();
+                        name.push(c);
+                        attrs.clear();
+                        St::TagName
+                    }
+                },
+                St::Pi { question } => match c {
+                    b'?' => St::Pi { question: true },
+                    b'>' if question => St::Outside,
+                    _ => St::Pi { question },
+                },
+                St::TagName | St::InTag if c == b'/' || c == b'>' => {
+                    let self_closing = c == b'/';
+                    scan.start(
+                        &name,
+                        &attrs,
+                        tag_line,
+                        depth,
+                        self_closing,
+                        &mut open_joint,
+                    );
+                    depth += 1;
+                    if depth > scan.max_depth {
+                        scan.max_depth = depth;
+                        if depth > MAX_DEPTH && scan.deep_line.is_none() {
+                            scan.deep_line = Some(tag_line);
+                        }
+                    }
+                    if self_closing {
+                        St::ExpectClose
+                    } else {
+                        St::Outside
+                    }
+                }
+                St::TagName if is_ws(c) => St::InTag,
+                St::TagName => {
+                    name.push(c);
+                    St::TagName
+                }
+                St::CloseTagName if is_ws(c) || c == b'>' => {
+                    if depth == 0 {
+                        break; // RustyXML's builder: an end tag with nothing open.
+                    }
+                    depth -= 1;
+                    if depth == 1 && name == b"joint" {
+                        open_joint = None;
+                    }
+                    if depth == 0 {
+                        break; // RustyXML returns the first complete element and reads no further.
+                    }
+                    if c == b'>' {
+                        St::Outside
+                    } else {
+                        St::ExpectSpaceOrClose
+                    }
+                }
+                St::CloseTagName => {
+                    name.push(c);
+                    St::CloseTagName
+                }
+                St::InTag if is_ws(c) => St::InTag,
+                St::InTag => {
+                    attr_name.clear();
+                    attr_name.push(c);
+                    St::AttrName { space: false }
+                }
+                St::AttrName { .. } if c == b'=' => St::ExpectDelimiter,
+                St::AttrName { .. } if is_ws(c) => St::AttrName { space: true },
+                St::AttrName { space: false } => {
+                    attr_name.push(c);
+                    St::AttrName { space: false }
+                }
+                St::AttrName { space: true } => break,
+                St::ExpectDelimiter if c == b'"' || c == b'\'' => {
+                    value.clear();
+                    St::AttrValue(c)
+                }
+                St::ExpectDelimiter if is_ws(c) => St::ExpectDelimiter,
+                St::ExpectDelimiter => break,
+                St::AttrValue(d) if c == d => {
+                    attrs.push((std::mem::take(&mut attr_name), std::mem::take(&mut value)));
+                    St::InTag
+                }
+                St::AttrValue(d) => {
+                    value.push(c);
+                    St::AttrValue(d)
+                }
+                St::ExpectClose if c == b'>' => {
+                    depth = depth.saturating_sub(1);
+                    if depth == 0 {
+                        break;
+                    }
+                    St::Outside
+                }
+                St::ExpectClose => break,
+                St::ExpectSpaceOrClose if is_ws(c) => St::ExpectSpaceOrClose,
+                St::ExpectSpaceOrClose if c == b'>' => St::Outside,
+                St::ExpectSpaceOrClose => break,
+                St::Exclamation => match c {
+                    b'-' => St::CommentOpening,
+                    b'[' => St::CdataOpening(0),
+                    b'D' => St::Doctype(0),
+                    _ => break,
+                },
+                St::CdataOpening(k) => match b"CDATA[".get(k) {
+                    Some(&want) if want == c => {
+                        if k + 1 == 6 {
+                            St::Cdata(0)
+                        } else {
+                            St::CdataOpening(k + 1)
+                        }
+                    }
+                    _ => break,
+                },
+                St::Cdata(brackets) => match c {
+                    b']' => St::Cdata(brackets + 1),
+                    b'>' if brackets >= 2 => St::Outside,
+                    _ => St::Cdata(0),
+                },
+                St::CommentOpening if c == b'-' => St::Comment1(0),
+                St::CommentOpening => break,
+                St::Comment1(dashes) => {
+                    let dashes = if c == b'-' { dashes + 1 } else { 0 };
+                    if dashes == 2 {
+                        St::Comment2
+                    } else {
+                        St::Comment1(dashes)
+                    }
+                }
+                St::Comment2 if c == b'>' => St::Outside,
+                St::Comment2 => break,
+                St::Doctype(k) if k < 6 => match b"OCTYPE".get(k) {
+                    Some(&want) if want == c => St::Doctype(k + 1),
+                    _ => break,
+                },
+                St::Doctype(6) if is_ws(c) => St::Doctype(7),
+                St::Doctype(6) => break,
+                St::Doctype(_) if c == b'>' => St::Outside,
+                St::Doctype(k) => St::Doctype(k),
+            };
+        }
+        scan
+    }
+
+    /// Records a start tag at `depth` (0 for the top element).
+    fn start(
+        &mut self,
+        name: &[u8],
+        attrs: &[(Vec<u8>, Vec<u8>)],
+        line: usize,
+        depth: usize,
+        self_closing: bool,
+        open_joint: &mut Option<usize>,
+    ) {
+        let attr = |want: &[u8]| {
+            attrs
+                .iter()
+                .find(|(n, _)| n == want)
+                .map(|(_, v)| unescape(v))
+        };
+        match depth {
+            0 if self.root.is_none() => self.root = Some((lossy(name), line)),
+            1 if name == b"link" => self.links.push((attr(b"name").unwrap_or_default(), line)),
+            1 if name == b"joint" => {
+                self.joints.push(ScannedJoint {
+                    name: attr(b"name").unwrap_or_default(),
+                    line,
+                    kind: attr(b"type"),
+                    has_limit: false,
+                });
+                *open_joint = if self_closing {
+                    None
+                } else {
+                    Some(self.joints.len() - 1)
+                };
+            }
+            2 if name == b"limit" => {
+                if let Some(j) = open_joint.and_then(|k| self.joints.get_mut(k)) {
+                    j.has_limit = true;
+                }
+            }
+            _ => {}
+        }
+    }
+}
+
+fn lossy(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+/// An attribute value with the five predefined XML entities decoded (enough for names).
+fn unescape(v: &[u8]) -> String {
+    lossy(v)
+        .replace("&quot;", "\"")
+        .replace("&apos;", "'")
+        .replace("&lt;", "<")
+        .replace("&gt;", ">")
+        .replace("&amp;", "&")
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scan_finds_lines_types_and_limits() {
+        let t = "<robot name='r'>\n<!-- <joint name='c' type='x'> -->\n<link name=\"a\"/>\n<joint name = \"j\" type=\"revolute\">\n <limit lower='0'/>\n</joint>\n<joint name='k' type='fixed'/>\n<transmission><joint name='t'/></transmission>\n</robot>\0";
+        let s = Scan::new(t);
+        assert_eq!(s.root.as_ref().map(|r| r.0.as_str()), Some("robot"));
+        assert_eq!(s.link_line("a", 0), Some(3));
+        assert_eq!(s.joint_line("j", 0), Some(4));
+        assert_eq!(s.joint_has_limit("j"), Some(true));
+        assert_eq!(s.joint_has_limit("k"), Some(false));
+        assert_eq!(s.joints.len(), 2);
+        assert_eq!(s.max_depth, 3);
+    }
+
+    #[test]
+    fn scan_follows_the_xml_parser_through_comments_and_instructions() {
+        // RustyXML ends a processing instruction at the first '>' after any '?': the elements after
+        // it are real and must be counted.
+        let deep = format!("<robot><?x? >{}", "<a>".repeat(100));
+        assert_eq!(Scan::new(&deep).max_depth, 101);
+        // "<!-->" does not close the comment it opens.
+        let hidden = format!("<robot><!-->{}-->", "<a>".repeat(100));
+        assert_eq!(Scan::new(&hidden).max_depth, 1);
+        // Quotes: a '>' inside an attribute value does not end the tag.
+        let s = Scan::new("<robot><joint name='a>b' type=\"fixed\"/></robot>");
+        assert_eq!(s.joints[0].name, "a>b");
+        assert_eq!(s.joints[0].kind.as_deref(), Some("fixed"));
+        // Entities in names; parsing stops at the end of the top element.
+        let s = Scan::new("<robot><link name='a&amp;b'/></robot><robot><link name='c'/></robot>");
+        assert_eq!(s.links, vec![("a&b".to_string(), 1)]);
+    }
+}

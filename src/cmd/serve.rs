@@ -1,0 +1,164 @@
+//! `manikin serve`: the service alone. Loads the manikin, opens the instance's iceoryx2 services
+//! (refusing a second service of the same `--prefix`), prepares the process for real time, then runs
+//! the 1 kHz loop (`service::runloop`) until SIGINT/SIGTERM or `--duration`, and prints a JSON summary.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use nalgebra::Isometry3;
+use service::runloop::{self, ClockMode, CountingAllocator, DeviceLimits, RunConfig, WakeStrategy};
+use service::step::{Controller, StepConfig};
+
+use super::bad_input;
+use super::common::ManikinArgs;
+
+// Counts heap allocations made on the loop thread (reported as `allocations_since_start`); every
+// other thread and command goes straight to the system allocator.
+#[global_allocator]
+static GLOBAL: CountingAllocator = CountingAllocator;
+
+/// `--clock`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Clock {
+    /// The service's own absolute deadlines at --rate-hz; newest inputs each tick.
+    Timer,
+    /// Each DeviceState triggers one step and its WrenchCommand.
+    Device,
+}
+
+/// `--wake`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Wake {
+    /// Timer: sleep to the deadline minus --spin-us, then spin. Device: block on the event.
+    Block,
+    /// Busy-poll (a whole core).
+    Poll,
+    /// Device: block, then busy-poll ±--spin-us around the next expected sample.
+    SpinWindow,
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct Args {
+    /// Instance name: the iceoryx2 domain (prefix of its files in /dev/shm and /tmp/iceoryx2) and
+    /// the root of the service names.
+    #[arg(long, value_name = "NAME", default_value = "manikin")]
+    pub prefix: String,
+    #[command(flatten)]
+    pub manikin: ManikinArgs,
+    /// What drives the loop.
+    #[arg(long, value_enum, default_value_t = Clock::Timer)]
+    pub clock: Clock,
+    /// How the loop waits for its deadline or its input.
+    #[arg(long, value_enum, default_value_t = Wake::Block)]
+    pub wake: Wake,
+    /// Tick rate of the timer clock, Hz (the step's dt stays 1 ms).
+    #[arg(long, value_name = "HZ", default_value_t = 1000.0)]
+    pub rate_hz: f64,
+    /// Spin margin before a deadline (timer) or half spin window (device), µs.
+    #[arg(long, value_name = "US", default_value_t = 50)]
+    pub spin_us: u64,
+    /// The device's force limit, N (the command's force norm is saturated to it).
+    #[arg(long, value_name = "N", default_value_t = 40.0)]
+    pub max_force_n: f64,
+    /// The device's torque limit, N·m.
+    #[arg(long, value_name = "NM", default_value_t = 4.0)]
+    pub max_torque_nm: f64,
+    /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
+    #[arg(long, value_name = "S")]
+    pub duration: Option<f64>,
+    /// Do not try mlockall.
+    #[arg(long)]
+    pub no_mlock: bool,
+    /// Pin the loop thread to this CPU.
+    #[arg(long, value_name = "N")]
+    pub cpu: Option<usize>,
+    /// Ask for SCHED_FIFO at this priority (1-99) for the loop thread.
+    #[arg(long, value_name = "PRIO")]
+    pub fifo: Option<i32>,
+    /// How often dead nodes of crashed processes are removed, ms.
+    #[arg(long, value_name = "MS", default_value_t = 1000)]
+    pub cleanup_interval_ms: u64,
+    /// Also write the JSON summary to this file.
+    #[arg(long, value_name = "FILE")]
+    pub summary: Option<PathBuf>,
+    /// Print nothing but the summary.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// The controller of a manikin at its initial configuration, with the default control points.
+pub fn controller(manikin: &ManikinArgs) -> anyhow::Result<Controller> {
+    let model = manikin.load()?;
+    let mut config = StepConfig::default_for(&model);
+    config.q0 = Some(manikin.initial_q(&model));
+    Controller::new(model, config).context("building the controller")
+}
+
+/// Names and initial world poses of the control points (where scripted inputs start).
+pub fn initial_points(manikin: &ManikinArgs) -> anyhow::Result<Vec<(String, Isometry3<f64>)>> {
+    let c = controller(manikin)?;
+    Ok(c.point_names()
+        .iter()
+        .enumerate()
+        .map(|(i, n)| (n.clone(), c.point_pose(i)))
+        .collect())
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    if let Some(d) = a.duration {
+        if !(d.is_finite() && d > 0.0) {
+            return Err(bad_input(format!("--duration {d} must be a positive number of seconds")));
+        }
+    }
+    let controller = controller(&a.manikin)?;
+    let config = RunConfig {
+        prefix: a.prefix.clone(),
+        clock: match a.clock {
+            Clock::Timer => ClockMode::Timer,
+            Clock::Device => ClockMode::Device,
+        },
+        wake: match a.wake {
+            Wake::Block => WakeStrategy::Block,
+            Wake::Poll => WakeStrategy::Poll,
+            Wake::SpinWindow => WakeStrategy::SpinWindow,
+        },
+        rate_hz: a.rate_hz,
+        spin_us: a.spin_us,
+        limits: DeviceLimits { max_force_n: a.max_force_n, max_torque_nm: a.max_torque_nm },
+        duration: a.duration.map(Duration::from_secs_f64),
+        lock_memory: !a.no_mlock,
+        cpu: a.cpu,
+        fifo_priority: a.fifo,
+        cleanup_interval: Duration::from_millis(a.cleanup_interval_ms.max(10)),
+        count_allocations: true,
+        ..RunConfig::default()
+    };
+    runloop::install_termination_handler();
+    let prepared = runloop::prepare(controller, config).map_err(|e| match e {
+        runloop::RunError::Config(m) => bad_input(m),
+        other => anyhow::Error::new(other),
+    })?;
+    if !a.quiet {
+        for m in &prepared.realtime().messages {
+            eprintln!("manikin serve: {m}");
+        }
+        eprintln!(
+            "manikin serve: running, --prefix {} --clock {:?} --wake {:?} at {} Hz; SIGINT or SIGTERM stops",
+            a.prefix, a.clock, a.wake, a.rate_hz
+        );
+    }
+    let summary = prepared.run();
+    let mut json = super::watch::diagnostics_json(&summary.diagnostics);
+    if let Some(o) = json.as_object_mut() {
+        o.insert("port_errors".into(), summary.port_errors.into());
+        o.insert("realtime_messages".into(), summary.realtime.messages.clone().into());
+        o.insert("stopped".into(), "safe-stop command sent".into());
+    }
+    let text = serde_json::to_string_pretty(&json)?;
+    if let Some(path) = &a.summary {
+        std::fs::write(path, &text).with_context(|| format!("writing the summary {}", path.display()))?;
+    }
+    println!("{text}");
+    Ok(())
+}

@@ -1,0 +1,212 @@
+//! Shared by the `ipc_*` tests: an instance with a unique prefix whose child processes (the real
+//! `manikin` binary) are killed by a watchdog if the test hangs and always on drop, and whose
+//! iceoryx2 files are removed at the end so no test leaves anything in /dev/shm or /tmp/iceoryx2.
+
+#![allow(dead_code)]
+
+use std::io::Read;
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+/// Tests of one binary run one at a time: they start 1 kHz processes and time them.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+pub fn serial() -> MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+pub struct Proc {
+    pub child: Child,
+    pub name: String,
+}
+
+pub struct Instance {
+    pub prefix: String,
+    procs: Arc<Mutex<Vec<Proc>>>,
+    done: Arc<AtomicBool>,
+}
+
+fn kill(pid: u32, sig: i32) {
+    // SAFETY: signalling a child this test spawned and has not reaped.
+    unsafe { libc::kill(pid as libc::pid_t, sig) };
+}
+
+impl Instance {
+    /// A fresh instance; children are SIGKILLed after `limit` whatever happens.
+    pub fn new(test: &str, limit: Duration) -> Instance {
+        let prefix = format!("it{}_{}", std::process::id(), test);
+        remove_files(&prefix);
+        let procs: Arc<Mutex<Vec<Proc>>> = Arc::new(Mutex::new(Vec::new()));
+        let done = Arc::new(AtomicBool::new(false));
+        {
+            let (procs, done) = (procs.clone(), done.clone());
+            std::thread::spawn(move || {
+                let end = Instant::now() + limit;
+                while Instant::now() < end {
+                    if done.load(Ordering::Relaxed) {
+                        return;
+                    }
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+                eprintln!("watchdog: test exceeded {limit:?}, killing its processes");
+                for p in procs.lock().unwrap_or_else(|e| e.into_inner()).iter() {
+                    kill(p.child.id(), libc::SIGKILL);
+                }
+            });
+        }
+        Instance { prefix, procs, done }
+    }
+
+    pub fn domain(&self) -> client::Domain {
+        client::Domain::new(&self.prefix).unwrap()
+    }
+
+    /// Starts `manikin ARGS --prefix P --quiet`; stdout is captured for [`Instance::finish`].
+    pub fn spawn(&self, name: &str, args: &[&str]) -> usize {
+        let child = Command::new(env!("CARGO_BIN_EXE_manikin"))
+            .args(args)
+            .args(["--prefix", &self.prefix, "--quiet"])
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut procs = self.procs.lock().unwrap();
+        procs.push(Proc { child, name: name.to_string() });
+        procs.len() - 1
+    }
+
+    pub fn pid(&self, i: usize) -> u32 {
+        self.procs.lock().unwrap()[i].child.id()
+    }
+
+    pub fn signal(&self, i: usize, sig: i32) {
+        kill(self.pid(i), sig);
+    }
+
+    /// Whether process `i` is still running.
+    pub fn running(&self, i: usize) -> bool {
+        matches!(self.procs.lock().unwrap()[i].child.try_wait(), Ok(None))
+    }
+
+    /// Waits for process `i` to end (SIGKILL after `timeout`); returns its status, stdout, stderr.
+    pub fn finish(&self, i: usize, timeout: Duration) -> (ExitStatus, String, String) {
+        let end = Instant::now() + timeout;
+        loop {
+            {
+                let mut procs = self.procs.lock().unwrap();
+                let p = &mut procs[i];
+                if let Ok(Some(status)) = p.child.try_wait() {
+                    let mut out = String::new();
+                    let mut err = String::new();
+                    if let Some(mut o) = p.child.stdout.take() {
+                        let _ = o.read_to_string(&mut out);
+                    }
+                    if let Some(mut e) = p.child.stderr.take() {
+                        let _ = e.read_to_string(&mut err);
+                    }
+                    return (status, out, err);
+                }
+                if Instant::now() > end {
+                    let _ = p.child.kill();
+                }
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// SIGINT then [`Instance::finish`].
+    pub fn stop(&self, i: usize) -> (ExitStatus, String, String) {
+        self.signal(i, libc::SIGINT);
+        self.finish(i, Duration::from_secs(10))
+    }
+
+    /// Files of this instance left in /dev/shm (except iceoryx2's global management segment)
+    /// and in /tmp/iceoryx2.
+    pub fn leftover_files(&self) -> Vec<String> {
+        let mut found = Vec::new();
+        let p = format!("{}_", self.prefix);
+        if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+            for e in rd.flatten() {
+                let n = e.file_name().to_string_lossy().to_string();
+                if n.starts_with(&p) && !n.ends_with(".global_mgmt") {
+                    found.push(format!("/dev/shm/{n}"));
+                }
+            }
+        }
+        walk("/tmp/iceoryx2".as_ref(), &p, &mut found);
+        found
+    }
+}
+
+fn walk(dir: &std::path::Path, prefix: &str, found: &mut Vec<String>) {
+    if let Ok(rd) = std::fs::read_dir(dir) {
+        for e in rd.flatten() {
+            let path = e.path();
+            if e.file_name().to_string_lossy().starts_with(prefix) {
+                found.push(path.display().to_string());
+            }
+            if path.is_dir() {
+                walk(&path, prefix, found);
+            }
+        }
+    }
+}
+
+fn remove_files(prefix: &str) {
+    let p = format!("{prefix}_");
+    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+        for e in rd.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&p) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+    let mut found = Vec::new();
+    walk("/tmp/iceoryx2".as_ref(), &p, &mut found);
+    for f in found.iter().rev() {
+        let _ = std::fs::remove_dir_all(f).or_else(|_| std::fs::remove_file(f));
+    }
+}
+
+impl Drop for Instance {
+    fn drop(&mut self) {
+        self.done.store(true, Ordering::Relaxed);
+        let mut procs = self.procs.lock().unwrap_or_else(|e| e.into_inner());
+        for p in procs.iter_mut() {
+            if matches!(p.child.try_wait(), Ok(None)) {
+                let _ = p.child.kill();
+            }
+            let _ = p.child.wait();
+        }
+        drop(procs);
+        remove_files(&self.prefix);
+    }
+}
+
+/// Polls `f` every 5 ms until it returns Some, or panics after `timeout` with `what`.
+pub fn wait_for<T>(what: &str, timeout: Duration, mut f: impl FnMut() -> Option<T>) -> T {
+    let end = Instant::now() + timeout;
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(Instant::now() < end, "timed out after {timeout:?} waiting for {what}");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// Reads the newest Diagnostics until `pred` holds.
+pub fn diagnostics_until(
+    r: &mut client::Reader<shm_types::Diagnostics>,
+    what: &str,
+    timeout: Duration,
+    pred: impl Fn(&shm_types::Diagnostics) -> bool,
+) -> shm_types::Diagnostics {
+    wait_for(what, timeout, || match r.latest().unwrap() {
+        Some(d) if pred(&d) => Some(d),
+        _ => None,
+    })
+}
