@@ -29,6 +29,8 @@ enum Command {
     Watch(cmd::watch::Args),
     /// The main job: service, simulated exoskeleton and mocap as three processes, then a report.
     Demo(cmd::demo::Args),
+    /// Offline, faster than real time: the control step over a motion file, then a JSON report.
+    Replay(cmd::replay::Args),
 }
 
 fn main() {
@@ -41,6 +43,7 @@ fn main() {
         Command::Mocap(a) => cmd::mocap::run(a),
         Command::Watch(a) => cmd::watch::run(a),
         Command::Demo(a) => cmd::demo::run(a),
+        Command::Replay(a) => cmd::replay::run(a),
     };
     if let Err(e) = result {
         eprintln!("manikin: error: {e:#}");

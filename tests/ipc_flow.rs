@@ -1,6 +1,8 @@
 //! Multi-process tests of the data flow: real `manikin` processes, real iceoryx2 shared memory,
 //! a unique prefix per test. Only the rates the issue states are asserted against wall time.
 
+#![allow(clippy::unwrap_used)] // tests: a panic is a failure report
+
 mod ipc_support;
 
 use std::time::{Duration, Instant};
@@ -13,11 +15,19 @@ use shm_types::{point, AvatarState, DeviceState, Diagnostics, MocapFrame, Pose, 
 const START: Duration = Duration::from_secs(20);
 
 fn hand_pose() -> Pose {
-    Pose { position_m: [0.3, -0.2, 1.0], rotation_xyzw: [0.0, 0.0, 0.0, 1.0] }
+    Pose {
+        position_m: [0.3, -0.2, 1.0],
+        rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
+    }
 }
 
 fn measurement() -> Measurement {
-    Measurement { timestamp_ns: 0, pose: hand_pose(), twist: [0.0; 6], applied_wrench: [0.0; 6] }
+    Measurement {
+        timestamp_ns: 0,
+        pose: hand_pose(),
+        twist: [0.0; 6],
+        applied_wrench: [0.0; 6],
+    }
 }
 
 fn round_trip(clock: &str) {
@@ -25,22 +35,39 @@ fn round_trip(clock: &str) {
     let serve = inst.spawn("serve", &["serve", "--clock", clock]);
     let domain = inst.domain();
     let mut diag = Reader::<Diagnostics>::diagnostics(&domain).unwrap();
-    diagnostics_until(&mut diag, "the service's first Diagnostics", START, |_| true);
+    diagnostics_until(&mut diag, "the service's first Diagnostics", START, |_| {
+        true
+    });
     let mut link = DeviceLink::attach(&domain, DeviceLinkConfig::default()).unwrap();
-    let none = client::Command { wrench: [0.0; 6], source: CommandSource::None, command: None, age_ns: u64::MAX };
+    let none = client::Command {
+        wrench: [0.0; 6],
+        source: CommandSource::None,
+        command: None,
+        age_ns: u64::MAX,
+    };
     let mut answered = 0;
     for _ in 0..300 {
         let seq = link.publish(&measurement(), &none).unwrap();
-        if link.wait_reply(seq, Duration::from_millis(200), false).unwrap().is_some() {
+        if link
+            .wait_reply(seq, Duration::from_millis(200), false)
+            .unwrap()
+            .is_some()
+        {
             let c = link.take_command(monotonic_ns()).unwrap().command.unwrap();
-            assert_eq!(c.device_seq, seq, "the command must echo the state it answers");
+            assert_eq!(
+                c.device_seq, seq,
+                "the command must echo the state it answers"
+            );
             assert_eq!(c.device_session, link.session());
             assert!(c.wrench.iter().all(|x| x.is_finite()));
             answered += 1;
         }
         std::thread::sleep(Duration::from_millis(1));
     }
-    assert!(answered >= 290, "only {answered} of 300 states were answered within 200 ms");
+    assert!(
+        answered >= 290,
+        "only {answered} of 300 states were answered within 200 ms"
+    );
     let (status, out, err) = inst.stop(serve);
     assert!(status.success(), "serve failed: {err}");
     let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
@@ -69,11 +96,15 @@ fn avatar_state_flows_at_1khz_and_a_slow_reader_sees_only_the_newest() {
     let _serve = inst.spawn("serve", &["serve"]);
     let domain = inst.domain();
     let mut fast = Reader::<AvatarState>::avatar(&domain).unwrap();
-    let mut slow = Reader::<AvatarState>::attach(&domain, shm_types::topology::AVATAR_STATE, "slow-reader").unwrap();
+    let mut slow =
+        Reader::<AvatarState>::attach(&domain, shm_types::topology::AVATAR_STATE, "slow-reader")
+            .unwrap();
     let first = wait_for("the first AvatarState", START, || fast.latest().unwrap());
     // Let the start-up transient pass.
     std::thread::sleep(Duration::from_millis(500));
-    let a = wait_for("an AvatarState", Duration::from_secs(2), || fast.latest().unwrap());
+    let a = wait_for("an AvatarState", Duration::from_secs(2), || {
+        fast.latest().unwrap()
+    });
     let t_a = Instant::now();
     let _ = slow.latest().unwrap();
     let mut prev_step = None;
@@ -82,19 +113,35 @@ fn avatar_state_flows_at_1khz_and_a_slow_reader_sees_only_the_newest() {
         std::thread::sleep(Duration::from_millis(20));
         let (s, n) = slow.latest_counted().unwrap();
         let s = s.expect("a sample within 20 ms");
-        assert!(n <= 2, "the slow reader found {n} samples waiting: it must keep only the newest");
+        assert!(
+            n <= 2,
+            "the slow reader found {n} samples waiting: it must keep only the newest"
+        );
         if let Some(p) = prev_step {
-            assert!(s.step_index >= p + 10, "after 20 ms the newest sample must be >= 10 steps newer ({p} -> {})", s.step_index);
+            assert!(
+                s.step_index >= p + 10,
+                "after 20 ms the newest sample must be >= 10 steps newer ({p} -> {})",
+                s.step_index
+            );
         }
         prev_step = Some(s.step_index);
         reads += 1;
     }
-    let b = wait_for("an AvatarState", Duration::from_secs(1), || fast.latest().unwrap());
+    let b = wait_for("an AvatarState", Duration::from_secs(1), || {
+        fast.latest().unwrap()
+    });
     let t_b = Instant::now();
     let rate = (b.step_index - a.step_index) as f64 / (t_b - t_a).as_secs_f64();
-    assert!((950.0..=1050.0).contains(&rate), "AvatarState rate {rate:.1} Hz is not 1 kHz ± 5 %");
+    assert!(
+        (950.0..=1050.0).contains(&rate),
+        "AvatarState rate {rate:.1} Hz is not 1 kHz ± 5 %"
+    );
     assert!(reads >= 100, "{reads} slow reads");
-    assert_eq!(b.seq - first.seq, b.step_index - first.step_index, "one AvatarState per step");
+    assert_eq!(
+        b.seq - first.seq,
+        b.step_index - first.step_index,
+        "one AvatarState per step"
+    );
     assert!(b.link_count > 0 && b.point_count > 0);
 }
 
@@ -105,9 +152,16 @@ fn connected(inst: &Instance) {
         d.device_connected == 1 && d.mocap_connected == 1 && d.device_seq > 0 && d.mocap_seq > 0
     });
     let mut avatar = Reader::<AvatarState>::avatar(&domain).unwrap();
-    wait_for("an AvatarState echoing both inputs", Duration::from_secs(5), || {
-        avatar.latest().unwrap().filter(|a| a.device_seq > 0 && a.mocap_seq > 0)
-    });
+    wait_for(
+        "an AvatarState echoing both inputs",
+        Duration::from_secs(5),
+        || {
+            avatar
+                .latest()
+                .unwrap()
+                .filter(|a| a.device_seq > 0 && a.mocap_seq > 0)
+        },
+    );
 }
 
 #[test]
@@ -139,44 +193,76 @@ fn malformed_samples_are_rejected_counted_and_the_last_valid_input_is_used() {
     let serve = inst.spawn("serve", &["serve"]);
     let domain = inst.domain();
     let mut diag = Reader::<Diagnostics>::diagnostics(&domain).unwrap();
-    diagnostics_until(&mut diag, "the service's first Diagnostics", START, |_| true);
+    diagnostics_until(&mut diag, "the service's first Diagnostics", START, |_| {
+        true
+    });
     let mut avatar = Reader::<AvatarState>::avatar(&domain).unwrap();
     let link = DeviceLink::attach(&domain, DeviceLinkConfig::default()).unwrap();
     let session = link.session();
-    let state = |seq: u64| DeviceState { seq, session, timestamp_ns: monotonic_ns(), pose: hand_pose(), ..DeviceState::default() };
+    let state = |seq: u64| DeviceState {
+        seq,
+        session,
+        timestamp_ns: monotonic_ns(),
+        pose: hand_pose(),
+        ..DeviceState::default()
+    };
     let t = Duration::from_secs(5);
 
     link.publish_raw(&state(1)).unwrap();
-    wait_for("the valid state used", t, || avatar.latest().unwrap().filter(|a| a.device_seq == 1));
+    wait_for("the valid state used", t, || {
+        avatar.latest().unwrap().filter(|a| a.device_seq == 1)
+    });
 
     let mut nan = state(2);
     nan.pose.position_m[1] = f64::NAN;
     link.publish_raw(&nan).unwrap();
-    diagnostics_until(&mut diag, "a NaN state rejected", t, |d| d.rejected.nonfinite == 1);
+    diagnostics_until(&mut diag, "a NaN state rejected", t, |d| {
+        d.rejected.nonfinite == 1
+    });
 
     let mut quat = state(3);
     quat.pose.rotation_xyzw = [0.0, 0.0, 0.5, 1.0];
     link.publish_raw(&quat).unwrap();
-    diagnostics_until(&mut diag, "a non-unit quaternion rejected", t, |d| d.rejected.non_unit_quaternion == 1);
+    diagnostics_until(&mut diag, "a non-unit quaternion rejected", t, |d| {
+        d.rejected.non_unit_quaternion == 1
+    });
 
     link.publish_raw(&state(1)).unwrap();
-    diagnostics_until(&mut diag, "a sequence going back rejected", t, |d| d.rejected.sequence_not_increasing == 1);
+    diagnostics_until(&mut diag, "a sequence going back rejected", t, |d| {
+        d.rejected.sequence_not_increasing == 1
+    });
 
     let mocap = MocapSource::attach(&domain).unwrap();
-    let mut frame = MocapFrame { seq: 1, session: 7, count: 1, ..MocapFrame::default() };
-    frame.points[0] = TrackedPoint { point: point::HEAD, weight: 1.0, pose: hand_pose(), ..TrackedPoint::INACTIVE };
+    let mut frame = MocapFrame {
+        seq: 1,
+        session: 7,
+        count: 1,
+        ..MocapFrame::default()
+    };
+    frame.points[0] = TrackedPoint {
+        point: point::HEAD,
+        weight: 1.0,
+        pose: hand_pose(),
+        ..TrackedPoint::INACTIVE
+    };
     mocap.publish_raw(&frame).unwrap();
-    wait_for("the valid mocap frame used", t, || avatar.latest().unwrap().filter(|a| a.mocap_seq == 1));
+    wait_for("the valid mocap frame used", t, || {
+        avatar.latest().unwrap().filter(|a| a.mocap_seq == 1)
+    });
     let mut wrong_count = frame;
     wrong_count.seq = 2;
     wrong_count.count = 99;
     mocap.publish_raw(&wrong_count).unwrap();
-    diagnostics_until(&mut diag, "a frame with a wrong count rejected", t, |d| d.rejected.count_out_of_range == 1);
+    diagnostics_until(&mut diag, "a frame with a wrong count rejected", t, |d| {
+        d.rejected.count_out_of_range == 1
+    });
     let mut weight = frame;
     weight.seq = 3;
     weight.points[0].weight = 2.0;
     mocap.publish_raw(&weight).unwrap();
-    let d = diagnostics_until(&mut diag, "a frame with a bad weight rejected", t, |d| d.rejected.out_of_range == 1);
+    let d = diagnostics_until(&mut diag, "a frame with a bad weight rejected", t, |d| {
+        d.rejected.out_of_range == 1
+    });
     assert_eq!(d.rejected_inputs, 5);
 
     // The step kept using the last valid inputs.
@@ -184,11 +270,17 @@ fn malformed_samples_are_rejected_counted_and_the_last_valid_input_is_used() {
     let a = wait_for("an AvatarState", t, || avatar.latest().unwrap());
     assert_eq!((a.device_seq, a.mocap_seq), (1, 1));
     assert_eq!(a.flags & shm_types::avatar_flags::NONFINITE, 0);
-    assert!(a.points[..a.point_count as usize].iter().all(|p| p.pose.position_m.iter().all(|x| x.is_finite())));
+    assert!(a.points[..a.point_count as usize].iter().all(|p| p
+        .pose
+        .position_m
+        .iter()
+        .all(|x| x.is_finite())));
 
     // A valid state after the rejected ones is used again.
     link.publish_raw(&state(10)).unwrap();
-    wait_for("the next valid state used", t, || avatar.latest().unwrap().filter(|a| a.device_seq == 10));
+    wait_for("the next valid state used", t, || {
+        avatar.latest().unwrap().filter(|a| a.device_seq == 10)
+    });
     drop((link, mocap, avatar, diag));
     let (status, out, _) = inst.stop(serve);
     assert!(status.success());
@@ -208,5 +300,10 @@ fn a_second_service_instance_is_refused() {
     let (status, _, err) = inst.finish(second, Duration::from_secs(20));
     assert_eq!(status.code(), Some(1), "{err}");
     assert!(err.contains("already running"), "{err}");
-    diagnostics_until(&mut diag, "the first service still running", Duration::from_secs(2), |_| true);
+    diagnostics_until(
+        &mut diag,
+        "the first service still running",
+        Duration::from_secs(2),
+        |_| true,
+    );
 }

@@ -60,7 +60,9 @@ impl Children {
     }
 
     fn any_exited(&mut self) -> Option<&'static str> {
-        self.0.iter_mut().find_map(|(n, c)| matches!(c.try_wait(), Ok(Some(_))).then_some(*n))
+        self.0
+            .iter_mut()
+            .find_map(|(n, c)| matches!(c.try_wait(), Ok(Some(_))).then_some(*n))
     }
 }
 
@@ -81,7 +83,8 @@ impl Drop for Children {
 }
 
 fn spawn(name: &'static str, args: &[String], out: &Path) -> anyhow::Result<Child> {
-    let exe = std::env::current_exe().context("finding the manikin binary to start the processes")?;
+    let exe =
+        std::env::current_exe().context("finding the manikin binary to start the processes")?;
     let log = std::fs::File::create(out.join(format!("{name}.log")))?;
     Command::new(exe)
         .args(args)
@@ -100,7 +103,13 @@ fn svg_plot(samples: &[(f64, f64, f64)], path: &Path) -> anyhow::Result<()> {
     let line = |f: &dyn Fn(&(f64, f64, f64)) -> f64, max: f64| {
         samples
             .iter()
-            .map(|s| format!("{:.1},{:.1}", m + s.0 / t_max * (w - 2.0 * m), h - m - f(s) / max * (h - 2.0 * m)))
+            .map(|s| {
+                format!(
+                    "{:.1},{:.1}",
+                    m + s.0 / t_max * (w - 2.0 * m),
+                    h - m - f(s) / max * (h - 2.0 * m)
+                )
+            })
             .collect::<Vec<_>>()
             .join(" ")
     };
@@ -134,40 +143,70 @@ fn read_json(path: &Path) -> Value {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     if !(a.duration.is_finite() && a.duration > 0.0) {
-        return Err(bad_input(format!("--duration {} must be a positive number of seconds", a.duration)));
+        return Err(bad_input(format!(
+            "--duration {} must be a positive number of seconds",
+            a.duration
+        )));
     }
     if !["timer", "device"].contains(&a.clock.as_str()) {
-        return Err(bad_input(format!("--clock {:?}: expected timer or device", a.clock)));
+        return Err(bad_input(format!(
+            "--clock {:?}: expected timer or device",
+            a.clock
+        )));
     }
     if !["block", "poll", "spin-window"].contains(&a.wake.as_str()) {
-        return Err(bad_input(format!("--wake {:?}: expected block, poll or spin-window", a.wake)));
+        return Err(bad_input(format!(
+            "--wake {:?}: expected block, poll or spin-window",
+            a.wake
+        )));
     }
     let domain = Domain::new(&a.prefix).map_err(|e| bad_input(e.to_string()))?;
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating the report folder {}", a.out.display()))?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("creating the report folder {}", a.out.display()))?;
     let out = a.out.canonicalize().unwrap_or(a.out.clone());
     client::signal::install_termination_handler();
     let p = a.prefix.clone();
     let s = |x: &str| x.to_string();
     let serve_args = vec![
-        s("serve"), s("--prefix"), p.clone(), s("--clock"), a.clock.clone(), s("--wake"), a.wake.clone(),
-        s("--summary"), out.join("serve.json").display().to_string(),
+        s("serve"),
+        s("--prefix"),
+        p.clone(),
+        s("--clock"),
+        a.clock.clone(),
+        s("--wake"),
+        a.wake.clone(),
+        s("--summary"),
+        out.join("serve.json").display().to_string(),
     ];
     let device_args = vec![
-        s("device-sim"), s("--prefix"), p.clone(), s("--summary"), out.join("device.json").display().to_string(),
+        s("device-sim"),
+        s("--prefix"),
+        p.clone(),
+        s("--summary"),
+        out.join("device.json").display().to_string(),
     ];
     let mocap_args = vec![s("mocap"), s("--prefix"), p.clone()];
 
     let mut children = Children(Vec::new());
-    children.0.push(("serve", spawn("serve", &serve_args, &out)?));
+    children
+        .0
+        .push(("serve", spawn("serve", &serve_args, &out)?));
     let mut diag = Reader::<Diagnostics>::diagnostics(&domain)?;
-    if diag.wait_latest(Duration::from_secs(10), Duration::from_millis(10))?.is_none() {
+    if diag
+        .wait_latest(Duration::from_secs(10), Duration::from_millis(10))?
+        .is_none()
+    {
         anyhow::bail!(
             "the service did not start within 10 s; see {}",
             out.join("serve.log").display()
         );
     }
-    children.0.push(("device-sim", spawn("device-sim", &device_args, &out)?));
-    children.0.push(("mocap", spawn("mocap", &mocap_args, &out)?));
+    children
+        .0
+        .push(("device-sim", spawn("device-sim", &device_args, &out)?));
+    children
+        .0
+        .push(("mocap", spawn("mocap", &mocap_args, &out)?));
     let mut avatar = Reader::<AvatarState>::avatar(&domain)?;
 
     let mut csv = std::io::BufWriter::new(std::fs::File::create(out.join("hand.csv"))?);
@@ -182,13 +221,23 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         std::thread::sleep(Duration::from_millis(10));
         if let Some(st) = avatar.latest()? {
             let n = st.point_count as usize;
-            if let Some(hand) = st.points[..n.min(st.points.len())].iter().find(|p| p.point == point::RIGHT_HAND) {
+            if let Some(hand) = st.points[..n.min(st.points.len())]
+                .iter()
+                .find(|p| p.point == point::RIGHT_HAND)
+            {
                 let t = (monotonic_ns() - t0) as f64 * 1e-9;
-                let f = (hand.wrench[0].powi(2) + hand.wrench[1].powi(2) + hand.wrench[2].powi(2)).sqrt();
+                let f = (hand.wrench[0].powi(2) + hand.wrench[1].powi(2) + hand.wrench[2].powi(2))
+                    .sqrt();
                 writeln!(
                     csv,
                     "{t:.4},{},{:.6},{:.6},{:.4},{:.6},{},{}",
-                    st.step_index, hand.error_m, hand.error_rad, f, hand.energy_j, st.device_seq, st.mocap_seq
+                    st.step_index,
+                    hand.error_m,
+                    hand.error_rad,
+                    f,
+                    hand.energy_j,
+                    st.device_seq,
+                    st.mocap_seq
                 )?;
                 samples.push((t, hand.error_m, f));
             }
@@ -251,10 +300,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "exit_codes": { "serve": status(serve_status), "device-sim": status(device_status), "mocap": status(mocap_status) },
         "files": ["report.json", "hand.csv", "hand_error.svg", "serve.json", "device.json", "serve.log", "device-sim.log", "mocap.log"],
     });
-    std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
+    std::fs::write(
+        out.join("report.json"),
+        serde_json::to_string_pretty(&report)?,
+    )?;
     println!("{}", out.display());
     if let Some(n) = exited {
-        anyhow::bail!("`manikin {n}` exited before the end of the scenario; see {}", out.join(format!("{n}.log")).display());
+        anyhow::bail!(
+            "`manikin {n}` exited before the end of the scenario; see {}",
+            out.join(format!("{n}.log")).display()
+        );
     }
     Ok(())
 }

@@ -72,7 +72,14 @@ fn reference(start: &Isometry3<f64>, t: f64, amp: f64) -> (Vector3<f64>, Vector3
     let tr = 2.0;
     let s = (t / tr).min(1.0);
     // Smoothstep reach: zero velocity at both ends.
-    let (x, dx) = (reach * (3.0 * s * s - 2.0 * s * s * s), if t < tr { reach * 6.0 * s * (1.0 - s) / tr } else { 0.0 });
+    let (x, dx) = (
+        reach * (3.0 * s * s - 2.0 * s * s * s),
+        if t < tr {
+            reach * 6.0 * s * (1.0 - s) / tr
+        } else {
+            0.0
+        },
+    );
     let w = 2.0 * std::f64::consts::PI * 0.5;
     let tc = (t - tr).max(0.0);
     let ramp = (tc / 1.0).min(1.0);
@@ -92,7 +99,10 @@ fn pct_us(h: &Histogram<u64>) -> serde_json::Value {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     if !(a.rate_hz.is_finite() && a.rate_hz > 0.0 && a.rate_hz <= 20_000.0) {
-        return Err(bad_input(format!("--rate-hz {} must be in (0, 20000]", a.rate_hz)));
+        return Err(bad_input(format!(
+            "--rate-hz {} must be in (0, 20000]",
+            a.rate_hz
+        )));
     }
     if !(a.hand_mass_kg.is_finite() && a.hand_mass_kg > 0.0) {
         return Err(bad_input("--hand-mass-kg must be positive"));
@@ -109,10 +119,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let attach_start = monotonic_ns();
     let mut link = DeviceLink::attach(
         &domain,
-        DeviceLinkConfig { period_ns, watchdog_periods: a.watchdog_periods, ..DeviceLinkConfig::default() },
+        DeviceLinkConfig {
+            period_ns,
+            watchdog_periods: a.watchdog_periods,
+            ..DeviceLinkConfig::default()
+        },
     )?;
     if !a.quiet {
-        eprintln!("manikin device-sim: attached to --prefix {} at {} Hz", a.prefix, a.rate_hz);
+        eprintln!(
+            "manikin device-sim: attached to --prefix {} at {} Hz",
+            a.prefix, a.rate_hz
+        );
     }
     let dt = period_ns as f64 * 1e-9;
     let damping = 2.0 * (a.operator_stiffness * a.hand_mass_kg).sqrt(); // critically damped hand
@@ -120,7 +137,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut v = Vector3::zeros();
     let mut rtt = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
     let mut lateness = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
-    let (mut ticks, mut overruns, mut replies_missed, mut fresh, mut port_errors) = (0u64, 0u64, 0u64, 0u64, 0u64);
+    let (mut ticks, mut overruns, mut replies_missed, mut fresh, mut port_errors) =
+        (0u64, 0u64, 0u64, 0u64, 0u64);
     let mut trip_ages: Vec<u64> = Vec::new();
     let mut first_reply_ns: Option<u64> = None;
     let t0 = monotonic_ns();
@@ -134,7 +152,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             Ok(c) => c,
             Err(_) => {
                 port_errors += 1;
-                client::Command { wrench: [0.0; 6], source: CommandSource::None, command: None, age_ns: u64::MAX }
+                client::Command {
+                    wrench: [0.0; 6],
+                    source: CommandSource::None,
+                    command: None,
+                    age_ns: u64::MAX,
+                }
             }
         };
         if link.watchdog_trips() > trips_before {
@@ -142,7 +165,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         if cmd.source == CommandSource::Fresh {
             fresh += 1;
-            if first_reply_ns.is_none() && cmd.command.is_some_and(|c| c.device_session == link.session()) {
+            if first_reply_ns.is_none()
+                && cmd
+                    .command
+                    .is_some_and(|c| c.device_session == link.session())
+            {
                 first_reply_ns = Some(now - attach_start);
             }
         }
@@ -156,7 +183,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let q = start.rotation.coords;
         let m = Measurement {
             timestamp_ns: now,
-            pose: Pose { position_m: [x.x, x.y, x.z], rotation_xyzw: [q[0], q[1], q[2], q[3]] },
+            pose: Pose {
+                position_m: [x.x, x.y, x.z],
+                rotation_xyzw: [q[0], q[1], q[2], q[3]],
+            },
             twist: [v.x, v.y, v.z, 0.0, 0.0, 0.0],
             applied_wrench: cmd.wrench,
         };
@@ -206,7 +236,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     drop(link);
     let text = serde_json::to_string_pretty(&summary)?;
     if let Some(path) = &a.summary {
-        std::fs::write(path, &text).with_context(|| format!("writing the summary {}", path.display()))?;
+        std::fs::write(path, &text)
+            .with_context(|| format!("writing the summary {}", path.display()))?;
     }
     println!("{text}");
     Ok(())

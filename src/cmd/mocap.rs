@@ -46,7 +46,10 @@ fn tracked(id: u32, p: Vector3<f64>, v: Vector3<f64>, base: &Isometry3<f64>) -> 
     TrackedPoint {
         point: id,
         reserved: 0,
-        pose: Pose { position_m: [p.x, p.y, p.z], rotation_xyzw: [q[0], q[1], q[2], q[3]] },
+        pose: Pose {
+            position_m: [p.x, p.y, p.z],
+            rotation_xyzw: [q[0], q[1], q[2], q[3]],
+        },
         twist: [v.x, v.y, v.z, 0.0, 0.0, 0.0],
         weight: 1.0,
     }
@@ -62,7 +65,10 @@ fn scripted(t: f64, starts: &[(u32, Isometry3<f64>)], out: &mut Vec<TrackedPoint
             point::PELVIS | point::HEAD => {
                 let w = two_pi * 0.25;
                 let a = if *id == point::PELVIS { 0.01 } else { 0.015 };
-                (Vector3::new(0.0, a * (w * t).sin(), 0.0), Vector3::new(0.0, a * w * (w * t).cos(), 0.0))
+                (
+                    Vector3::new(0.0, a * (w * t).sin(), 0.0),
+                    Vector3::new(0.0, a * w * (w * t).cos(), 0.0),
+                )
             }
             point::LEFT_HAND => {
                 let w = two_pi * 0.2;
@@ -86,7 +92,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         )));
     }
     if !(a.rate_hz.is_finite() && a.rate_hz > 0.0 && a.rate_hz <= 10_000.0) {
-        return Err(bad_input(format!("--rate-hz {} must be in (0, 10000]", a.rate_hz)));
+        return Err(bad_input(format!(
+            "--rate-hz {} must be in (0, 10000]",
+            a.rate_hz
+        )));
     }
     // The exoskeleton drives the right hand; mocap drives the other points it knows.
     let starts: Vec<(u32, Isometry3<f64>)> = super::serve::initial_points(&a.manikin)?

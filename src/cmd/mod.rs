@@ -6,6 +6,7 @@ pub mod device_sim;
 pub mod fk;
 pub mod mocap;
 pub mod model;
+pub mod replay;
 pub mod serve;
 pub mod watch;
 

@@ -108,7 +108,9 @@ pub fn initial_points(manikin: &ManikinArgs) -> anyhow::Result<Vec<(String, Isom
 pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(d) = a.duration {
         if !(d.is_finite() && d > 0.0) {
-            return Err(bad_input(format!("--duration {d} must be a positive number of seconds")));
+            return Err(bad_input(format!(
+                "--duration {d} must be a positive number of seconds"
+            )));
         }
     }
     let controller = controller(&a.manikin)?;
@@ -125,7 +127,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         },
         rate_hz: a.rate_hz,
         spin_us: a.spin_us,
-        limits: DeviceLimits { max_force_n: a.max_force_n, max_torque_nm: a.max_torque_nm },
+        limits: DeviceLimits {
+            max_force_n: a.max_force_n,
+            max_torque_nm: a.max_torque_nm,
+        },
         duration: a.duration.map(Duration::from_secs_f64),
         lock_memory: !a.no_mlock,
         cpu: a.cpu,
@@ -152,12 +157,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut json = super::watch::diagnostics_json(&summary.diagnostics);
     if let Some(o) = json.as_object_mut() {
         o.insert("port_errors".into(), summary.port_errors.into());
-        o.insert("realtime_messages".into(), summary.realtime.messages.clone().into());
+        o.insert(
+            "realtime_messages".into(),
+            summary.realtime.messages.clone().into(),
+        );
         o.insert("stopped".into(), "safe-stop command sent".into());
     }
     let text = serde_json::to_string_pretty(&json)?;
     if let Some(path) = &a.summary {
-        std::fs::write(path, &text).with_context(|| format!("writing the summary {}", path.display()))?;
+        std::fs::write(path, &text)
+            .with_context(|| format!("writing the summary {}", path.display()))?;
     }
     println!("{text}");
     Ok(())

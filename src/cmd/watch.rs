@@ -72,8 +72,14 @@ pub fn diagnostics_json(d: &Diagnostics) -> Value {
 /// Warnings a human should see, from one snapshot.
 pub fn warnings(d: &Diagnostics) -> Vec<String> {
     let mut w = Vec::new();
-    if d.rate_hz > 0.0 && d.clock == clock_mode::TIMER && (d.tick_rate_hz - d.rate_hz).abs() > 0.05 * d.rate_hz {
-        w.push(format!("tick rate {:.0} Hz is off the nominal {:.0} Hz", d.tick_rate_hz, d.rate_hz));
+    if d.rate_hz > 0.0
+        && d.clock == clock_mode::TIMER
+        && (d.tick_rate_hz - d.rate_hz).abs() > 0.05 * d.rate_hz
+    {
+        w.push(format!(
+            "tick rate {:.0} Hz is off the nominal {:.0} Hz",
+            d.tick_rate_hz, d.rate_hz
+        ));
     }
     if d.overruns > 0 {
         w.push(format!("{} overruns", d.overruns));
@@ -91,7 +97,10 @@ pub fn warnings(d: &Diagnostics) -> Vec<String> {
         w.push("no mocap".into());
     }
     if d.allocations_since_start != 0 && d.allocations_since_start != u64::MAX {
-        w.push(format!("{} allocations in the loop", d.allocations_since_start));
+        w.push(format!(
+            "{} allocations in the loop",
+            d.allocations_since_start
+        ));
     }
     w
 }
@@ -151,7 +160,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 Some(n) => d = n,
                 None => {
                     writeln!(out)?;
-                    anyhow::bail!("the service with --prefix {:?} stopped publishing Diagnostics", a.prefix);
+                    anyhow::bail!(
+                        "the service with --prefix {:?} stopped publishing Diagnostics",
+                        a.prefix
+                    );
                 }
             },
         }

@@ -2,7 +2,7 @@
 //! `manikin` binary) are killed by a watchdog if the test hangs and always on drop, and whose
 //! iceoryx2 files are removed at the end so no test leaves anything in /dev/shm or /tmp/iceoryx2.
 
-#![allow(dead_code)]
+#![allow(dead_code, clippy::unwrap_used)]
 
 use std::io::Read;
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -56,25 +56,37 @@ impl Instance {
                 }
             });
         }
-        Instance { prefix, procs, done }
+        Instance {
+            prefix,
+            procs,
+            done,
+        }
     }
 
     pub fn domain(&self) -> client::Domain {
         client::Domain::new(&self.prefix).unwrap()
     }
 
-    /// Starts `manikin ARGS --prefix P --quiet`; stdout is captured for [`Instance::finish`].
+    /// Starts `manikin ARGS --prefix P --quiet` (no `--quiet` for `watch`); stdout is captured for [`Instance::finish`].
     pub fn spawn(&self, name: &str, args: &[&str]) -> usize {
         let child = Command::new(env!("CARGO_BIN_EXE_manikin"))
             .args(args)
-            .args(["--prefix", &self.prefix, "--quiet"])
+            .args(["--prefix", &self.prefix])
+            .args(if args.first() == Some(&"watch") {
+                &[][..]
+            } else {
+                &["--quiet"][..]
+            })
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
             .unwrap();
         let mut procs = self.procs.lock().unwrap();
-        procs.push(Proc { child, name: name.to_string() });
+        procs.push(Proc {
+            child,
+            name: name.to_string(),
+        });
         procs.len() - 1
     }
 
@@ -157,6 +169,21 @@ fn walk(dir: &std::path::Path, prefix: &str, found: &mut Vec<String>) {
 
 fn remove_files(prefix: &str) {
     let p = format!("{prefix}_");
+    // Node directories are named by node id; they are ours when every entry has our prefix.
+    if let Ok(rd) = std::fs::read_dir("/tmp/iceoryx2/nodes") {
+        for e in rd.flatten() {
+            let entries: Vec<String> = std::fs::read_dir(e.path())
+                .map(|d| {
+                    d.flatten()
+                        .map(|x| x.file_name().to_string_lossy().to_string())
+                        .collect()
+                })
+                .unwrap_or_default();
+            if !entries.is_empty() && entries.iter().all(|n| n.starts_with(&p)) {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
     if let Ok(rd) = std::fs::read_dir("/dev/shm") {
         for e in rd.flatten() {
             if e.file_name().to_string_lossy().starts_with(&p) {
@@ -175,13 +202,26 @@ impl Drop for Instance {
     fn drop(&mut self) {
         self.done.store(true, Ordering::Relaxed);
         let mut procs = self.procs.lock().unwrap_or_else(|e| e.into_inner());
+        // Gracefully first (their nodes then remove their own resources), SIGKILL after 3 s.
         for p in procs.iter_mut() {
             if matches!(p.child.try_wait(), Ok(None)) {
-                let _ = p.child.kill();
+                kill(p.child.id(), libc::SIGINT);
             }
+        }
+        let end = Instant::now() + Duration::from_secs(3);
+        for p in procs.iter_mut() {
+            while matches!(p.child.try_wait(), Ok(None)) && Instant::now() < end {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            let _ = p.child.kill();
             let _ = p.child.wait();
         }
         drop(procs);
+        if let Ok(d) = client::Domain::new(&self.prefix) {
+            if let Ok(node) = d.node("test-cleanup") {
+                client::Domain::cleanup_dead_nodes(&node, Duration::from_millis(500));
+            }
+        }
         remove_files(&self.prefix);
     }
 }
@@ -193,7 +233,10 @@ pub fn wait_for<T>(what: &str, timeout: Duration, mut f: impl FnMut() -> Option<
         if let Some(v) = f() {
             return v;
         }
-        assert!(Instant::now() < end, "timed out after {timeout:?} waiting for {what}");
+        assert!(
+            Instant::now() < end,
+            "timed out after {timeout:?} waiting for {what}"
+        );
         std::thread::sleep(Duration::from_millis(5));
     }
 }

@@ -13,7 +13,9 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use shm_types::validate::{self, SequenceTracker};
-use shm_types::{command_flags, device_flags, topology, DeviceState, Pose, RejectCounts, WrenchCommand};
+use shm_types::{
+    command_flags, device_flags, topology, DeviceState, Pose, RejectCounts, WrenchCommand,
+};
 
 use crate::clock::{monotonic_ns, new_session};
 use crate::domain::{AttachError, Domain, IoError};
@@ -122,7 +124,8 @@ impl DeviceLink {
             }
         };
         let state_notifier = domain.notifier(&node, topology::DEVICE_STATE)?;
-        let command_subscriber = domain.subscriber::<WrenchCommand>(&node, topology::WRENCH_COMMAND)?;
+        let command_subscriber =
+            domain.subscriber::<WrenchCommand>(&node, topology::WRENCH_COMMAND)?;
         let command_listener = domain.listener(&node, topology::WRENCH_COMMAND)?;
         Ok(DeviceLink {
             node,
@@ -149,10 +152,14 @@ impl DeviceLink {
     /// (non-finite, non-unit pose, sequence going back). Returns the newest accepted, if any.
     pub fn poll_commands(&mut self, now_ns: u64) -> Result<Option<WrenchCommand>, IoError> {
         let mut newest = None;
-        while let Some(sample) = self.command_subscriber.receive().map_err(IoError::Receive)? {
+        while let Some(sample) = self
+            .command_subscriber
+            .receive()
+            .map_err(IoError::Receive)?
+        {
             let c = *sample.payload();
-            let verdict = validate::wrench_command(&c)
-                .and_then(|()| self.sequence.check(c.session, c.seq));
+            let verdict =
+                validate::wrench_command(&c).and_then(|()| self.sequence.check(c.session, c.seq));
             match verdict {
                 Ok(()) => {
                     self.sequence.commit(c.session, c.seq);

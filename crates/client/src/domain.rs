@@ -245,8 +245,10 @@ fn open_pubsub<T: Debug + ZeroCopySend + Copy + 'static>(
     node: &Node<ipc::Service>,
     full: &str,
     name: &ServiceName,
-) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, AttachError>
-{
+) -> Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+    AttachError,
+> {
     node.service_builder(name)
         .publish_subscribe::<T>()
         .enable_safe_overflow(true)

@@ -4,11 +4,16 @@
 //! taking it down. [`Domain`] is the instance: iceoryx2's `Config.global.prefix` and the root of the
 //! service names, both set from one `--prefix`.
 
+pub mod bvh;
+pub mod clip;
 pub mod clock;
 pub mod device;
 pub mod domain;
+pub mod live;
 pub mod mocap;
+pub mod motion;
 pub mod reader;
+pub mod retarget;
 pub mod signal;
 
 pub use device::{Command, CommandSource, DeviceLink, DeviceLinkConfig, Measurement};

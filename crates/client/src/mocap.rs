@@ -46,7 +46,11 @@ impl MocapSource {
     }
 
     /// Publishes a frame of `points` (at most [`MAX_TRACKED_POINTS`]); returns its `seq`.
-    pub fn publish(&mut self, source_time_ns: u64, points: &[TrackedPoint]) -> Result<u64, IoError> {
+    pub fn publish(
+        &mut self,
+        source_time_ns: u64,
+        points: &[TrackedPoint],
+    ) -> Result<u64, IoError> {
         if points.len() > MAX_TRACKED_POINTS {
             return Err(IoError::TooManyPoints(points.len()));
         }

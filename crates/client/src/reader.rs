@@ -8,7 +8,7 @@ use core::time::Duration;
 use iceoryx2::node::Node;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use shm_types::{topology, AvatarState, Diagnostics, DeviceState, WrenchCommand};
+use shm_types::{topology, AvatarState, DeviceState, Diagnostics, WrenchCommand};
 
 use crate::clock::monotonic_ns;
 use crate::domain::{AttachError, Domain, IoError};

@@ -3,13 +3,18 @@
 //! no allocation. Only `ports` and `runloop` touch iceoryx2 and the clock.
 
 pub mod anthropometry;
+pub mod collision;
+pub mod constraints;
 pub mod control;
+pub mod haptic;
 pub mod integrate;
 pub mod kinematics;
 pub mod lcp;
 pub mod math;
 pub mod model;
+pub mod projections;
 pub mod ports;
 pub mod runloop;
+pub mod scene;
 pub mod step;
 pub mod urdf;

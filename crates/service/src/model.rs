@@ -305,12 +305,12 @@ impl Model {
             });
         }
         let mut support: Vec<Vec<usize>> = Vec::with_capacity(out_links.len());
-        for l in 0..out_links.len() {
-            let mut s = match out_links[l].parent_link {
+        for link in &out_links {
+            let mut s = match link.parent_link {
                 None => Vec::new(),
                 Some(p) => support[p].clone(),
             };
-            if let Some(j) = out_links[l].parent_joint {
+            if let Some(j) = link.parent_joint {
                 if out_joints[j].kind.nv() > 0 {
                     s.push(j);
                 }
@@ -430,13 +430,10 @@ fn check_joint_numbers(j: &JointSpec) -> Result<(), ModelError> {
     if !j.origin.rotation.coords.iter().all(|x| x.is_finite()) {
         return Err(nf("origin rpy"));
     }
-    match j.kind {
-        JointKind::Revolute { axis } | JointKind::Continuous { axis } | JointKind::Prismatic { axis } => {
-            if !axis.iter().all(|x| x.is_finite()) {
-                return Err(nf("axis"));
-            }
+    if let JointKind::Revolute { axis } | JointKind::Continuous { axis } | JointKind::Prismatic { axis } = j.kind {
+        if !axis.iter().all(|x| x.is_finite()) {
+            return Err(nf("axis"));
         }
-        _ => {}
     }
     match j.limits {
         JointLimits::None => {}

@@ -6,6 +6,7 @@
 use core::fmt::Debug;
 use core::time::Duration;
 
+use crate::runloop::in_port_call;
 use iceoryx2::node::Node;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -14,7 +15,6 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
-use crate::runloop::in_port_call;
 use shm_types::{topology, AvatarState, DeviceState, Diagnostics, MocapFrame, WrenchCommand};
 
 /// Why the ports could not be opened.
@@ -124,7 +124,11 @@ pub fn domain_node(prefix: &str, name: &str) -> Result<Node<ipc::Service>, Ports
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
-        .map_err(|e| err(format!("{e:?} (can this user write /dev/shm and /tmp/iceoryx2?)")))
+        .map_err(|e| {
+            err(format!(
+                "{e:?} (can this user write /dev/shm and /tmp/iceoryx2?)"
+            ))
+        })
 }
 
 /// Removes the resources of dead nodes of crashed processes; returns how many were removed.
@@ -348,7 +352,10 @@ impl Ports {
     /// Publishes a command and notifies the driver.
     pub fn publish_command(&self, c: &WrenchCommand) -> Result<(), PortError> {
         in_port_call(|| {
-            let s = self.command_publisher.loan_uninit().map_err(PortError::Loan)?;
+            let s = self
+                .command_publisher
+                .loan_uninit()
+                .map_err(PortError::Loan)?;
             s.write_payload(*c).send().map_err(PortError::Send)?;
             self.command_notifier.notify().map_err(PortError::Notify)?;
             Ok(())

@@ -27,6 +27,7 @@ use shm_types::{
     Percentiles, Pose, RejectCounts, WrenchCommand, MAX_CONTROL_POINTS, MAX_LINKS,
 };
 
+use crate::haptic::{HapticPort, PortConfig};
 use crate::math::Vec6;
 use crate::ports::{self, Ports, PortsError};
 use crate::step::{Controller, Target};
@@ -238,8 +239,10 @@ pub struct RunConfig {
     pub rate_hz: f64,
     /// Spin margin (timer) or half window (device spin-window), µs.
     pub spin_us: u64,
-    /// The device's limits.
+    /// The device's limits (they override `haptic.limits`' force and torque limits).
     pub limits: DeviceLimits,
+    /// The haptic port: calibration, rate limits, passivity observer and controller, guard.
+    pub haptic: PortConfig,
     /// Stop after this long (None: until SIGINT/SIGTERM).
     pub duration: Option<Duration>,
     /// Try `mlockall`.
@@ -267,6 +270,7 @@ impl Default for RunConfig {
             rate_hz: 1000.0,
             spin_us: 50,
             limits: DeviceLimits::default(),
+            haptic: PortConfig::default(),
             duration: None,
             lock_memory: true,
             cpu: None,
@@ -393,8 +397,9 @@ pub fn prepare_realtime(config: &RunConfig) -> RealtimeReport {
         // SAFETY: valid pointer to a sched_param.
         if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
             r.realtime_scheduling = true;
-            r.messages
-                .push(format!("SCHED_FIFO priority {prio} granted to the loop thread"));
+            r.messages.push(format!(
+                "SCHED_FIFO priority {prio} granted to the loop thread"
+            ));
         } else {
             r.messages.push(format!(
                 "SCHED_FIFO priority {prio} not permitted ({}): running with the normal scheduler. \
@@ -451,20 +456,6 @@ fn percentiles(h: &Histogram<u64>) -> Percentiles {
     }
 }
 
-/// Saturates a wrench to the limits; returns whether it was clamped.
-fn saturate(w: &mut [f64; 6], limits: &DeviceLimits) -> bool {
-    let mut clamped = false;
-    for (range, max) in [(0..3, limits.max_force_n), (3..6, limits.max_torque_nm)] {
-        let n = w[range.clone()].iter().map(|x| x * x).sum::<f64>().sqrt();
-        if n > max {
-            let s = max / n;
-            w[range].iter_mut().for_each(|x| *x *= s);
-            clamped = true;
-        }
-    }
-    clamped
-}
-
 fn cpu_time_ns() -> u64 {
     // SAFETY: a zeroed rusage is valid; getrusage writes into it.
     let mut u: libc::rusage = unsafe { core::mem::zeroed() };
@@ -484,6 +475,8 @@ struct Loop {
     /// Index of the haptic port's point (the right hand), if the manikin has one.
     hand: Option<usize>,
     device: Option<(DeviceState, u64)>,
+    /// The haptic port (guard, calibration, command shaping, passivity).
+    port: HapticPort,
     mocap: Option<(MocapFrame, u64)>,
     device_seq: SequenceTracker,
     mocap_seq: SequenceTracker,
@@ -539,11 +532,16 @@ impl Loop {
                 .map_err(|e| RunError::Config(format!("cannot size the latency histograms: {e}")))
         };
         let now = monotonic_ns();
+        let mut haptic = config.haptic;
+        haptic.limits.max_force_n = config.limits.max_force_n;
+        haptic.limits.max_torque_nm = config.limits.max_torque_nm;
+        haptic.command_period_s = controller.config().dt;
         Ok(Loop {
             targets: vec![Target::off(); n],
             point_ids,
             hand,
             device: None,
+            port: HapticPort::new(haptic),
             mocap: None,
             device_seq: SequenceTracker::new(),
             mocap_seq: SequenceTracker::new(),
@@ -579,10 +577,21 @@ impl Loop {
         match validate::device_state(s).and_then(|()| self.device_seq.check(s.session, s.seq)) {
             Ok(()) => {
                 self.device_seq.commit(s.session, s.seq);
+                // The haptic port's guard: stale, teleporting or second-publisher states are
+                // refused (the hand keeps its last target) and the command is zeroed.
+                if self.port.accept(s, now).is_err() {
+                    return false;
+                }
                 self.device = Some((*s, now));
                 true
             }
             Err(why) => {
+                // Content the wire validation refuses also zeroes the force (flagged).
+                if why == validate::Rejection::NonFinite
+                    || why == validate::Rejection::NonUnitQuaternion
+                {
+                    let _ = self.port.accept(s, now);
+                }
                 self.rejected.count(why);
                 false
             }
@@ -631,12 +640,8 @@ impl Loop {
                 }
             }
             if Some(i) == self.hand && device_fresh {
-                if let Some((d, _)) = &self.device {
-                    *t = Target {
-                        pose: from_shm(&d.pose),
-                        twist: Vec6::from_column_slice(&d.twist),
-                        weight: 1.0,
-                    };
+                if let Some((target, _)) = self.port.target() {
+                    *t = target;
                 }
             }
         }
@@ -647,28 +652,24 @@ impl Loop {
         let device_seq = self.device.map_or(0, |(d, _)| d.seq);
         let mocap_seq = self.mocap.map_or(0, |(f, _)| f.seq);
 
-        // The haptic port: minus the coupling wrench on the manikin's hand, saturated.
-        let mut flags = 0;
-        let mut wrench = [0.0; 6];
+        // The haptic port: minus the coupling wrench on the manikin's hand in the device frame,
+        // saturated, rate-limited, with the passivity controller's damping; zero with the reason
+        // when the device state cannot be trusted.
         let mut hand_pose = Pose::IDENTITY;
-        if let Some(h) = self.hand {
-            let p = &out.points[h];
-            hand_pose = to_shm(&p.pose);
-            if self.device.is_none() {
-                flags |= command_flags::NO_DEVICE_INPUT;
-            } else if p.wrench.iter().all(|x| x.is_finite()) && !out.nonfinite {
-                for (w, x) in wrench.iter_mut().zip(p.wrench.iter()) {
-                    *w = -x;
-                }
-                if saturate(&mut wrench, &self.config.limits) {
-                    flags |= command_flags::SATURATED;
-                }
-            } else {
-                flags |= command_flags::NONFINITE_ZEROED;
+        let pc = match self.hand {
+            Some(h) => {
+                let p = &out.points[h];
+                hand_pose = to_shm(&p.pose);
+                let w = (!out.nonfinite).then_some(&p.wrench);
+                self.port.command(w, now)
             }
-        } else {
-            flags |= command_flags::NO_DEVICE_INPUT;
+            None => self.port.command(None, now),
+        };
+        let mut flags = pc.flags;
+        if self.hand.is_none() {
+            flags = command_flags::NO_DEVICE_INPUT;
         }
+        let wrench = if self.hand.is_some() { pc.wrench } else { [0.0; 6] };
         if device_rejected {
             flags |= command_flags::INPUT_REJECTED;
         }
@@ -683,6 +684,8 @@ impl Loop {
             step_index: out.step_index,
             wrench,
             hand_pose,
+            port_energy_j: pc.energy_j,
+            passivity_alpha: pc.alpha,
             flags,
             reserved: 0,
         };
@@ -801,6 +804,17 @@ impl Loop {
             mocap_seq: self.mocap.map_or(0, |(f, _)| f.seq),
             port_energy_j,
             cpu_share,
+            passivity_energy_j: self.port.observer.energy_j,
+            passivity_energy_min_j: self.port.observer.min_energy_j,
+            passivity_dissipated_j: self.port.controller.dissipated_j,
+            passivity_alpha_max: self.port.controller.max_alpha,
+            passivity_activations: self.port.controller.activations,
+            saturated_commands: self.port.stats.saturated,
+            rate_limited_commands: self.port.stats.rate_limited,
+            device_nonfinite: self.port.stats.nonfinite,
+            device_stale: self.port.stats.stale,
+            device_teleports: self.port.stats.teleports,
+            device_second_publisher: self.port.stats.second_publisher,
             device_connected: u8::from(self.device_fresh(now)),
             mocap_connected: u8::from(self.mocap.is_some_and(|(_, rx)| {
                 now.saturating_sub(rx) < self.config.mocap_timeout.as_nanos() as u64
@@ -932,7 +946,12 @@ impl Loop {
     }
 }
 
-fn housekeeping(prefix: String, interval: Duration, stop: Arc<AtomicBool>, cleaned: Arc<AtomicU64>) {
+fn housekeeping(
+    prefix: String,
+    interval: Duration,
+    stop: Arc<AtomicBool>,
+    cleaned: Arc<AtomicU64>,
+) {
     let Ok(node) = ports::domain_node(&prefix, "manikin-service-housekeeping") else {
         return;
     };
@@ -1030,20 +1049,6 @@ impl Prepared {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn saturation_keeps_direction_and_limits_norms() {
-        let lim = DeviceLimits {
-            max_force_n: 10.0,
-            max_torque_nm: 1.0,
-        };
-        let mut w = [30.0, 40.0, 0.0, 0.0, 0.0, 0.5];
-        assert!(saturate(&mut w, &lim));
-        assert!((w[0] - 6.0).abs() < 1e-12 && (w[1] - 8.0).abs() < 1e-12);
-        assert_eq!(w[5], 0.5);
-        let mut small = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0];
-        assert!(!saturate(&mut small, &lim));
-    }
 
     #[test]
     fn poses_convert_both_ways() {

@@ -236,13 +236,26 @@ pub mod command_flags {
     pub const INPUT_REJECTED: u32 = 8;
     /// No valid device state has been received yet: zero wrench.
     pub const NO_DEVICE_INPUT: u32 = 16;
+    /// The change of the wrench was limited to the configured rate.
+    pub const RATE_LIMITED: u32 = 32;
+    /// The passivity controller added damping (`passivity_alpha > 0`).
+    pub const PASSIVITY_ACTIVE: u32 = 64;
+    /// Zero wrench: the device state was too old on arrival, or none arrived for too long.
+    pub const DEVICE_STALE: u32 = 128;
+    /// Zero wrench: the end effector jumped more than the configured distance in one period.
+    pub const DEVICE_TELEPORT: u32 = 256;
+    /// Zero wrench: a second driver publishes device states while the first is alive.
+    pub const SECOND_PUBLISHER: u32 = 512;
+    /// Zero wrench: the device state had a NaN, an infinity or a non-unit quaternion.
+    pub const DEVICE_NONFINITE: u32 = 1024;
 }
 
 /// The wrench the service asks the exoskeleton to render: minus the coupling wrench of the manikin's
-/// hand (the haptic port), saturated to the device's limits.
+/// hand (the haptic port) in the device frame, saturated to the device's limits, rate-limited, plus
+/// the passivity controller's damping.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("manikin.WrenchCommand.v1")]
+#[type_name("manikin.WrenchCommand.v2")]
 pub struct WrenchCommand {
     /// Sequence number, +1 per command of this session.
     pub seq: u64,
@@ -258,10 +271,15 @@ pub struct WrenchCommand {
     pub mocap_seq: u64,
     /// Index of the step that produced it.
     pub step_index: u64,
-    /// Wrench `[f; τ]` at the end effector, world-aligned.
+    /// Wrench `[f; τ]` on the operator at the end effector, in the device frame.
     pub wrench: [f64; 6],
     /// Pose of the manikin's hand after the step (for displays).
     pub hand_pose: Pose,
+    /// The passivity observer's energy `E(n)` at the port, J (energy the operator put into the
+    /// virtual side; negative: the port generated energy).
+    pub port_energy_j: f64,
+    /// The passivity controller's damping `α(n)` in this command, N·s/m (0: inactive).
+    pub passivity_alpha: f64,
     /// [`command_flags`].
     pub flags: u32,
     /// Reserved, zero.
@@ -281,6 +299,8 @@ impl WrenchCommand {
             step_index: 0,
             wrench: [0.0; 6],
             hand_pose: Pose::IDENTITY,
+            port_energy_j: 0.0,
+            passivity_alpha: 0.0,
             flags,
             reserved: 0,
         }
@@ -459,7 +479,7 @@ pub mod wake_mode {
 /// Health of the running service, published at 10 Hz.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("manikin.Diagnostics.v1")]
+#[type_name("manikin.Diagnostics.v2")]
 pub struct Diagnostics {
     /// Sequence number, +1 per sample of this session.
     pub seq: u64,
@@ -509,6 +529,28 @@ pub struct Diagnostics {
     pub port_energy_j: f64,
     /// CPU time of the service process over wall time over the last window (1.0: one core).
     pub cpu_share: f64,
+    /// The passivity observer's energy at the haptic port now, J (see [`WrenchCommand::port_energy_j`]).
+    pub passivity_energy_j: f64,
+    /// Lowest observed port energy since start, J.
+    pub passivity_energy_min_j: f64,
+    /// Energy the passivity controller's damping was set to dissipate since start, J.
+    pub passivity_dissipated_j: f64,
+    /// Largest α used since start, N·s/m.
+    pub passivity_alpha_max: f64,
+    /// Device samples on which the passivity controller acted.
+    pub passivity_activations: u64,
+    /// Commands clamped to the device's force or torque limit.
+    pub saturated_commands: u64,
+    /// Commands whose change was rate-limited.
+    pub rate_limited_commands: u64,
+    /// Device states refused as non-finite (zero-force commands).
+    pub device_nonfinite: u64,
+    /// Device states refused as stale, and commands zeroed because the device went quiet.
+    pub device_stale: u64,
+    /// Device states refused because the end effector jumped too far in one period.
+    pub device_teleports: u64,
+    /// Device states refused as coming from a second publisher.
+    pub device_second_publisher: u64,
     /// 1 when a valid DeviceState arrived in the last 100 ms.
     pub device_connected: u8,
     /// 1 when a valid MocapFrame arrived in the last 500 ms.
@@ -530,15 +572,42 @@ mod tests {
     #[test]
     fn sizes_and_alignments_are_pinned() {
         assert_eq!((size_of::<Pose>(), align_of::<Pose>()), (56, 8));
-        assert_eq!((size_of::<Percentiles>(), align_of::<Percentiles>()), (32, 8));
-        assert_eq!((size_of::<TrackedPoint>(), align_of::<TrackedPoint>()), (120, 8));
-        assert_eq!((size_of::<MocapFrame>(), align_of::<MocapFrame>()), (1960, 8));
-        assert_eq!((size_of::<DeviceState>(), align_of::<DeviceState>()), (208, 8));
-        assert_eq!((size_of::<WrenchCommand>(), align_of::<WrenchCommand>()), (168, 8));
-        assert_eq!((size_of::<PointState>(), align_of::<PointState>()), (192, 8));
-        assert_eq!((size_of::<AvatarState>(), align_of::<AvatarState>()), (5184, 8));
-        assert_eq!((size_of::<RejectCounts>(), align_of::<RejectCounts>()), (40, 8));
-        assert_eq!((size_of::<Diagnostics>(), align_of::<Diagnostics>()), (264, 8));
+        assert_eq!(
+            (size_of::<Percentiles>(), align_of::<Percentiles>()),
+            (32, 8)
+        );
+        assert_eq!(
+            (size_of::<TrackedPoint>(), align_of::<TrackedPoint>()),
+            (120, 8)
+        );
+        assert_eq!(
+            (size_of::<MocapFrame>(), align_of::<MocapFrame>()),
+            (1960, 8)
+        );
+        assert_eq!(
+            (size_of::<DeviceState>(), align_of::<DeviceState>()),
+            (208, 8)
+        );
+        assert_eq!(
+            (size_of::<WrenchCommand>(), align_of::<WrenchCommand>()),
+            (184, 8)
+        );
+        assert_eq!(
+            (size_of::<PointState>(), align_of::<PointState>()),
+            (192, 8)
+        );
+        assert_eq!(
+            (size_of::<AvatarState>(), align_of::<AvatarState>()),
+            (5184, 8)
+        );
+        assert_eq!(
+            (size_of::<RejectCounts>(), align_of::<RejectCounts>()),
+            (40, 8)
+        );
+        assert_eq!(
+            (size_of::<Diagnostics>(), align_of::<Diagnostics>()),
+            (352, 8)
+        );
     }
 
     #[test]
@@ -559,13 +628,13 @@ mod tests {
             [
                 "manikin.MocapFrame.v1",
                 "manikin.DeviceState.v1",
-                "manikin.WrenchCommand.v1",
+                "manikin.WrenchCommand.v2",
                 "manikin.AvatarState.v1",
-                "manikin.Diagnostics.v1",
+                "manikin.Diagnostics.v2",
             ]
         );
         for n in names {
-            assert!(n.ends_with(".v1"), "{n}");
+            assert!(n.ends_with(".v1") || n.ends_with(".v2"), "{n}");
         }
     }
 

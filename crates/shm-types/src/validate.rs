@@ -116,6 +116,7 @@ pub fn device_state(s: &DeviceState) -> Result<(), Rejection> {
 /// A wrench command's content.
 pub fn wrench_command(c: &WrenchCommand) -> Result<(), Rejection> {
     finite(&c.wrench)?;
+    finite(&[c.port_energy_j, c.passivity_alpha])?;
     pose(&c.hand_pose)
 }
 

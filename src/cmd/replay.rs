@@ -1,0 +1,417 @@
+//! `manikin replay`: offline and faster than real time, the same `Controller::step` as the service's
+//! loop over a motion file (BVH or DeepMimic clip) at 1 kHz, then the JSON report of DESIGN.md.
+//!
+//! The manikin starts standing on the floor (a URDF is turned Z up and put on `z = 0`), the targets
+//! blend from its start poses to the motion's first frame over the lead-in, then follow the
+//! retargeted motion. Tracking errors, foot skate and the feasibility intervals cover the motion
+//! only (after the lead-in); penetration, energy, step times, non-finite outputs and the hash cover
+//! every step. Penetration is of the links' skins below the floor plane `z = 0` (self-collision is
+//! not measured here).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use client::bvh::Units;
+use client::motion::{self, Motion, PointMap, Pose, LEFT_FOOT, PELVIS, POINTS, RIGHT_FOOT};
+use client::retarget::{
+    self, link_lowest_point, lowest_skin_z, FeasibilityConfig, PointSettings, Retarget, RetargetConfig, Scale,
+};
+use hdrhistogram::Histogram;
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use serde::Deserialize;
+use serde_json::{json, Value};
+use service::control::Target;
+use service::kinematics::Kinematics;
+use service::model::{set_quat_at, JointKind, Model};
+use service::step::{Controller, StepConfig};
+use sha2::{Digest, Sha256};
+
+use super::bad_input;
+use super::common::ManikinArgs;
+
+/// The motion replayed without `--motion`: DeepMimic's walk (pybullet 3.2.7, zlib licence).
+const DEFAULT_MOTION: &str = include_str!("../../tests/data/deepmimic/humanoid3d_walk.txt");
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    #[command(flatten)]
+    pub manikin: ManikinArgs,
+    /// Motion file: BVH (`.bvh`) or a DeepMimic clip (JSON). Default: the embedded walk clip.
+    #[arg(long, value_name = "FILE")]
+    pub motion: Option<PathBuf>,
+    /// JSON settings: {"scale": "segments"|"legs"|"stature"|"none"|FACTOR, "points": {"left_hand":
+    /// {"anchor": "body"|"world", "stiffness_scale": 1, "damping_scale": 1}}, "feasibility":
+    /// {"threshold_m": 0.05, "min_duration_s": 0.25}, "lead_in_s": 1, "floor_clamp": true,
+    /// "cycles": 1, "units": "auto", "map": {"pelvis": "Hips", ...}}.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Joint map: a built-in (deepmimic, mocapbank, mixamo, cmu) or a file of `point = joint` lines.
+    /// Default: detected from the joint names.
+    #[arg(long, value_name = "NAME|FILE")]
+    pub map: Option<String>,
+    /// Length unit of a BVH file: auto, m, cm, mm, in.
+    #[arg(long, value_name = "UNIT")]
+    pub units: Option<String>,
+    /// Times to play a wrapping clip (the root advances each cycle).
+    #[arg(long, value_name = "N")]
+    pub cycles: Option<u32>,
+    /// Where to write the JSON report (default: standard output).
+    #[arg(long, value_name = "OUT.json")]
+    pub report: Option<PathBuf>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct FileConfig {
+    scale: Option<Value>,
+    points: BTreeMap<String, PointSettings>,
+    feasibility: Option<FeasibilityConfig>,
+    lead_in_s: Option<f64>,
+    floor_clamp: Option<bool>,
+    cycles: Option<u32>,
+    units: Option<String>,
+    map: Option<BTreeMap<String, String>>,
+}
+
+fn read_config(a: &Args) -> anyhow::Result<(RetargetConfig, FeasibilityConfig, FileConfig)> {
+    let fc: FileConfig = match &a.config {
+        None => FileConfig::default(),
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| bad_input(format!("cannot read the configuration {}: {e}", p.display())))?;
+            serde_json::from_str(&text).map_err(|e| {
+                bad_input(format!("{}: line {}, column {}: {e}", p.display(), e.line(), e.column()))
+            })?
+        }
+    };
+    let where_ = || a.config.as_ref().map_or(String::from("--config"), |p| p.display().to_string());
+    let mut rc = RetargetConfig::default();
+    if let Some(s) = &fc.scale {
+        rc.scale = match s {
+            Value::String(s) if s == "segments" => Scale::Segments,
+            Value::String(s) if s == "legs" => Scale::Legs,
+            Value::String(s) if s == "stature" => Scale::Stature,
+            Value::String(s) if s == "none" => Scale::None,
+            Value::Number(n) if n.as_f64().is_some_and(|x| x.is_finite() && x > 0.0) => Scale::Factor(n.as_f64().unwrap_or(1.0)),
+            other => {
+                return Err(bad_input(format!(
+                    "{}: `scale` must be \"segments\", \"legs\", \"stature\", \"none\" or a positive number, not {other}",
+                    where_()
+                )))
+            }
+        };
+    }
+    for (name, s) in &fc.points {
+        let i = POINTS
+            .iter()
+            .position(|p| p == name)
+            .ok_or_else(|| bad_input(format!("{}: `points.{name}`: not a control point (one of {})", where_(), POINTS.join(", "))))?;
+        let ok = |x: f64| x.is_finite() && (0.0..=100.0).contains(&x);
+        if !ok(s.stiffness_scale) || !ok(s.damping_scale) {
+            return Err(bad_input(format!("{}: `points.{name}`: the scales must be numbers in [0, 100]", where_())));
+        }
+        rc.points[i] = *s;
+    }
+    if let Some(l) = fc.lead_in_s {
+        if !(l.is_finite() && (0.0..=60.0).contains(&l)) {
+            return Err(bad_input(format!("{}: `lead_in_s` must be in [0, 60] s", where_())));
+        }
+        rc.lead_in_s = l;
+    }
+    if let Some(f) = fc.floor_clamp {
+        rc.floor_clamp = f;
+    }
+    let feas = fc.feasibility.unwrap_or_default();
+    if !(feas.threshold_m.is_finite() && feas.threshold_m > 0.0 && feas.min_duration_s.is_finite() && feas.min_duration_s >= 0.0) {
+        return Err(bad_input(format!("{}: `feasibility` wants a positive threshold_m and a non-negative min_duration_s", where_())));
+    }
+    Ok((rc, feas, fc))
+}
+
+/// Turns a URDF manikin Z up (facing +x, its left +y) and stands it on the floor.
+fn stand_urdf(model: &Model, point_links: &[Option<usize>; 6]) -> anyhow::Result<Vec<f64>> {
+    let root = model
+        .joints
+        .iter()
+        .find(|j| matches!(j.kind, JointKind::Floating))
+        .ok_or_else(|| bad_input("replay needs a manikin that can move freely: pass --floating with --urdf"))?;
+    let mut q = model.neutral();
+    let mut kin = Kinematics::new(model);
+    kin.forward(model, &q);
+    // Up: the axis along which the links spread most at neutral.
+    let (mut lo, mut hi) = (Vector3::repeat(f64::INFINITY), Vector3::repeat(f64::NEG_INFINITY));
+    for p in &kin.link_poses {
+        lo = lo.inf(&p.translation.vector);
+        hi = hi.sup(&p.translation.vector);
+    }
+    let spread = hi - lo;
+    let axis = spread.imax();
+    let mut up = Vector3::zeros();
+    up[axis] = 1.0;
+    // The head above the pelvis says which way is up along that axis.
+    if let (Some(h), Some(p)) = (point_links[1], point_links[PELVIS]) {
+        if (kin.link_poses[h].translation.vector - kin.link_poses[p].translation.vector).dot(&up) < 0.0 {
+            up = -up;
+        }
+    }
+    let mut left = match (point_links[LEFT_FOOT], point_links[RIGHT_FOOT]) {
+        (Some(l), Some(r)) => kin.link_poses[l].translation.vector - kin.link_poses[r].translation.vector,
+        _ => Vector3::zeros(),
+    };
+    left -= up * left.dot(&up);
+    if left.norm() < 1e-9 {
+        left = if axis == 1 { Vector3::x() } else { Vector3::y() };
+        left -= up * left.dot(&up);
+    }
+    let left = left.normalize();
+    let fwd = left.cross(&up);
+    let c = Matrix3::from_rows(&[fwd.transpose(), left.transpose(), up.transpose()]);
+    let r = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(c));
+    set_quat_at(&mut q, root.q_index + 3, &r);
+    kin.forward(model, &q);
+    let low = lowest_skin_z(model, &kin.link_poses);
+    let low = if low.is_finite() { low } else { kin.link_poses.iter().map(|p| p.translation.z).fold(f64::INFINITY, f64::min) };
+    q[root.q_index + 2] -= low;
+    Ok(q)
+}
+
+/// Height of the highest skin point (m).
+fn top_of(model: &Model, poses: &[Pose]) -> f64 {
+    let flip = Pose::from_parts(nalgebra::Translation3::identity(), UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+    let flipped: Vec<Pose> = poses.iter().map(|p| flip * p).collect();
+    let top = -lowest_skin_z(model, &flipped);
+    if top.is_finite() {
+        top
+    } else {
+        poses.iter().map(|p| p.translation.z).fold(0.0, f64::max)
+    }
+}
+
+fn hash_f64s(h: &mut Sha256, xs: &[f64]) {
+    for x in xs {
+        h.update(x.to_le_bytes());
+    }
+}
+
+#[derive(Default, Clone)]
+struct PointStats {
+    n: u64,
+    sq_m: f64,
+    sq_rad: f64,
+    max_m: f64,
+    max_rad: f64,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let (rcfg, feas_cfg, fc) = read_config(&a)?;
+    let units_s = a.units.clone().or(fc.units.clone()).unwrap_or_else(|| "auto".into());
+    let units = Units::parse(&units_s).ok_or_else(|| bad_input(format!("--units {units_s}: expected auto, m, cm, mm or in")))?;
+    let data = match &a.motion {
+        Some(p) => motion::read_motion_file(p, units),
+        None => motion::parse_motion(DEFAULT_MOTION, "<embedded humanoid3d_walk.txt>", units),
+    }
+    .map_err(|e| bad_input(e.to_string()))?;
+    let map = match (&a.map, &fc.map) {
+        (Some(m), _) => match PointMap::builtin(m) {
+            Some(b) => b,
+            None => PointMap::read(std::path::Path::new(m)).map_err(|e| bad_input(format!("--map: {e}")))?,
+        },
+        (None, Some(entries)) => {
+            let text: String = entries.iter().map(|(k, v)| format!("{k} = {v}\n")).collect();
+            PointMap::parse(&text, "--config map").map_err(|e| bad_input(e.to_string()))?
+        }
+        (None, None) => PointMap::detect(&data.names),
+    };
+    let mut motion = Motion::new(&data, &map).map_err(|e| bad_input(e.to_string()))?;
+    let cycles = a.cycles.or(fc.cycles).unwrap_or(1);
+    if !(1..=10_000).contains(&cycles) {
+        return Err(bad_input(format!("--cycles {cycles} must be 1 to 10000")));
+    }
+    motion.set_cycles(cycles);
+
+    let model = a.manikin.load()?;
+    let (specs, index) = retarget::control_points(&model, &rcfg);
+    if index[PELVIS].is_none() || index[LEFT_FOOT].is_none() || index[RIGHT_FOOT].is_none() {
+        return Err(bad_input(format!(
+            "the manikin `{}` has no pelvis or feet links the replay knows ({}); its links are {}",
+            model.name,
+            POINTS.iter().enumerate().map(|(i, _)| retarget::manikin_link_candidates(i).join("/")).collect::<Vec<_>>().join(", "),
+            model.links.iter().map(|l| l.name.as_str()).collect::<Vec<_>>().join(", ")
+        )));
+    }
+    let point_links: [Option<usize>; 6] = std::array::from_fn(|i| index[i].and_then(|k| model.link_index(&specs[k].link)));
+    let q0 = match &a.manikin.urdf {
+        None => a.manikin.initial_q(&model),
+        Some(_) => stand_urdf(&model, &point_links)?,
+    };
+    let mut config = StepConfig::default_for(&model);
+    config.control_points = specs.clone();
+    config.q0 = Some(q0);
+    let dt = config.dt;
+    let mut ctl = Controller::new(model, config).map_err(|e| bad_input(e.to_string()))?;
+    let start: [Option<Pose>; 6] = std::array::from_fn(|i| index[i].map(|k| ctl.point_pose(k)));
+    let stature = top_of(ctl.model(), &ctl.outputs().link_poses);
+    let skins = std::array::from_fn(|i| point_links[i].zip(index[i]).map(|(l, k)| (ctl.model().links[l].clone(), specs[k].offset)));
+    let rt = Retarget::new(&motion, start, stature, skins, rcfg.clone());
+
+    let lead = rcfg.lead_in_s;
+    let end = rt.end_time(&motion);
+    let steps = (end / dt).ceil() as u64 + 1;
+    let np = specs.len();
+    let mut targets = vec![Target::off(); np];
+    let mut lifts = vec![0.0; np];
+    let mut stats = vec![PointStats::default(); np];
+    let names: Vec<String> = specs.iter().map(|s| s.name.clone()).collect();
+    let mut feas = retarget::Feasibility::new(feas_cfg, names.clone());
+    let mut hist = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3).map_err(|e| anyhow::anyhow!("histogram: {e}"))?;
+    let mut hasher = Sha256::new();
+    let mut max_pen: f64 = 0.0;
+    let mut energy_min = f64::INFINITY;
+    let mut nonfinite = 0u64;
+    let mut skate = [(0.0f64, 0u64); 2];
+    let feet = [(LEFT_FOOT, "left_foot"), (RIGHT_FOOT, "right_foot")];
+    let mut point_of = vec![0usize; np];
+    for (i, k) in index.iter().enumerate() {
+        if let Some(k) = k {
+            point_of[*k] = i;
+        }
+    }
+    let wall = Instant::now();
+    for step in 0..steps {
+        let t = step as f64 * dt;
+        for (k, slot) in targets.iter_mut().enumerate() {
+            let (tg, lift) = rt.target(&motion, point_of[k], t).unwrap_or((Target::off(), 0.0));
+            *slot = tg;
+            lifts[k] = lift;
+        }
+        let t0 = Instant::now();
+        let out = ctl.step(&targets);
+        let ns = t0.elapsed().as_nanos().min(u64::MAX as u128) as u64;
+        hist.saturating_record(ns.max(1));
+        // Everything the step produced goes into the hash.
+        let mut bad = out.nonfinite;
+        let mut energy = 0.0;
+        for p in &out.points {
+            let nums = [p.power_w, p.energy_j, p.error_m, p.error_rad];
+            hash_f64s(&mut hasher, p.pose.translation.vector.as_slice());
+            hash_f64s(&mut hasher, p.pose.rotation.coords.as_slice());
+            hash_f64s(&mut hasher, p.twist.as_slice());
+            hash_f64s(&mut hasher, p.wrench.as_slice());
+            hash_f64s(&mut hasher, &nums);
+            bad |= !(nums.iter().chain(p.twist.iter()).chain(p.wrench.iter()).all(|x| x.is_finite()));
+            energy += p.energy_j;
+        }
+        for l in &out.link_poses {
+            hash_f64s(&mut hasher, l.translation.vector.as_slice());
+            hash_f64s(&mut hasher, l.rotation.coords.as_slice());
+            bad |= !l.translation.vector.iter().all(|x| x.is_finite());
+        }
+        hasher.update([out.nonfinite as u8]);
+        hasher.update(out.rejected_targets.to_le_bytes());
+        hash_f64s(&mut hasher, ctl.q());
+        let out = ctl.outputs();
+        nonfinite += bad as u64;
+        if energy.is_finite() {
+            energy_min = energy_min.min(energy);
+        }
+        let low = lowest_skin_z(ctl.model(), &out.link_poses);
+        if low.is_finite() {
+            max_pen = max_pen.max(-low);
+        }
+        if t < lead {
+            continue;
+        }
+        let tm = t - lead;
+        for (k, p) in out.points.iter().enumerate() {
+            let s = &mut stats[k];
+            s.n += 1;
+            s.sq_m += p.error_m * p.error_m;
+            s.sq_rad += p.error_rad * p.error_rad;
+            s.max_m = s.max_m.max(p.error_m);
+            s.max_rad = s.max_rad.max(p.error_rad);
+            feas.update(k, tm, p.error_m, lifts[k] > feas_cfg.threshold_m);
+        }
+        for (f, (point, _)) in feet.iter().enumerate() {
+            let (Some(k), Some(l)) = (index[*point], point_links[*point]) else { continue };
+            let link_pose = out.link_poses[l];
+            let Some(low) = link_lowest_point(&ctl.model().links[l], &link_pose) else { continue };
+            if low.z < 0.02 {
+                let p = &out.points[k];
+                let v = Vector3::new(p.twist[0], p.twist[1], p.twist[2]);
+                let w = Vector3::new(p.twist[3], p.twist[4], p.twist[5]);
+                let vc = v + w.cross(&(low - p.pose.translation.vector));
+                skate[f].0 += (vc.x * vc.x + vc.y * vc.y).sqrt();
+                skate[f].1 += 1;
+            }
+        }
+    }
+    let wall_s = wall.elapsed().as_secs_f64();
+    feas.finish(end - lead);
+    let sha = hasher.finalize();
+    let sha_hex: String = sha.iter().map(|b| format!("{b:02x}")).collect();
+    let us = |v: u64| v as f64 / 1000.0;
+    let mut cps = serde_json::Map::new();
+    for (k, s) in stats.iter().enumerate() {
+        let n = s.n.max(1) as f64;
+        cps.insert(
+            names[k].clone(),
+            json!({
+                "rms_error_m": (s.sq_m / n).sqrt(),
+                "max_error_m": s.max_m,
+                "rms_error_rad": (s.sq_rad / n).sqrt(),
+                "max_error_rad": s.max_rad,
+                "link": specs[k].link,
+                "mocap_joint": motion.joint_names[point_of[k]],
+            }),
+        );
+    }
+    let mut skate_j = serde_json::Map::new();
+    for (f, (_, name)) in feet.iter().enumerate() {
+        let (sum, n) = skate[f];
+        skate_j.insert(name.to_string(), json!(if n > 0 { sum / n as f64 } else { 0.0 }));
+        skate_j.insert(format!("{name}_contact_s"), json!(n as f64 * dt));
+    }
+    let intervals: Vec<Value> = feas
+        .intervals
+        .iter()
+        .map(|iv| json!({"start": iv.start_s, "end": iv.end_s, "point": iv.point, "reason": iv.reason.as_str(), "max_error_m": iv.max_error_m}))
+        .collect();
+    let motion_s = end - lead;
+    let report = json!({
+        "steps": steps,
+        "dt_s": dt,
+        "motion": motion.source,
+        "map": motion.map_name,
+        "motion_duration_s": motion_s,
+        "motion_frame_rate_hz": motion.frame_rate_hz(),
+        "lead_in_s": lead,
+        "manikin": ctl.model().name,
+        "retarget": {"leg_scale": rt.leg_scale, "point_scale": POINTS.iter().zip(rt.point_scale).map(|(n, s)| (n.to_string(), json!(s))).collect::<serde_json::Map<_, _>>()},
+        "control_points": cps,
+        "max_penetration_m": max_pen.max(0.0),
+        "max_penetration_floor_m": max_pen.max(0.0),
+        "infeasible_intervals": intervals,
+        "port_energy_min_j": if energy_min.is_finite() { energy_min } else { 0.0 },
+        "step_time_us": {"p50": us(hist.value_at_quantile(0.5)), "p99": us(hist.value_at_quantile(0.99)), "max": us(hist.max())},
+        "nonfinite_outputs": nonfinite,
+        "output_sha256": sha_hex,
+        "foot_skate_m_per_s": skate_j,
+        "wall_time_s": wall_s,
+        "real_time_factor": if wall_s > 0.0 { steps as f64 * dt / wall_s } else { 0.0 },
+    });
+    let text = serde_json::to_string_pretty(&report)?;
+    match &a.report {
+        Some(p) => {
+            std::fs::write(p, format!("{text}\n")).map_err(|e| anyhow::anyhow!("cannot write the report {}: {e}", p.display()))?;
+            println!(
+                "manikin replay: {steps} steps ({:.2} s simulated) in {wall_s:.2} s, {:.1}x real time; report {}",
+                steps as f64 * dt,
+                steps as f64 * dt / wall_s.max(1e-9),
+                p.display()
+            );
+        }
+        None => println!("{text}"),
+    }
+    println!("output_sha256: {sha_hex}");
+    Ok(())
+}
