@@ -1,0 +1,315 @@
+//! Passive virtual guides (paper §III): a virtual object with first-order dynamics, constrained to a
+//! mechanism, coupled by one spring-damper to the operator's target and by another to the manikin's
+//! tool frame. The manikin's control point then tracks the virtual object instead of the operator;
+//! its spring is the second coupling, and its reaction acts back on the object. Every element is a
+//! physical analogue (springs, dampers, a constrained first-order body), never a projection, so the
+//! loop stays passive.
+//!
+//! The object's velocity solves the same damping-implicit balance as eq. 10:
+//! `(B_v + J_mᵀ(B_op + B_t)J_m) ṡ = J_mᵀ(K_op e_op + B_op v_op + K_t e_t + B_t v_t)`, with `J_m` the
+//! mechanism's Jacobian (object twist per coordinate rate), `e_op`, `e_t` the pose errors from the
+//! object to the operator's target and to the manikin's tool, and `v_op`, `v_t` their twists.
+//! Allocation-free and clock-free: `dt` and every pose arrive as inputs.
+
+use nalgebra::{Matrix3, Matrix6x3, Unit, UnitQuaternion, Vector3};
+
+use crate::control::Target;
+use crate::math::{ang, lin, pose_error, so3_exp, Vec6};
+use crate::model::Pose;
+
+/// The mechanism the virtual object lives on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Mechanism {
+    /// A slider: the object's origin moves on the line `origin + s·axis` with the fixed orientation
+    /// `rotation` (one degree of freedom), between optional end stops `s_min`, `s_max` (m).
+    Prismatic { origin: Vector3<f64>, axis: Unit<Vector3<f64>>, rotation: UnitQuaternion<f64>, s_min: f64, s_max: f64 },
+    /// An aiming guide: position free (three degrees of freedom), the object's `tool_axis` (in its own
+    /// frame) always points at `point`.
+    Aiming { point: Vector3<f64>, tool_axis: Unit<Vector3<f64>> },
+    /// A fixed point: the object does not move.
+    Fixed { pose: Pose },
+}
+
+/// Gains of the two couplings and the object's own damping.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GuideGains {
+    /// Operator → object spring (diagonal, `[N/m ×3, N·m/rad ×3]`) and damper.
+    pub operator_stiffness: Vec6,
+    pub operator_damping: Vec6,
+    /// The object's damping per coordinate (N·s/m).
+    pub object_damping: f64,
+    /// Engagement ramp: fraction per second (engaging or releasing takes `1/ramp_per_s` s).
+    pub ramp_per_s: f64,
+}
+
+impl Default for GuideGains {
+    fn default() -> Self {
+        GuideGains {
+            operator_stiffness: Vec6::new(800.0, 800.0, 800.0, 30.0, 30.0, 30.0),
+            operator_damping: Vec6::new(40.0, 40.0, 40.0, 1.0, 1.0, 1.0),
+            object_damping: 5.0,
+            ramp_per_s: 2.0,
+        }
+    }
+}
+
+/// A virtual mechanism and its object's state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VirtualMechanism {
+    pub mechanism: Mechanism,
+    pub gains: GuideGains,
+    /// Slider coordinate (prismatic) or position (aiming).
+    s: f64,
+    p: Vector3<f64>,
+    /// Current orientation of an aiming object (transported without twist about the aim axis).
+    r: UnitQuaternion<f64>,
+    twist: Vec6,
+    /// 0 = released (the manikin follows the operator), 1 = engaged; ramps between.
+    engagement: f64,
+    engaged: bool,
+    /// Energy supplied by the operator's coupling to the object (J).
+    pub operator_energy_j: f64,
+}
+
+impl VirtualMechanism {
+    /// A guide whose object starts at the mechanism's point nearest to `start`, released.
+    pub fn new(mechanism: Mechanism, gains: GuideGains, start: &Pose) -> VirtualMechanism {
+        let mut g = VirtualMechanism {
+            mechanism,
+            gains,
+            s: 0.0,
+            p: start.translation.vector,
+            r: start.rotation,
+            twist: Vec6::zeros(),
+            engagement: 0.0,
+            engaged: false,
+            operator_energy_j: 0.0,
+        };
+        if let Mechanism::Prismatic { origin, axis, s_min, s_max, .. } = mechanism {
+            g.s = (start.translation.vector - origin).dot(&axis).clamp(s_min, s_max);
+        }
+        if let Mechanism::Aiming { point, tool_axis } = mechanism {
+            g.r = aim(&g.r, &tool_axis, &(point - g.p));
+        }
+        g
+    }
+
+    /// Engages (true) or releases (false) the guide; the change is ramped by `step`.
+    pub fn set_engaged(&mut self, on: bool) {
+        self.engaged = on;
+    }
+
+    /// Current engagement in [0, 1].
+    pub fn engagement(&self) -> f64 {
+        self.engagement
+    }
+
+    /// The object's pose.
+    pub fn pose(&self) -> Pose {
+        match self.mechanism {
+            Mechanism::Prismatic { origin, axis, rotation, .. } => {
+                Pose::from_parts((origin + axis.into_inner() * self.s).into(), rotation)
+            }
+            Mechanism::Aiming { .. } => Pose::from_parts(self.p.into(), self.r),
+            Mechanism::Fixed { pose } => pose,
+        }
+    }
+
+    /// The object's twist during the last step.
+    pub fn twist(&self) -> Vec6 {
+        self.twist
+    }
+
+    /// Advances the object by `dt` under the operator's target and the manikin tool's state
+    /// (`tool_pose`, `tool_twist`, and the tool coupling's gains `k_t`, `b_t`, i.e. the control
+    /// point's K and B_c), and returns the target for the manikin's control point: the object's pose
+    /// and twist, blended with the operator's target while the guide ramps.
+    #[allow(clippy::too_many_arguments)]
+    pub fn step(
+        &mut self,
+        dt: f64,
+        operator: &Target,
+        tool_pose: &Pose,
+        tool_twist: &Vec6,
+        k_t: &Vec6,
+        b_t: &Vec6,
+    ) -> Target {
+        let x = self.pose();
+        let g = self.gains;
+        let e_op = pose_error(&x.translation.vector, &x.rotation, &operator.pose.translation.vector, &operator.pose.rotation);
+        let e_t = pose_error(&x.translation.vector, &x.rotation, &tool_pose.translation.vector, &tool_pose.rotation);
+        let f = g.operator_stiffness.component_mul(&e_op)
+            + g.operator_damping.component_mul(&operator.twist)
+            + k_t.component_mul(&e_t)
+            + b_t.component_mul(tool_twist);
+        let b = g.operator_damping + b_t;
+        match self.mechanism {
+            Mechanism::Prismatic { axis, s_min, s_max, .. } => {
+                let jm = Vec6::new(axis.x, axis.y, axis.z, 0.0, 0.0, 0.0);
+                let h = g.object_damping + jm.dot(&b.component_mul(&jm));
+                let mut sdot = jm.dot(&f) / h;
+                // End stops: an inelastic stop only removes energy.
+                let next = self.s + sdot * dt;
+                if next < s_min || next > s_max {
+                    let clamped = next.clamp(s_min, s_max);
+                    sdot = (clamped - self.s) / dt;
+                    self.s = clamped;
+                } else {
+                    self.s = next;
+                }
+                self.twist = jm * sdot;
+            }
+            Mechanism::Aiming { point, tool_axis } => {
+                let jm = aiming_jacobian(&self.p, &point);
+                let mut h = Matrix3::identity() * g.object_damping;
+                for r in 0..6 {
+                    let row = jm.row(r);
+                    h += row.transpose() * row * b[r];
+                }
+                let rhs = jm.transpose() * f;
+                let pdot = h.try_inverse().map(|hi| hi * rhs).unwrap_or_else(Vector3::zeros);
+                self.p += pdot * dt;
+                self.twist = jm * pdot;
+                let w = ang(&self.twist) * dt;
+                self.r = aim(&(so3_exp(&w) * self.r), &tool_axis, &(point - self.p));
+            }
+            Mechanism::Fixed { .. } => self.twist = Vec6::zeros(),
+        }
+        // Power the operator's coupling delivers to the object (its spring-damper's wrench on it).
+        let w_op = g.operator_stiffness.component_mul(&e_op) + g.operator_damping.component_mul(&(operator.twist - self.twist));
+        self.operator_energy_j += w_op.dot(&self.twist) * dt;
+        // Ramp the engagement so that engaging or releasing never makes the commanded force jump.
+        let goal = if self.engaged { 1.0 } else { 0.0 };
+        let step = g.ramp_per_s * dt;
+        self.engagement += (goal - self.engagement).clamp(-step, step);
+        blend(operator, &Target { pose: self.pose(), twist: self.twist, weight: operator.weight }, self.engagement)
+    }
+}
+
+/// `J_m` of the aiming guide: object twist per unit of position rate. The position moves freely; the
+/// aim direction `d` turns with `ω = -(d × ṗ)/r`, the minimal rotation that keeps it on the point.
+fn aiming_jacobian(p: &Vector3<f64>, point: &Vector3<f64>) -> Matrix6x3<f64> {
+    let to = point - p;
+    let r = to.norm().max(1e-6);
+    let d = to / r;
+    let mut j = Matrix6x3::zeros();
+    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
+    j.fixed_view_mut::<3, 3>(3, 0).copy_from(&(-d.cross_matrix() / r));
+    j
+}
+
+/// `r` turned by the smallest rotation that makes its `tool_axis` point along `dir`.
+fn aim(r: &UnitQuaternion<f64>, tool_axis: &Unit<Vector3<f64>>, dir: &Vector3<f64>) -> UnitQuaternion<f64> {
+    let current = r * tool_axis.into_inner();
+    let to = dir.normalize();
+    let c = current.cross(&to);
+    let s = c.norm();
+    if !(s.is_finite() && to.iter().all(|x| x.is_finite())) || s < 1e-300 {
+        return *r;
+    }
+    // atan2 keeps the small correction angles exact (acos of the dot product would not).
+    let angle = s.atan2(current.dot(&to));
+    so3_exp(&(c * (angle / s))) * r
+}
+
+/// `a` blended towards `b` by `t` in [0, 1]: positions and twists linearly, rotations by SLERP.
+pub fn blend(a: &Target, b: &Target, t: f64) -> Target {
+    if t <= 0.0 {
+        return *a;
+    }
+    if t >= 1.0 {
+        return *b;
+    }
+    let x = a.pose.translation.vector.lerp(&b.pose.translation.vector, t);
+    let r = a.pose.rotation.try_slerp(&b.pose.rotation, t, 1e-12).unwrap_or(b.pose.rotation);
+    Target { pose: Pose::from_parts(x.into(), r), twist: a.twist * (1.0 - t) + b.twist * t, weight: a.weight }
+}
+
+/// Angle (rad) between a tool's axis and an ideal axis.
+pub fn axis_angle_error(tool: &Pose, tool_axis: &Vector3<f64>, ideal: &Vector3<f64>) -> f64 {
+    let a = tool.rotation * tool_axis;
+    a.angle(ideal)
+}
+
+/// Distance (m) of a point from a line through `origin` along unit `axis`.
+pub fn distance_to_axis(p: &Vector3<f64>, origin: &Vector3<f64>, axis: &Vector3<f64>) -> f64 {
+    let d = p - origin;
+    (d - axis * d.dot(axis)).norm()
+}
+
+/// Helpers for the linear and angular parts of twists, re-exported for reports.
+pub fn split(v: &Vec6) -> (Vector3<f64>, Vector3<f64>) {
+    (lin(v), ang(v))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn prismatic_object_stays_on_its_axis_and_follows_the_operator_along_it() {
+        let axis = Unit::new_normalize(Vector3::new(1.0, 0.0, 0.0));
+        let m = Mechanism::Prismatic {
+            origin: Vector3::new(0.5, 0.0, 1.2),
+            axis,
+            rotation: UnitQuaternion::identity(),
+            s_min: -0.5,
+            s_max: 0.03,
+        };
+        let mut g = VirtualMechanism::new(m, GuideGains::default(), &Pose::identity());
+        g.set_engaged(true);
+        let op = Target::hold(Pose::from_parts(Vector3::new(0.52, 0.05, 1.25).into(), UnitQuaternion::from_euler_angles(0.2, 0.1, 0.0)));
+        let (k, b) = (Vec6::zeros(), Vec6::zeros());
+        let mut t = op;
+        for _ in 0..3000 {
+            let tool = g.pose();
+            t = g.step(1e-3, &op, &tool, &Vec6::zeros(), &k, &b);
+        }
+        let p = g.pose().translation.vector;
+        assert!(distance_to_axis(&p, &Vector3::new(0.5, 0.0, 1.2), &axis) < 1e-12);
+        assert!((p.x - 0.52).abs() < 1e-3, "follows along the axis: {}", p.x);
+        assert!(t.pose.rotation.angle() < 1e-12, "orientation fixed");
+        // The end stop holds.
+        let far = Target::hold(Pose::from_parts(Vector3::new(0.9, 0.0, 1.2).into(), UnitQuaternion::identity()));
+        for _ in 0..3000 {
+            let tool = g.pose();
+            g.step(1e-3, &far, &tool, &Vec6::zeros(), &k, &b);
+        }
+        assert!((g.pose().translation.vector.x - 0.53).abs() < 1e-12);
+    }
+
+    #[test]
+    fn aiming_object_points_at_its_point_from_anywhere() {
+        let point = Vector3::new(1.0, 0.0, 1.2);
+        let tool_axis = Unit::new_normalize(Vector3::new(0.0, 0.0, 1.0));
+        let mut g = VirtualMechanism::new(Mechanism::Aiming { point, tool_axis }, GuideGains::default(), &Pose::identity());
+        g.set_engaged(true);
+        for k in 0..2000 {
+            let s = k as f64 * 1e-3;
+            let op = Target::hold(Pose::from_parts(Vector3::new(0.3 * s.sin(), 0.4, 1.0 + 0.2 * s).into(), UnitQuaternion::identity()));
+            let tool = g.pose();
+            g.step(1e-3, &op, &tool, &Vec6::zeros(), &Vec6::zeros(), &Vec6::zeros());
+            let pose = g.pose();
+            // sin of the angle: `angle()` goes through acos and only resolves 1.5e-8 rad.
+            let to = (point - pose.translation.vector).normalize();
+            let aim_err = (pose.rotation * tool_axis.into_inner()).cross(&to).norm();
+            assert!(aim_err < 1e-8, "step {k}: aim error {aim_err}");
+        }
+    }
+
+    #[test]
+    fn engaging_ramps_the_target_without_a_jump() {
+        let m = Mechanism::Fixed { pose: Pose::from_parts(Vector3::new(0.0, 0.0, 1.0).into(), UnitQuaternion::identity()) };
+        let mut g = VirtualMechanism::new(m, GuideGains::default(), &Pose::identity());
+        let op = Target::hold(Pose::identity());
+        let mut last = op.pose.translation.vector;
+        g.set_engaged(true);
+        for _ in 0..1000 {
+            let t = g.step(1e-3, &op, &Pose::identity(), &Vec6::zeros(), &Vec6::zeros(), &Vec6::zeros());
+            let jump = (t.pose.translation.vector - last).norm();
+            assert!(jump <= 1.0 * 2.0 * 1e-3 + 1e-12, "target jumped {jump} m in one step");
+            last = t.pose.translation.vector;
+        }
+        assert!((last.z - 1.0).abs() < 1e-12);
+    }
+}
