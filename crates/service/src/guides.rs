@@ -67,7 +67,7 @@ pub struct VirtualMechanism {
     /// 0 = released (the manikin follows the operator), 1 = engaged; ramps between.
     engagement: f64,
     engaged: bool,
-    /// Energy supplied by the operator's coupling to the object (J).
+    /// Energy supplied by the operator through its coupling (J).
     pub operator_energy_j: f64,
 }
 
@@ -92,6 +92,14 @@ impl VirtualMechanism {
             g.r = aim(&g.r, &tool_axis, &(point - g.p));
         }
         g
+    }
+
+    /// Energy stored in the operator's coupling spring for the operator's target `operator` (J):
+    /// `½ eᵀ K e` (exact for an isotropic rotational stiffness).
+    pub fn stored_energy_j(&self, operator: &Pose) -> f64 {
+        let x = self.pose();
+        let e = pose_error(&x.translation.vector, &x.rotation, &operator.translation.vector, &operator.rotation);
+        0.5 * e.dot(&self.gains.operator_stiffness.component_mul(&e))
     }
 
     /// Engages (true) or releases (false) the guide; the change is ramped by `step`.
@@ -175,9 +183,11 @@ impl VirtualMechanism {
             }
             Mechanism::Fixed { .. } => self.twist = Vec6::zeros(),
         }
-        // Power the operator's coupling delivers to the object (its spring-damper's wrench on it).
+        // Power the operator supplies at this port: the coupling's wrench on the operator's side times
+        // the operator's velocity. The guide is passive when this never drops below minus the
+        // energy stored at the start.
         let w_op = g.operator_stiffness.component_mul(&e_op) + g.operator_damping.component_mul(&(operator.twist - self.twist));
-        self.operator_energy_j += w_op.dot(&self.twist) * dt;
+        self.operator_energy_j += w_op.dot(&operator.twist) * dt;
         // Ramp the engagement so that engaging or releasing never makes the commanded force jump.
         let goal = if self.engaged { 1.0 } else { 0.0 };
         let step = g.ramp_per_s * dt;
