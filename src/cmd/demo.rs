@@ -300,6 +300,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "exit_codes": { "serve": status(serve_status), "device-sim": status(device_status), "mocap": status(mocap_status) },
         "files": ["report.json", "hand.csv", "hand_error.svg", "serve.json", "device.json", "serve.log", "device-sim.log", "mocap.log"],
     });
+    let mut report = report;
+    // The paper's drilling figures (Fig. 7), from the same step run in-process, guides off and on.
+    eprintln!("demo: running the drilling experiment, guides off and on ...");
+    let embedded = super::common::ManikinArgs { urdf: None, urdf_scale: 1.0, floating: false, stature: 1.75, mass: 75.0 };
+    let drilling = super::drill_report::write(&out, &embedded)?;
+    for key in ["guided", "unguided", "drill_tip_axis_distance_max_m", "lamp_aim_error_rms_deg", "port_energy_min_j"] {
+        report[key] = drilling[key].clone();
+    }
+    report["drilling"] = drilling;
     std::fs::write(
         out.join("report.json"),
         serde_json::to_string_pretty(&report)?,

@@ -1,11 +1,14 @@
 //! The subcommands of `manikin`, one module each.
 
+pub mod bench;
 pub mod common;
 pub mod demo;
+pub mod drill_report;
 pub mod device_sim;
 pub mod fk;
 pub mod mocap;
 pub mod model;
+pub mod plot;
 pub mod replay;
 pub mod serve;
 pub mod watch;

@@ -109,7 +109,7 @@ impl Wobble {
             z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
             (z ^ (z >> 31)) as f64 / u64::MAX as f64
         };
-        let mut dir = |n: &mut dyn FnMut() -> f64| Vector3::new(n() - 0.5, n() - 0.5, n() - 0.5).normalize();
+        let dir = |n: &mut dyn FnMut() -> f64| Vector3::new(n() - 0.5, n() - 0.5, n() - 0.5).normalize();
         let mut pos = vec![];
         let mut rot = vec![];
         for _ in 0..3 {

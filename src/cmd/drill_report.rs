@@ -1,0 +1,75 @@
+//! The drilling experiment of the paper (§IV) for `manikin demo`'s report: both runs (guides off and
+//! on) of `service::drilling` on the embedded manikin, Fig. 7 regenerated as SVG, and the report keys.
+
+use std::path::Path;
+
+use serde_json::{json, Value};
+use service::drilling::{run, DrillingRun, DrillingSetup};
+
+use super::common::ManikinArgs;
+use super::plot::{line_plot, Series};
+
+/// Runs both drilling runs, writes `fig7_drill_angle.svg`, `drill_tip_axis.svg` and
+/// `lamp_aim.svg` into `dir`, and returns the report's `drilling` section.
+pub fn write(dir: &Path, manikin: &ManikinArgs) -> anyhow::Result<Value> {
+    let model = manikin.load()?;
+    let q0 = manikin.initial_q(&model);
+    let setup = DrillingSetup::default();
+    let free = run(&model, &q0, &setup, false)?;
+    let guided = run(&model, &q0, &setup, true)?;
+    let series = |r: &DrillingRun, f: fn(&service::drilling::DrillingSample) -> f64| -> Vec<(f64, f64)> {
+        r.samples.iter().map(|s| (s.t_s, f(s))).collect()
+    };
+    line_plot(
+        &dir.join("fig7_drill_angle.svg"),
+        "Fig. 7: angle between the drill's actual and ideal axes",
+        "time (s)",
+        "angle (deg)",
+        &[
+            Series { name: "guide off", points: series(&free, |s| s.drill_angle_deg) },
+            Series { name: "guide on", points: series(&guided, |s| s.drill_angle_deg) },
+        ],
+    )?;
+    line_plot(
+        &dir.join("drill_tip_axis.svg"),
+        "Bit tip distance from the hole's axis (mm) and depth (mm)",
+        "time (s)",
+        "mm",
+        &[
+            Series { name: "off-axis, guide off", points: series(&free, |s| s.tip_axis_distance_m * 1e3) },
+            Series { name: "off-axis, guide on", points: series(&guided, |s| s.tip_axis_distance_m * 1e3) },
+            Series { name: "depth, guide on", points: series(&guided, |s| s.tip_depth_m * 1e3) },
+        ],
+    )?;
+    line_plot(
+        &dir.join("lamp_aim.svg"),
+        "Lamp aiming error",
+        "time (s)",
+        "angle (deg)",
+        &[
+            Series { name: "guide off", points: series(&free, |s| s.lamp_aim_deg) },
+            Series { name: "guide on", points: series(&guided, |s| s.lamp_aim_deg) },
+        ],
+    )?;
+    let figs = |r: &DrillingRun| {
+        let f = r.figures;
+        json!({
+            "drill_angle_rms_deg": f.drill_angle_rms_deg,
+            "drill_angle_max_deg": f.drill_angle_max_deg,
+            "drill_tip_axis_distance_max_m": f.drill_tip_axis_distance_max_m,
+            "lamp_aim_error_rms_deg": f.lamp_aim_error_rms_deg,
+            "port_energy_min_j": f.port_energy_min_j,
+            "operator_energy_min_j": f.operator_energy_min_j,
+            "guide_stored_energy_start_j": f.guide_stored_start_j,
+        })
+    };
+    Ok(json!({
+        "unguided": figs(&free),
+        "guided": figs(&guided),
+        "drill_tip_axis_distance_max_m": guided.figures.drill_tip_axis_distance_max_m,
+        "lamp_aim_error_rms_deg": guided.figures.lamp_aim_error_rms_deg,
+        "port_energy_min_j": free.figures.port_energy_min_j.min(guided.figures.port_energy_min_j),
+        "plots": ["fig7_drill_angle.svg", "drill_tip_axis.svg", "lamp_aim.svg"],
+        "scenario": "in-process run of the same step (service::drilling), guides off then on, seed 2005",
+    }))
+}
