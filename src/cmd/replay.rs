@@ -15,7 +15,8 @@ use std::time::Instant;
 use client::bvh::Units;
 use client::motion::{self, Motion, PointMap, Pose, LEFT_FOOT, PELVIS, POINTS, RIGHT_FOOT};
 use client::retarget::{
-    self, link_lowest_point, lowest_skin_z, FeasibilityConfig, PointSettings, Retarget, RetargetConfig, Scale,
+    self, link_lowest_point, lowest_skin_z, FeasibilityConfig, PointSettings, Retarget,
+    RetargetConfig, Scale,
 };
 use hdrhistogram::Histogram;
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
@@ -56,6 +57,10 @@ pub struct Args {
     /// Times to play a wrapping clip (the root advances each cycle).
     #[arg(long, value_name = "N")]
     pub cycles: Option<u32>,
+    /// Also write every step's targets and reached positions as CSV (t, then per point target x y z
+    /// and reached x y z).
+    #[arg(long, value_name = "FILE.csv")]
+    pub trace: Option<PathBuf>,
     /// Where to write the JSON report (default: standard output).
     #[arg(long, value_name = "OUT.json")]
     pub report: Option<PathBuf>,
@@ -78,13 +83,27 @@ fn read_config(a: &Args) -> anyhow::Result<(RetargetConfig, FeasibilityConfig, F
     let fc: FileConfig = match &a.config {
         None => FileConfig::default(),
         Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| bad_input(format!("cannot read the configuration {}: {e}", p.display())))?;
+            let text = std::fs::read_to_string(p).map_err(|e| {
+                bad_input(format!(
+                    "cannot read the configuration {}: {e}",
+                    p.display()
+                ))
+            })?;
             serde_json::from_str(&text).map_err(|e| {
-                bad_input(format!("{}: line {}, column {}: {e}", p.display(), e.line(), e.column()))
+                bad_input(format!(
+                    "{}: line {}, column {}: {e}",
+                    p.display(),
+                    e.line(),
+                    e.column()
+                ))
             })?
         }
     };
-    let where_ = || a.config.as_ref().map_or(String::from("--config"), |p| p.display().to_string());
+    let where_ = || {
+        a.config
+            .as_ref()
+            .map_or(String::from("--config"), |p| p.display().to_string())
+    };
     let mut rc = RetargetConfig::default();
     if let Some(s) = &fc.scale {
         rc.scale = match s {
@@ -102,19 +121,28 @@ fn read_config(a: &Args) -> anyhow::Result<(RetargetConfig, FeasibilityConfig, F
         };
     }
     for (name, s) in &fc.points {
-        let i = POINTS
-            .iter()
-            .position(|p| p == name)
-            .ok_or_else(|| bad_input(format!("{}: `points.{name}`: not a control point (one of {})", where_(), POINTS.join(", "))))?;
+        let i = POINTS.iter().position(|p| p == name).ok_or_else(|| {
+            bad_input(format!(
+                "{}: `points.{name}`: not a control point (one of {})",
+                where_(),
+                POINTS.join(", ")
+            ))
+        })?;
         let ok = |x: f64| x.is_finite() && (0.0..=100.0).contains(&x);
         if !ok(s.stiffness_scale) || !ok(s.damping_scale) {
-            return Err(bad_input(format!("{}: `points.{name}`: the scales must be numbers in [0, 100]", where_())));
+            return Err(bad_input(format!(
+                "{}: `points.{name}`: the scales must be numbers in [0, 100]",
+                where_()
+            )));
         }
         rc.points[i] = *s;
     }
     if let Some(l) = fc.lead_in_s {
         if !(l.is_finite() && (0.0..=60.0).contains(&l)) {
-            return Err(bad_input(format!("{}: `lead_in_s` must be in [0, 60] s", where_())));
+            return Err(bad_input(format!(
+                "{}: `lead_in_s` must be in [0, 60] s",
+                where_()
+            )));
         }
         rc.lead_in_s = l;
     }
@@ -122,8 +150,15 @@ fn read_config(a: &Args) -> anyhow::Result<(RetargetConfig, FeasibilityConfig, F
         rc.floor_clamp = f;
     }
     let feas = fc.feasibility.unwrap_or_default();
-    if !(feas.threshold_m.is_finite() && feas.threshold_m > 0.0 && feas.min_duration_s.is_finite() && feas.min_duration_s >= 0.0) {
-        return Err(bad_input(format!("{}: `feasibility` wants a positive threshold_m and a non-negative min_duration_s", where_())));
+    if !(feas.threshold_m.is_finite()
+        && feas.threshold_m > 0.0
+        && feas.min_duration_s.is_finite()
+        && feas.min_duration_s >= 0.0)
+    {
+        return Err(bad_input(format!(
+            "{}: `feasibility` wants a positive threshold_m and a non-negative min_duration_s",
+            where_()
+        )));
     }
     Ok((rc, feas, fc))
 }
@@ -134,12 +169,17 @@ fn stand_urdf(model: &Model, point_links: &[Option<usize>; 6]) -> anyhow::Result
         .joints
         .iter()
         .find(|j| matches!(j.kind, JointKind::Floating))
-        .ok_or_else(|| bad_input("replay needs a manikin that can move freely: pass --floating with --urdf"))?;
+        .ok_or_else(|| {
+            bad_input("replay needs a manikin that can move freely: pass --floating with --urdf")
+        })?;
     let mut q = model.neutral();
     let mut kin = Kinematics::new(model);
     kin.forward(model, &q);
     // Up: the axis along which the links spread most at neutral.
-    let (mut lo, mut hi) = (Vector3::repeat(f64::INFINITY), Vector3::repeat(f64::NEG_INFINITY));
+    let (mut lo, mut hi) = (
+        Vector3::repeat(f64::INFINITY),
+        Vector3::repeat(f64::NEG_INFINITY),
+    );
     for p in &kin.link_poses {
         lo = lo.inf(&p.translation.vector);
         hi = hi.sup(&p.translation.vector);
@@ -150,17 +190,25 @@ fn stand_urdf(model: &Model, point_links: &[Option<usize>; 6]) -> anyhow::Result
     up[axis] = 1.0;
     // The head above the pelvis says which way is up along that axis.
     if let (Some(h), Some(p)) = (point_links[1], point_links[PELVIS]) {
-        if (kin.link_poses[h].translation.vector - kin.link_poses[p].translation.vector).dot(&up) < 0.0 {
+        if (kin.link_poses[h].translation.vector - kin.link_poses[p].translation.vector).dot(&up)
+            < 0.0
+        {
             up = -up;
         }
     }
     let mut left = match (point_links[LEFT_FOOT], point_links[RIGHT_FOOT]) {
-        (Some(l), Some(r)) => kin.link_poses[l].translation.vector - kin.link_poses[r].translation.vector,
+        (Some(l), Some(r)) => {
+            kin.link_poses[l].translation.vector - kin.link_poses[r].translation.vector
+        }
         _ => Vector3::zeros(),
     };
     left -= up * left.dot(&up);
     if left.norm() < 1e-9 {
-        left = if axis == 1 { Vector3::x() } else { Vector3::y() };
+        left = if axis == 1 {
+            Vector3::x()
+        } else {
+            Vector3::y()
+        };
         left -= up * left.dot(&up);
     }
     let left = left.normalize();
@@ -170,14 +218,24 @@ fn stand_urdf(model: &Model, point_links: &[Option<usize>; 6]) -> anyhow::Result
     set_quat_at(&mut q, root.q_index + 3, &r);
     kin.forward(model, &q);
     let low = lowest_skin_z(model, &kin.link_poses);
-    let low = if low.is_finite() { low } else { kin.link_poses.iter().map(|p| p.translation.z).fold(f64::INFINITY, f64::min) };
+    let low = if low.is_finite() {
+        low
+    } else {
+        kin.link_poses
+            .iter()
+            .map(|p| p.translation.z)
+            .fold(f64::INFINITY, f64::min)
+    };
     q[root.q_index + 2] -= low;
     Ok(q)
 }
 
 /// Height of the highest skin point (m).
 fn top_of(model: &Model, poses: &[Pose]) -> f64 {
-    let flip = Pose::from_parts(nalgebra::Translation3::identity(), UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+    let flip = Pose::from_parts(
+        nalgebra::Translation3::identity(),
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+    );
     let flipped: Vec<Pose> = poses.iter().map(|p| flip * p).collect();
     let top = -lowest_skin_z(model, &flipped);
     if top.is_finite() {
@@ -185,6 +243,15 @@ fn top_of(model: &Model, poses: &[Pose]) -> f64 {
     } else {
         poses.iter().map(|p| p.translation.z).fold(0.0, f64::max)
     }
+}
+
+/// Horizontal speed of the material point `at` of a body moving with `twist` (world-aligned at
+/// `pose`'s origin).
+fn contact_speed(twist: &service::math::Vec6, pose: &Pose, at: &Vector3<f64>) -> f64 {
+    let v = Vector3::new(twist[0], twist[1], twist[2]);
+    let w = Vector3::new(twist[3], twist[4], twist[5]);
+    let vc = v + w.cross(&(at - pose.translation.vector));
+    (vc.x * vc.x + vc.y * vc.y).sqrt()
 }
 
 fn hash_f64s(h: &mut Sha256, xs: &[f64]) {
@@ -204,8 +271,13 @@ struct PointStats {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let (rcfg, feas_cfg, fc) = read_config(&a)?;
-    let units_s = a.units.clone().or(fc.units.clone()).unwrap_or_else(|| "auto".into());
-    let units = Units::parse(&units_s).ok_or_else(|| bad_input(format!("--units {units_s}: expected auto, m, cm, mm or in")))?;
+    let units_s = a
+        .units
+        .clone()
+        .or(fc.units.clone())
+        .unwrap_or_else(|| "auto".into());
+    let units = Units::parse(&units_s)
+        .ok_or_else(|| bad_input(format!("--units {units_s}: expected auto, m, cm, mm or in")))?;
     let data = match &a.motion {
         Some(p) => motion::read_motion_file(p, units),
         None => motion::parse_motion(DEFAULT_MOTION, "<embedded humanoid3d_walk.txt>", units),
@@ -214,10 +286,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let map = match (&a.map, &fc.map) {
         (Some(m), _) => match PointMap::builtin(m) {
             Some(b) => b,
-            None => PointMap::read(std::path::Path::new(m)).map_err(|e| bad_input(format!("--map: {e}")))?,
+            None => PointMap::read(std::path::Path::new(m))
+                .map_err(|e| bad_input(format!("--map: {e}")))?,
         },
         (None, Some(entries)) => {
-            let text: String = entries.iter().map(|(k, v)| format!("{k} = {v}\n")).collect();
+            let text: String = entries
+                .iter()
+                .map(|(k, v)| format!("{k} = {v}\n"))
+                .collect();
             PointMap::parse(&text, "--config map").map_err(|e| bad_input(e.to_string()))?
         }
         (None, None) => PointMap::detect(&data.names),
@@ -235,11 +311,22 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         return Err(bad_input(format!(
             "the manikin `{}` has no pelvis or feet links the replay knows ({}); its links are {}",
             model.name,
-            POINTS.iter().enumerate().map(|(i, _)| retarget::manikin_link_candidates(i).join("/")).collect::<Vec<_>>().join(", "),
-            model.links.iter().map(|l| l.name.as_str()).collect::<Vec<_>>().join(", ")
+            POINTS
+                .iter()
+                .enumerate()
+                .map(|(i, _)| retarget::manikin_link_candidates(i).join("/"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            model
+                .links
+                .iter()
+                .map(|l| l.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
         )));
     }
-    let point_links: [Option<usize>; 6] = std::array::from_fn(|i| index[i].and_then(|k| model.link_index(&specs[k].link)));
+    let point_links: [Option<usize>; 6] =
+        std::array::from_fn(|i| index[i].and_then(|k| model.link_index(&specs[k].link)));
     let q0 = match &a.manikin.urdf {
         None => a.manikin.initial_q(&model),
         Some(_) => stand_urdf(&model, &point_links)?,
@@ -251,8 +338,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut ctl = Controller::new(model, config).map_err(|e| bad_input(e.to_string()))?;
     let start: [Option<Pose>; 6] = std::array::from_fn(|i| index[i].map(|k| ctl.point_pose(k)));
     let stature = top_of(ctl.model(), &ctl.outputs().link_poses);
-    let skins = std::array::from_fn(|i| point_links[i].zip(index[i]).map(|(l, k)| (ctl.model().links[l].clone(), specs[k].offset)));
-    let rt = Retarget::new(&motion, start, stature, skins, rcfg.clone());
+    let skins = std::array::from_fn(|i| {
+        point_links[i]
+            .zip(index[i])
+            .map(|(l, k)| (ctl.model().links[l].clone(), specs[k].offset))
+    });
+    let chains = retarget::chain_lengths(ctl.model(), &ctl.outputs().link_poses, &point_links);
+    let rt = Retarget::new(&motion, start, stature, chains, skins, rcfg.clone());
 
     let lead = rcfg.lead_in_s;
     let end = rt.end_time(&motion);
@@ -263,12 +355,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut stats = vec![PointStats::default(); np];
     let names: Vec<String> = specs.iter().map(|s| s.name.clone()).collect();
     let mut feas = retarget::Feasibility::new(feas_cfg, names.clone());
-    let mut hist = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3).map_err(|e| anyhow::anyhow!("histogram: {e}"))?;
+    let mut hist = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)
+        .map_err(|e| anyhow::anyhow!("histogram: {e}"))?;
     let mut hasher = Sha256::new();
     let mut max_pen: f64 = 0.0;
     let mut energy_min = f64::INFINITY;
     let mut nonfinite = 0u64;
     let mut skate = [(0.0f64, 0u64); 2];
+    let mut skate_ref = [(0.0f64, 0u64); 2];
     let feet = [(LEFT_FOOT, "left_foot"), (RIGHT_FOOT, "right_foot")];
     let mut point_of = vec![0usize; np];
     for (i, k) in index.iter().enumerate() {
@@ -276,11 +370,23 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             point_of[*k] = i;
         }
     }
+    let mut trace = String::new();
+    if a.trace.is_some() {
+        trace.push('t');
+        for n in &names {
+            for c in ["tx", "ty", "tz", "x", "y", "z"] {
+                trace.push_str(&format!(",{n}.{c}"));
+            }
+        }
+        trace.push('\n');
+    }
     let wall = Instant::now();
     for step in 0..steps {
         let t = step as f64 * dt;
         for (k, slot) in targets.iter_mut().enumerate() {
-            let (tg, lift) = rt.target(&motion, point_of[k], t).unwrap_or((Target::off(), 0.0));
+            let (tg, lift) = rt
+                .target(&motion, point_of[k], t)
+                .unwrap_or((Target::off(), 0.0));
             *slot = tg;
             lifts[k] = lift;
         }
@@ -298,7 +404,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             hash_f64s(&mut hasher, p.twist.as_slice());
             hash_f64s(&mut hasher, p.wrench.as_slice());
             hash_f64s(&mut hasher, &nums);
-            bad |= !(nums.iter().chain(p.twist.iter()).chain(p.wrench.iter()).all(|x| x.is_finite()));
+            bad |= !(nums
+                .iter()
+                .chain(p.twist.iter())
+                .chain(p.wrench.iter())
+                .all(|x| x.is_finite()));
             energy += p.energy_j;
         }
         for l in &out.link_poses {
@@ -311,6 +421,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         hash_f64s(&mut hasher, ctl.q());
         let out = ctl.outputs();
         nonfinite += bad as u64;
+        if a.trace.is_some() {
+            trace.push_str(&format!("{t:.4}"));
+            for (tg, p) in targets.iter().zip(&out.points) {
+                let (x, y) = (tg.pose.translation.vector, p.pose.translation.vector);
+                trace.push_str(&format!(
+                    ",{:.5},{:.5},{:.5},{:.5},{:.5},{:.5}",
+                    x.x, x.y, x.z, y.x, y.y, y.z
+                ));
+            }
+            trace.push('\n');
+        }
         if energy.is_finite() {
             energy_min = energy_min.min(energy);
         }
@@ -332,20 +453,34 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             feas.update(k, tm, p.error_m, lifts[k] > feas_cfg.threshold_m);
         }
         for (f, (point, _)) in feet.iter().enumerate() {
-            let (Some(k), Some(l)) = (index[*point], point_links[*point]) else { continue };
+            let (Some(k), Some(l)) = (index[*point], point_links[*point]) else {
+                continue;
+            };
             let link_pose = out.link_poses[l];
-            let Some(low) = link_lowest_point(&ctl.model().links[l], &link_pose) else { continue };
+            let Some(low) = link_lowest_point(&ctl.model().links[l], &link_pose) else {
+                continue;
+            };
             if low.z < 0.02 {
                 let p = &out.points[k];
-                let v = Vector3::new(p.twist[0], p.twist[1], p.twist[2]);
-                let w = Vector3::new(p.twist[3], p.twist[4], p.twist[5]);
-                let vc = v + w.cross(&(low - p.pose.translation.vector));
-                skate[f].0 += (vc.x * vc.x + vc.y * vc.y).sqrt();
+                skate[f].0 += contact_speed(&p.twist, &p.pose, &low);
                 skate[f].1 += 1;
+            }
+            // The same measure on the targets: the skate the motion itself asks for.
+            let tg = &targets[k];
+            let tl = tg.pose * specs[k].offset.inverse();
+            if let Some(low) = link_lowest_point(&ctl.model().links[l], &tl) {
+                if low.z < 0.02 {
+                    skate_ref[f].0 += contact_speed(&tg.twist, &tg.pose, &low);
+                    skate_ref[f].1 += 1;
+                }
             }
         }
     }
     let wall_s = wall.elapsed().as_secs_f64();
+    if let Some(p) = &a.trace {
+        std::fs::write(p, trace)
+            .map_err(|e| anyhow::anyhow!("cannot write the trace {}: {e}", p.display()))?;
+    }
     feas.finish(end - lead);
     let sha = hasher.finalize();
     let sha_hex: String = sha.iter().map(|b| format!("{b:02x}")).collect();
@@ -366,10 +501,20 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
     }
     let mut skate_j = serde_json::Map::new();
+    let mut skate_ref_j = serde_json::Map::new();
     for (f, (_, name)) in feet.iter().enumerate() {
         let (sum, n) = skate[f];
-        skate_j.insert(name.to_string(), json!(if n > 0 { sum / n as f64 } else { 0.0 }));
+        skate_j.insert(
+            name.to_string(),
+            json!(if n > 0 { sum / n as f64 } else { 0.0 }),
+        );
         skate_j.insert(format!("{name}_contact_s"), json!(n as f64 * dt));
+        let (sum, n) = skate_ref[f];
+        skate_ref_j.insert(
+            name.to_string(),
+            json!(if n > 0 { sum / n as f64 } else { 0.0 }),
+        );
+        skate_ref_j.insert(format!("{name}_contact_s"), json!(n as f64 * dt));
     }
     let intervals: Vec<Value> = feas
         .intervals
@@ -396,13 +541,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "nonfinite_outputs": nonfinite,
         "output_sha256": sha_hex,
         "foot_skate_m_per_s": skate_j,
+        "foot_skate_targets_m_per_s": skate_ref_j,
         "wall_time_s": wall_s,
         "real_time_factor": if wall_s > 0.0 { steps as f64 * dt / wall_s } else { 0.0 },
     });
     let text = serde_json::to_string_pretty(&report)?;
     match &a.report {
         Some(p) => {
-            std::fs::write(p, format!("{text}\n")).map_err(|e| anyhow::anyhow!("cannot write the report {}: {e}", p.display()))?;
+            std::fs::write(p, format!("{text}\n"))
+                .map_err(|e| anyhow::anyhow!("cannot write the report {}: {e}", p.display()))?;
             println!(
                 "manikin replay: {steps} steps ({:.2} s simulated) in {wall_s:.2} s, {:.1}x real time; report {}",
                 steps as f64 * dt,

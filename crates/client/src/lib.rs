@@ -9,6 +9,7 @@ pub mod clip;
 pub mod clock;
 pub mod device;
 pub mod domain;
+pub mod exo_sim;
 pub mod live;
 pub mod mocap;
 pub mod motion;

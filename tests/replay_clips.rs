@@ -1,0 +1,270 @@
+//! `manikin replay` over the shared motions, through the real binary: the DeepMimic walk, run and
+//! jump drive `deepmimic_humanoid.urdf` (scale 0.25, floating) and the default manikin, and
+//! `mocapbank.bvh` drives the default manikin, with bounded tracking error and no non-finite
+//! output; two runs print the same `output_sha256`.
+//!
+//! Bounds: measured values (debug build, this machine) with about 50 % margin. The errors are lag:
+//! the manikin is massless and damped (`B_a q' = Γ`), so a point moving at speed `v` trails its
+//! target by about `B_a v / ΣK` (the floating root's 750 N·s/m over the springs' 60 kN/m gives
+//! 1.3 cm at 1 m/s); the run (3.5 m/s) trails most.
+
+#![allow(clippy::unwrap_used)] // tests: a panic is a failure report
+
+use std::path::Path;
+use std::process::Command;
+
+use serde_json::Value;
+
+/// (point, rms bound, max bound) in metres.
+type Bounds = &'static [(&'static str, f64, f64)];
+
+fn data(f: &str) -> String {
+    format!("{}/tests/data/{f}", env!("CARGO_MANIFEST_DIR"))
+}
+
+fn replay(args: &[&str], name: &str) -> (Value, String) {
+    let dir = std::env::temp_dir().join(format!("manikin-replay-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let report = dir.join("report.json");
+    let out = Command::new(env!("CARGO_BIN_EXE_manikin"))
+        .arg("replay")
+        .args(args)
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "replay {args:?} failed: {}\n{stdout}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let _ = std::fs::remove_dir_all(Path::new(&dir));
+    (r, stdout)
+}
+
+fn num(r: &Value, path: &[&str]) -> f64 {
+    let mut v = r;
+    for p in path {
+        v = &v[*p];
+    }
+    v.as_f64()
+        .unwrap_or_else(|| panic!("{path:?} missing in {r}"))
+}
+
+/// Per point: bound on the rms and the max position error (m).
+fn check(r: &Value, what: &str, bounds: &[(&str, f64, f64)]) {
+    assert_eq!(num(r, &["nonfinite_outputs"]), 0.0, "{what}");
+    assert!(num(r, &["steps"]) > 500.0);
+    for key in ["max_penetration_m", "port_energy_min_j"] {
+        assert!(num(r, &[key]).is_finite(), "{what}: {key}");
+    }
+    for q in ["p50", "p99", "max"] {
+        assert!(num(r, &["step_time_us", q]) > 0.0);
+    }
+    assert!(r["output_sha256"].as_str().unwrap().len() == 64);
+    assert!(r["infeasible_intervals"].is_array());
+    for (p, rms, max) in bounds {
+        let (e, m) = (
+            num(r, &["control_points", p, "rms_error_m"]),
+            num(r, &["control_points", p, "max_error_m"]),
+        );
+        assert!(num(r, &["control_points", p, "rms_error_rad"]).is_finite());
+        assert!(
+            e <= *rms && m <= *max,
+            "{what}: {p} rms {e:.4} (bound {rms}), max {m:.4} (bound {max})"
+        );
+    }
+    for f in ["left_foot", "right_foot"] {
+        assert!(num(r, &["foot_skate_m_per_s", f]).is_finite());
+    }
+    eprintln!(
+        "{what}: {} | skate {:.3}/{:.3} m/s (targets {:.3}/{:.3}) | penetration {:.4} m | {:.1}x real time",
+        ["pelvis", "head", "left_hand", "right_hand", "left_foot", "right_foot"]
+            .iter()
+            .map(|p| format!("{p} {:.3}/{:.3}", num(r, &["control_points", p, "rms_error_m"]), num(r, &["control_points", p, "max_error_m"])))
+            .collect::<Vec<_>>()
+            .join(", "),
+        num(r, &["foot_skate_m_per_s", "left_foot"]),
+        num(r, &["foot_skate_m_per_s", "right_foot"]),
+        num(r, &["foot_skate_targets_m_per_s", "left_foot"]),
+        num(r, &["foot_skate_targets_m_per_s", "right_foot"]),
+        num(r, &["max_penetration_m"]),
+        num(r, &["real_time_factor"]),
+    );
+}
+
+// (point, rms bound, max bound), from the measured values with margin.
+const WALK_MANIKIN: Bounds = &[
+    ("pelvis", 0.035, 0.045),
+    ("head", 0.015, 0.02),
+    ("left_hand", 0.025, 0.04),
+    ("right_hand", 0.045, 0.08),
+    ("left_foot", 0.012, 0.02),
+    ("right_foot", 0.012, 0.02),
+];
+
+#[test]
+fn deepmimic_clips_drive_the_default_manikin() {
+    let cases: [(&str, Bounds); 3] = [
+        ("walk", WALK_MANIKIN),
+        (
+            "run",
+            &[
+                ("pelvis", 0.12, 0.16),
+                ("head", 0.075, 0.11),
+                ("left_hand", 0.11, 0.2),
+                ("right_hand", 0.11, 0.19),
+                ("left_foot", 0.026, 0.06),
+                ("right_foot", 0.035, 0.06),
+            ],
+        ),
+        (
+            "jump",
+            &[
+                ("pelvis", 0.055, 0.1),
+                ("head", 0.04, 0.08),
+                ("left_hand", 0.03, 0.07),
+                ("right_hand", 0.035, 0.07),
+                ("left_foot", 0.012, 0.03),
+                ("right_foot", 0.014, 0.03),
+            ],
+        ),
+    ];
+    for (clip, bounds) in cases {
+        let (r, _) = replay(
+            &[
+                "--motion",
+                &data(&format!("deepmimic/humanoid3d_{clip}.txt")),
+            ],
+            &format!("m-{clip}"),
+        );
+        assert_eq!(r["map"], "deepmimic");
+        check(&r, &format!("{clip} on the default manikin"), bounds);
+    }
+}
+
+#[test]
+fn deepmimic_clips_drive_the_deepmimic_humanoid() {
+    let cases: [(&str, Bounds); 3] = [
+        (
+            "walk",
+            &[
+                ("pelvis", 0.02, 0.03),
+                ("head", 0.008, 0.012),
+                ("left_hand", 0.012, 0.03),
+                ("right_hand", 0.015, 0.025),
+                ("left_foot", 0.011, 0.02),
+                ("right_foot", 0.01, 0.02),
+            ],
+        ),
+        (
+            "run",
+            &[
+                ("pelvis", 0.07, 0.11),
+                ("head", 0.045, 0.075),
+                ("left_hand", 0.08, 0.13),
+                ("right_hand", 0.075, 0.12),
+                ("left_foot", 0.021, 0.045),
+                ("right_foot", 0.032, 0.065),
+            ],
+        ),
+        (
+            "jump",
+            &[
+                ("pelvis", 0.035, 0.065),
+                ("head", 0.026, 0.05),
+                ("left_hand", 0.023, 0.04),
+                ("right_hand", 0.027, 0.045),
+                ("left_foot", 0.011, 0.023),
+                ("right_foot", 0.011, 0.024),
+            ],
+        ),
+    ];
+    let urdf = data("deepmimic_humanoid.urdf");
+    for (clip, bounds) in cases {
+        let (r, _) = replay(
+            &[
+                "--motion",
+                &data(&format!("deepmimic/humanoid3d_{clip}.txt")),
+                "--urdf",
+                &urdf,
+                "--urdf-scale",
+                "0.25",
+                "--floating",
+            ],
+            &format!("u-{clip}"),
+        );
+        // Same rig: no rescaling.
+        assert!((num(&r, &["retarget", "leg_scale"]) - 1.0).abs() < 1e-6);
+        check(&r, &format!("{clip} on deepmimic_humanoid.urdf"), bounds);
+    }
+}
+
+#[test]
+fn mocapbank_bvh_drives_the_default_manikin() {
+    let (r, _) = replay(&["--motion", &data("mocapbank.bvh")], "bvh");
+    assert_eq!(r["map"], "mocapbank");
+    assert!((num(&r, &["motion_frame_rate_hz"]) - 30.0).abs() < 0.01);
+    check(
+        &r,
+        "mocapbank.bvh on the default manikin",
+        &[
+            ("pelvis", 0.012, 0.03),
+            ("head", 0.015, 0.026),
+            ("left_hand", 0.023, 0.08),
+            ("right_hand", 0.015, 0.055),
+            ("left_foot", 0.004, 0.015),
+            ("right_foot", 0.005, 0.018),
+        ],
+    );
+    assert!(
+        r["infeasible_intervals"].as_array().unwrap().is_empty(),
+        "{}",
+        r["infeasible_intervals"]
+    );
+}
+
+#[test]
+fn replay_twice_prints_the_same_hash() {
+    let (a, out_a) = replay(&[], "det-a");
+    let (b, out_b) = replay(&[], "det-b");
+    let line = |s: &str| {
+        s.lines()
+            .find(|l| l.starts_with("output_sha256: "))
+            .map(str::to_string)
+            .unwrap()
+    };
+    assert_eq!(line(&out_a), line(&out_b));
+    assert_eq!(a["output_sha256"], b["output_sha256"]);
+    assert_eq!(
+        line(&out_a),
+        format!("output_sha256: {}", a["output_sha256"].as_str().unwrap())
+    );
+    // The embedded default is the walk clip on the default manikin.
+    check(&a, "default replay", WALK_MANIKIN);
+}
+
+#[test]
+fn bad_motion_files_exit_with_status_2_and_the_line() {
+    let dir = std::env::temp_dir().join(format!("manikin-replay-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let f = dir.join("bad.bvh");
+    let text = std::fs::read_to_string(data("mocapbank.bvh"))
+        .unwrap()
+        .replacen("-7.98", "nan", 1);
+    std::fs::write(&f, text).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_manikin"))
+        .args(["replay", "--motion"])
+        .arg(&f)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("line 120") && err.contains("not a finite number"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,173 @@
+//! A 1.95 m actor raises both hands overhead, replayed on a 1.50 m manikin
+//! (`anthropometry::default_manikin(1.50, ..)`): the hands are anchored to the world (they move by
+//! the actor's own displacements, unscaled, from their start), so they rise out of the small
+//! manikin's reach. The hands must be
+//! flagged infeasible ("reach") for the interval the geometry predicts, and the feet keep tracking
+//! because they outrank the hands (20 kN/m against 1 kN/m).
+
+#![allow(clippy::unwrap_used)] // tests: a panic is a failure report
+
+use std::process::Command;
+
+use serde_json::Value;
+use service::anthropometry::{default_manikin, standing_configuration};
+use service::kinematics::Kinematics;
+
+const H: f64 = 1.95;
+const ARM: f64 = 0.186 + 0.146 + 0.06;
+
+/// Shoulder abduction (degrees) at time t: down, raised over 1-2 s, held overhead, lowered over 4-5 s.
+fn theta(t: f64) -> f64 {
+    let s = |u: f64| {
+        let u = u.clamp(0.0, 1.0);
+        u * u * (3.0 - 2.0 * u)
+    };
+    180.0 * (s(t - 1.0) - s(t - 4.0))
+}
+
+/// The actor as BVH (centimetres, Y up, facing +z, left +x), Drillis & Contini proportions.
+fn hands_up_bvh() -> String {
+    let c = |f: f64| f * H * 100.0;
+    let arm = |side: &str, x: f64| {
+        format!(
+            "  JOINT {side}Shoulder\n  {{\n   OFFSET {} {} 0\n   CHANNELS 3 Zrotation Xrotation Yrotation\n   JOINT {side}Elbow\n   {{\n    OFFSET 0 {} 0\n    CHANNELS 3 Zrotation Xrotation Yrotation\n    JOINT {side}Wrist\n    {{\n     OFFSET 0 {} 0\n     CHANNELS 3 Zrotation Xrotation Yrotation\n     End Site\n     {{\n      OFFSET 0 {} 0\n     }}\n    }}\n   }}\n  }}\n",
+            c(x),
+            c(0.818 - 0.69),
+            c(-0.186),
+            c(-0.146),
+            c(-0.06)
+        )
+    };
+    let leg = |side: &str, x: f64| {
+        format!(
+            " JOINT {side}Hip\n {{\n  OFFSET {} 0 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n  JOINT {side}Knee\n  {{\n   OFFSET 0 {} 0\n   CHANNELS 3 Zrotation Xrotation Yrotation\n   JOINT {side}Ankle\n   {{\n    OFFSET 0 {} 0\n    CHANNELS 3 Zrotation Xrotation Yrotation\n    End Site\n    {{\n     OFFSET 0 {} {}\n    }}\n   }}\n  }}\n }}\n",
+            c(x),
+            c(-0.245),
+            c(-0.246),
+            c(-0.039),
+            c(0.1)
+        )
+    };
+    let mut s = String::from("HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n");
+    s += &leg("Left", 0.0478);
+    s += &leg("Right", -0.0478);
+    s += &format!(
+        " JOINT Spine\n {{\n  OFFSET 0 {} 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n",
+        c(0.16)
+    );
+    s += &arm("Left", 0.1295);
+    s += &arm("Right", -0.1295);
+    s += &format!(
+        "  JOINT Neck\n  {{\n   OFFSET 0 {} 0\n   CHANNELS 3 Zrotation Xrotation Yrotation\n   End Site\n   {{\n    OFFSET 0 {} 0\n   }}\n  }}\n }}\n}}\n",
+        c(0.16),
+        c(0.12)
+    );
+    let fps = 30.0;
+    let n = 181;
+    s += &format!("MOTION\nFrames: {n}\nFrame Time: {}\n", 1.0 / fps);
+    for k in 0..n {
+        let th = theta(k as f64 / fps);
+        let mut ch = vec![0.0; 48];
+        ch[1] = c(0.530);
+        ch[27] = th; // LeftShoulder Zrotation: abduction towards +x
+        ch[36] = -th; // RightShoulder
+        s += &ch
+            .iter()
+            .map(|x| format!("{x:.4}"))
+            .collect::<Vec<_>>()
+            .join(" ");
+        s.push('\n');
+    }
+    s
+}
+
+#[test]
+fn a_tall_actors_hands_up_are_infeasible_for_a_short_manikin_and_the_feet_hold() {
+    let dir = std::env::temp_dir().join(format!("manikin-replay-feas-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let motion = dir.join("hands_up.bvh");
+    std::fs::write(&motion, hands_up_bvh()).unwrap();
+    let config = dir.join("config.json");
+    std::fs::write(
+        &config,
+        r#"{"points": {"left_hand": {"anchor": "world"}, "right_hand": {"anchor": "world"}}}"#,
+    )
+    .unwrap();
+    let report = dir.join("report.json");
+    let out = Command::new(env!("CARGO_BIN_EXE_manikin"))
+        .args(["replay", "--stature", "1.5", "--motion"])
+        .arg(&motion)
+        .arg("--config")
+        .arg(&config)
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    assert_eq!(r["nonfinite_outputs"], 0);
+
+    // The interval the geometry predicts: the target is beyond the manikin's shoulder-to-palm reach
+    // by more than the 5 cm threshold.
+    let model = default_manikin(1.5, 75.0).unwrap();
+    let q = standing_configuration(&model, 1.5);
+    let mut kin = Kinematics::new(&model);
+    kin.forward(&model, &q);
+    let at = |n: &str| {
+        kin.link_poses[model.link_index(n).unwrap()]
+            .translation
+            .vector
+    };
+    let shoulder = at("left_upper_arm");
+    let reach = (at("left_hand") - shoulder).norm();
+    let hand0 = at("left_hand");
+    let beyond = |t: f64| {
+        let th = theta(t).to_radians();
+        let target =
+            hand0 + nalgebra::Vector3::new(0.0, ARM * th.sin() * H, ARM * (1.0 - th.cos()) * H);
+        (target - shoulder).norm() - reach > 0.05
+    };
+    let ts: Vec<f64> = (0..6000)
+        .map(|k| k as f64 * 1e-3)
+        .filter(|&t| beyond(t))
+        .collect();
+    let (start, end) = (ts[0], *ts.last().unwrap());
+    eprintln!("predicted: out of reach {start:.3}-{end:.3} s (reach {reach:.3} m)");
+
+    let intervals = r["infeasible_intervals"].as_array().unwrap();
+    eprintln!("flagged: {intervals:?}");
+    for hand in ["left_hand", "right_hand"] {
+        let mine: Vec<&Value> = intervals.iter().filter(|i| i["point"] == hand).collect();
+        assert_eq!(mine.len(), 1, "{hand}: {intervals:?}");
+        let (s, e) = (
+            mine[0]["start"].as_f64().unwrap(),
+            mine[0]["end"].as_f64().unwrap(),
+        );
+        assert_eq!(mine[0]["reason"], "reach");
+        assert!(
+            (s - start).abs() < 0.15 && (e - end).abs() < 0.15,
+            "{hand}: flagged {s:.3}-{e:.3}, predicted {start:.3}-{end:.3}"
+        );
+    }
+    // Only the hands: the feet (and the rest) keep tracking.
+    assert!(
+        intervals
+            .iter()
+            .all(|i| i["point"] == "left_hand" || i["point"] == "right_hand"),
+        "{intervals:?}"
+    );
+    for foot in ["left_foot", "right_foot"] {
+        let m = r["control_points"][foot]["max_error_m"].as_f64().unwrap();
+        eprintln!("{foot}: max error {m:.4} m");
+        assert!(m < 0.01, "{foot}: max error {m}");
+    }
+    let hand_max = r["control_points"]["left_hand"]["max_error_m"]
+        .as_f64()
+        .unwrap();
+    assert!(hand_max > 0.2, "{hand_max}");
+}
