@@ -1,42 +1,107 @@
-//! `manikin mocap`: the mocap bridge process, built on `client::MocapSource`. This build publishes a
-//! SCRIPTED trajectory (no file formats yet): the pelvis sways, the head follows, the left hand (the
-//! lamp) moves in a slow circle and the feet stay planted, all around the manikin's initial pose.
+//! `manikin mocap`: the mocap bridge process, built on `client::MocapSource`. It publishes
+//! `MocapFrame`s (increasing `seq`, the bridge's `timestamp_ns`, the motion's `source_time_ns`)
+//! from one of three sources:
+//!
+//! - a motion file (BVH or DeepMimic clip), retargeted to the manikin (`--stature`, or `--urdf`) and
+//!   replayed in real time at `--rate-hz`, independent of the file's rate (resampled), once or
+//!   `--loop`ing;
+//! - live tracked poses, one JSON object per line on stdin or a loopback UDP socket (`--live`);
+//! - without either, the scripted trajectory `manikin demo` uses (`--scripted`, the default): the
+//!   pelvis sways, the head follows, the left hand (the lamp) moves in a slow circle and the feet
+//!   stay planted, around the manikin's initial pose; the right hand is left to the exoskeleton.
+//!
+//! While replaying a file, the bridge also reads the service's AvatarState (when a service runs)
+//! and reports on stderr each point whose tracking error stays above `--infeasible-m` for longer
+//! than `--infeasible-s` (the interval and the reason), as `manikin replay` does.
 
+use std::io::BufRead;
 use std::path::PathBuf;
+use std::time::Duration;
 
+use client::bvh::Units;
 use client::clock::{monotonic_ns, sleep_until_ns};
-use client::{Domain, MocapSource};
-use nalgebra::{Isometry3, Vector3};
-use shm_types::{point, Pose, TrackedPoint};
+use client::mocap::{LiveInput, Playback};
+use client::motion::{self, Motion, PointMap, Pose, POINTS};
+use client::retarget::{self, lowest_skin_z, Feasibility, FeasibilityConfig, Retarget};
+use client::{Domain, MocapSource, Reader};
+use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+use service::step::{Controller, StepConfig};
+use shm_types::{point, topology, AvatarState, TrackedPoint};
 
 use super::bad_input;
 use super::common::ManikinArgs;
 
+const LIVE_HELP: &str = "\
+LIVE INPUT (--live stdin | --live udp:PORT)
+  One JSON object per line (UDP: one or more lines per datagram, on 127.0.0.1 only):
+    {\"t\": 12.345, \"points\": {\"left_hand\": {\"position\": [0.3, 0.2, 1.1], \"rotation\": [1, 0, 0, 0]}, ...}}
+  points    names among pelvis, head, left_hand, right_hand, left_foot, right_foot
+  position  [x, y, z] in metres, the manikin's world (Z up, x forward, y left)
+  rotation  unit quaternion [w, x, y, z] (optional: identity)
+  t         seconds on the sender's clock, increasing (optional: the arrival time)
+  A frame is published per good line, with every point seen so far (held, then faded out after
+  --live-timeout-s). A bad line is refused with its line number and reason on stderr and
+  counted; the bridge keeps going. At the end of stdin the bridge prints the counts and exits 0.";
+
 #[derive(clap::Args, Debug, Clone)]
 #[command(
-    about = "A mocap bridge process. This build replays a SCRIPTED trajectory (pelvis sway, lamp circle, planted feet); motion files are not read yet",
-    long_about = None
+    about = "A mocap bridge process: replays a BVH file or DeepMimic clip in real time, or forwards live tracked poses (JSON lines), as MocapFrames",
+    after_help = LIVE_HELP
 )]
 pub struct Args {
-    /// Motion file to replay. Not supported yet by this build: leave it out to publish the
-    /// scripted trajectory.
-    #[arg(value_name = "FILE")]
+    /// Motion file to replay: BVH (`.bvh`) or a DeepMimic clip (JSON). Without it (and without
+    /// --live), the scripted trajectory.
+    #[arg(value_name = "FILE", conflicts_with_all = ["live", "scripted"])]
     pub file: Option<PathBuf>,
+    /// Publish the scripted trajectory (pelvis sway, lamp circle, planted feet): the default
+    /// without FILE.
+    #[arg(long, conflicts_with = "live")]
+    pub scripted: bool,
+    /// Live tracked poses as JSON lines: `stdin` or `udp:PORT` (bound on 127.0.0.1).
+    #[arg(long, value_name = "stdin|udp:PORT")]
+    pub live: Option<String>,
     /// Instance name (iceoryx2 domain and service-name root).
     #[arg(long, value_name = "NAME", default_value = "manikin")]
     pub prefix: String,
     #[command(flatten)]
     pub manikin: ManikinArgs,
-    /// Publish rate, Hz.
+    /// Publish rate, Hz (file and scripted; the file is resampled to it).
     #[arg(long, value_name = "HZ", default_value_t = 120.0)]
     pub rate_hz: f64,
-    /// Repeat the motion (the scripted trajectory is periodic and always repeats).
+    /// Repeat the motion (each pass after the first returns from the last frame to the first over
+    /// --lead-in-s). The scripted trajectory always repeats.
     #[arg(long = "loop")]
     pub repeat: bool,
-    /// Stop after this many seconds (default: until SIGINT/SIGTERM).
+    /// Seconds over which the targets blend from the manikin's start pose to the file's first frame.
+    #[arg(long, value_name = "S", default_value_t = 1.0)]
+    pub lead_in_s: f64,
+    /// Joint map of the file: a built-in (deepmimic, mocapbank, mixamo, cmu) or a file of
+    /// `point = joint` lines. Default: detected from the joint names.
+    #[arg(long, value_name = "NAME|FILE")]
+    pub map: Option<String>,
+    /// Length unit of a BVH file: auto, m, cm, mm, in.
+    #[arg(long, value_name = "UNIT", default_value = "auto")]
+    pub units: String,
+    /// Also publish the right hand from the file (by default it is left to the exoskeleton; the
+    /// service gives a connected device priority anyway).
+    #[arg(long)]
+    pub right_hand: bool,
+    /// Feasibility watch: a point is in trouble while its error exceeds this (m) ...
+    #[arg(long, value_name = "M", default_value_t = 0.05)]
+    pub infeasible_m: f64,
+    /// ... and reported infeasible once the trouble lasts longer than this (s).
+    #[arg(long, value_name = "S", default_value_t = 0.25)]
+    pub infeasible_s: f64,
+    /// Live input: a point not updated for this long fades out ...
+    #[arg(long, value_name = "S", default_value_t = 0.5)]
+    pub live_timeout_s: f64,
+    /// ... over this many seconds.
+    #[arg(long, value_name = "S", default_value_t = 0.5)]
+    pub live_fade_s: f64,
+    /// Stop after this many seconds (default: the end of the file, of stdin, or SIGINT/SIGTERM).
     #[arg(long, value_name = "S")]
     pub duration: Option<f64>,
-    /// Print nothing.
+    /// Print nothing but errors and refused lines.
     #[arg(long)]
     pub quiet: bool,
 }
@@ -46,7 +111,7 @@ fn tracked(id: u32, p: Vector3<f64>, v: Vector3<f64>, base: &Isometry3<f64>) -> 
     TrackedPoint {
         point: id,
         reserved: 0,
-        pose: Pose {
+        pose: shm_types::Pose {
             position_m: [p.x, p.y, p.z],
             rotation_xyzw: [q[0], q[1], q[2], q[3]],
         },
@@ -84,19 +149,87 @@ fn scripted(t: f64, starts: &[(u32, Isometry3<f64>)], out: &mut Vec<TrackedPoint
     }
 }
 
-pub fn run(a: Args) -> anyhow::Result<()> {
-    if let Some(f) = &a.file {
-        return Err(bad_input(format!(
-            "{}: this build of `manikin mocap` does not read motion files yet; run it without FILE to publish the scripted trajectory",
-            f.display()
-        )));
-    }
+fn check_args(a: &Args) -> anyhow::Result<()> {
     if !(a.rate_hz.is_finite() && a.rate_hz > 0.0 && a.rate_hz <= 10_000.0) {
         return Err(bad_input(format!(
             "--rate-hz {} must be in (0, 10000]",
             a.rate_hz
         )));
     }
+    if let Some(d) = a.duration {
+        if !(d.is_finite() && d > 0.0) {
+            return Err(bad_input(format!(
+                "--duration {d} must be a positive number of seconds"
+            )));
+        }
+    }
+    let nonneg = |x: f64| x.is_finite() && x >= 0.0;
+    if !(nonneg(a.lead_in_s) && a.lead_in_s <= 60.0) {
+        return Err(bad_input(format!(
+            "--lead-in-s {} must be in [0, 60]",
+            a.lead_in_s
+        )));
+    }
+    if !(a.infeasible_m.is_finite() && a.infeasible_m > 0.0 && nonneg(a.infeasible_s)) {
+        return Err(bad_input(
+            "--infeasible-m must be positive and --infeasible-s non-negative",
+        ));
+    }
+    if !(nonneg(a.live_timeout_s) && nonneg(a.live_fade_s)) {
+        return Err(bad_input(
+            "--live-timeout-s and --live-fade-s must be non-negative numbers of seconds",
+        ));
+    }
+    Ok(())
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    check_args(&a)?;
+    if let Some(spec) = &a.live {
+        return run_live(&a, spec);
+    }
+    match &a.file {
+        Some(f) => run_file(&a, f),
+        None => run_scripted(&a),
+    }
+}
+
+/// Sleeps to each period's deadline and calls `frame(k, t_ns)` until it returns false, the
+/// duration ends or a signal comes; no catch-up after a stall.
+fn paced(
+    a: &Args,
+    source: &mut MocapSource,
+    mut frame: impl FnMut(u64, &mut Vec<TrackedPoint>) -> anyhow::Result<bool>,
+) -> anyhow::Result<u64> {
+    let period_ns = ((1e9 / a.rate_hz).round() as u64).max(1);
+    let t0 = monotonic_ns();
+    let end = a.duration.map(|d| t0 + (d * 1e9) as u64);
+    let mut points = Vec::with_capacity(shm_types::MAX_TRACKED_POINTS);
+    let mut k: u64 = 0;
+    let mut published = 0;
+    let mut next_cleanup = t0 + 1_000_000_000;
+    while !client::signal::termination_requested() && end.is_none_or(|e| monotonic_ns() < e) {
+        let t_ns = k * period_ns;
+        sleep_until_ns(t0 + t_ns);
+        if !frame(t_ns, &mut points)? {
+            break;
+        }
+        source.publish(t_ns, &points)?;
+        published += 1;
+        k += 1;
+        let now = monotonic_ns();
+        if now >= next_cleanup {
+            next_cleanup = now + 1_000_000_000;
+            source.cleanup_dead_nodes();
+        }
+        if now > t0 + k * period_ns + 10 * period_ns {
+            k = (now - t0) / period_ns + 1;
+        }
+    }
+    Ok(published)
+}
+
+fn run_scripted(a: &Args) -> anyhow::Result<()> {
     // The exoskeleton drives the right hand; mocap drives the other points it knows.
     let starts: Vec<(u32, Isometry3<f64>)> = super::serve::initial_points(&a.manikin)?
         .into_iter()
@@ -114,27 +247,254 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             a.prefix
         );
     }
-    let period_ns = (1e9 / a.rate_hz).round() as u64;
+    paced(a, &mut source, |t_ns, out| {
+        scripted(t_ns as f64 * 1e-9, &starts, out);
+        Ok(true)
+    })?;
+    Ok(())
+}
+
+/// Height of the highest skin point (m), as `manikin replay` measures the stature.
+fn top_of(model: &service::model::Model, poses: &[Pose]) -> f64 {
+    let flip = Pose::from_parts(
+        nalgebra::Translation3::identity(),
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+    );
+    let flipped: Vec<Pose> = poses.iter().map(|p| flip * p).collect();
+    let top = -lowest_skin_z(model, &flipped);
+    if top.is_finite() {
+        top
+    } else {
+        poses.iter().map(|p| p.translation.z).fold(0.0, f64::max)
+    }
+}
+
+/// The file, mapped and retargeted to the manikin as the service starts it.
+fn playback(a: &Args, file: &std::path::Path) -> anyhow::Result<Playback> {
+    let units = Units::parse(&a.units).ok_or_else(|| {
+        bad_input(format!(
+            "--units {}: expected auto, m, cm, mm or in",
+            a.units
+        ))
+    })?;
+    let data = motion::read_motion_file(file, units).map_err(|e| bad_input(e.to_string()))?;
+    let map = match &a.map {
+        Some(m) => match PointMap::builtin(m) {
+            Some(b) => b,
+            None => PointMap::read(std::path::Path::new(m))
+                .map_err(|e| bad_input(format!("--map: {e}")))?,
+        },
+        None => PointMap::detect(&data.names),
+    };
+    let motion = Motion::new(&data, &map).map_err(|e| bad_input(e.to_string()))?;
+    let rcfg = retarget::RetargetConfig {
+        lead_in_s: a.lead_in_s,
+        ..retarget::RetargetConfig::default()
+    };
+    let model = a.manikin.load()?;
+    let (specs, index) = retarget::control_points(&model, &rcfg);
+    let point_links: [Option<usize>; 6] =
+        std::array::from_fn(|i| index[i].and_then(|k| model.link_index(&specs[k].link)));
+    let q0 = a.manikin.initial_q(&model);
+    let mut config = StepConfig::default_for(&model);
+    config.control_points = specs.clone();
+    config.q0 = Some(q0);
+    let ctl = Controller::new(model, config).map_err(|e| bad_input(e.to_string()))?;
+    let start: [Option<Pose>; 6] = std::array::from_fn(|i| index[i].map(|k| ctl.point_pose(k)));
+    let stature = top_of(ctl.model(), &ctl.outputs().link_poses);
+    let skins = std::array::from_fn(|i| {
+        point_links[i]
+            .zip(index[i])
+            .map(|(l, k)| (ctl.model().links[l].clone(), specs[k].offset))
+    });
+    let chains = retarget::chain_lengths(ctl.model(), &ctl.outputs().link_poses, &point_links);
+    let rt = Retarget::new(&motion, start, stature, chains, skins, rcfg);
+    Ok(Playback::new(motion, rt, a.repeat))
+}
+
+fn run_file(a: &Args, file: &std::path::Path) -> anyhow::Result<()> {
+    let pb = playback(a, file)?;
+    let wanted: [bool; 6] = std::array::from_fn(|i| {
+        pb.motion.is_driven(i) && (a.right_hand || i != motion::RIGHT_HAND)
+    });
+    let domain = Domain::new(&a.prefix).map_err(|e| bad_input(e.to_string()))?;
+    client::signal::install_termination_handler();
+    let mut source = MocapSource::attach(&domain)?;
+    let mut avatar =
+        Reader::<AvatarState>::attach(&domain, topology::AVATAR_STATE, "manikin-mocap-feasibility")
+            .ok();
+    let names: Vec<String> = POINTS.iter().map(|s| s.to_string()).collect();
+    let mut feas = Feasibility::new(
+        FeasibilityConfig {
+            threshold_m: a.infeasible_m,
+            min_duration_s: a.infeasible_s,
+        },
+        names,
+    );
+    let mut flagged = [false; 6];
+    if !a.quiet {
+        eprintln!(
+            "manikin mocap: replaying {} ({} map, {:.2} s at {:.1} Hz, leg scale {:.3}) at {} Hz{} on --prefix {}",
+            pb.motion.source,
+            pb.motion.map_name,
+            pb.motion.duration(),
+            pb.motion.frame_rate_hz(),
+            pb.retarget.leg_scale,
+            a.rate_hz,
+            if a.repeat { ", looping" } else { "" },
+            a.prefix
+        );
+    }
+    let lead = a.lead_in_s;
+    let quiet = a.quiet;
+    let mut last_t = 0.0;
+    let published = paced(a, &mut source, |t_ns, out| {
+        let t = t_ns as f64 * 1e-9;
+        if pb.finished(t) {
+            return Ok(false);
+        }
+        pb.frame(t, &wanted, out);
+        last_t = t;
+        // Feasibility from the service's latest state (motion time: after the lead-in).
+        if let Some(r) = avatar.as_mut() {
+            if let Ok(Some(s)) = r.latest() {
+                let tm = t - lead;
+                for p in &s.points[..(s.point_count as usize).min(s.points.len())] {
+                    let i = p.point as usize;
+                    if tm < 0.0 || i >= 6 || !wanted[i] {
+                        continue;
+                    }
+                    let lift = pb.target(i, t).map_or(0.0, |(_, l)| l);
+                    feas.update(i, tm, p.error_m, lift > a.infeasible_m);
+                    let now = feas.is_infeasible(i, tm);
+                    if now != flagged[i] && !quiet {
+                        eprintln!(
+                            "manikin mocap: t {tm:.2} s: {} {} (error {:.3} m)",
+                            POINTS[i],
+                            if now { "is INFEASIBLE" } else { "tracks again" },
+                            p.error_m
+                        );
+                    }
+                    flagged[i] = now;
+                }
+            }
+        }
+        Ok(true)
+    })?;
+    feas.finish(last_t - lead);
+    if !a.quiet {
+        eprintln!("manikin mocap: published {published} frames");
+        for iv in &feas.intervals {
+            eprintln!(
+                "manikin mocap: infeasible: {} from {:.2} s to {:.2} s ({}, max error {:.3} m)",
+                iv.point,
+                iv.start_s,
+                iv.end_s,
+                iv.reason.as_str(),
+                iv.max_error_m
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Where live lines come from.
+enum LiveSource {
+    Stdin(std::sync::mpsc::Receiver<(usize, String)>),
+    Udp(std::net::UdpSocket),
+}
+
+fn run_live(a: &Args, spec: &str) -> anyhow::Result<()> {
+    let (mut input, name) = if spec == "stdin" {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let stdin = std::io::stdin();
+            for (n, line) in stdin.lock().lines().enumerate() {
+                let text = line.unwrap_or_else(|e| format!("\u{0}unreadable: {e}"));
+                if tx.send((n + 1, text)).is_err() {
+                    break;
+                }
+            }
+        });
+        (LiveSource::Stdin(rx), "stdin".to_string())
+    } else if let Some(port) = spec.strip_prefix("udp:") {
+        let port: u16 = port.parse().map_err(|_| {
+            bad_input(format!(
+                "--live {spec}: the port must be a number 0-65535 (udp:PORT)"
+            ))
+        })?;
+        let sock = std::net::UdpSocket::bind(("127.0.0.1", port))
+            .map_err(|e| bad_input(format!("--live {spec}: cannot bind 127.0.0.1:{port}: {e}")))?;
+        sock.set_read_timeout(Some(Duration::from_millis(50)))?;
+        let name = format!("udp:{}", sock.local_addr()?);
+        (LiveSource::Udp(sock), name)
+    } else {
+        return Err(bad_input(format!(
+            "--live {spec:?}: expected `stdin` or `udp:PORT`"
+        )));
+    };
+    let domain = Domain::new(&a.prefix).map_err(|e| bad_input(e.to_string()))?;
+    client::signal::install_termination_handler();
+    let mut source = MocapSource::attach(&domain)?;
+    let mut live = LiveInput::new(&name, a.live_timeout_s, a.live_fade_s);
+    if !a.quiet {
+        eprintln!(
+            "manikin mocap: live tracked poses from {name} on --prefix {} (JSON lines, see --help)",
+            a.prefix
+        );
+    }
     let t0 = monotonic_ns();
     let end = a.duration.map(|d| t0 + (d * 1e9) as u64);
-    let mut frame = Vec::with_capacity(starts.len());
-    let mut k: u64 = 0;
+    let mut points = Vec::with_capacity(shm_types::MAX_TRACKED_POINTS);
+    let mut published = 0u64;
+    let mut udp_line = 0usize;
+    let mut buf = vec![0u8; 65_536];
     let mut next_cleanup = t0 + 1_000_000_000;
+    let mut take = |n: usize, text: &str, source: &mut MocapSource| -> anyhow::Result<()> {
+        let arrival = (monotonic_ns() - t0) as f64 * 1e-9;
+        match live.line(text, n, arrival, &mut points) {
+            Ok(Some(t)) => {
+                let t_ns = if t >= 0.0 { (t * 1e9) as u64 } else { 0 };
+                source.publish(t_ns, &points)?;
+                published += 1;
+            }
+            Ok(None) => {}
+            Err(e) => eprintln!("manikin mocap: refused: {e}"),
+        }
+        Ok(())
+    };
     while !client::signal::termination_requested() && end.is_none_or(|e| monotonic_ns() < e) {
-        let t_ns = k * period_ns;
-        sleep_until_ns(t0 + t_ns);
-        scripted(t_ns as f64 * 1e-9, &starts, &mut frame);
-        source.publish(t_ns, &frame)?;
-        k += 1;
+        match &mut input {
+            LiveSource::Stdin(rx) => match rx.recv_timeout(Duration::from_millis(50)) {
+                Ok((n, text)) => take(n, &text, &mut source)?,
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+            },
+            LiveSource::Udp(sock) => match sock.recv_from(&mut buf) {
+                Ok((len, _)) => {
+                    let text = String::from_utf8_lossy(&buf[..len]).into_owned();
+                    for l in text.lines() {
+                        udp_line += 1;
+                        take(udp_line, l, &mut source)?;
+                    }
+                }
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) => {}
+                Err(e) => return Err(anyhow::anyhow!("{name}: receive failed: {e}")),
+            },
+        }
         let now = monotonic_ns();
         if now >= next_cleanup {
             next_cleanup = now + 1_000_000_000;
             source.cleanup_dead_nodes();
         }
-        // No catch-up after a stall: resume from now.
-        if now > t0 + k * period_ns + 10 * period_ns {
-            k = (now - t0) / period_ns + 1;
-        }
     }
+    eprintln!(
+        "manikin mocap: {name}: {} good lines, {} refused, {published} frames published",
+        live.good_lines, live.bad_lines
+    );
     Ok(())
 }
