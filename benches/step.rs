@@ -39,7 +39,12 @@ fn time<F: FnMut()>(n: usize, mut f: F) -> Histogram<u64> {
 /// A synthetic manikin: a floating root and `branches` chains of 3 revolute joints (axes x, y, z)
 /// each, `1 + 3·branches` links deep chains of 0.1 m; dof = 6 + 3·branches·depth.
 fn synthetic(branches: usize, depth: usize) -> Model {
-    let mut links = vec![LinkSpec { name: "root".into(), mass: 10.0, com: Vector3::zeros(), skin: vec![] }];
+    let mut links = vec![LinkSpec {
+        name: "root".into(),
+        mass: 10.0,
+        com: Vector3::zeros(),
+        skin: vec![],
+    }];
     let mut joints = vec![];
     for b in 0..branches {
         let mut parent = "root".to_string();
@@ -49,13 +54,22 @@ fn synthetic(branches: usize, depth: usize) -> Model {
                 name: name.clone(),
                 mass: 1.0,
                 com: Vector3::new(0.05, 0.0, 0.0),
-                skin: vec![SkinShape::Sphere { center: Vector3::zeros(), radius: 0.02 }],
+                skin: vec![SkinShape::Sphere {
+                    center: Vector3::zeros(),
+                    radius: 0.02,
+                }],
             });
             let angle = b as f64 * 0.7;
-            let off = if d == 0 { Vector3::new(angle.cos() * 0.1, angle.sin() * 0.1, 0.0) } else { Vector3::new(0.1, 0.0, 0.0) };
+            let off = if d == 0 {
+                Vector3::new(angle.cos() * 0.1, angle.sin() * 0.1, 0.0)
+            } else {
+                Vector3::new(0.1, 0.0, 0.0)
+            };
             joints.push(JointSpec {
                 name: format!("j{b}_{d}"),
-                kind: JointKind::Revolute { axis: Vector3::ith(d % 3, 1.0) },
+                kind: JointKind::Revolute {
+                    axis: Vector3::ith(d % 3, 1.0),
+                },
                 parent: parent.clone(),
                 child: name.clone(),
                 origin: Isometry3::from_parts(Translation3::from(off), Default::default()),
@@ -64,7 +78,15 @@ fn synthetic(branches: usize, depth: usize) -> Model {
             parent = name;
         }
     }
-    links.insert(0, LinkSpec { name: "world".into(), mass: 0.0, com: Vector3::zeros(), skin: vec![] });
+    links.insert(
+        0,
+        LinkSpec {
+            name: "world".into(),
+            mass: 0.0,
+            com: Vector3::zeros(),
+            skin: vec![],
+        },
+    );
     joints.push(JointSpec {
         name: "root".into(),
         kind: JointKind::Floating,
@@ -89,7 +111,10 @@ fn step_histogram(model: Model, q0: Vec<f64>, points: StepConfig, n: usize) -> H
         let targets: [Target; 8] = std::array::from_fn(|i| {
             let b = base.get(i).copied().unwrap_or_default();
             Target {
-                pose: Isometry3::from_parts(Translation3::from(b.translation.vector + Vector3::new(s, s, 0.0)), b.rotation),
+                pose: Isometry3::from_parts(
+                    Translation3::from(b.translation.vector + Vector3::new(s, s, 0.0)),
+                    b.rotation,
+                ),
                 twist: Vec6::zeros(),
                 weight: 1.0,
             }
@@ -105,7 +130,9 @@ fn main() {
     let q0 = standing_configuration(&model, 1.75);
 
     let mut kin = Kinematics::new(&model);
-    let mut jacs: Vec<PointJacobian> = (1..model.links.len()).map(|l| PointJacobian::for_link(&model, l)).collect();
+    let mut jacs: Vec<PointJacobian> = (1..model.links.len())
+        .map(|l| PointJacobian::for_link(&model, l))
+        .collect();
     let h = time(n * 5, || {
         kin.forward(&model, black_box(&q0));
         for j in jacs.iter_mut() {
@@ -114,23 +141,83 @@ fn main() {
         }
         black_box(&jacs);
     });
-    println!("fk + all {} link Jacobians, default manikin ({} dof): {}", jacs.len(), model.nv, summary(&h));
+    println!(
+        "fk + all {} link Jacobians, default manikin ({} dof): {}",
+        jacs.len(),
+        model.nv,
+        summary(&h)
+    );
     let h = time(n * 5, || {
         kin.forward(&model, black_box(&q0));
         black_box(&kin.link_poses);
     });
-    println!("fk only, default manikin:                          {}", summary(&h));
+    println!(
+        "fk only, default manikin:                          {}",
+        summary(&h)
+    );
 
     let mut cfg = StepConfig::default_for(&model);
     cfg.control_points.truncate(5);
     let h = step_histogram(model.clone(), q0.clone(), cfg, n);
-    println!("step, default manikin, 5 control points, no contacts: {}", summary(&h));
+    println!(
+        "step, default manikin, 5 control points, no contacts: {}",
+        summary(&h)
+    );
+
+    // Constrained step in the workshop scene: the gap margin and the capacity set how many contacts
+    // are in play (0, 16, 64), the rest counted as overflow.
+    for (capacity, margin) in [(0usize, 0.0), (16, 0.3), (64, 0.6)] {
+        let mut cfg = StepConfig::default_with_constraints(&model);
+        cfg.control_points.truncate(5);
+        cfg.q0 = Some(q0.clone());
+        if let Some(cc) = cfg.constraints.as_mut() {
+            cc.collision.capacity = capacity;
+            cc.collision.margin = margin;
+            cc.joint_limits = capacity > 0;
+        }
+        let mut c = Controller::new(model.clone(), cfg).unwrap();
+        let np = c.point_names().len();
+        let base: Vec<Isometry3<f64>> = (0..np).map(|i| c.point_pose(i)).collect();
+        let (mut k, mut iters, mut rows, mut contacts, mut worst_c) = (
+            0u64,
+            Histogram::<u64>::new(3).unwrap(),
+            0usize,
+            0usize,
+            0.0f64,
+        );
+        let h = time(n, || {
+            k += 1;
+            let s = (k as f64 * 1e-3).sin() * 0.05;
+            let targets: [Target; 8] = std::array::from_fn(|i| {
+                let b = base.get(i).copied().unwrap_or_default();
+                Target::hold(Isometry3::from_parts(
+                    Translation3::from(b.translation.vector + Vector3::new(s, s, 0.0)),
+                    b.rotation,
+                ))
+            });
+            let out = black_box(c.step(&targets[..np]));
+            let r = out.constraints;
+            let _ = iters.record(r.iterations as u64);
+            rows = rows.max(r.rows);
+            contacts = contacts.max(r.contacts);
+            worst_c = worst_c.max(r.complementarity);
+        });
+        println!(
+            "step, 5 points, {contacts:2} contacts ({rows:2} rows max): {}  LCP iterations p50 {} max {}  complementarity max {:.1e}",
+            summary(&h),
+            iters.value_at_quantile(0.5),
+            iters.max(),
+            worst_c
+        );
+    }
 
     println!("scaling (synthetic trees, 5 control points at chain tips):");
     for (branches, depth) in [(2, 2), (3, 3), (5, 3), (5, 6), (6, 8)] {
         let m = synthetic(branches, depth);
         let dof = m.nv;
-        let tips: Vec<String> = (0..branches).map(|b| format!("b{b}_{}", depth * 3 - 1)).collect();
+        let tips: Vec<String> = (0..branches)
+            .map(|b| format!("b{b}_{}", depth * 3 - 1))
+            .collect();
         let mut cfg = StepConfig::default_for(&m);
         for t in tips.iter().take(5) {
             cfg.control_points.push(service::control::ControlPointSpec {

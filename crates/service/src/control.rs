@@ -257,8 +257,8 @@ impl Eq10Solver {
             self.add_gravity(model, kin, &g);
         }
         if let Some(t) = extra_tau {
-            for i in 0..n {
-                self.rhs[(i, 0)] += t[i];
+            for (i, x) in t.iter().enumerate().take(n) {
+                self.rhs[(i, 0)] += x;
             }
         }
         let stack = MemStack::new(&mut self.stack);
@@ -271,9 +271,9 @@ impl Eq10Solver {
             })?;
         solve::solve_in_place(self.h.as_ref(), self.rhs.as_mut(), Par::Seq, stack);
         let mut finite = true;
-        for i in 0..n {
-            nu[i] = self.rhs[(i, 0)];
-            finite &= nu[i].is_finite();
+        for (i, v) in nu.iter_mut().enumerate().take(n) {
+            *v = self.rhs[(i, 0)];
+            finite &= v.is_finite();
         }
         if !finite {
             return Err(SolveError::NonFinite);
@@ -288,6 +288,23 @@ impl Eq10Solver {
             };
         }
         Ok(())
+    }
+
+    /// Solves `H x = b` in place with the Cholesky factor of the last successful [`Self::solve`]
+    /// (`H = B_a + Σ JᵀB_cJ`, eq. 10), for `rhs.len() / nv` right-hand sides stored one after the
+    /// other (column-major `nv x k`). Allocation-free; does nothing if `rhs.len()` is not a multiple
+    /// of `nv`. Used by the constraint stage for `A nᵀ` with `A = H⁻¹`. With more than one column
+    /// faer goes through gemm, which allocates a thread-local scratch on its first use in a thread:
+    /// call it with one column at a time in the loop.
+    pub fn solve_factored(&mut self, rhs: &mut [f64]) {
+        let n = self.h.nrows();
+        if n == 0 || rhs.is_empty() || !rhs.len().is_multiple_of(n) {
+            return;
+        }
+        let k = rhs.len() / n;
+        let mat = faer::MatMut::from_column_major_slice_mut(rhs, n, k);
+        let stack = MemStack::new(&mut self.stack);
+        solve::solve_in_place(self.h.as_ref(), mat, Par::Seq, stack);
     }
 
     /// Γ_g = Σ_links J_comᵀ m g, by one backward pass of subtree masses and first moments.

@@ -2,15 +2,22 @@
 //! inputs and its parameters. It reads no clock, does no I/O and allocates nothing: every buffer is
 //! sized in `Controller::new`. Time enters only as the fixed step `dt`.
 //!
-//! Order inside a step (paper §II): eq. 9-10 give the velocity at each RKMK stage; the configuration
-//! is integrated on its Lie group (`integrate`); per-port power `W·V` is accumulated into energy with
-//! the same quadrature weights.
+//! Order inside a step (paper §II): eq. 9-10 give the velocity at each RKMK stage; at stage 0 the
+//! unilateral constraints (contacts, self-collision, joint limits: `constraints`) are solved as one
+//! LCP and their velocity correction is added at every stage; the configuration is integrated on its
+//! Lie group (`integrate`); per-port power `W·V` is accumulated into energy with the same quadrature
+//! weights.
 
 use nalgebra::{Isometry3, Vector3};
 use thiserror::Error;
 
-use crate::control::{joint_damping, ControlPoint, ControlPointSpec, Eq10Solver, JointDampingSpec, PointState};
+use crate::collision::Contact;
+use crate::constraints::ConstraintStage;
+pub use crate::constraints::{ConstraintConfig, ConstraintReport, Feasibility};
 pub use crate::control::Target;
+use crate::control::{
+    joint_damping, ControlPoint, ControlPointSpec, Eq10Solver, JointDampingSpec, PointState,
+};
 use crate::integrate::Rkmk4;
 use crate::kinematics::{Kinematics, PointJacobian};
 use crate::math::Vec6;
@@ -27,15 +34,26 @@ pub struct StepConfig {
     pub gravity: Option<Vector3<f64>>,
     /// Initial configuration; `None` for the model's neutral one.
     pub q0: Option<Vec<f64>>,
+    /// Contacts, self-collision and joint limits (paper §II-B.2); `None` leaves the manikin free.
+    pub constraints: Option<ConstraintConfig>,
 }
 
 impl StepConfig {
     /// Six tracked points, as in the default scenario: pelvis, head, both hands, both feet (the
     /// points whose link exists in `model`; links are matched by name).
     pub fn default_for(model: &Model) -> StepConfig {
-        let hand = (Vec6::new(2000.0, 2000.0, 2000.0, 60.0, 60.0, 60.0), Vec6::new(80.0, 80.0, 80.0, 2.0, 2.0, 2.0));
-        let foot = (Vec6::new(5000.0, 5000.0, 5000.0, 150.0, 150.0, 150.0), Vec6::new(200.0, 200.0, 200.0, 5.0, 5.0, 5.0));
-        let trunk = (Vec6::new(3000.0, 3000.0, 3000.0, 150.0, 150.0, 150.0), Vec6::new(120.0, 120.0, 120.0, 5.0, 5.0, 5.0));
+        let hand = (
+            Vec6::new(2000.0, 2000.0, 2000.0, 60.0, 60.0, 60.0),
+            Vec6::new(80.0, 80.0, 80.0, 2.0, 2.0, 2.0),
+        );
+        let foot = (
+            Vec6::new(5000.0, 5000.0, 5000.0, 150.0, 150.0, 150.0),
+            Vec6::new(200.0, 200.0, 200.0, 5.0, 5.0, 5.0),
+        );
+        let trunk = (
+            Vec6::new(3000.0, 3000.0, 3000.0, 150.0, 150.0, 150.0),
+            Vec6::new(120.0, 120.0, 120.0, 5.0, 5.0, 5.0),
+        );
         let wanted = [
             ("pelvis", "pelvis", trunk),
             ("head", "head", trunk),
@@ -61,6 +79,15 @@ impl StepConfig {
             joint_damping: JointDampingSpec::default(),
             gravity: None,
             q0: None,
+            constraints: None,
+        }
+    }
+
+    /// [`StepConfig::default_for`] with the constraints on, in the embedded workshop scene.
+    pub fn default_with_constraints(model: &Model) -> StepConfig {
+        StepConfig {
+            constraints: Some(ConstraintConfig::default_workshop()),
+            ..StepConfig::default_for(model)
         }
     }
 }
@@ -93,6 +120,10 @@ pub struct PointOutput {
     pub energy_j: f64,
     pub error_m: f64,
     pub error_rad: f64,
+    /// Whether the point can reach its target and, when its error has stayed large, what stops it.
+    pub feasibility: Feasibility,
+    /// Consecutive steps the error has exceeded the infeasibility thresholds.
+    pub off_target_steps: u32,
 }
 
 /// Everything a step produces. Sized once; overwritten by each step.
@@ -106,6 +137,8 @@ pub struct StepOutputs {
     /// Targets refused this step because a number was not finite (their point was switched off).
     pub rejected_targets: u32,
     pub step_index: u64,
+    /// The constraint stage of this step (all zero when constraints are off).
+    pub constraints: ConstraintReport,
 }
 
 /// The manikin and its passive controller: state, parameters and every buffer the step needs.
@@ -123,6 +156,7 @@ pub struct Controller {
     targets: Vec<Target>,
     /// Per stage and point, what eq. 10 found.
     stage_states: [Vec<PointState>; 4],
+    constraints: Option<ConstraintStage>,
     outputs: StepOutputs,
 }
 
@@ -135,24 +169,43 @@ impl Controller {
         for s in &config.control_points {
             let link = model
                 .link_index(&s.link)
-                .ok_or_else(|| StepError::UnknownLink { point: s.name.clone(), link: s.link.clone() })?;
+                .ok_or_else(|| StepError::UnknownLink {
+                    point: s.name.clone(),
+                    link: s.link.clone(),
+                })?;
             let ok = |v: &Vec6| v.iter().all(|x| x.is_finite() && *x >= 0.0);
             if !ok(&s.stiffness) || !ok(&s.coupling_damping) {
                 return Err(StepError::BadGains(s.name.clone()));
             }
-            points.push(ControlPoint { spec: s.clone(), jacobian: PointJacobian::for_link(&model, link) });
+            points.push(ControlPoint {
+                spec: s.clone(),
+                jacobian: PointJacobian::for_link(&model, link),
+            });
         }
         let q = match &config.q0 {
-            Some(q0) if q0.len() != model.nq => return Err(StepError::BadQ0 { got: q0.len(), want: model.nq }),
+            Some(q0) if q0.len() != model.nq => {
+                return Err(StepError::BadQ0 {
+                    got: q0.len(),
+                    want: model.nq,
+                })
+            }
             Some(q0) => q0.clone(),
             None => model.neutral(),
         };
         let np = points.len();
         let b_a = joint_damping(&model, &config.joint_damping);
         let solver = Eq10Solver::new(&model, b_a, config.gravity);
+        let constraints = config
+            .constraints
+            .as_ref()
+            .map(|cc| ConstraintStage::new(&model, cc.clone()));
         let mut c = Controller {
             kin: Kinematics::new(&model),
-            names: config.control_points.iter().map(|p| p.name.clone()).collect(),
+            names: config
+                .control_points
+                .iter()
+                .map(|p| p.name.clone())
+                .collect(),
             rk: Rkmk4::new(&model),
             solver,
             points,
@@ -160,12 +213,14 @@ impl Controller {
             q,
             targets: vec![Target::off(); np],
             stage_states: std::array::from_fn(|_| vec![PointState::default(); np]),
+            constraints,
             outputs: StepOutputs {
                 points: vec![PointOutput::default(); np],
                 link_poses: vec![Isometry3::identity(); model.links.len()],
                 nonfinite: false,
                 rejected_targets: 0,
                 step_index: 0,
+                constraints: ConstraintReport::default(),
             },
             model,
             config,
@@ -209,6 +264,17 @@ impl Controller {
         &self.outputs
     }
 
+    /// The contacts found at the start of the last step, with their multipliers (empty when
+    /// constraints are off).
+    pub fn contacts(&self) -> &[Contact] {
+        self.constraints.as_ref().map_or(&[], |c| c.contacts())
+    }
+
+    /// The constraint stage (shapes, queries), when constraints are on.
+    pub fn constraint_stage_mut(&mut self) -> Option<&mut ConstraintStage> {
+        self.constraints.as_mut()
+    }
+
     /// Pose of a control point's frame at the current configuration (for initial targets).
     pub fn point_pose(&self, i: usize) -> Pose {
         self.kin.link_poses[self.points[i].jacobian.link] * self.points[i].spec.offset
@@ -228,7 +294,21 @@ impl Controller {
                 None => Target::off(),
             };
         }
-        let Controller { model, kin, points, solver, rk, q, q_prev, targets, stage_states, outputs, config, .. } = self;
+        let Controller {
+            model,
+            kin,
+            points,
+            solver,
+            rk,
+            q,
+            q_prev,
+            targets,
+            stage_states,
+            outputs,
+            config,
+            constraints,
+            ..
+        } = self;
         let mut failed = false;
         // Keep the start configuration so that a failed solve leaves q as it was.
         q_prev.copy_from_slice(q);
@@ -238,9 +318,48 @@ impl Controller {
             if stage == 0 {
                 outputs.link_poses.copy_from_slice(&kin.link_poses);
             }
-            if solver.solve(model, kin, points, targets, tau, &mut stage_states[stage], None, nu).is_err() {
+            if solver
+                .solve(
+                    model,
+                    kin,
+                    points,
+                    targets,
+                    tau,
+                    &mut stage_states[stage],
+                    None,
+                    nu,
+                )
+                .is_err()
+            {
                 ok_stage = false;
                 nu.fill(0.0);
+                return;
+            }
+            if let Some(cs) = constraints.as_mut() {
+                // Solved once, at the step's start; the same correction at every stage (module doc
+                // of `constraints`).
+                if stage == 0 {
+                    cs.solve(model, kin, solver, qs, nu, config.dt);
+                } else {
+                    for (v, d) in nu.iter_mut().zip(cs.delta_nu()) {
+                        *v += d;
+                    }
+                }
+                // The ports see the constrained motion: twist and wrench from the corrected ν.
+                for ((cp, tg), st) in points
+                    .iter()
+                    .zip(targets.iter())
+                    .zip(stage_states[stage].iter_mut())
+                {
+                    st.twist = cp.jacobian.twist(nu);
+                    st.wrench = if tg.weight > 0.0 {
+                        (cp.spec.stiffness * tg.weight).component_mul(&st.error)
+                            + (cp.spec.coupling_damping * tg.weight)
+                                .component_mul(&(tg.twist - st.twist))
+                    } else {
+                        Vec6::zeros()
+                    };
+                }
             }
         });
         if !ok_stage || !q.iter().all(|x| x.is_finite()) {
@@ -262,7 +381,33 @@ impl Controller {
             }
             out.error_m = Vector3::new(s0.error[0], s0.error[1], s0.error[2]).norm();
             out.error_rad = Vector3::new(s0.error[3], s0.error[4], s0.error[5]).norm();
+            out.feasibility = Feasibility::Feasible;
+            match constraints.as_ref() {
+                Some(cs) if targets[i].weight > 0.0 => {
+                    let cc = cs.config();
+                    if out.error_m > cc.infeasible_error_m
+                        || out.error_rad > cc.infeasible_error_rad
+                    {
+                        out.off_target_steps = out.off_target_steps.saturating_add(1);
+                    } else {
+                        out.off_target_steps = 0;
+                    }
+                    if out.off_target_steps >= cc.infeasible_after_steps {
+                        out.feasibility = cs.blocking(model, points[i].jacobian.link);
+                    }
+                }
+                _ => out.off_target_steps = 0,
+            }
         }
+        outputs.constraints = match constraints.as_mut() {
+            Some(cs) => {
+                if failed {
+                    cs.clear();
+                }
+                *cs.report()
+            }
+            None => ConstraintReport::default(),
+        };
         outputs.nonfinite = failed;
         outputs.rejected_targets = rejected;
         outputs.step_index += 1;

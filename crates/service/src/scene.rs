@@ -1,0 +1,346 @@
+//! The static scene the manikin acts in: a floor (half-space), boxes (table, wall, workpiece), convex
+//! meshes, and named target points (the drilling target), read from a TOML file. Geometry here is
+//! plain nalgebra; `collision` turns it into parry shapes.
+//!
+//! File format (every length in metres, angles in radians, world z up, x forward, y left):
+//!
+//! ```toml
+//! name = "workshop"                 # optional
+//! [floor]                           # optional: no floor when absent
+//! height = 0.0
+//! [[box]]                           # any number
+//! name = "table_top"
+//! center = [0.6, 0.0, 0.73]
+//! rpy = [0.0, 0.0, 0.0]             # optional, roll-pitch-yaw as in URDF
+//! half_extents = [0.25, 0.6, 0.02]  # each > 0
+//! [[convex]]                        # any number: the convex hull of `points` (frame of center/rpy)
+//! name = "wedge"
+//! center = [0.0, 1.0, 0.0]
+//! points = [[0,0,0], [0.2,0,0], [0,0.2,0], [0,0,0.2]]
+//! [[target]]                        # named points, e.g. where to drill
+//! name = "drill"
+//! point = [0.9, -0.2, 1.2]
+//! normal = [-1.0, 0.0, 0.0]         # optional
+//! ```
+//!
+//! Unknown fields are refused. Every error names the file, the line and the field.
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use serde::Deserialize;
+use thiserror::Error;
+use toml::Spanned;
+
+use crate::model::Pose;
+
+/// The embedded default workshop scene (`crates/service/src/default_scene.toml`).
+pub const DEFAULT_SCENE_TOML: &str = include_str!("default_scene.toml");
+
+/// A box of the scene.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneBox {
+    pub name: String,
+    /// The box's centre and orientation in the world.
+    pub pose: Pose,
+    pub half_extents: Vector3<f64>,
+}
+
+/// A convex mesh of the scene: the convex hull of `points`, given in the frame `pose`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneConvex {
+    pub name: String,
+    pub pose: Pose,
+    pub points: Vec<Vector3<f64>>,
+}
+
+/// A named point of the scene (a task target such as the drilling point).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneTarget {
+    pub name: String,
+    pub point: Vector3<f64>,
+    pub normal: Option<Vector3<f64>>,
+}
+
+/// The static scene.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scene {
+    pub name: String,
+    /// Height of the floor plane z = h (solid below), if there is a floor.
+    pub floor_height: Option<f64>,
+    pub boxes: Vec<SceneBox>,
+    pub convexes: Vec<SceneConvex>,
+    pub targets: Vec<SceneTarget>,
+}
+
+/// Why a scene file was refused: where (file, line, field) and what.
+#[derive(Debug, Clone, PartialEq, Error)]
+#[error("{file}:{line}: {field}: {message}")]
+pub struct SceneError {
+    pub file: String,
+    /// 1-based line of the offending value (0 when unknown).
+    pub line: usize,
+    /// The field, as a TOML path (`box[1].half_extents`), or `(syntax)` for a parse error.
+    pub field: String,
+    pub message: String,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawScene {
+    name: Option<String>,
+    floor: Option<RawFloor>,
+    #[serde(default, rename = "box")]
+    boxes: Vec<RawBox>,
+    #[serde(default, rename = "convex")]
+    convexes: Vec<RawConvex>,
+    #[serde(default, rename = "target")]
+    targets: Vec<RawTarget>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawFloor {
+    height: Spanned<f64>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawBox {
+    name: Option<String>,
+    center: Spanned<[f64; 3]>,
+    rpy: Option<Spanned<[f64; 3]>>,
+    half_extents: Spanned<[f64; 3]>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawConvex {
+    name: Option<String>,
+    center: Option<Spanned<[f64; 3]>>,
+    rpy: Option<Spanned<[f64; 3]>>,
+    points: Spanned<Vec<[f64; 3]>>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawTarget {
+    name: String,
+    point: Spanned<[f64; 3]>,
+    normal: Option<Spanned<[f64; 3]>>,
+}
+
+fn line_of(text: &str, offset: usize) -> usize {
+    text.as_bytes()
+        .iter()
+        .take(offset)
+        .filter(|&&b| b == b'\n')
+        .count()
+        + 1
+}
+
+/// The field a toml error message names (serde reports `unknown field `x``, `missing field `x``).
+fn field_of_message(message: &str) -> String {
+    for key in ["unknown field `", "missing field `", "duplicate key `"] {
+        if let Some(rest) = message.split(key).nth(1) {
+            if let Some(name) = rest.split('`').next() {
+                return name.to_string();
+            }
+        }
+    }
+    "(syntax)".to_string()
+}
+
+impl Scene {
+    /// The embedded default workshop scene.
+    pub fn default_workshop() -> Scene {
+        // The embedded file is checked by a test; an error here is a bug, and an empty scene is the
+        // harmless answer.
+        Scene::from_toml_str(DEFAULT_SCENE_TOML, "<default scene>")
+            .unwrap_or_else(|_| Scene::empty())
+    }
+
+    /// No floor, no shapes.
+    pub fn empty() -> Scene {
+        Scene {
+            name: "empty".into(),
+            floor_height: None,
+            boxes: vec![],
+            convexes: vec![],
+            targets: vec![],
+        }
+    }
+
+    /// Reads a scene file.
+    pub fn from_file(path: &std::path::Path) -> Result<Scene, SceneError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| SceneError {
+            file: file.clone(),
+            line: 0,
+            field: "(file)".into(),
+            message: format!("cannot read the scene file: {e}"),
+        })?;
+        Scene::from_toml_str(&text, &file)
+    }
+
+    /// Parses scene text; `file` names it in errors.
+    pub fn from_toml_str(text: &str, file: &str) -> Result<Scene, SceneError> {
+        let raw: RawScene = toml::from_str(text).map_err(|e| SceneError {
+            file: file.to_string(),
+            line: e.span().map(|s| line_of(text, s.start)).unwrap_or(0),
+            field: field_of_message(e.message()),
+            message: e.message().trim().to_string(),
+        })?;
+        let err = |span: std::ops::Range<usize>, field: String, message: &str| SceneError {
+            file: file.to_string(),
+            line: line_of(text, span.start),
+            field,
+            message: message.to_string(),
+        };
+        let vec3 = |s: &Spanned<[f64; 3]>, field: String| -> Result<Vector3<f64>, SceneError> {
+            let v = s.get_ref();
+            if v.iter().all(|x| x.is_finite()) {
+                Ok(Vector3::new(v[0], v[1], v[2]))
+            } else {
+                Err(err(s.span(), field, "every number must be finite"))
+            }
+        };
+        let pose = |c: Option<&Spanned<[f64; 3]>>,
+                    r: Option<&Spanned<[f64; 3]>>,
+                    at: &str|
+         -> Result<Pose, SceneError> {
+            let t = match c {
+                Some(c) => vec3(c, format!("{at}.center"))?,
+                None => Vector3::zeros(),
+            };
+            let rot = match r {
+                Some(r) => {
+                    let v = vec3(r, format!("{at}.rpy"))?;
+                    UnitQuaternion::from_euler_angles(v.x, v.y, v.z)
+                }
+                None => UnitQuaternion::identity(),
+            };
+            Ok(Isometry3::from_parts(Translation3::from(t), rot))
+        };
+        let floor_height = match &raw.floor {
+            Some(f) => {
+                let h = *f.height.get_ref();
+                if !h.is_finite() {
+                    return Err(err(
+                        f.height.span(),
+                        "floor.height".into(),
+                        "must be finite",
+                    ));
+                }
+                Some(h)
+            }
+            None => None,
+        };
+        let mut boxes = Vec::with_capacity(raw.boxes.len());
+        for (i, b) in raw.boxes.iter().enumerate() {
+            let at = format!("box[{i}]");
+            let he = vec3(&b.half_extents, format!("{at}.half_extents"))?;
+            if he.iter().any(|&x| x <= 0.0) {
+                return Err(err(
+                    b.half_extents.span(),
+                    format!("{at}.half_extents"),
+                    "each half extent must be > 0",
+                ));
+            }
+            boxes.push(SceneBox {
+                name: b.name.clone().unwrap_or_else(|| at.clone()),
+                pose: pose(Some(&b.center), b.rpy.as_ref(), &at)?,
+                half_extents: he,
+            });
+        }
+        let mut convexes = Vec::with_capacity(raw.convexes.len());
+        for (i, c) in raw.convexes.iter().enumerate() {
+            let at = format!("convex[{i}]");
+            let pts = c.points.get_ref();
+            if pts.len() < 4 || pts.iter().flatten().any(|x| !x.is_finite()) {
+                return Err(err(
+                    c.points.span(),
+                    format!("{at}.points"),
+                    "give at least 4 points, every number finite, spanning a volume",
+                ));
+            }
+            convexes.push(SceneConvex {
+                name: c.name.clone().unwrap_or_else(|| at.clone()),
+                pose: pose(c.center.as_ref(), c.rpy.as_ref(), &at)?,
+                points: pts.iter().map(|p| Vector3::new(p[0], p[1], p[2])).collect(),
+            });
+        }
+        let mut targets = Vec::with_capacity(raw.targets.len());
+        for (i, t) in raw.targets.iter().enumerate() {
+            let at = format!("target[{i}]");
+            let normal = match &t.normal {
+                Some(n) => {
+                    let v = vec3(n, format!("{at}.normal"))?;
+                    if v.norm() < 1e-9 {
+                        return Err(err(
+                            n.span(),
+                            format!("{at}.normal"),
+                            "the normal must not be zero",
+                        ));
+                    }
+                    Some(v.normalize())
+                }
+                None => None,
+            };
+            targets.push(SceneTarget {
+                name: t.name.clone(),
+                point: vec3(&t.point, format!("{at}.point"))?,
+                normal,
+            });
+        }
+        Ok(Scene {
+            name: raw.name.unwrap_or_else(|| "scene".into()),
+            floor_height,
+            boxes,
+            convexes,
+            targets,
+        })
+    }
+
+    /// The target named `name`.
+    pub fn target(&self, name: &str) -> Option<&SceneTarget> {
+        self.targets.iter().find(|t| t.name == name)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_scene_loads() {
+        let s = Scene::from_toml_str(DEFAULT_SCENE_TOML, "default").unwrap();
+        assert_eq!(s.floor_height, Some(0.0));
+        let table = s.boxes.iter().find(|b| b.name == "table_top").unwrap();
+        assert!((table.pose.translation.z + table.half_extents.z - 0.75).abs() < 1e-9);
+        let drill = s.target("drill").unwrap();
+        assert!((drill.point.z - 1.2).abs() < 1e-9);
+    }
+
+    #[test]
+    fn bad_files_name_field_and_line() {
+        let e = Scene::from_toml_str(
+            "[[box]]\ncenter = [0, 0, 0]\nhalf_extents = [1, -1, 1]\n",
+            "f.toml",
+        )
+        .unwrap_err();
+        assert_eq!(
+            (e.line, e.field.as_str()),
+            (3, "box[0].half_extents"),
+            "{e}"
+        );
+        let e = Scene::from_toml_str(
+            "[[box]]\ncenter = [0, 0, 0]\nhalf_extnts = [1, 1, 1]\n",
+            "f.toml",
+        )
+        .unwrap_err();
+        assert_eq!((e.line, e.field.as_str()), (3, "half_extnts"), "{e}");
+        let e = Scene::from_toml_str("[floor]\nheight = \"low\"\n", "f.toml").unwrap_err();
+        assert_eq!(e.line, 2, "{e}");
+        assert!(e.to_string().starts_with("f.toml:2:"), "{e}");
+    }
+}
