@@ -23,7 +23,7 @@ enum Command {
     Serve(cmd::serve::Args),
     /// A simulated exoskeleton driver process (1 kHz, its own clock).
     DeviceSim(cmd::device_sim::Args),
-    /// A mocap bridge process (this build: a SCRIPTED trajectory; motion files come later).
+    /// A mocap bridge process: replays a BVH or DeepMimic clip, live JSON poses, or a scripted trajectory.
     Mocap(cmd::mocap::Args),
     /// Live status of a running service; `--once --json` prints one Diagnostics snapshot.
     Watch(cmd::watch::Args),
@@ -31,6 +31,8 @@ enum Command {
     Demo(cmd::demo::Args),
     /// Offline, faster than real time: the control step over a motion file, then a JSON report.
     Replay(cmd::replay::Args),
+    /// Latency and jitter benchmarks next to the machine's floor; writes DIR/bench.json and bench.md.
+    Bench(cmd::bench::Args),
 }
 
 fn main() {
@@ -44,6 +46,7 @@ fn main() {
         Command::Watch(a) => cmd::watch::run(a),
         Command::Demo(a) => cmd::demo::run(a),
         Command::Replay(a) => cmd::replay::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
     };
     if let Err(e) = result {
         eprintln!("manikin: error: {e:#}");

@@ -134,6 +134,99 @@ fn svg_plot(samples: &[(f64, f64, f64)], path: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A named, coloured series of `(t, value)` points.
+type Series<'a> = (&'a str, &'a str, Vec<(f64, f64)>);
+
+/// One SVG with up to two series over time, each scaled to its own range (labelled).
+fn svg_series(path: &Path, title: &str, series: &[Series]) -> anyhow::Result<()> {
+    let (w, h, m) = (800.0, 300.0, 50.0);
+    let t_max = series
+        .iter()
+        .flat_map(|s| s.2.last().map(|p| p.0))
+        .fold(1e-3, f64::max);
+    let mut body = String::new();
+    let mut legend = String::new();
+    for (k, (name, color, pts)) in series.iter().enumerate() {
+        let lo = pts.iter().map(|p| p.1).fold(0.0, f64::min);
+        let hi = pts.iter().map(|p| p.1).fold(lo + 1e-9, f64::max);
+        let line: Vec<String> = pts
+            .iter()
+            .map(|p| {
+                format!(
+                    "{:.1},{:.1}",
+                    m + p.0 / t_max * (w - 2.0 * m),
+                    h - m - (p.1 - lo) / (hi - lo) * (h - 2.0 * m)
+                )
+            })
+            .collect();
+        body.push_str(&format!(
+            "<polyline fill=\"none\" stroke=\"{color}\" points=\"{}\"/>\n",
+            line.join(" ")
+        ));
+        legend.push_str(&format!(
+            "<text x=\"{m}\" y=\"{}\" fill=\"{color}\">{name}: {lo:.4} .. {hi:.4}</text>\n",
+            36 + 14 * k
+        ));
+    }
+    let svg = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n\
+         <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\"{m}\" y=\"18\">{title} over {t_max:.1} s</text>\n{legend}\
+         <line x1=\"{m}\" y1=\"{b}\" x2=\"{r}\" y2=\"{b}\" stroke=\"black\"/>\n{body}</svg>\n",
+        b = h - m,
+        r = w - m,
+    );
+    std::fs::write(path, svg)?;
+    Ok(())
+}
+
+/// The port's plots from the driver's log: `port_energy.svg` (observed energy and the passivity
+/// controller's α) and `push.svg` (felt vertical force and how far the operator's intent is below
+/// the hand, i.e. the push's depth into what resists it); returns the port's summary for the report.
+fn port_plots(out: &Path) -> anyhow::Result<Value> {
+    let Ok(text) = std::fs::read_to_string(out.join("device.csv")) else {
+        return Ok(Value::Null);
+    };
+    let rows: Vec<Vec<f64>> = text
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').map(|x| x.parse::<f64>().ok()).collect())
+        .filter(|r: &Vec<f64>| r.len() >= 11)
+        .collect();
+    let every = (rows.len() / 2000).max(1);
+    let pick = |f: &dyn Fn(&[f64]) -> f64| -> Vec<(f64, f64)> {
+        rows.iter().step_by(every).map(|r| (r[0], f(r))).collect()
+    };
+    svg_series(
+        &out.join("port_energy.svg"),
+        "haptic port: observed energy E (J) and passivity damping alpha (N s/m)",
+        &[
+            ("E (J)", "#1f77b4", pick(&|r| r[8])),
+            ("alpha (N s/m)", "#d62728", pick(&|r| r[9])),
+        ],
+    )?;
+    svg_series(
+        &out.join("push.svg"),
+        "push: felt vertical force (N) and depth of the operator's intent below the hand (m)",
+        &[
+            ("felt force z (N)", "#d62728", pick(&|r| r[7])),
+            (
+                "push depth (m)",
+                "#2ca02c",
+                pick(&|r| (r[3] - r[4]).max(0.0)),
+            ),
+        ],
+    )?;
+    let min_e = rows.iter().map(|r| r[8]).fold(f64::INFINITY, f64::min);
+    let serve = read_json(&out.join("serve.json"));
+    Ok(json!({
+        "energy_min_j": if min_e.is_finite() { json!(min_e) } else { Value::Null },
+        "energy_final_j": rows.last().map(|r| r[8]),
+        "max_felt_force_n": rows.iter().map(|r| (r[5] * r[5] + r[6] * r[6] + r[7] * r[7]).sqrt()).fold(0.0, f64::max),
+        "passivity": serve.get("haptic").cloned().unwrap_or(Value::Null),
+        "plots": ["port_energy.svg", "push.svg"],
+    }))
+}
+
 fn read_json(path: &Path) -> Value {
     std::fs::read_to_string(path)
         .ok()
@@ -184,6 +277,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         p.clone(),
         s("--summary"),
         out.join("device.json").display().to_string(),
+        s("--log"),
+        out.join("device.csv").display().to_string(),
     ];
     let mocap_args = vec![s("mocap"), s("--prefix"), p.clone()];
 
@@ -276,6 +371,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     drop(children);
 
     svg_plot(&samples, &out.join("hand_error.svg"))?;
+    let port = port_plots(&out)?;
     let n = samples.len().max(1) as f64;
     let rms = (samples.iter().map(|s| s.1 * s.1).sum::<f64>() / n).sqrt();
     let max_err = samples.iter().map(|s| s.1).fold(0.0, f64::max);
@@ -297,15 +393,28 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "service": read_json(&out.join("serve.json")),
         "service_last_live_diagnostics": last_diag.map(|d| super::watch::diagnostics_json(&d)),
         "device": read_json(&out.join("device.json")),
+        "port": port,
         "exit_codes": { "serve": status(serve_status), "device-sim": status(device_status), "mocap": status(mocap_status) },
-        "files": ["report.json", "hand.csv", "hand_error.svg", "serve.json", "device.json", "serve.log", "device-sim.log", "mocap.log"],
+        "files": ["report.json", "hand.csv", "hand_error.svg", "serve.json", "device.json", "device.csv", "port_energy.svg", "push.svg", "serve.log", "device-sim.log", "mocap.log"],
     });
     let mut report = report;
     // The paper's drilling figures (Fig. 7), from the same step run in-process, guides off and on.
     eprintln!("demo: running the drilling experiment, guides off and on ...");
-    let embedded = super::common::ManikinArgs { urdf: None, urdf_scale: 1.0, floating: false, stature: 1.75, mass: 75.0 };
+    let embedded = super::common::ManikinArgs {
+        urdf: None,
+        urdf_scale: 1.0,
+        floating: false,
+        stature: 1.75,
+        mass: 75.0,
+    };
     let drilling = super::drill_report::write(&out, &embedded)?;
-    for key in ["guided", "unguided", "drill_tip_axis_distance_max_m", "lamp_aim_error_rms_deg", "port_energy_min_j"] {
+    for key in [
+        "guided",
+        "unguided",
+        "drill_tip_axis_distance_max_m",
+        "lamp_aim_error_rms_deg",
+        "port_energy_min_j",
+    ] {
         report[key] = drilling[key].clone();
     }
     report["drilling"] = drilling;

@@ -1,19 +1,25 @@
 //! `manikin device-sim`: a simulated exoskeleton driver at its own 1 kHz clock, built on
-//! `client::DeviceLink`. The operator's hand follows a scripted reference (reach towards the wall,
-//! then small drilling circles) through a mass-spring-damper hand; the device renders the service's
-//! force on it. Torques are displayed but not simulated (the orientation follows the reference).
-//! At exit it prints a JSON summary: ticks, overruns, watchdog trips, round-trip times.
+//! `client::DeviceLink` and `client::exo_sim`. The operator's hand (mass, arm stiffness and
+//! damping) follows an intent trajectory (reach by `--reach` from the manikin's right hand, by
+//! default 15 cm down, then push there, optionally tracing circles); the device renders the
+//! service's wrench on it through a configurable communication delay and sample-and-hold, so the
+//! coupling can be made active on purpose. Torques are displayed but not simulated (the
+//! orientation stays at the start). At exit it prints a JSON summary: ticks, overruns, watchdog
+//! trips, round-trip times, the felt force, and the port energy and passivity activity the
+//! service reported in its commands; `--log FILE` writes every period as CSV.
 
+use std::io::Write;
 use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
 use client::clock::{monotonic_ns, sleep_then_spin_until_ns};
+use client::exo_sim::{ExoSim, ExoSimConfig, Intent};
 use client::{CommandSource, DeviceLink, DeviceLinkConfig, Domain, Measurement};
 use hdrhistogram::Histogram;
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::Vector3;
 use serde_json::json;
-use shm_types::Pose;
+use shm_types::{command_flags, Pose, WrenchCommand};
 
 use super::bad_input;
 use super::common::ManikinArgs;
@@ -48,15 +54,39 @@ pub struct Args {
     /// Periods without a command before the watchdog renders zero force.
     #[arg(long, value_name = "N", default_value_t = 3)]
     pub watchdog_periods: u32,
-    /// Amplitude of the drilling circles, m.
-    #[arg(long, value_name = "M", default_value_t = 0.02)]
+    /// The operator's reach from the start (the manikin's right hand), m, as `X,Y,Z` in the device
+    /// frame; reaching through a surface pushes on it with the arm's stiffness times the depth.
+    #[arg(
+        long,
+        value_name = "X,Y,Z",
+        default_value = "0,0,-0.15",
+        allow_hyphen_values = true
+    )]
+    pub reach: String,
+    /// Duration of the reach, s.
+    #[arg(long, value_name = "S", default_value_t = 2.0)]
+    pub reach_s: f64,
+    /// Radius of circles traced after the reach, m (0: hold still and push).
+    #[arg(long, value_name = "M", default_value_t = 0.0)]
     pub amplitude_m: f64,
     /// Mass of the operator's hand with the device, kg.
     #[arg(long, value_name = "KG", default_value_t = 1.5)]
     pub hand_mass_kg: f64,
-    /// Stiffness with which the operator holds the hand on the reference, N/m.
+    /// Stiffness of the operator's arm towards the intent, N/m.
     #[arg(long, value_name = "N_PER_M", default_value_t = 300.0)]
     pub operator_stiffness: f64,
+    /// Damping of the operator's arm, N·s/m (default: critical, `2 sqrt(k m)`).
+    #[arg(long, value_name = "NS_PER_M")]
+    pub operator_damping: Option<f64>,
+    /// Communication delay of the command path, ms (whole device periods).
+    #[arg(long, value_name = "MS", default_value_t = 0.0)]
+    pub delay_ms: f64,
+    /// The device updates the rendered wrench once every N periods (sample-and-hold).
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    pub hold_periods: usize,
+    /// Write every period as CSV (t_s, position, felt force, port energy, alpha, flags).
+    #[arg(long, value_name = "FILE")]
+    pub log: Option<PathBuf>,
     /// Also write the JSON summary to this file.
     #[arg(long, value_name = "FILE")]
     pub summary: Option<PathBuf>,
@@ -65,28 +95,55 @@ pub struct Args {
     pub quiet: bool,
 }
 
-/// The scripted reference of the operator's hand at time `t` (s) from its start pose: reach 10 cm
-/// forward over 2 s, then circles of radius `amp` at 0.5 Hz in the frontal plane.
-fn reference(start: &Isometry3<f64>, t: f64, amp: f64) -> (Vector3<f64>, Vector3<f64>) {
-    let reach = 0.10;
-    let tr = 2.0;
-    let s = (t / tr).min(1.0);
-    // Smoothstep reach: zero velocity at both ends.
-    let (x, dx) = (
-        reach * (3.0 * s * s - 2.0 * s * s * s),
-        if t < tr {
-            reach * 6.0 * s * (1.0 - s) / tr
-        } else {
-            0.0
-        },
-    );
-    let w = 2.0 * std::f64::consts::PI * 0.5;
-    let tc = (t - tr).max(0.0);
-    let ramp = (tc / 1.0).min(1.0);
-    let (cy, sy) = ((w * tc).cos(), (w * tc).sin());
-    let p = start.translation.vector + Vector3::new(x, amp * ramp * sy, amp * ramp * (cy - 1.0));
-    let v = Vector3::new(dx, amp * ramp * w * cy, -amp * ramp * w * sy);
-    (p, v)
+/// What the operator felt and what the service said about the port, over the run.
+#[derive(Default)]
+struct Felt {
+    commands: u64,
+    max_force_n: f64,
+    last_force_n: f64,
+    min_energy_j: f64,
+    last_energy_j: f64,
+    passivity_commands: u64,
+    max_alpha: f64,
+    saturated: u64,
+    rate_limited: u64,
+    faults: u64,
+    last_seq: u64,
+}
+
+impl Felt {
+    fn record(&mut self, applied: &[f64; 6], c: Option<&WrenchCommand>) {
+        let f = (applied[0].powi(2) + applied[1].powi(2) + applied[2].powi(2)).sqrt();
+        self.max_force_n = self.max_force_n.max(f);
+        self.last_force_n = f;
+        let Some(c) = c.filter(|c| c.seq != self.last_seq) else {
+            return;
+        };
+        self.last_seq = c.seq;
+        self.commands += 1;
+        self.min_energy_j = self.min_energy_j.min(c.port_energy_j);
+        self.last_energy_j = c.port_energy_j;
+        self.max_alpha = self.max_alpha.max(c.passivity_alpha);
+        let count = |flag: u32| u64::from(c.flags & flag != 0);
+        self.passivity_commands += count(command_flags::PASSIVITY_ACTIVE);
+        self.saturated += count(command_flags::SATURATED);
+        self.rate_limited += count(command_flags::RATE_LIMITED);
+        self.faults += count(
+            command_flags::DEVICE_STALE
+                | command_flags::DEVICE_TELEPORT
+                | command_flags::SECOND_PUBLISHER
+                | command_flags::DEVICE_NONFINITE,
+        );
+    }
+}
+
+fn parse_xyz(text: &str) -> Option<Vector3<f64>> {
+    let v: Vec<f64> = text
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .ok()?;
+    (v.len() == 3 && v.iter().all(|x| x.is_finite())).then(|| Vector3::new(v[0], v[1], v[2]))
 }
 
 fn pct_us(h: &Histogram<u64>) -> serde_json::Value {
@@ -106,6 +163,30 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     if !(a.hand_mass_kg.is_finite() && a.hand_mass_kg > 0.0) {
         return Err(bad_input("--hand-mass-kg must be positive"));
+    }
+    let reach = parse_xyz(&a.reach).ok_or_else(|| {
+        bad_input(format!(
+            "--reach {:?}: expected three numbers X,Y,Z",
+            a.reach
+        ))
+    })?;
+    let ok = |x: f64| x.is_finite() && x >= 0.0;
+    if !(ok(a.reach_s) && ok(a.amplitude_m) && ok(a.operator_stiffness) && ok(a.delay_ms)) {
+        return Err(bad_input(
+            "--reach-s, --amplitude-m, --operator-stiffness and --delay-ms must be finite and non-negative",
+        ));
+    }
+    if a.operator_damping.is_some_and(|b| !ok(b)) {
+        return Err(bad_input(
+            "--operator-damping must be finite and non-negative",
+        ));
+    }
+    let delay_periods = (a.delay_ms * 1e-3 * a.rate_hz).round() as usize;
+    if delay_periods > client::exo_sim::MAX_DELAY_PERIODS || a.hold_periods == 0 {
+        return Err(bad_input(format!(
+            "--delay-ms must be at most {} periods and --hold-periods at least 1",
+            client::exo_sim::MAX_DELAY_PERIODS
+        )));
     }
     let points = super::serve::initial_points(&a.manikin)?;
     let start = points
@@ -132,9 +213,40 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
     }
     let dt = period_ns as f64 * 1e-9;
-    let damping = 2.0 * (a.operator_stiffness * a.hand_mass_kg).sqrt(); // critically damped hand
-    let mut x = start.translation.vector;
-    let mut v = Vector3::zeros();
+    let mut sim = ExoSim::new(
+        ExoSimConfig {
+            period_s: dt,
+            mass_kg: a.hand_mass_kg,
+            arm_stiffness: a.operator_stiffness,
+            arm_damping: a
+                .operator_damping
+                .unwrap_or(2.0 * (a.operator_stiffness * a.hand_mass_kg).sqrt()),
+            delay_periods,
+            hold_periods: a.hold_periods,
+        },
+        Intent {
+            start: start.translation.vector,
+            reach,
+            reach_s: a.reach_s,
+            circle_m: a.amplitude_m,
+            circle_hz: 0.5,
+        },
+    );
+    let mut log = match &a.log {
+        Some(p) => {
+            let f = std::fs::File::create(p)
+                .with_context(|| format!("creating the log {}", p.display()))?;
+            let mut w = std::io::BufWriter::new(f);
+            writeln!(
+                w,
+                "t_s,x_m,y_m,z_m,intent_z_m,felt_fx_n,felt_fy_n,felt_fz_n,port_energy_j,alpha,command_flags"
+            )?;
+            Some(w)
+        }
+        None => None,
+    };
+    let mut felt = Felt::default();
+    let mut x_end = start.translation.vector;
     let mut rtt = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
     let mut lateness = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
     let (mut ticks, mut overruns, mut replies_missed, mut fresh, mut port_errors) =
@@ -173,13 +285,30 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 first_reply_ns = Some(now - attach_start);
             }
         }
-        // Operator hand: m a = k (x_ref - x) + b (v_ref - v) + F_device (semi-implicit Euler).
-        let t = (now - t0) as f64 * 1e-9;
-        let (xr, vr) = reference(&start, t, a.amplitude_m);
-        let f = Vector3::new(cmd.wrench[0], cmd.wrench[1], cmd.wrench[2]);
-        let acc = (a.operator_stiffness * (xr - x) + damping * (vr - v) + f) / a.hand_mass_kg;
-        v += acc * dt;
-        x += v * dt;
+        // The operator's hand under the rendered wrench (through the delay line and the hold).
+        let sample = sim.step(&cmd.wrench);
+        let (x, v) = (sample.position, sample.velocity);
+        x_end = x;
+        felt.record(&sample.applied_wrench, cmd.command.as_ref());
+        if let Some(w) = log.as_mut() {
+            let c = cmd.command.unwrap_or_default();
+            let f = sample.applied_wrench;
+            writeln!(
+                w,
+                "{:.4},{:.6},{:.6},{:.6},{:.6},{:.4},{:.4},{:.4},{:.6e},{:.3},{}",
+                sim.time_s(),
+                x.x,
+                x.y,
+                x.z,
+                sample.intent.z,
+                f[0],
+                f[1],
+                f[2],
+                c.port_energy_j,
+                c.passivity_alpha,
+                c.flags
+            )?;
+        }
         let q = start.rotation.coords;
         let m = Measurement {
             timestamp_ns: now,
@@ -188,7 +317,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 rotation_xyzw: [q[0], q[1], q[2], q[3]],
             },
             twist: [v.x, v.y, v.z, 0.0, 0.0, 0.0],
-            applied_wrench: cmd.wrench,
+            applied_wrench: sample.applied_wrench,
         };
         match link.publish(&m, &cmd) {
             Ok(seq) => {
@@ -232,8 +361,29 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "round_trip_us": pct_us(&rtt),
         "replies_missed": replies_missed,
         "lateness_us": pct_us(&lateness),
+        "operator": {
+            "reach_m": [reach.x, reach.y, reach.z],
+            "delay_periods": delay_periods,
+            "hold_periods": a.hold_periods,
+            "max_felt_force_n": felt.max_force_n,
+            "final_felt_force_n": felt.last_force_n,
+            "final_position_m": [x_end.x, x_end.y, x_end.z],
+        },
+        "port": {
+            "commands": felt.commands,
+            "min_port_energy_j": felt.min_energy_j,
+            "final_port_energy_j": felt.last_energy_j,
+            "passivity_active_commands": felt.passivity_commands,
+            "max_alpha": felt.max_alpha,
+            "saturated_commands": felt.saturated,
+            "rate_limited_commands": felt.rate_limited,
+            "zero_force_fault_commands": felt.faults,
+        },
     });
     drop(link);
+    if let Some(mut w) = log {
+        w.flush()?;
+    }
     let text = serde_json::to_string_pretty(&summary)?;
     if let Some(path) = &a.summary {
         std::fs::write(path, &text)

@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use nalgebra::Isometry3;
+use service::haptic::PortConfig;
 use service::runloop::{self, ClockMode, CountingAllocator, DeviceLimits, RunConfig, WakeStrategy};
 use service::step::{Controller, StepConfig};
 
@@ -64,6 +65,24 @@ pub struct Args {
     /// The device's torque limit, N·m.
     #[arg(long, value_name = "NM", default_value_t = 4.0)]
     pub max_torque_nm: f64,
+    /// The largest change of the commanded force, N/s (the command is rate-limited to it).
+    #[arg(long, value_name = "N_PER_S", default_value_t = 20_000.0)]
+    pub max_force_rate: f64,
+    /// The device's largest damping, N·s/m: the passivity controller's ceiling on α.
+    #[arg(long, value_name = "NS_PER_M", default_value_t = 300.0)]
+    pub max_device_damping: f64,
+    /// Observe the port's energy but never add damping.
+    #[arg(long)]
+    pub no_passivity_control: bool,
+    /// Energy the port may bank beyond the coupling's storage before the observer caps it, J.
+    #[arg(long, value_name = "J", default_value_t = 0.02)]
+    pub energy_reserve_j: f64,
+    /// A DeviceState older than this, or none for this long, zeroes the force, ms.
+    #[arg(long, value_name = "MS", default_value_t = 20.0)]
+    pub device_stale_ms: f64,
+    /// A DeviceState whose end effector moved more than this in one period zeroes the force, m.
+    #[arg(long, value_name = "M", default_value_t = 0.02)]
+    pub max_jump_m: f64,
     /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
     #[arg(long, value_name = "S")]
     pub duration: Option<f64>,
@@ -105,6 +124,23 @@ pub fn initial_points(manikin: &ManikinArgs) -> anyhow::Result<Vec<(String, Isom
         .collect())
 }
 
+/// The haptic port's part of a Diagnostics, as JSON.
+pub fn haptic_json(d: &shm_types::Diagnostics) -> serde_json::Value {
+    serde_json::json!({
+        "passivity_energy_j": d.passivity_energy_j,
+        "passivity_energy_min_j": d.passivity_energy_min_j,
+        "passivity_dissipated_j": d.passivity_dissipated_j,
+        "passivity_alpha_max": d.passivity_alpha_max,
+        "passivity_activations": d.passivity_activations,
+        "saturated_commands": d.saturated_commands,
+        "rate_limited_commands": d.rate_limited_commands,
+        "device_nonfinite": d.device_nonfinite,
+        "device_stale": d.device_stale,
+        "device_teleports": d.device_teleports,
+        "device_second_publisher": d.device_second_publisher,
+    })
+}
+
 pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(d) = a.duration {
         if !(d.is_finite() && d > 0.0) {
@@ -114,6 +150,35 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
     }
     let controller = controller(&a.manikin)?;
+    let pos = |x: f64| x.is_finite() && x > 0.0;
+    if !(pos(a.max_force_rate)
+        && pos(a.max_device_damping)
+        && pos(a.device_stale_ms)
+        && pos(a.max_jump_m)
+        && a.energy_reserve_j.is_finite()
+        && a.energy_reserve_j >= 0.0)
+    {
+        return Err(bad_input(
+            "--max-force-rate, --max-device-damping, --device-stale-ms and --max-jump-m must be \
+             positive, --energy-reserve-j non-negative",
+        ));
+    }
+    let mut haptic = PortConfig::default();
+    haptic.limits.max_force_rate_n_per_s = a.max_force_rate;
+    haptic.passivity.enabled = !a.no_passivity_control;
+    haptic.passivity.max_damping = a.max_device_damping;
+    haptic.passivity.energy_reserve_j = a.energy_reserve_j;
+    haptic.guard.stale_ns = (a.device_stale_ms * 1e6) as u64;
+    haptic.guard.max_jump_m = a.max_jump_m;
+    // The coupling's stored energy is bounded with the hand point's own stiffness.
+    if let Some(p) = controller
+        .config()
+        .control_points
+        .iter()
+        .find(|p| p.name == "right_hand")
+    {
+        haptic.passivity.storage_stiffness = [p.stiffness[0], p.stiffness[3]];
+    }
     let config = RunConfig {
         prefix: a.prefix.clone(),
         clock: match a.clock {
@@ -131,6 +196,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             max_force_n: a.max_force_n,
             max_torque_nm: a.max_torque_nm,
         },
+        haptic,
         duration: a.duration.map(Duration::from_secs_f64),
         lock_memory: !a.no_mlock,
         cpu: a.cpu,
@@ -162,6 +228,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             summary.realtime.messages.clone().into(),
         );
         o.insert("stopped".into(), "safe-stop command sent".into());
+        o.insert("haptic".into(), haptic_json(&summary.diagnostics));
     }
     let text = serde_json::to_string_pretty(&json)?;
     if let Some(path) = &a.summary {

@@ -669,7 +669,11 @@ impl Loop {
         if self.hand.is_none() {
             flags = command_flags::NO_DEVICE_INPUT;
         }
-        let wrench = if self.hand.is_some() { pc.wrench } else { [0.0; 6] };
+        let wrench = if self.hand.is_some() {
+            pc.wrench
+        } else {
+            [0.0; 6]
+        };
         if device_rejected {
             flags |= command_flags::INPUT_REJECTED;
         }

@@ -1,0 +1,243 @@
+//! A simulated exoskeleton worn by a simulated operator, for `manikin device-sim` and for in-process
+//! tests of the haptic port. The device and the operator's hand are one point mass `m`; the
+//! operator's arm pulls it towards an intent trajectory through a spring `k` and a damper `b`; the
+//! device renders the wrench it received. Integrated at the device's period by semi-implicit Euler
+//! (`v += a·T`, then `x += v·T`), so the work the device does in one period is exactly
+//! `F·v(k+1)·T`: the sample reports the wrench rendered during the period that just ended with the
+//! twist at its end, which is what the service's passivity observer multiplies.
+//!
+//! The command path has a configurable communication delay (whole periods) and sample-and-hold (the
+//! rendered wrench is updated once every `hold_periods` periods): both make the coupling active on
+//! purpose. Torques are rendered (reported) but the orientation is not simulated. No allocation,
+//! no clock: time is the number of steps taken.
+
+use nalgebra::Vector3;
+
+/// Longest communication delay the simulator holds, periods.
+pub const MAX_DELAY_PERIODS: usize = 255;
+
+/// The device and operator model.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ExoSimConfig {
+    /// Device period, s.
+    pub period_s: f64,
+    /// Mass of the hand with the device's moving parts, kg.
+    pub mass_kg: f64,
+    /// Stiffness of the operator's arm towards the intent, N/m.
+    pub arm_stiffness: f64,
+    /// Damping of the operator's arm, N·s/m.
+    pub arm_damping: f64,
+    /// Delay of the command path, periods (at most [`MAX_DELAY_PERIODS`]).
+    pub delay_periods: usize,
+    /// The rendered wrench is updated once every this many periods (1: every period).
+    pub hold_periods: usize,
+}
+
+impl Default for ExoSimConfig {
+    fn default() -> Self {
+        ExoSimConfig {
+            period_s: 1e-3,
+            mass_kg: 1.5,
+            arm_stiffness: 300.0,
+            arm_damping: 2.0 * (300.0f64 * 1.5).sqrt(),
+            delay_periods: 0,
+            hold_periods: 1,
+        }
+    }
+}
+
+/// What the operator intends: start at `start`, move by `reach` (m, world/device axes) along a
+/// smoothstep over `reach_s`, then hold there, and after that trace circles of radius
+/// `circle_m` in the plane normal to `reach` at `circle_hz`. Reaching "through" a surface is a push:
+/// the arm's spring then presses with `k · depth`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Intent {
+    /// Start position, m.
+    pub start: Vector3<f64>,
+    /// Displacement of the reach, m.
+    pub reach: Vector3<f64>,
+    /// Duration of the reach, s.
+    pub reach_s: f64,
+    /// Radius of the circles after the reach, m (0: none).
+    pub circle_m: f64,
+    /// Frequency of the circles, Hz.
+    pub circle_hz: f64,
+}
+
+impl Intent {
+    /// The intent's position and velocity at `t` s.
+    pub fn at(&self, t: f64) -> (Vector3<f64>, Vector3<f64>) {
+        let s = if self.reach_s > 0.0 {
+            (t / self.reach_s).clamp(0.0, 1.0)
+        } else {
+            1.0
+        };
+        let moving = self.reach_s > 0.0 && t > 0.0 && t < self.reach_s;
+        let ds = if moving {
+            6.0 * s * (1.0 - s) / self.reach_s
+        } else {
+            0.0
+        };
+        let mut p = self.start + self.reach * (3.0 * s * s - 2.0 * s * s * s);
+        let mut v = self.reach * ds;
+        if self.circle_m > 0.0 && t > self.reach_s {
+            let n = self.reach.try_normalize(1e-12).unwrap_or(Vector3::z());
+            let a = n
+                .cross(&Vector3::x())
+                .try_normalize(1e-6)
+                .unwrap_or(Vector3::y());
+            let b = n.cross(&a);
+            let w = 2.0 * core::f64::consts::PI * self.circle_hz;
+            let tc = t - self.reach_s;
+            let ramp = tc.min(1.0);
+            let (c, sn) = ((w * tc).cos(), (w * tc).sin());
+            p += (a * sn + b * (c - 1.0)) * self.circle_m * ramp;
+            v += (a * c - b * sn) * self.circle_m * ramp * w;
+        }
+        (p, v)
+    }
+}
+
+/// One sample of the simulated device.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ExoSample {
+    /// End-effector position, m.
+    pub position: Vector3<f64>,
+    /// End-effector velocity, m/s.
+    pub velocity: Vector3<f64>,
+    /// Wrench rendered on the operator during the period that ended now, `[f; τ]`.
+    pub applied_wrench: [f64; 6],
+    /// The intent's position now.
+    pub intent: Vector3<f64>,
+}
+
+/// The simulator's state.
+#[derive(Clone, Debug)]
+pub struct ExoSim {
+    config: ExoSimConfig,
+    intent: Intent,
+    x: Vector3<f64>,
+    v: Vector3<f64>,
+    line: [[f64; 6]; MAX_DELAY_PERIODS + 1],
+    head: usize,
+    rendered: [f64; 6],
+    steps: u64,
+}
+
+impl ExoSim {
+    /// A device at rest at the intent's start; the delay line starts at zero wrench.
+    pub fn new(config: ExoSimConfig, intent: Intent) -> ExoSim {
+        let mut config = config;
+        config.delay_periods = config.delay_periods.min(MAX_DELAY_PERIODS);
+        config.hold_periods = config.hold_periods.max(1);
+        ExoSim {
+            config,
+            intent,
+            x: intent.start,
+            v: Vector3::zeros(),
+            line: [[0.0; 6]; MAX_DELAY_PERIODS + 1],
+            head: 0,
+            rendered: [0.0; 6],
+            steps: 0,
+        }
+    }
+
+    /// The configuration (delay and hold clamped to their ranges).
+    pub fn config(&self) -> &ExoSimConfig {
+        &self.config
+    }
+
+    /// Time simulated so far, s.
+    pub fn time_s(&self) -> f64 {
+        self.steps as f64 * self.config.period_s
+    }
+
+    /// One period: `received` is the wrench the driver has now (newest command, or zero from the
+    /// watchdog); it enters the delay line, the wrench leaving it is sampled every `hold_periods`
+    /// and rendered during the period while the operator's arm pulls towards the intent. A
+    /// non-finite wrench renders as zero.
+    pub fn step(&mut self, received: &[f64; 6]) -> ExoSample {
+        let c = self.config;
+        let n = MAX_DELAY_PERIODS + 1;
+        self.line[self.head] = if received.iter().all(|x| x.is_finite()) {
+            *received
+        } else {
+            [0.0; 6]
+        };
+        let delayed = self.line[(self.head + n - c.delay_periods) % n];
+        self.head = (self.head + 1) % n;
+        if self.steps.is_multiple_of(c.hold_periods as u64) {
+            self.rendered = delayed;
+        }
+        let t = self.time_s();
+        let (xr, vr) = self.intent.at(t);
+        let f = Vector3::new(self.rendered[0], self.rendered[1], self.rendered[2]);
+        let a = (c.arm_stiffness * (xr - self.x) + c.arm_damping * (vr - self.v) + f) / c.mass_kg;
+        self.v += a * c.period_s;
+        self.x += self.v * c.period_s;
+        self.steps += 1;
+        ExoSample {
+            position: self.x,
+            velocity: self.v,
+            applied_wrench: self.rendered,
+            intent: self.intent.at(self.time_s()).0,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn intent() -> Intent {
+        Intent {
+            start: Vector3::new(0.0, 0.0, 1.0),
+            reach: Vector3::new(0.0, 0.0, -0.1),
+            reach_s: 1.0,
+            circle_m: 0.0,
+            circle_hz: 0.5,
+        }
+    }
+
+    #[test]
+    fn free_hand_follows_the_intent() {
+        let mut s = ExoSim::new(ExoSimConfig::default(), intent());
+        let mut last = None;
+        for _ in 0..3000 {
+            last = Some(s.step(&[0.0; 6]));
+        }
+        let x = last.unwrap().position;
+        assert!((x.z - 0.9).abs() < 1e-4, "{x:?}");
+    }
+
+    #[test]
+    fn a_constant_push_balances_the_arm() {
+        let mut s = ExoSim::new(ExoSimConfig::default(), intent());
+        let mut last = None;
+        for _ in 0..5000 {
+            last = Some(s.step(&[0.0, 0.0, 15.0, 0.0, 0.0, 0.0]));
+        }
+        // 15 N up against 300 N/m: 5 cm above the intent.
+        assert!((last.unwrap().position.z - 0.95).abs() < 1e-4);
+    }
+
+    #[test]
+    fn the_delay_line_delays_by_whole_periods_and_holds() {
+        let cfg = ExoSimConfig {
+            delay_periods: 3,
+            hold_periods: 2,
+            ..ExoSimConfig::default()
+        };
+        let mut s = ExoSim::new(cfg, intent());
+        let mut rendered = Vec::new();
+        for k in 0..10 {
+            rendered.push(s.step(&[k as f64, 0.0, 0.0, 0.0, 0.0, 0.0]).applied_wrench[0]);
+        }
+        // Delayed by 3 (zeros first), sampled on even steps and held.
+        assert_eq!(
+            rendered,
+            vec![0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 3.0, 3.0, 5.0, 5.0]
+        );
+    }
+}
