@@ -64,6 +64,19 @@ pub struct Args {
     /// Where to write the JSON report (default: standard output).
     #[arg(long, value_name = "OUT.json")]
     pub report: Option<PathBuf>,
+    /// Scene file (TOML, see README) whose shapes the manikin collides with. Default: the floor only
+    /// (a replayed walk would otherwise walk into the workshop's table).
+    #[arg(long, value_name = "FILE")]
+    pub scene: Option<PathBuf>,
+    /// Run without the contact and joint-limit stage (the floor is then only measured, not felt).
+    #[arg(long)]
+    pub no_contacts: bool,
+    /// Also enforce the joint limits.
+    #[arg(long)]
+    pub joint_limits: bool,
+    /// Also keep the skins from passing through each other.
+    #[arg(long)]
+    pub self_collision: bool,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -332,6 +345,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         Some(_) => stand_urdf(&model, &point_links)?,
     };
     let mut config = StepConfig::default_for(&model);
+    if !a.no_contacts {
+        let scene = match &a.scene {
+            Some(path) => service::scene::Scene::from_file(path).map_err(|e| bad_input(e.to_string()))?,
+            None => service::scene::Scene { name: "floor".into(), floor_height: Some(0.0), ..service::scene::Scene::empty() },
+        };
+        let mut constraints = service::constraints::ConstraintConfig::with_scene(scene);
+        // Feet land at mocap speeds within one step: a 1.5 mm rest gap (against 0.5 mm by default)
+        // keeps the skins within 2 mm of the floor over the shipped clips.
+        constraints.rest_gap = 1.5e-3;
+        // Replays are about following the actor: the floor always, joint limits and self-collision
+        // on request (they make the manikin refuse parts of the shipped clips, see README).
+        constraints.joint_limits = a.joint_limits;
+        constraints.collision.self_collision = a.self_collision;
+        config.constraints = Some(constraints);
+    }
     config.control_points = specs.clone();
     config.q0 = Some(q0);
     let dt = config.dt;
@@ -359,6 +387,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("histogram: {e}"))?;
     let mut hasher = Sha256::new();
     let mut max_pen: f64 = 0.0;
+    let mut max_self_pen: f64 = 0.0;
     let mut energy_min = f64::INFINITY;
     let mut nonfinite = 0u64;
     let mut skate = [(0.0f64, 0u64); 2];
@@ -439,6 +468,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if low.is_finite() {
             max_pen = max_pen.max(-low);
         }
+        let c = &out.constraints;
+        max_pen = max_pen.max(c.scene_penetration_m).max(c.self_penetration_m);
+        max_self_pen = max_self_pen.max(c.self_penetration_m);
         if t < lead {
             continue;
         }
@@ -535,6 +567,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "control_points": cps,
         "max_penetration_m": max_pen.max(0.0),
         "max_penetration_floor_m": max_pen.max(0.0),
+        "max_penetration_self_m": max_self_pen,
+        "contacts": !a.no_contacts,
         "infeasible_intervals": intervals,
         "port_energy_min_j": if energy_min.is_finite() { energy_min } else { 0.0 },
         "step_time_us": {"p50": us(hist.value_at_quantile(0.5)), "p99": us(hist.value_at_quantile(0.99)), "max": us(hist.max())},
