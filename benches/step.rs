@@ -2,6 +2,8 @@
 //! percentiles (hdrhistogram) of the step and of forward kinematics with all Jacobians, for the
 //! default manikin with 5 control points, and the cost against the number of joints.
 
+#![allow(clippy::unwrap_used)] // a failed unwrap in a test is a failed test
+
 use std::hint::black_box;
 use std::time::Instant;
 

@@ -7,7 +7,11 @@ use clap::{Parser, Subcommand};
 mod cmd;
 
 #[derive(Parser)]
-#[command(name = "manikin", version, about = "Passive control of a virtual manikin (Rennuit et al., IROS 2005)")]
+#[command(
+    name = "manikin",
+    version,
+    about = "Passive control of a virtual manikin (Rennuit et al., IROS 2005)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

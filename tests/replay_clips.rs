@@ -61,9 +61,15 @@ fn check(r: &Value, what: &str, bounds: &[(&str, f64, f64)]) {
         assert!(num(r, &[key]).is_finite(), "{what}: {key}");
     }
     // The floor contacts of the step keep every skin within 2 mm of the floor (issue 6).
-    assert_eq!(r["contacts"], true, "{what}: replay runs with contacts by default");
+    assert_eq!(
+        r["contacts"], true,
+        "{what}: replay runs with contacts by default"
+    );
     let pen = num(r, &["max_penetration_m"]);
-    assert!(pen <= 0.002, "{what}: penetration {pen:.4} m above the 2 mm bound");
+    assert!(
+        pen <= 0.002,
+        "{what}: penetration {pen:.4} m above the 2 mm bound"
+    );
     for q in ["p50", "p99", "max"] {
         assert!(num(r, &["step_time_us", q]) > 0.0);
     }

@@ -40,7 +40,10 @@ impl ManikinArgs {
                         self.urdf_scale
                     )));
                 }
-                let options = LoadOptions { scale: self.urdf_scale, floating_root: self.floating };
+                let options = LoadOptions {
+                    scale: self.urdf_scale,
+                    floating_root: self.floating,
+                };
                 load_urdf_file_with(path, options).map_err(|e| bad_input(e.to_string()))
             }
             None => anthropometry::default_manikin(self.stature, self.mass)

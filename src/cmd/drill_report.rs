@@ -17,17 +17,23 @@ pub fn write(dir: &Path, manikin: &ManikinArgs) -> anyhow::Result<Value> {
     let setup = DrillingSetup::default();
     let free = run(&model, &q0, &setup, false)?;
     let guided = run(&model, &q0, &setup, true)?;
-    let series = |r: &DrillingRun, f: fn(&service::drilling::DrillingSample) -> f64| -> Vec<(f64, f64)> {
-        r.samples.iter().map(|s| (s.t_s, f(s))).collect()
-    };
+    let series = |r: &DrillingRun,
+                  f: fn(&service::drilling::DrillingSample) -> f64|
+     -> Vec<(f64, f64)> { r.samples.iter().map(|s| (s.t_s, f(s))).collect() };
     line_plot(
         &dir.join("fig7_drill_angle.svg"),
         "Fig. 7: angle between the drill's actual and ideal axes",
         "time (s)",
         "angle (deg)",
         &[
-            Series { name: "guide off", points: series(&free, |s| s.drill_angle_deg) },
-            Series { name: "guide on", points: series(&guided, |s| s.drill_angle_deg) },
+            Series {
+                name: "guide off",
+                points: series(&free, |s| s.drill_angle_deg),
+            },
+            Series {
+                name: "guide on",
+                points: series(&guided, |s| s.drill_angle_deg),
+            },
         ],
     )?;
     line_plot(
@@ -36,9 +42,18 @@ pub fn write(dir: &Path, manikin: &ManikinArgs) -> anyhow::Result<Value> {
         "time (s)",
         "mm",
         &[
-            Series { name: "off-axis, guide off", points: series(&free, |s| s.tip_axis_distance_m * 1e3) },
-            Series { name: "off-axis, guide on", points: series(&guided, |s| s.tip_axis_distance_m * 1e3) },
-            Series { name: "depth, guide on", points: series(&guided, |s| s.tip_depth_m * 1e3) },
+            Series {
+                name: "off-axis, guide off",
+                points: series(&free, |s| s.tip_axis_distance_m * 1e3),
+            },
+            Series {
+                name: "off-axis, guide on",
+                points: series(&guided, |s| s.tip_axis_distance_m * 1e3),
+            },
+            Series {
+                name: "depth, guide on",
+                points: series(&guided, |s| s.tip_depth_m * 1e3),
+            },
         ],
     )?;
     line_plot(
@@ -47,8 +62,14 @@ pub fn write(dir: &Path, manikin: &ManikinArgs) -> anyhow::Result<Value> {
         "time (s)",
         "angle (deg)",
         &[
-            Series { name: "guide off", points: series(&free, |s| s.lamp_aim_deg) },
-            Series { name: "guide on", points: series(&guided, |s| s.lamp_aim_deg) },
+            Series {
+                name: "guide off",
+                points: series(&free, |s| s.lamp_aim_deg),
+            },
+            Series {
+                name: "guide on",
+                points: series(&guided, |s| s.lamp_aim_deg),
+            },
         ],
     )?;
     let figs = |r: &DrillingRun| {

@@ -3,8 +3,8 @@
 pub mod bench;
 pub mod common;
 pub mod demo;
-pub mod drill_report;
 pub mod device_sim;
+pub mod drill_report;
 pub mod fk;
 pub mod mocap;
 pub mod model;

@@ -11,7 +11,13 @@ pub struct Series<'a> {
 }
 
 /// Writes a line plot of `series` to `path` (SVG).
-pub fn line_plot(path: &Path, title: &str, x_label: &str, y_label: &str, series: &[Series<'_>]) -> anyhow::Result<()> {
+pub fn line_plot(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[Series<'_>],
+) -> anyhow::Result<()> {
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for s in series {
         for &(x, y) in &s.points {
@@ -28,7 +34,8 @@ pub fn line_plot(path: &Path, title: &str, x_label: &str, y_label: &str, series:
     }
     let pad = ((y1 - y0) * 0.05).max(1e-9);
     let root = SVGBackend::new(path, (800, 400)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("plot {}: {e}", path.display()))?;
+    root.fill(&WHITE)
+        .map_err(|e| anyhow::anyhow!("plot {}: {e}", path.display()))?;
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 18))
         .margin(10)
@@ -57,6 +64,7 @@ pub fn line_plot(path: &Path, title: &str, x_label: &str, y_label: &str, series:
         .border_style(BLACK)
         .draw()
         .map_err(|e| anyhow::anyhow!("plot {}: {e}", path.display()))?;
-    root.present().map_err(|e| anyhow::anyhow!("plot {}: {e}", path.display()))?;
+    root.present()
+        .map_err(|e| anyhow::anyhow!("plot {}: {e}", path.display()))?;
     Ok(())
 }

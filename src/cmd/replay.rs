@@ -347,8 +347,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut config = StepConfig::default_for(&model);
     if !a.no_contacts {
         let scene = match &a.scene {
-            Some(path) => service::scene::Scene::from_file(path).map_err(|e| bad_input(e.to_string()))?,
-            None => service::scene::Scene { name: "floor".into(), floor_height: Some(0.0), ..service::scene::Scene::empty() },
+            Some(path) => {
+                service::scene::Scene::from_file(path).map_err(|e| bad_input(e.to_string()))?
+            }
+            None => service::scene::Scene {
+                name: "floor".into(),
+                floor_height: Some(0.0),
+                ..service::scene::Scene::empty()
+            },
         };
         let mut constraints = service::constraints::ConstraintConfig::with_scene(scene);
         // Feet land at mocap speeds within one step: a 1.5 mm rest gap (against 0.5 mm by default)

@@ -41,12 +41,20 @@ pub struct Target {
 impl Target {
     /// A target that holds `pose` still at full weight.
     pub fn hold(pose: Pose) -> Target {
-        Target { pose, twist: Vec6::zeros(), weight: 1.0 }
+        Target {
+            pose,
+            twist: Vec6::zeros(),
+            weight: 1.0,
+        }
     }
 
     /// An inactive target (weight 0).
     pub fn off() -> Target {
-        Target { pose: Pose::identity(), twist: Vec6::zeros(), weight: 0.0 }
+        Target {
+            pose: Pose::identity(),
+            twist: Vec6::zeros(),
+            weight: 0.0,
+        }
     }
 
     /// True when every number is finite and the weight lies in [0, 1].
@@ -59,7 +67,8 @@ impl Target {
 
     /// The target advanced by its own twist over `tau` seconds (targets move inside a step).
     pub fn advanced(&self, tau: f64) -> (Vector3<f64>, UnitQuaternion<f64>) {
-        let x = self.pose.translation.vector + Vector3::new(self.twist[0], self.twist[1], self.twist[2]) * tau;
+        let x = self.pose.translation.vector
+            + Vector3::new(self.twist[0], self.twist[1], self.twist[2]) * tau;
         let w = Vector3::new(self.twist[3], self.twist[4], self.twist[5]) * tau;
         (x, so3_exp(&w) * self.pose.rotation)
     }
@@ -77,7 +86,11 @@ pub struct JointDampingSpec {
 
 impl Default for JointDampingSpec {
     fn default() -> Self {
-        JointDampingSpec { rate_per_s: 10.0, floor_kg_m2: 0.01, floor_kg: 0.1 }
+        JointDampingSpec {
+            rate_per_s: 10.0,
+            floor_kg_m2: 0.01,
+            floor_kg: 0.1,
+        }
     }
 }
 
@@ -105,8 +118,13 @@ pub struct RestPosture {
 pub fn joint_damping(model: &Model, spec: &JointDampingSpec) -> Vec<f64> {
     let mut kin = Kinematics::new(model);
     kin.forward(model, &model.neutral());
-    let coms: Vec<Vector3<f64>> =
-        model.links.iter().zip(&kin.link_poses).map(|(l, t)| t * nalgebra::Point3::from(l.com)).map(|p| p.coords).collect();
+    let coms: Vec<Vector3<f64>> = model
+        .links
+        .iter()
+        .zip(&kin.link_poses)
+        .map(|(l, t)| t * nalgebra::Point3::from(l.com))
+        .map(|p| p.coords)
+        .collect();
     let mut b = vec![0.0; model.nv];
     for j in &model.joints {
         let o = kin.link_poses[j.child_link].translation.vector;
@@ -188,7 +206,11 @@ pub enum SolveError {
 }
 
 impl Eq10Solver {
-    pub fn new(model: &Model, joint_damping: Vec<f64>, gravity: Option<Vector3<f64>>) -> Eq10Solver {
+    pub fn new(
+        model: &Model,
+        joint_damping: Vec<f64>,
+        gravity: Option<Vector3<f64>>,
+    ) -> Eq10Solver {
         let n = model.nv;
         let req = factor::cholesky_in_place_scratch::<f64>(n, Par::Seq, Default::default())
             .or(solve::solve_in_place_scratch::<f64>(n, 1, Par::Seq));
@@ -263,12 +285,18 @@ impl Eq10Solver {
         }
         let stack = MemStack::new(&mut self.stack);
         // Only the lower triangle is read by the factorisation.
-        factor::cholesky_in_place(self.h.as_mut(), Default::default(), Par::Seq, stack, Default::default())
-            .map_err(|e| match e {
-                faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index } => {
-                    SolveError::NotPositiveDefinite(index)
-                }
-            })?;
+        factor::cholesky_in_place(
+            self.h.as_mut(),
+            Default::default(),
+            Par::Seq,
+            stack,
+            Default::default(),
+        )
+        .map_err(|e| match e {
+            faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index } => {
+                SolveError::NotPositiveDefinite(index)
+            }
+        })?;
         solve::solve_in_place(self.h.as_ref(), self.rhs.as_mut(), Par::Seq, stack);
         let mut finite = true;
         for (i, v) in nu.iter_mut().enumerate().take(n) {

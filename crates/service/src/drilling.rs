@@ -109,19 +109,36 @@ impl Wobble {
             z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
             (z ^ (z >> 31)) as f64 / u64::MAX as f64
         };
-        let dir = |n: &mut dyn FnMut() -> f64| Vector3::new(n() - 0.5, n() - 0.5, n() - 0.5).normalize();
+        let dir =
+            |n: &mut dyn FnMut() -> f64| Vector3::new(n() - 0.5, n() - 0.5, n() - 0.5).normalize();
         let mut pos = vec![];
         let mut rot = vec![];
         for _ in 0..3 {
-            pos.push((dir(&mut next) * 0.0003, 8.0 + 4.0 * next(), next() * std::f64::consts::TAU));
+            pos.push((
+                dir(&mut next) * 0.0003,
+                8.0 + 4.0 * next(),
+                next() * std::f64::consts::TAU,
+            ));
         }
         for _ in 0..2 {
-            pos.push((dir(&mut next) * 0.004, 0.2 + 0.4 * next(), next() * std::f64::consts::TAU));
+            pos.push((
+                dir(&mut next) * 0.004,
+                0.2 + 0.4 * next(),
+                next() * std::f64::consts::TAU,
+            ));
         }
         for _ in 0..2 {
-            rot.push((dir(&mut next) * 2.5f64.to_radians(), 0.2 + 0.3 * next(), next() * std::f64::consts::TAU));
+            rot.push((
+                dir(&mut next) * 2.5f64.to_radians(),
+                0.2 + 0.3 * next(),
+                next() * std::f64::consts::TAU,
+            ));
         }
-        rot.push((dir(&mut next) * 0.3f64.to_radians(), 8.0 + 4.0 * next(), next() * std::f64::consts::TAU));
+        rot.push((
+            dir(&mut next) * 0.3f64.to_radians(),
+            8.0 + 4.0 * next(),
+            next() * std::f64::consts::TAU,
+        ));
         Wobble { pos, rot }
     }
 
@@ -129,10 +146,13 @@ impl Wobble {
     fn at(&self, t: f64) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>, Vector3<f64>) {
         let tau = std::f64::consts::TAU;
         let sum = |terms: &[(Vector3<f64>, f64, f64)]| {
-            terms.iter().fold((Vector3::zeros(), Vector3::zeros()), |(x, v), (a, f, ph)| {
-                let w = tau * f;
-                (x + a * (w * t + ph).sin(), v + a * (w * (w * t + ph).cos()))
-            })
+            terms.iter().fold(
+                (Vector3::zeros(), Vector3::zeros()),
+                |(x, v), (a, f, ph)| {
+                    let w = tau * f;
+                    (x + a * (w * t + ph).sin(), v + a * (w * (w * t + ph).cos()))
+                },
+            )
         };
         let (p, v) = sum(&self.pos);
         let (r, w) = sum(&self.rot);
@@ -169,19 +189,33 @@ fn drill_path(setup: &DrillingSetup, t: f64) -> (Vector3<f64>, Vector3<f64>) {
 pub const DURATION_S: f64 = 8.0;
 
 /// Runs the scenario on `model` (the embedded manikin, standing at `q0`), guides off or on.
-pub fn run(model: &Model, q0: &[f64], setup: &DrillingSetup, guided: bool) -> Result<DrillingRun, StepError> {
+pub fn run(
+    model: &Model,
+    q0: &[f64],
+    setup: &DrillingSetup,
+    guided: bool,
+) -> Result<DrillingRun, StepError> {
     let mut cfg = StepConfig::default_for(model);
     let mut q = q0.to_vec();
-    if let Some(j) = model.joints.iter().find(|j| matches!(j.kind, crate::model::JointKind::Floating)) {
+    if let Some(j) = model
+        .joints
+        .iter()
+        .find(|j| matches!(j.kind, crate::model::JointKind::Floating))
+    {
         q[j.q_index] += setup.stand_x;
     }
     cfg.q0 = Some(q);
     let idx = |name: &str| cfg.control_points.iter().position(|p| p.name == name);
     let (Some(rh), Some(lh)) = (idx("right_hand"), idx("left_hand")) else {
-        return Err(StepError::UnknownLink { point: "right_hand/left_hand".into(), link: "hand".into() });
+        return Err(StepError::UnknownLink {
+            point: "right_hand/left_hand".into(),
+            link: "hand".into(),
+        });
     };
-    cfg.control_points[rh].offset = Pose::from_parts(setup.drill_tip_in_hand.into(), UnitQuaternion::identity());
-    cfg.control_points[lh].offset = Pose::from_parts(setup.lamp_in_hand.into(), UnitQuaternion::identity());
+    cfg.control_points[rh].offset =
+        Pose::from_parts(setup.drill_tip_in_hand.into(), UnitQuaternion::identity());
+    cfg.control_points[lh].offset =
+        Pose::from_parts(setup.lamp_in_hand.into(), UnitQuaternion::identity());
     // The tools are held firmly: stiffer hands than the default tracking.
     for k in 0..3 {
         cfg.control_points[rh].stiffness[k] = 5000.0;
@@ -204,9 +238,11 @@ pub fn run(model: &Model, q0: &[f64], setup: &DrillingSetup, guided: bool) -> Re
     let wobble_r = Wobble::new(setup.seed);
     let wobble_l = Wobble::new(setup.seed.wrapping_add(1));
     // Ideal drill orientation: the hand's x along the hole's axis.
-    let ideal = UnitQuaternion::rotation_between(&Vector3::x(), &setup.hole_axis).unwrap_or_else(UnitQuaternion::identity);
+    let ideal = UnitQuaternion::rotation_between(&Vector3::x(), &setup.hole_axis)
+        .unwrap_or_else(UnitQuaternion::identity);
     let lamp_pos = setup.hole + Vector3::new(-0.35, 0.35, 0.15);
-    let lamp_ideal = UnitQuaternion::rotation_between(&Vector3::x(), &(setup.hole - lamp_pos)).unwrap_or_else(UnitQuaternion::identity);
+    let lamp_ideal = UnitQuaternion::rotation_between(&Vector3::x(), &(setup.hole - lamp_pos))
+        .unwrap_or_else(UnitQuaternion::identity);
     // The objects start where the operator's targets start, so the couplings start unstretched.
     let (p0, _) = drill_path(setup, 0.0);
     let start_tool = Pose::from_parts(p0.into(), ideal);
@@ -222,7 +258,10 @@ pub fn run(model: &Model, q0: &[f64], setup: &DrillingSetup, guided: bool) -> Re
         &start_tool,
     );
     let mut lamp_guide = VirtualMechanism::new(
-        Mechanism::Aiming { point: setup.hole, tool_axis: nalgebra::Unit::new_normalize(Vector3::x()) },
+        Mechanism::Aiming {
+            point: setup.hole,
+            tool_axis: nalgebra::Unit::new_normalize(Vector3::x()),
+        },
         GuideGains::default(),
         &Pose::from_parts(lamp_pos.into(), lamp_ideal),
     );
@@ -244,8 +283,18 @@ pub fn run(model: &Model, q0: &[f64], setup: &DrillingSetup, guided: bool) -> Re
         };
         let (lp, lv, lr, lw) = wobble_l.at(t);
         let op_lamp = Target {
-            pose: Pose::from_parts((lamp_pos + lp * 2.0).into(), crate::math::so3_exp(&(lr * 1.5)) * lamp_ideal),
-            twist: Vec6::new(2.0 * lv.x, 2.0 * lv.y, 2.0 * lv.z, 1.5 * lw.x, 1.5 * lw.y, 1.5 * lw.z),
+            pose: Pose::from_parts(
+                (lamp_pos + lp * 2.0).into(),
+                crate::math::so3_exp(&(lr * 1.5)) * lamp_ideal,
+            ),
+            twist: Vec6::new(
+                2.0 * lv.x,
+                2.0 * lv.y,
+                2.0 * lv.z,
+                1.5 * lw.x,
+                1.5 * lw.y,
+                1.5 * lw.z,
+            ),
             weight: 1.0,
         };
         // Guides engage once the approach has brought the drill near the hole.
@@ -262,8 +311,10 @@ pub fn run(model: &Model, q0: &[f64], setup: &DrillingSetup, guided: bool) -> Re
             targets[lh] = op_lamp;
         }
         if stored_at_start.is_none() {
-            stored_at_start =
-                Some(drill_guide.stored_energy_j(&op_drill.pose) + lamp_guide.stored_energy_j(&op_lamp.pose));
+            stored_at_start = Some(
+                drill_guide.stored_energy_j(&op_drill.pose)
+                    + lamp_guide.stored_energy_j(&op_lamp.pose),
+            );
         }
         if guided {
             targets[rh] = drill_guide.step(dt, &op_drill, &tool_pose, &tool_twist, &k_rh, &b_rh);
@@ -280,32 +331,61 @@ pub fn run(model: &Model, q0: &[f64], setup: &DrillingSetup, guided: bool) -> Re
             let lamp = out.points[lh].pose;
             samples.push(DrillingSample {
                 t_s: t,
-                drill_angle_deg: axis_angle_error(&tool, &Vector3::x(), &setup.hole_axis).to_degrees(),
+                drill_angle_deg: axis_angle_error(&tool, &Vector3::x(), &setup.hole_axis)
+                    .to_degrees(),
                 tip_axis_distance_m: distance_to_axis(&tip, &setup.hole, &setup.hole_axis),
                 tip_depth_m: depth,
-                lamp_aim_deg: axis_angle_error(&lamp, &Vector3::x(), &(setup.hole - lamp.translation.vector))
-                    .to_degrees(),
+                lamp_aim_deg: axis_angle_error(
+                    &lamp,
+                    &Vector3::x(),
+                    &(setup.hole - lamp.translation.vector),
+                )
+                .to_degrees(),
                 drilling: depth > 0.0,
                 port_energy_j: out.points[rh].energy_j,
             });
         }
-        operator_energy_min = operator_energy_min.min(drill_guide.operator_energy_j + lamp_guide.operator_energy_j);
+        operator_energy_min =
+            operator_energy_min.min(drill_guide.operator_energy_j + lamp_guide.operator_energy_j);
     }
-    let figures = figures(&samples, operator_energy_min, stored_at_start.unwrap_or(0.0));
-    Ok(DrillingRun { guided, samples, figures })
+    let figures = figures(
+        &samples,
+        operator_energy_min,
+        stored_at_start.unwrap_or(0.0),
+    );
+    Ok(DrillingRun {
+        guided,
+        samples,
+        figures,
+    })
 }
 
-fn figures(samples: &[DrillingSample], operator_energy_min_j: f64, guide_stored_start_j: f64) -> DrillingFigures {
+fn figures(
+    samples: &[DrillingSample],
+    operator_energy_min_j: f64,
+    guide_stored_start_j: f64,
+) -> DrillingFigures {
     // Figures over the working phase (from settling at the hole to the end of drilling).
-    let work: Vec<&DrillingSample> = samples.iter().filter(|s| (2.5..6.5).contains(&s.t_s)).collect();
+    let work: Vec<&DrillingSample> = samples
+        .iter()
+        .filter(|s| (2.5..6.5).contains(&s.t_s))
+        .collect();
     let n = work.len().max(1) as f64;
-    let rms = |f: &dyn Fn(&DrillingSample) -> f64| (work.iter().map(|s| f(s).powi(2)).sum::<f64>() / n).sqrt();
+    let rms = |f: &dyn Fn(&DrillingSample) -> f64| {
+        (work.iter().map(|s| f(s).powi(2)).sum::<f64>() / n).sqrt()
+    };
     let drilling: Vec<&&DrillingSample> = work.iter().filter(|s| s.drilling).collect();
     DrillingFigures {
         drill_angle_rms_deg: rms(&|s| s.drill_angle_deg),
         drill_angle_max_deg: work.iter().map(|s| s.drill_angle_deg).fold(0.0, f64::max),
-        drill_tip_axis_distance_max_m: drilling.iter().map(|s| s.tip_axis_distance_m).fold(0.0, f64::max),
-        hole_position_error_m: drilling.iter().map(|s| s.tip_axis_distance_m).fold(0.0, f64::max),
+        drill_tip_axis_distance_max_m: drilling
+            .iter()
+            .map(|s| s.tip_axis_distance_m)
+            .fold(0.0, f64::max),
+        hole_position_error_m: drilling
+            .iter()
+            .map(|s| s.tip_axis_distance_m)
+            .fold(0.0, f64::max),
         lamp_aim_error_rms_deg: rms(&|s| s.lamp_aim_deg),
         port_energy_min_j: samples.iter().map(|s| s.port_energy_j).fold(0.0, f64::min),
         operator_energy_min_j,

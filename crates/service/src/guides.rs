@@ -22,10 +22,19 @@ use crate::model::Pose;
 pub enum Mechanism {
     /// A slider: the object's origin moves on the line `origin + s·axis` with the fixed orientation
     /// `rotation` (one degree of freedom), between optional end stops `s_min`, `s_max` (m).
-    Prismatic { origin: Vector3<f64>, axis: Unit<Vector3<f64>>, rotation: UnitQuaternion<f64>, s_min: f64, s_max: f64 },
+    Prismatic {
+        origin: Vector3<f64>,
+        axis: Unit<Vector3<f64>>,
+        rotation: UnitQuaternion<f64>,
+        s_min: f64,
+        s_max: f64,
+    },
     /// An aiming guide: position free (three degrees of freedom), the object's `tool_axis` (in its own
     /// frame) always points at `point`.
-    Aiming { point: Vector3<f64>, tool_axis: Unit<Vector3<f64>> },
+    Aiming {
+        point: Vector3<f64>,
+        tool_axis: Unit<Vector3<f64>>,
+    },
     /// A fixed point: the object does not move.
     Fixed { pose: Pose },
 }
@@ -85,8 +94,17 @@ impl VirtualMechanism {
             engaged: false,
             operator_energy_j: 0.0,
         };
-        if let Mechanism::Prismatic { origin, axis, s_min, s_max, .. } = mechanism {
-            g.s = (start.translation.vector - origin).dot(&axis).clamp(s_min, s_max);
+        if let Mechanism::Prismatic {
+            origin,
+            axis,
+            s_min,
+            s_max,
+            ..
+        } = mechanism
+        {
+            g.s = (start.translation.vector - origin)
+                .dot(&axis)
+                .clamp(s_min, s_max);
         }
         if let Mechanism::Aiming { point, tool_axis } = mechanism {
             g.r = aim(&g.r, &tool_axis, &(point - g.p));
@@ -98,7 +116,12 @@ impl VirtualMechanism {
     /// `½ eᵀ K e` (exact for an isotropic rotational stiffness).
     pub fn stored_energy_j(&self, operator: &Pose) -> f64 {
         let x = self.pose();
-        let e = pose_error(&x.translation.vector, &x.rotation, &operator.translation.vector, &operator.rotation);
+        let e = pose_error(
+            &x.translation.vector,
+            &x.rotation,
+            &operator.translation.vector,
+            &operator.rotation,
+        );
         0.5 * e.dot(&self.gains.operator_stiffness.component_mul(&e))
     }
 
@@ -115,9 +138,12 @@ impl VirtualMechanism {
     /// The object's pose.
     pub fn pose(&self) -> Pose {
         match self.mechanism {
-            Mechanism::Prismatic { origin, axis, rotation, .. } => {
-                Pose::from_parts((origin + axis.into_inner() * self.s).into(), rotation)
-            }
+            Mechanism::Prismatic {
+                origin,
+                axis,
+                rotation,
+                ..
+            } => Pose::from_parts((origin + axis.into_inner() * self.s).into(), rotation),
             Mechanism::Aiming { .. } => Pose::from_parts(self.p.into(), self.r),
             Mechanism::Fixed { pose } => pose,
         }
@@ -144,15 +170,27 @@ impl VirtualMechanism {
     ) -> Target {
         let x = self.pose();
         let g = self.gains;
-        let e_op = pose_error(&x.translation.vector, &x.rotation, &operator.pose.translation.vector, &operator.pose.rotation);
-        let e_t = pose_error(&x.translation.vector, &x.rotation, &tool_pose.translation.vector, &tool_pose.rotation);
+        let e_op = pose_error(
+            &x.translation.vector,
+            &x.rotation,
+            &operator.pose.translation.vector,
+            &operator.pose.rotation,
+        );
+        let e_t = pose_error(
+            &x.translation.vector,
+            &x.rotation,
+            &tool_pose.translation.vector,
+            &tool_pose.rotation,
+        );
         let f = g.operator_stiffness.component_mul(&e_op)
             + g.operator_damping.component_mul(&operator.twist)
             + k_t.component_mul(&e_t)
             + b_t.component_mul(tool_twist);
         let b = g.operator_damping + b_t;
         match self.mechanism {
-            Mechanism::Prismatic { axis, s_min, s_max, .. } => {
+            Mechanism::Prismatic {
+                axis, s_min, s_max, ..
+            } => {
                 let jm = Vec6::new(axis.x, axis.y, axis.z, 0.0, 0.0, 0.0);
                 let h = g.object_damping + jm.dot(&b.component_mul(&jm));
                 let mut sdot = jm.dot(&f) / h;
@@ -175,7 +213,10 @@ impl VirtualMechanism {
                     h += row.transpose() * row * b[r];
                 }
                 let rhs = jm.transpose() * f;
-                let pdot = h.try_inverse().map(|hi| hi * rhs).unwrap_or_else(Vector3::zeros);
+                let pdot = h
+                    .try_inverse()
+                    .map(|hi| hi * rhs)
+                    .unwrap_or_else(Vector3::zeros);
                 self.p += pdot * dt;
                 self.twist = jm * pdot;
                 let w = ang(&self.twist) * dt;
@@ -186,13 +227,23 @@ impl VirtualMechanism {
         // Power the operator supplies at this port: the coupling's wrench on the operator's side times
         // the operator's velocity. The guide is passive when this never drops below minus the
         // energy stored at the start.
-        let w_op = g.operator_stiffness.component_mul(&e_op) + g.operator_damping.component_mul(&(operator.twist - self.twist));
+        let w_op = g.operator_stiffness.component_mul(&e_op)
+            + g.operator_damping
+                .component_mul(&(operator.twist - self.twist));
         self.operator_energy_j += w_op.dot(&operator.twist) * dt;
         // Ramp the engagement so that engaging or releasing never makes the commanded force jump.
         let goal = if self.engaged { 1.0 } else { 0.0 };
         let step = g.ramp_per_s * dt;
         self.engagement += (goal - self.engagement).clamp(-step, step);
-        blend(operator, &Target { pose: self.pose(), twist: self.twist, weight: operator.weight }, self.engagement)
+        blend(
+            operator,
+            &Target {
+                pose: self.pose(),
+                twist: self.twist,
+                weight: operator.weight,
+            },
+            self.engagement,
+        )
     }
 }
 
@@ -203,13 +254,19 @@ fn aiming_jacobian(p: &Vector3<f64>, point: &Vector3<f64>) -> Matrix6x3<f64> {
     let r = to.norm().max(1e-6);
     let d = to / r;
     let mut j = Matrix6x3::zeros();
-    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
-    j.fixed_view_mut::<3, 3>(3, 0).copy_from(&(-d.cross_matrix() / r));
+    j.fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(&Matrix3::identity());
+    j.fixed_view_mut::<3, 3>(3, 0)
+        .copy_from(&(-d.cross_matrix() / r));
     j
 }
 
 /// `r` turned by the smallest rotation that makes its `tool_axis` point along `dir`.
-fn aim(r: &UnitQuaternion<f64>, tool_axis: &Unit<Vector3<f64>>, dir: &Vector3<f64>) -> UnitQuaternion<f64> {
+fn aim(
+    r: &UnitQuaternion<f64>,
+    tool_axis: &Unit<Vector3<f64>>,
+    dir: &Vector3<f64>,
+) -> UnitQuaternion<f64> {
     let current = r * tool_axis.into_inner();
     let to = dir.normalize();
     let c = current.cross(&to);
@@ -230,9 +287,21 @@ pub fn blend(a: &Target, b: &Target, t: f64) -> Target {
     if t >= 1.0 {
         return *b;
     }
-    let x = a.pose.translation.vector.lerp(&b.pose.translation.vector, t);
-    let r = a.pose.rotation.try_slerp(&b.pose.rotation, t, 1e-12).unwrap_or(b.pose.rotation);
-    Target { pose: Pose::from_parts(x.into(), r), twist: a.twist * (1.0 - t) + b.twist * t, weight: a.weight }
+    let x = a
+        .pose
+        .translation
+        .vector
+        .lerp(&b.pose.translation.vector, t);
+    let r = a
+        .pose
+        .rotation
+        .try_slerp(&b.pose.rotation, t, 1e-12)
+        .unwrap_or(b.pose.rotation);
+    Target {
+        pose: Pose::from_parts(x.into(), r),
+        twist: a.twist * (1.0 - t) + b.twist * t,
+        weight: a.weight,
+    }
 }
 
 /// Angle (rad) between a tool's axis and an ideal axis.
@@ -268,7 +337,10 @@ mod tests {
         };
         let mut g = VirtualMechanism::new(m, GuideGains::default(), &Pose::identity());
         g.set_engaged(true);
-        let op = Target::hold(Pose::from_parts(Vector3::new(0.52, 0.05, 1.25).into(), UnitQuaternion::from_euler_angles(0.2, 0.1, 0.0)));
+        let op = Target::hold(Pose::from_parts(
+            Vector3::new(0.52, 0.05, 1.25).into(),
+            UnitQuaternion::from_euler_angles(0.2, 0.1, 0.0),
+        ));
         let (k, b) = (Vec6::zeros(), Vec6::zeros());
         let mut t = op;
         for _ in 0..3000 {
@@ -280,7 +352,10 @@ mod tests {
         assert!((p.x - 0.52).abs() < 1e-3, "follows along the axis: {}", p.x);
         assert!(t.pose.rotation.angle() < 1e-12, "orientation fixed");
         // The end stop holds.
-        let far = Target::hold(Pose::from_parts(Vector3::new(0.9, 0.0, 1.2).into(), UnitQuaternion::identity()));
+        let far = Target::hold(Pose::from_parts(
+            Vector3::new(0.9, 0.0, 1.2).into(),
+            UnitQuaternion::identity(),
+        ));
         for _ in 0..3000 {
             let tool = g.pose();
             g.step(1e-3, &far, &tool, &Vec6::zeros(), &k, &b);
@@ -292,13 +367,27 @@ mod tests {
     fn aiming_object_points_at_its_point_from_anywhere() {
         let point = Vector3::new(1.0, 0.0, 1.2);
         let tool_axis = Unit::new_normalize(Vector3::new(0.0, 0.0, 1.0));
-        let mut g = VirtualMechanism::new(Mechanism::Aiming { point, tool_axis }, GuideGains::default(), &Pose::identity());
+        let mut g = VirtualMechanism::new(
+            Mechanism::Aiming { point, tool_axis },
+            GuideGains::default(),
+            &Pose::identity(),
+        );
         g.set_engaged(true);
         for k in 0..2000 {
             let s = k as f64 * 1e-3;
-            let op = Target::hold(Pose::from_parts(Vector3::new(0.3 * s.sin(), 0.4, 1.0 + 0.2 * s).into(), UnitQuaternion::identity()));
+            let op = Target::hold(Pose::from_parts(
+                Vector3::new(0.3 * s.sin(), 0.4, 1.0 + 0.2 * s).into(),
+                UnitQuaternion::identity(),
+            ));
             let tool = g.pose();
-            g.step(1e-3, &op, &tool, &Vec6::zeros(), &Vec6::zeros(), &Vec6::zeros());
+            g.step(
+                1e-3,
+                &op,
+                &tool,
+                &Vec6::zeros(),
+                &Vec6::zeros(),
+                &Vec6::zeros(),
+            );
             let pose = g.pose();
             // sin of the angle: `angle()` goes through acos and only resolves 1.5e-8 rad.
             let to = (point - pose.translation.vector).normalize();
@@ -309,15 +398,30 @@ mod tests {
 
     #[test]
     fn engaging_ramps_the_target_without_a_jump() {
-        let m = Mechanism::Fixed { pose: Pose::from_parts(Vector3::new(0.0, 0.0, 1.0).into(), UnitQuaternion::identity()) };
+        let m = Mechanism::Fixed {
+            pose: Pose::from_parts(
+                Vector3::new(0.0, 0.0, 1.0).into(),
+                UnitQuaternion::identity(),
+            ),
+        };
         let mut g = VirtualMechanism::new(m, GuideGains::default(), &Pose::identity());
         let op = Target::hold(Pose::identity());
         let mut last = op.pose.translation.vector;
         g.set_engaged(true);
         for _ in 0..1000 {
-            let t = g.step(1e-3, &op, &Pose::identity(), &Vec6::zeros(), &Vec6::zeros(), &Vec6::zeros());
+            let t = g.step(
+                1e-3,
+                &op,
+                &Pose::identity(),
+                &Vec6::zeros(),
+                &Vec6::zeros(),
+                &Vec6::zeros(),
+            );
             let jump = (t.pose.translation.vector - last).norm();
-            assert!(jump <= 1.0 * 2.0 * 1e-3 + 1e-12, "target jumped {jump} m in one step");
+            assert!(
+                jump <= 1.0 * 2.0 * 1e-3 + 1e-12,
+                "target jumped {jump} m in one step"
+            );
             last = t.pose.translation.vector;
         }
         assert!((last.z - 1.0).abs() < 1e-12);

@@ -53,7 +53,8 @@ impl Rkmk4 {
             }
         }
         for i in 0..self.theta.len() {
-            self.theta[i] = (self.k[0][i] + 2.0 * self.k[1][i] + 2.0 * self.k[2][i] + self.k[3][i]) / 6.0;
+            self.theta[i] =
+                (self.k[0][i] + 2.0 * self.k[1][i] + 2.0 * self.k[2][i] + self.k[3][i]) / 6.0;
         }
         self.stage_q.copy_from_slice(q);
         retract(model, &self.stage_q, &self.theta, q);
@@ -74,7 +75,9 @@ pub fn retract(model: &Model, q: &[f64], dv: &[f64], out: &mut [f64]) {
         let (qi, vi) = (j.q_index, j.v_index);
         match j.kind {
             JointKind::Fixed => {}
-            JointKind::Revolute { .. } | JointKind::Continuous { .. } | JointKind::Prismatic { .. } => {
+            JointKind::Revolute { .. }
+            | JointKind::Continuous { .. }
+            | JointKind::Prismatic { .. } => {
                 out[qi] = q[qi] + dv[vi];
             }
             JointKind::Spherical => {

@@ -20,7 +20,9 @@ pub struct Kinematics {
 impl Kinematics {
     /// Sized for `model`; poses start at identity.
     pub fn new(model: &Model) -> Kinematics {
-        Kinematics { link_poses: vec![Pose::identity(); model.links.len()] }
+        Kinematics {
+            link_poses: vec![Pose::identity(); model.links.len()],
+        }
     }
 
     /// The forward pass: `T_child = T_parent · origin · motion(q)`. Allocation-free.
@@ -30,14 +32,19 @@ impl Kinematics {
             let i = j.q_index;
             let motion = match j.kind {
                 JointKind::Fixed => Pose::identity(),
-                JointKind::Revolute { axis } | JointKind::Continuous { axis } => Isometry3::from_parts(
-                    Translation3::identity(),
-                    UnitQuaternion::from_scaled_axis(axis * q[i]),
-                ),
-                JointKind::Prismatic { axis } => {
-                    Isometry3::from_parts(Translation3::from(axis * q[i]), UnitQuaternion::identity())
+                JointKind::Revolute { axis } | JointKind::Continuous { axis } => {
+                    Isometry3::from_parts(
+                        Translation3::identity(),
+                        UnitQuaternion::from_scaled_axis(axis * q[i]),
+                    )
                 }
-                JointKind::Spherical => Isometry3::from_parts(Translation3::identity(), quat_at(q, i)),
+                JointKind::Prismatic { axis } => Isometry3::from_parts(
+                    Translation3::from(axis * q[i]),
+                    UnitQuaternion::identity(),
+                ),
+                JointKind::Spherical => {
+                    Isometry3::from_parts(Translation3::identity(), quat_at(q, i))
+                }
                 JointKind::Floating => root_pose_at(q, i),
             };
             self.link_poses[j.child_link] = self.link_poses[j.parent_link] * j.origin * motion;
@@ -111,7 +118,11 @@ impl PointJacobian {
             v_indices.extend(j.v_index..j.v_index + j.kind.nv());
         }
         let cols = vec![Vec6::zeros(); v_indices.len()];
-        PointJacobian { link, v_indices, cols }
+        PointJacobian {
+            link,
+            v_indices,
+            cols,
+        }
     }
 
     /// `J ν`: the point's twist for the velocity `nu`.

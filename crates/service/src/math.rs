@@ -16,12 +16,20 @@ pub fn so3_exp(w: &Vector3<f64>) -> UnitQuaternion<f64> {
     let theta = theta2.sqrt();
     let (c, s_over_theta) = if theta < 1e-4 {
         // cos(θ/2) and sin(θ/2)/θ to O(θ⁶): exact in f64 at this size.
-        (1.0 - theta2 / 8.0 + theta2 * theta2 / 384.0, 0.5 - theta2 / 48.0 + theta2 * theta2 / 3840.0)
+        (
+            1.0 - theta2 / 8.0 + theta2 * theta2 / 384.0,
+            0.5 - theta2 / 48.0 + theta2 * theta2 / 3840.0,
+        )
     } else {
         let h = 0.5 * theta;
         (h.cos(), h.sin() / theta)
     };
-    UnitQuaternion::new_unchecked(Quaternion::new(c, w.x * s_over_theta, w.y * s_over_theta, w.z * s_over_theta))
+    UnitQuaternion::new_unchecked(Quaternion::new(
+        c,
+        w.x * s_over_theta,
+        w.y * s_over_theta,
+        w.z * s_over_theta,
+    ))
 }
 
 /// log: SO(3) -> so(3), the rotation vector with angle in [0, π]. `atan2` keeps it exact near π,
@@ -29,7 +37,11 @@ pub fn so3_exp(w: &Vector3<f64>) -> UnitQuaternion<f64> {
 pub fn so3_log(r: &UnitQuaternion<f64>) -> Vector3<f64> {
     let q = r.quaternion();
     // q and -q are the same rotation: take w >= 0 so the angle is at most π.
-    let (w, v) = if q.w < 0.0 { (-q.w, -q.imag()) } else { (q.w, q.imag()) };
+    let (w, v) = if q.w < 0.0 {
+        (-q.w, -q.imag())
+    } else {
+        (q.w, q.imag())
+    };
     let s = v.norm();
     if s < 1e-8 {
         // θ = 2 atan(s/w) ≈ 2 s / w (1 - s²/(3w²)); w ≈ 1 here.
@@ -77,17 +89,32 @@ mod tests {
     #[test]
     fn exp_log_round_trip_near_zero_and_near_pi() {
         let axis = Vector3::new(0.3, -0.5, 0.8).normalize();
-        for &angle in &[0.0, 1e-15, 1e-9, 1e-6, 1e-4, 0.5, 3.0, std::f64::consts::PI - 1e-9, std::f64::consts::PI]
-        {
+        for &angle in &[
+            0.0,
+            1e-15,
+            1e-9,
+            1e-6,
+            1e-4,
+            0.5,
+            3.0,
+            std::f64::consts::PI - 1e-9,
+            std::f64::consts::PI,
+        ] {
             let w = axis * angle;
             let back = so3_log(&so3_exp(&w));
             // At exactly π, ±axis are the same rotation.
             let err = (back - w).norm().min((back + w).norm());
             assert!(err <= 1e-15 + 1e-14 * angle, "angle {angle}: error {err}");
             // Compare with the closed form rotation matrix.
-            let r = nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle);
-            let d = (so3_exp(&w).to_rotation_matrix().matrix() - r.matrix()).abs().max();
-            assert!(d < 1e-15, "angle {angle}: exp differs from Rodrigues by {d}");
+            let r =
+                nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle);
+            let d = (so3_exp(&w).to_rotation_matrix().matrix() - r.matrix())
+                .abs()
+                .max();
+            assert!(
+                d < 1e-15,
+                "angle {angle}: exp differs from Rodrigues by {d}"
+            );
         }
     }
 
@@ -101,6 +128,10 @@ mod tests {
         let b = so3_exp(&(theta - delta * eps));
         let dexp = so3_log(&(a * b.inverse())) / (2.0 * eps);
         let back = dexp_inv(&theta, &dexp);
-        assert!((back - delta).norm() < 1e-8 + theta.norm().powi(3), "{}", (back - delta).norm());
+        assert!(
+            (back - delta).norm() < 1e-8 + theta.norm().powi(3),
+            "{}",
+            (back - delta).norm()
+        );
     }
 }

@@ -34,7 +34,9 @@ impl JointKind {
     pub fn nv(&self) -> usize {
         match self {
             JointKind::Fixed => 0,
-            JointKind::Revolute { .. } | JointKind::Continuous { .. } | JointKind::Prismatic { .. } => 1,
+            JointKind::Revolute { .. }
+            | JointKind::Continuous { .. }
+            | JointKind::Prismatic { .. } => 1,
             JointKind::Spherical => 3,
             JointKind::Floating => 6,
         }
@@ -43,7 +45,9 @@ impl JointKind {
     pub fn nq(&self) -> usize {
         match self {
             JointKind::Fixed => 0,
-            JointKind::Revolute { .. } | JointKind::Continuous { .. } | JointKind::Prismatic { .. } => 1,
+            JointKind::Revolute { .. }
+            | JointKind::Continuous { .. }
+            | JointKind::Prismatic { .. } => 1,
             JointKind::Spherical => 4,
             JointKind::Floating => 7,
         }
@@ -70,7 +74,10 @@ pub enum JointLimits {
     #[default]
     None,
     /// Scalar joints: `lower <= q <= upper`.
-    Scalar { lower: f64, upper: f64 },
+    Scalar {
+        lower: f64,
+        upper: f64,
+    },
     Spherical(SphericalLimits),
 }
 
@@ -78,12 +85,26 @@ pub enum JointLimits {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum SkinShape {
     /// Capsule along the local segment `a`-`b` with `radius` (metres).
-    Capsule { a: Vector3<f64>, b: Vector3<f64>, radius: f64 },
-    Sphere { center: Vector3<f64>, radius: f64 },
+    Capsule {
+        a: Vector3<f64>,
+        b: Vector3<f64>,
+        radius: f64,
+    },
+    Sphere {
+        center: Vector3<f64>,
+        radius: f64,
+    },
     /// Box with its own pose in the link frame and half extents.
-    Cuboid { pose: Pose, half_extents: Vector3<f64> },
+    Cuboid {
+        pose: Pose,
+        half_extents: Vector3<f64>,
+    },
     /// Cylinder along the local z axis of `pose`.
-    Cylinder { pose: Pose, radius: f64, half_length: f64 },
+    Cylinder {
+        pose: Pose,
+        radius: f64,
+        half_length: f64,
+    },
 }
 
 /// What the URDF loader or the generator gives for a link.
@@ -166,19 +187,35 @@ pub enum ModelError {
     #[error("joint `{joint}` names child link `{link}`, which does not exist")]
     MissingChild { joint: String, link: String },
     #[error("link `{link}` is the child of two joints, `{first}` and `{second}`")]
-    TwoParents { link: String, first: String, second: String },
-    #[error("the model has {count} root links (`{first}`, `{second}`, ...); a manikin has exactly one")]
-    TwoRoots { count: usize, first: String, second: String },
+    TwoParents {
+        link: String,
+        first: String,
+        second: String,
+    },
+    #[error(
+        "the model has {count} root links (`{first}`, `{second}`, ...); a manikin has exactly one"
+    )]
+    TwoRoots {
+        count: usize,
+        first: String,
+        second: String,
+    },
     #[error("the joints form a cycle through link `{0}`; the skeleton must be a tree")]
     Cycle(String),
-    #[error("the model has no root link (every link is some joint's child): the joints form a cycle")]
+    #[error(
+        "the model has no root link (every link is some joint's child): the joints form a cycle"
+    )]
     NoRoot,
     #[error("joint `{joint}`: {what} is not finite")]
     NonFinite { joint: String, what: &'static str },
     #[error("link `{link}`: {what} is not finite or negative")]
     BadLink { link: String, what: &'static str },
     #[error("joint `{joint}`: lower limit {lower} is above upper limit {upper}")]
-    LimitOrder { joint: String, lower: f64, upper: f64 },
+    LimitOrder {
+        joint: String,
+        lower: f64,
+        upper: f64,
+    },
     #[error("joint `{joint}`: its axis has zero length")]
     ZeroAxis { joint: String },
     #[error("joint `{joint}` is floating but is not the root's joint; only the root may float")]
@@ -188,7 +225,11 @@ pub enum ModelError {
 impl Model {
     /// Builds a model: checks names, tree shape, finiteness and limits, orders links parent-first and
     /// assigns the `q` and ν layout. Axes are normalised.
-    pub fn new(name: &str, links: Vec<LinkSpec>, joints: Vec<JointSpec>) -> Result<Model, ModelError> {
+    pub fn new(
+        name: &str,
+        links: Vec<LinkSpec>,
+        joints: Vec<JointSpec>,
+    ) -> Result<Model, ModelError> {
         if links.is_empty() {
             return Err(ModelError::Empty);
         }
@@ -198,10 +239,16 @@ impl Model {
                 return Err(ModelError::DuplicateLink(l.name.clone()));
             }
             if !(l.mass.is_finite() && l.mass >= 0.0) {
-                return Err(ModelError::BadLink { link: l.name.clone(), what: "mass" });
+                return Err(ModelError::BadLink {
+                    link: l.name.clone(),
+                    what: "mass",
+                });
             }
             if !l.com.iter().all(|x| x.is_finite()) {
-                return Err(ModelError::BadLink { link: l.name.clone(), what: "centre of mass" });
+                return Err(ModelError::BadLink {
+                    link: l.name.clone(),
+                    what: "centre of mass",
+                });
             }
         }
         let mut parent_of: Vec<Option<usize>> = vec![None; links.len()];
@@ -211,10 +258,14 @@ impl Model {
                 return Err(ModelError::DuplicateJoint(j.name.clone()));
             }
             check_joint_numbers(j)?;
-            let p = find_link(&j.parent)
-                .ok_or_else(|| ModelError::MissingParent { joint: j.name.clone(), link: j.parent.clone() })?;
-            let c = find_link(&j.child)
-                .ok_or_else(|| ModelError::MissingChild { joint: j.name.clone(), link: j.child.clone() })?;
+            let p = find_link(&j.parent).ok_or_else(|| ModelError::MissingParent {
+                joint: j.name.clone(),
+                link: j.parent.clone(),
+            })?;
+            let c = find_link(&j.child).ok_or_else(|| ModelError::MissingChild {
+                joint: j.name.clone(),
+                link: j.child.clone(),
+            })?;
             if let Some(prev) = parent_of[c] {
                 return Err(ModelError::TwoParents {
                     link: j.child.clone(),
@@ -228,7 +279,9 @@ impl Model {
             parent_of[c] = Some(k);
             joint_parent.push((p, c));
         }
-        let roots: Vec<usize> = (0..links.len()).filter(|&i| parent_of[i].is_none()).collect();
+        let roots: Vec<usize> = (0..links.len())
+            .filter(|&i| parent_of[i].is_none())
+            .collect();
         match roots.len() {
             0 => return Err(ModelError::NoRoot),
             1 => {}
@@ -277,8 +330,11 @@ impl Model {
                 Some(k) => {
                     let js = &joints[k];
                     let kind = normalise_axis(js)?;
-                    if matches!(kind, JointKind::Floating) && parent_of[joint_parent[k].0].is_some() {
-                        return Err(ModelError::FloatingNotRoot { joint: js.name.clone() });
+                    if matches!(kind, JointKind::Floating) && parent_of[joint_parent[k].0].is_some()
+                    {
+                        return Err(ModelError::FloatingNotRoot {
+                            joint: js.name.clone(),
+                        });
                     }
                     out_joints.push(Joint {
                         name: js.name.clone(),
@@ -292,7 +348,10 @@ impl Model {
                     });
                     nq += kind.nq();
                     nv += kind.nv();
-                    (Some(out_joints.len() - 1), Some(new_index[joint_parent[k].0]))
+                    (
+                        Some(out_joints.len() - 1),
+                        Some(new_index[joint_parent[k].0]),
+                    )
                 }
             };
             out_links.push(Link {
@@ -317,7 +376,14 @@ impl Model {
             }
             support.push(s);
         }
-        Ok(Model { name: name.to_string(), links: out_links, joints: out_joints, nq, nv, support })
+        Ok(Model {
+            name: name.to_string(),
+            links: out_links,
+            joints: out_joints,
+            nq,
+            nv,
+            support,
+        })
     }
 
     /// Index of the link named `name`.
@@ -379,23 +445,49 @@ impl Model {
     pub fn scaled(mut self, s: f64) -> Model {
         for j in &mut self.joints {
             j.origin.translation.vector *= s;
-            if let (JointKind::Prismatic { .. }, JointLimits::Scalar { lower, upper }) = (j.kind, j.limits) {
-                j.limits = JointLimits::Scalar { lower: lower * s, upper: upper * s };
+            if let (JointKind::Prismatic { .. }, JointLimits::Scalar { lower, upper }) =
+                (j.kind, j.limits)
+            {
+                j.limits = JointLimits::Scalar {
+                    lower: lower * s,
+                    upper: upper * s,
+                };
             }
         }
         for l in &mut self.links {
             l.com *= s;
             for sh in &mut l.skin {
                 *sh = match *sh {
-                    SkinShape::Capsule { a, b, radius } => SkinShape::Capsule { a: a * s, b: b * s, radius: radius * s },
-                    SkinShape::Sphere { center, radius } => SkinShape::Sphere { center: center * s, radius: radius * s },
-                    SkinShape::Cuboid { mut pose, half_extents } => {
+                    SkinShape::Capsule { a, b, radius } => SkinShape::Capsule {
+                        a: a * s,
+                        b: b * s,
+                        radius: radius * s,
+                    },
+                    SkinShape::Sphere { center, radius } => SkinShape::Sphere {
+                        center: center * s,
+                        radius: radius * s,
+                    },
+                    SkinShape::Cuboid {
+                        mut pose,
+                        half_extents,
+                    } => {
                         pose.translation.vector *= s;
-                        SkinShape::Cuboid { pose, half_extents: half_extents * s }
+                        SkinShape::Cuboid {
+                            pose,
+                            half_extents: half_extents * s,
+                        }
                     }
-                    SkinShape::Cylinder { mut pose, radius, half_length } => {
+                    SkinShape::Cylinder {
+                        mut pose,
+                        radius,
+                        half_length,
+                    } => {
                         pose.translation.vector *= s;
-                        SkinShape::Cylinder { pose, radius: radius * s, half_length: half_length * s }
+                        SkinShape::Cylinder {
+                            pose,
+                            radius: radius * s,
+                            half_length: half_length * s,
+                        }
                     }
                 };
             }
@@ -406,7 +498,12 @@ impl Model {
 
 /// Reads a configuration quaternion stored `[w, x, y, z]` at `q[i..i+4]`, normalised.
 pub fn quat_at(q: &[f64], i: usize) -> UnitQuaternion<f64> {
-    UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[i], q[i + 1], q[i + 2], q[i + 3]))
+    UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        q[i],
+        q[i + 1],
+        q[i + 2],
+        q[i + 3],
+    ))
 }
 
 /// Writes a unit quaternion as `[w, x, y, z]` at `q[i..i+4]`.
@@ -419,18 +516,27 @@ pub fn set_quat_at(q: &mut [f64], i: usize, r: &UnitQuaternion<f64>) {
 
 /// Reads the floating root's pose stored `[x, y, z, qw, qx, qy, qz]` at `q[i..i+7]`.
 pub fn root_pose_at(q: &[f64], i: usize) -> Pose {
-    Isometry3::from_parts(Translation3::new(q[i], q[i + 1], q[i + 2]), quat_at(q, i + 3))
+    Isometry3::from_parts(
+        Translation3::new(q[i], q[i + 1], q[i + 2]),
+        quat_at(q, i + 3),
+    )
 }
 
 fn check_joint_numbers(j: &JointSpec) -> Result<(), ModelError> {
-    let nf = |what| ModelError::NonFinite { joint: j.name.clone(), what };
+    let nf = |what| ModelError::NonFinite {
+        joint: j.name.clone(),
+        what,
+    };
     if !j.origin.translation.vector.iter().all(|x| x.is_finite()) {
         return Err(nf("origin xyz"));
     }
     if !j.origin.rotation.coords.iter().all(|x| x.is_finite()) {
         return Err(nf("origin rpy"));
     }
-    if let JointKind::Revolute { axis } | JointKind::Continuous { axis } | JointKind::Prismatic { axis } = j.kind {
+    if let JointKind::Revolute { axis }
+    | JointKind::Continuous { axis }
+    | JointKind::Prismatic { axis } = j.kind
+    {
         if !axis.iter().all(|x| x.is_finite()) {
             return Err(nf("axis"));
         }
@@ -442,11 +548,17 @@ fn check_joint_numbers(j: &JointSpec) -> Result<(), ModelError> {
                 return Err(nf("limit"));
             }
             if lower > upper {
-                return Err(ModelError::LimitOrder { joint: j.name.clone(), lower, upper });
+                return Err(ModelError::LimitOrder {
+                    joint: j.name.clone(),
+                    lower,
+                    upper,
+                });
             }
         }
         JointLimits::Spherical(s) => {
-            if ![s.swing_max_rad, s.twist_lower_rad, s.twist_upper_rad].iter().all(|x| x.is_finite())
+            if ![s.swing_max_rad, s.twist_lower_rad, s.twist_upper_rad]
+                .iter()
+                .all(|x| x.is_finite())
                 || !s.twist_axis.iter().all(|x| x.is_finite())
             {
                 return Err(nf("spherical limit"));
@@ -467,7 +579,9 @@ fn normalise_axis(j: &JointSpec) -> Result<JointKind, ModelError> {
     let unit = |a: Vector3<f64>| {
         let n = a.norm();
         if n < 1e-12 {
-            Err(ModelError::ZeroAxis { joint: j.name.clone() })
+            Err(ModelError::ZeroAxis {
+                joint: j.name.clone(),
+            })
         } else {
             Ok(a / n)
         }

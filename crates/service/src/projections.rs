@@ -39,7 +39,10 @@ pub fn null_space_projector(j: MatRef<'_, f64>, b: MatRef<'_, f64>, kind: Projec
     let n = j.ncols();
     let b_inv_jt = match kind {
         Projector::PaperEq14 => j.transpose().to_owned(),
-        Projector::Weighted => b.llt(faer::Side::Lower).map(|l| l.solve(j.transpose())).unwrap_or_else(|_| Mat::zeros(n, j.nrows())),
+        Projector::Weighted => b
+            .llt(faer::Side::Lower)
+            .map(|l| l.solve(j.transpose()))
+            .unwrap_or_else(|_| Mat::zeros(n, j.nrows())),
     };
     // J⁺ = X (J X)⁻¹ with X = Jᵀ or B⁻¹Jᵀ.
     let jx = j * &b_inv_jt;
@@ -52,7 +55,9 @@ pub fn null_space_projector(j: MatRef<'_, f64>, b: MatRef<'_, f64>, kind: Projec
 
 /// `B⁻¹ M` for an SPD `B`.
 pub fn b_inv_times(b: MatRef<'_, f64>, m: MatRef<'_, f64>) -> Mat<f64> {
-    b.llt(faer::Side::Lower).map(|l| l.solve(m)).unwrap_or_else(|_| Mat::zeros(m.nrows(), m.ncols()))
+    b.llt(faer::Side::Lower)
+        .map(|l| l.solve(m))
+        .unwrap_or_else(|_| Mat::zeros(m.nrows(), m.ncols()))
 }
 
 /// The smallest eigenvalue of the symmetric part of `m`, and its eigenvector: a direction `x` with

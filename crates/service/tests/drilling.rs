@@ -1,6 +1,8 @@
 //! The paper's drilling experiment (§IV, Fig. 7): with the guides on, the drill's axis error is small
 //! and much smaller than free-hand, the bit stays on the hole's axis, the lamp stays aimed.
 
+#![allow(clippy::unwrap_used)] // a failed unwrap in a test is a failed test
+
 use service::anthropometry::{default_manikin, standing_configuration};
 use service::drilling::{run, DrillingSetup};
 
@@ -14,13 +16,37 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
     let (f, g) = (free.figures, guided.figures);
     println!("unguided: {f:?}");
     println!("guided:   {g:?}");
-    let deepest = guided.samples.iter().map(|s| s.tip_depth_m).fold(f64::MIN, f64::max);
+    let deepest = guided
+        .samples
+        .iter()
+        .map(|s| s.tip_depth_m)
+        .fold(f64::MIN, f64::max);
     println!("guided: deepest tip {deepest:.4} m");
-    assert!(g.drill_angle_rms_deg <= 0.5, "guided drill angle RMS {} deg", g.drill_angle_rms_deg);
-    assert!(g.drill_angle_rms_deg * 10.0 <= f.drill_angle_rms_deg, "not 10x better: {} vs {}", g.drill_angle_rms_deg, f.drill_angle_rms_deg);
-    assert!(g.drill_tip_axis_distance_max_m <= 1e-3, "tip off the axis by {} m", g.drill_tip_axis_distance_max_m);
-    assert!(g.lamp_aim_error_rms_deg <= 1.0, "lamp aim RMS {} deg", g.lamp_aim_error_rms_deg);
-    assert!(deepest > 0.02, "the drill went {deepest} m into the wall, not about 3 cm");
+    assert!(
+        g.drill_angle_rms_deg <= 0.5,
+        "guided drill angle RMS {} deg",
+        g.drill_angle_rms_deg
+    );
+    assert!(
+        g.drill_angle_rms_deg * 10.0 <= f.drill_angle_rms_deg,
+        "not 10x better: {} vs {}",
+        g.drill_angle_rms_deg,
+        f.drill_angle_rms_deg
+    );
+    assert!(
+        g.drill_tip_axis_distance_max_m <= 1e-3,
+        "tip off the axis by {} m",
+        g.drill_tip_axis_distance_max_m
+    );
+    assert!(
+        g.lamp_aim_error_rms_deg <= 1.0,
+        "lamp aim RMS {} deg",
+        g.lamp_aim_error_rms_deg
+    );
+    assert!(
+        deepest > 0.02,
+        "the drill went {deepest} m into the wall, not about 3 cm"
+    );
     assert!(
         g.operator_energy_min_j > -g.guide_stored_start_j - 1e-6,
         "the guides gave the operator {} J, more than the {} J stored at the start",

@@ -1,13 +1,17 @@
 //! Forward kinematics and Jacobians of `human36.urdf` against Pinocchio 4.1.0 (fixed base), every
 //! case, every link, every listed Jacobian, to 1e-9 (tests/data/human36_kinematics.json).
 
+#![allow(clippy::unwrap_used)] // a failed unwrap in a test is a failed test
+
 use std::path::PathBuf;
 
 use service::kinematics::{Kinematics, PointJacobian};
 use service::urdf::load_urdf_file;
 
 fn data(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/data").join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tests/data")
+        .join(name)
 }
 
 #[test]
@@ -15,9 +19,17 @@ fn human36_matches_pinocchio_to_1e9() {
     let model = load_urdf_file(&data("human36.urdf")).expect("human36 loads");
     let text = std::fs::read_to_string(data("human36_kinematics.json")).expect("oracle file");
     let oracle: serde_json::Value = serde_json::from_str(&text).expect("oracle json");
-    let order: Vec<String> =
-        oracle["joint_order"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().to_string()).collect();
-    assert_eq!(order, model.velocity_names(), "column order differs from Pinocchio's");
+    let order: Vec<String> = oracle["joint_order"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(
+        order,
+        model.velocity_names(),
+        "column order differs from Pinocchio's"
+    );
     let mut kin = Kinematics::new(&model);
     let cases = oracle["cases"].as_array().unwrap();
     assert_eq!(cases.len(), 12);
@@ -25,12 +37,16 @@ fn human36_matches_pinocchio_to_1e9() {
     for (ci, case) in cases.iter().enumerate() {
         let mut q = model.neutral();
         for (name, v) in case["q"].as_object().unwrap() {
-            let j = model.joint_index(name).unwrap_or_else(|| panic!("joint {name} not in model"));
+            let j = model
+                .joint_index(name)
+                .unwrap_or_else(|| panic!("joint {name} not in model"));
             q[model.joints[j].q_index] = v.as_f64().unwrap();
         }
         kin.forward(&model, &q);
         for (lname, lv) in case["links"].as_object().unwrap() {
-            let l = model.link_index(lname).unwrap_or_else(|| panic!("link {lname} not in model"));
+            let l = model
+                .link_index(lname)
+                .unwrap_or_else(|| panic!("link {lname} not in model"));
             let t = &kin.link_poses[l];
             let r = t.rotation.to_rotation_matrix();
             for k in 0..3 {
@@ -46,14 +62,21 @@ fn human36_matches_pinocchio_to_1e9() {
         for (lname, jv) in case["jacobians"].as_object().unwrap() {
             let l = model.link_index(lname).unwrap();
             let mut jac = PointJacobian::for_link(&model, l);
-            kin.point_jacobian(&model, &kin.link_poses[l].translation.vector.clone(), &mut jac);
+            kin.point_jacobian(
+                &model,
+                &kin.link_poses[l].translation.vector.clone(),
+                &mut jac,
+            );
             let dense = jac.dense(model.nv);
             let rows = jv.as_array().unwrap();
             assert_eq!(rows.len(), 6);
             for (r, row) in rows.iter().enumerate() {
                 for (c, v) in row.as_array().unwrap().iter().enumerate() {
                     let d = (dense[c][r] - v.as_f64().unwrap()).abs();
-                    assert!(d < 1e-9, "case {ci} link {lname} J[{r}][{c}] differs by {d}");
+                    assert!(
+                        d < 1e-9,
+                        "case {ci} link {lname} J[{r}][{c}] differs by {d}"
+                    );
                     worst_jac = worst_jac.max(d);
                 }
             }

@@ -2,6 +2,8 @@
 //! input, on random SPD problems, with warm starts, and under a counting allocator.
 //! `cargo test -p manikin-service --test lcp_oracle -- --nocapture` prints the tables.
 
+#![allow(clippy::unwrap_used)] // a failed unwrap in a test is a failed test
+
 use proptest::prelude::*;
 use service::lcp::{LcpReport, LcpSettings, LcpSolver, LcpStatus};
 use std::alloc::{GlobalAlloc, Layout, System};

@@ -5,6 +5,8 @@
 //!   anisotropic B gives a counterexample; the B⁻¹-weighted projector is positive for any SPD B.
 //! - The projected internal potential is passive at its single port, and not with a second port.
 
+#![allow(clippy::unwrap_used)] // a failed unwrap in a test is a failed test
+
 use faer::Mat;
 use nalgebra::Vector3;
 use service::anthropometry::{default_manikin, standing_configuration};
@@ -54,7 +56,14 @@ fn eq3_to_8_prioritized_tasks_supply_negative_energy_without_bound() {
             let jac = jacobian_of(&m, &kin, "right_hand");
             let j6 = stack(&[&jac], m.nv);
             let j1 = j6.subrows(0, 3).to_owned();
-            let v = prioritized_velocity(b.as_ref(), j1.as_ref(), w1.as_ref(), j1.as_ref(), w2.as_ref(), Projector::Weighted);
+            let v = prioritized_velocity(
+                b.as_ref(),
+                j1.as_ref(),
+                w1.as_ref(),
+                j1.as_ref(),
+                w2.as_ref(),
+                Projector::Weighted,
+            );
             for i in 0..m.nv {
                 nu[i] = v[(i, 0)];
             }
@@ -69,14 +78,24 @@ fn eq3_to_8_prioritized_tasks_supply_negative_energy_without_bound() {
         }
     }
     for &(t, e) in &log {
-        println!("t = {t:.1} s: supplied energy {e:.4} J (bound {:.4} J)", rate_bound * t);
-        assert!(e <= rate_bound * t * 0.999, "at {t} s the supplied energy {e} J is not below {} J", rate_bound * t);
+        println!(
+            "t = {t:.1} s: supplied energy {e:.4} J (bound {:.4} J)",
+            rate_bound * t
+        );
+        assert!(
+            e <= rate_bound * t * 0.999,
+            "at {t} s the supplied energy {e} J is not below {} J",
+            rate_bound * t
+        );
     }
     // Linear in time: each second removes about as much as the first.
     let first = log[0].1;
     for w in log.windows(2) {
         let d = w[1].1 - w[0].1;
-        assert!(d < 0.0 && (d / first - 1.0).abs() < 0.5, "per-second energy {d} vs first second {first}");
+        assert!(
+            d < 0.0 && (d / first - 1.0).abs() < 0.5,
+            "per-second energy {d} vs first second {first}"
+        );
     }
     // So any bound is crossed: -E grows like |rate| t.
     let bound = -1.0;
@@ -112,7 +131,9 @@ fn eq14_b_inv_pi_is_positive_only_for_isotropic_damping() {
     assert!(lam_w > -1e-9);
     let mut seed = 7u64;
     let mut rand = move || {
-        seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
     };
     for _ in 0..20 {
@@ -121,7 +142,10 @@ fn eq14_b_inv_pi_is_positive_only_for_isotropic_damping() {
         let p = null_space_projector(j.as_ref(), spd.as_ref(), Projector::Weighted);
         let (lam, _) = min_symmetric_eigen(b_inv_times(spd.as_ref(), p.transpose()).as_ref());
         let scale = spd.norm_l2();
-        assert!(lam > -1e-9 * scale.max(1.0), "weighted projector not PSD for a random SPD B: {lam}");
+        assert!(
+            lam > -1e-9 * scale.max(1.0),
+            "weighted projector not PSD for a random SPD B: {lam}"
+        );
     }
 }
 
@@ -140,9 +164,9 @@ fn internal_force(m: &Model, q: &[f64], q_rest: &[f64], k: f64) -> Mat<f64> {
                     g[(vi + a, 0)] = -k * e[a];
                 }
             }
-            JointKind::Revolute { .. } | JointKind::Continuous { .. } | JointKind::Prismatic { .. } => {
-                g[(vi, 0)] = -k * (q[qi] - q_rest[qi])
-            }
+            JointKind::Revolute { .. }
+            | JointKind::Continuous { .. }
+            | JointKind::Prismatic { .. } => g[(vi, 0)] = -k * (q[qi] - q_rest[qi]),
             _ => {}
         }
     }
@@ -170,7 +194,10 @@ fn run_internal(
     let mut lowest = 0.0f64;
     for k in 0..steps {
         kin.forward(&m, &q);
-        let jacs: Vec<Mat<f64>> = ports.iter().map(|p| stack(&[&jacobian_of(&m, &kin, p)], m.nv)).collect();
+        let jacs: Vec<Mat<f64>> = ports
+            .iter()
+            .map(|p| stack(&[&jacobian_of(&m, &kin, p)], m.nv))
+            .collect();
         let p1 = null_space_projector(jacs[0].as_ref(), b.as_ref(), projector);
         let gamma = internal_force(&m, &q, &q0, 20.0);
         let free = b_inv_times(b.as_ref(), (p1.transpose() * &gamma).as_ref());
@@ -181,7 +208,11 @@ fn run_internal(
             tau += j.transpose() * w;
         }
         let nu = b_inv_times(b.as_ref(), tau.as_ref());
-        let power: f64 = jacs.iter().zip(&ws).map(|(j, w)| (w.transpose() * (j * &nu))[(0, 0)]).sum();
+        let power: f64 = jacs
+            .iter()
+            .zip(&ws)
+            .map(|(j, w)| (w.transpose() * (j * &nu))[(0, 0)])
+            .sum();
         supplied += power * 1e-3;
         lowest = lowest.min(supplied);
         let dv: Vec<f64> = (0..m.nv).map(|i| nu[(i, 0)] * 1e-3).collect();
@@ -196,23 +227,37 @@ fn run_internal(
 fn eq12_14_internal_potential_is_passive_at_one_port_not_with_two() {
     let mut seed = 99u64;
     let mut rand = move || {
-        seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
     };
     // One port (the right hand), random wrenches: the port never sees the internal motion.
     let lowest_one = run_internal(&["right_hand"], Projector::Weighted, 1500, |k, _| {
         let _ = k;
-        vec![Mat::from_fn(6, 1, |i, _| if i < 3 { 60.0 * rand() } else { 4.0 * rand() })]
+        vec![Mat::from_fn(6, 1, |i, _| {
+            if i < 3 {
+                60.0 * rand()
+            } else {
+                4.0 * rand()
+            }
+        })]
     });
     println!("one port, weighted Π₁, random wrenches: lowest supplied energy {lowest_one:.3e} J");
     assert!(lowest_one > -1e-9);
     // A second port (the left hand in contact) sees the internal motion; a wrench that opposes it
     // draws energy out of the ports although no storage sits at them.
-    let lowest_two = run_internal(&["right_hand", "left_hand"], Projector::Weighted, 1500, |_, seen| {
-        vec![Mat::zeros(6, 1), &seen[1] * faer::Scale(-0.02)]
-    });
+    let lowest_two = run_internal(
+        &["right_hand", "left_hand"],
+        Projector::Weighted,
+        1500,
+        |_, seen| vec![Mat::zeros(6, 1), &seen[1] * faer::Scale(-0.02)],
+    );
     println!("two ports, weighted Π₁, wrench opposing the internal motion at port 2: lowest supplied energy {lowest_two:.3e} J");
-    assert!(lowest_two < -1e-3, "expected the second port to extract energy, got {lowest_two}");
+    assert!(
+        lowest_two < -1e-3,
+        "expected the second port to extract energy, got {lowest_two}"
+    );
     // With the paper's Moore-Penrose Π₁ and the anisotropic B, even the single port sees the
     // internal motion (J₁B⁻¹Π₁ᵀ ≠ 0), and the same strategy draws energy from it.
     let lowest_paper = run_internal(&["right_hand"], Projector::PaperEq14, 1500, |_, seen| {

@@ -2,6 +2,8 @@
 //! with 5 moving control points (STYLE.md habit 4). Counting is per thread, so the test harness's
 //! own threads do not disturb it.
 
+#![allow(clippy::unwrap_used)] // a failed unwrap in a test is a failed test
+
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
@@ -57,7 +59,9 @@ fn ten_thousand_steps_allocate_nothing() {
         for (i, tg) in targets.iter_mut().enumerate() {
             let d = 0.1 * (t * (1.0 + i as f64)).sin();
             tg.pose = Isometry3::from_parts(
-                Translation3::from(start[i].translation.vector + nalgebra::Vector3::new(d, 0.5 * d, 0.2 * d)),
+                Translation3::from(
+                    start[i].translation.vector + nalgebra::Vector3::new(d, 0.5 * d, 0.2 * d),
+                ),
                 UnitQuaternion::from_euler_angles(0.3 * d, 0.0, 0.0) * start[i].rotation,
             );
             tg.twist = Vec6::new(0.1, 0.05, 0.02, 0.03, 0.0, 0.0) * (t * (1.0 + i as f64)).cos();

@@ -1,6 +1,8 @@
 //! Properties of the step that could fail: RKMK4's observed order, rotations staying on SO(3) over
 //! 10^6 steps, bit-identical repeats, and the passivity of eq. 2 with its PD ports.
 
+#![allow(clippy::unwrap_used)] // a failed unwrap in a test is a failed test
+
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use service::anthropometry::{default_manikin, standing_configuration};
 use service::control::{joint_damping, Eq10Solver, JointDampingSpec, PointState, Target};
@@ -58,7 +60,9 @@ fn distance(model: &Model, a: &[f64], b: &[f64]) -> f64 {
                 for k in 0..3 {
                     d2 += (a[i + k] - b[i + k]).powi(2);
                 }
-                d2 += (quat_at(a, i + 3).inverse() * quat_at(b, i + 3)).angle().powi(2);
+                d2 += (quat_at(a, i + 3).inverse() * quat_at(b, i + 3))
+                    .angle()
+                    .powi(2);
             }
             _ => d2 += (a[i] - b[i]).powi(2),
         }
@@ -72,7 +76,10 @@ fn rkmk4_has_order_four() {
     let t_end = 0.064;
     let reference = run_to(0.000125, t_end);
     let steps = [0.008, 0.004, 0.002];
-    let errors: Vec<f64> = steps.iter().map(|&h| distance(&m, &run_to(h, t_end), &reference)).collect();
+    let errors: Vec<f64> = steps
+        .iter()
+        .map(|&h| distance(&m, &run_to(h, t_end), &reference))
+        .collect();
     for w in 0..steps.len() - 1 {
         let ratio = errors[w] / errors[w + 1];
         println!(
@@ -84,7 +91,10 @@ fn rkmk4_has_order_four() {
             ratio,
             ratio.log2()
         );
-        assert!((12.0..22.0).contains(&ratio), "halving the step divided the error by {ratio}, not about 16");
+        assert!(
+            (12.0..22.0).contains(&ratio),
+            "halving the step divided the error by {ratio}, not about 16"
+        );
     }
 }
 
@@ -118,11 +128,15 @@ fn rotations_stay_orthonormal_and_exact_over_a_million_steps() {
         };
         let qq = nalgebra::Quaternion::new(q[at], q[at + 1], q[at + 2], q[at + 3]);
         let r = UnitQuaternion::new_unchecked(qq).to_rotation_matrix();
-        let orth = (r.matrix().transpose() * r.matrix() - nalgebra::Matrix3::identity()).abs().max();
+        let orth = (r.matrix().transpose() * r.matrix() - nalgebra::Matrix3::identity())
+            .abs()
+            .max();
         worst_orth = worst_orth.max(orth);
         worst_exact = worst_exact.max((quat_at(&q, at).inverse() * exact).angle());
     }
-    println!("after {steps} steps: |RᵀR - I| max {worst_orth:.2e}, angle to exact {worst_exact:.2e} rad");
+    println!(
+        "after {steps} steps: |RᵀR - I| max {worst_orth:.2e}, angle to exact {worst_exact:.2e} rad"
+    );
     assert!(worst_orth < 1e-12);
     assert!(worst_exact < 1e-8);
 }
@@ -140,7 +154,12 @@ fn output_hash(perturb: f64) -> String {
         targets[2].twist = Vec6::new(0.1, 0.0, 0.0, 0.0, 0.0, 0.2) * (k as f64 * 0.01).sin();
         let out = c.step(&targets);
         for p in &out.points {
-            for x in p.wrench.iter().chain(p.twist.iter()).chain([p.energy_j, p.power_w].iter()) {
+            for x in p
+                .wrench
+                .iter()
+                .chain(p.twist.iter())
+                .chain([p.energy_j, p.power_w].iter())
+            {
                 hasher.update(x.to_le_bytes());
             }
         }
@@ -156,13 +175,21 @@ fn same_inputs_give_bit_identical_outputs() {
     let a = output_hash(0.0);
     let b = output_hash(0.0);
     assert_eq!(a, b);
-    assert_ne!(a, output_hash(1e-12), "the hash sees a 1e-12 m change of one target");
+    assert_ne!(
+        a,
+        output_hash(1e-12),
+        "the hash sees a 1e-12 m change of one target"
+    );
 }
 
 /// Eq. 2 with PD ports is passive: under random bounded external wrenches at the ports, the energy
 /// they supply, ∫ Σ W·V, never drops below minus the initial stored energy Σ ½ eᵀKe.
 fn stored(states: &[PointState], points: &[service::control::ControlPoint]) -> f64 {
-    states.iter().zip(points).map(|(s, p)| 0.5 * s.error.dot(&p.spec.stiffness.component_mul(&s.error))).sum()
+    states
+        .iter()
+        .zip(points)
+        .map(|(s, p)| 0.5 * s.error.dot(&p.spec.stiffness.component_mul(&s.error)))
+        .sum()
 }
 
 #[test]
@@ -175,7 +202,14 @@ fn eq2_with_pd_ports_is_passive_under_random_wrenches() {
         .map(|s| {
             let mut s = s.clone();
             // Isotropic rotational stiffness: ½ k |log(R_d Rᵀ)|² is then the spring's exact potential.
-            s.stiffness = Vec6::new(s.stiffness[0], s.stiffness[1], s.stiffness[2], 50.0, 50.0, 50.0);
+            s.stiffness = Vec6::new(
+                s.stiffness[0],
+                s.stiffness[1],
+                s.stiffness[2],
+                50.0,
+                50.0,
+                50.0,
+            );
             service::control::ControlPoint {
                 jacobian: PointJacobian::for_link(&m, m.link_index(&s.link).unwrap()),
                 spec: s,
@@ -183,7 +217,10 @@ fn eq2_with_pd_ports_is_passive_under_random_wrenches() {
         })
         .collect();
     let np = points.len();
-    let mut ext_jacs: Vec<PointJacobian> = points.iter().map(|p| PointJacobian::for_link(&m, p.jacobian.link)).collect();
+    let mut ext_jacs: Vec<PointJacobian> = points
+        .iter()
+        .map(|p| PointJacobian::for_link(&m, p.jacobian.link))
+        .collect();
     let b_a = joint_damping(&m, &JointDampingSpec::default());
     let mut solver = Eq10Solver::new(&m, b_a, None);
     let mut kin = Kinematics::new(&m);
@@ -205,7 +242,8 @@ fn eq2_with_pd_ports_is_passive_under_random_wrenches() {
                 let d = Vector3::new(rand(), rand(), rand()) * 0.1;
                 Target::hold(Isometry3::from_parts(
                     Translation3::from(pose.translation.vector + d),
-                    UnitQuaternion::from_scaled_axis(Vector3::new(rand(), rand(), rand()) * 0.3) * pose.rotation,
+                    UnitQuaternion::from_scaled_axis(Vector3::new(rand(), rand(), rand()) * 0.3)
+                        * pose.rotation,
                 ))
             })
             .collect();
@@ -221,7 +259,14 @@ fn eq2_with_pd_ports_is_passive_under_random_wrenches() {
         for k in 0..3000 {
             if k % 50 == 0 {
                 for w in wrenches.iter_mut() {
-                    *w = Vec6::new(rand() * 80.0, rand() * 80.0, rand() * 80.0, rand() * 8.0, rand() * 8.0, rand() * 8.0);
+                    *w = Vec6::new(
+                        rand() * 80.0,
+                        rand() * 80.0,
+                        rand() * 80.0,
+                        rand() * 8.0,
+                        rand() * 8.0,
+                        rand() * 8.0,
+                    );
                 }
             }
             rk.step(&m, &mut q, 1e-3, |qs, t, s, nu| {
@@ -232,8 +277,23 @@ fn eq2_with_pd_ports_is_passive_under_random_wrenches() {
                     kin.point_jacobian(&m, &p, jac);
                     jac.add_transpose_times(w, &mut tau);
                 }
-                solver.solve(&m, &kin, &mut points, &targets, t, &mut stage_states[s], Some(&tau), nu).unwrap();
-                stage_power[s] = ext_jacs.iter().zip(&wrenches).map(|(j, w)| w.dot(&j.twist(nu))).sum();
+                solver
+                    .solve(
+                        &m,
+                        &kin,
+                        &mut points,
+                        &targets,
+                        t,
+                        &mut stage_states[s],
+                        Some(&tau),
+                        nu,
+                    )
+                    .unwrap();
+                stage_power[s] = ext_jacs
+                    .iter()
+                    .zip(&wrenches)
+                    .map(|(j, w)| w.dot(&j.twist(nu)))
+                    .sum();
             });
             states.clone_from(&stage_states[0]);
             let h_now = stored(&states, &points);
@@ -242,15 +302,24 @@ fn eq2_with_pd_ports_is_passive_under_random_wrenches() {
             // so the dissipated energy is never negative.
             let dissipated = supplied - (h_now - h_start);
             worst_dissipated = worst_dissipated.min(dissipated);
-            supplied += 1e-3 * (stage_power[0] + 2.0 * stage_power[1] + 2.0 * stage_power[2] + stage_power[3]) / 6.0;
+            supplied += 1e-3
+                * (stage_power[0] + 2.0 * stage_power[1] + 2.0 * stage_power[2] + stage_power[3])
+                / 6.0;
             worst = worst.min(supplied);
         }
         let h0 = h0.unwrap();
         println!(
             "trial {trial}: initial stored energy {h0:.4} J, lowest supplied energy {worst:.4} J, lowest dissipated {worst_dissipated:.2e} J"
         );
-        assert!(worst_dissipated >= -1e-6, "trial {trial}: the ports created {worst_dissipated} J");
+        assert!(
+            worst_dissipated >= -1e-6,
+            "trial {trial}: the ports created {worst_dissipated} J"
+        );
         assert!(h0 > 0.0);
-        assert!(worst >= -h0 - 1e-6, "trial {trial}: supplied {worst} J below -H(0) = {}", -h0);
+        assert!(
+            worst >= -h0 - 1e-6,
+            "trial {trial}: supplied {worst} J below -H(0) = {}",
+            -h0
+        );
     }
 }
