@@ -270,6 +270,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         a.wake.clone(),
         s("--summary"),
         out.join("serve.json").display().to_string(),
+        // The floor, the workshop's table and wall, self-collision and joint limits.
+        s("--contacts"),
     ];
     let device_args = vec![
         s("device-sim"),

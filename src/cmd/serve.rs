@@ -104,12 +104,27 @@ pub struct Args {
     /// Print nothing but the summary.
     #[arg(long)]
     pub quiet: bool,
+    /// Run the contact and joint-limit stage (LCP) in the embedded workshop scene, or in --scene.
+    #[arg(long)]
+    pub contacts: bool,
+    /// Scene file (TOML, see README); implies --contacts.
+    #[arg(long, value_name = "FILE")]
+    pub scene: Option<std::path::PathBuf>,
 }
 
 /// The controller of a manikin at its initial configuration, with the default control points.
 pub fn controller(manikin: &ManikinArgs) -> anyhow::Result<Controller> {
+    controller_in(manikin, None)
+}
+
+/// [`controller`] with the constraint stage in `scene` (none: no constraints).
+pub fn controller_in(
+    manikin: &ManikinArgs,
+    scene: Option<service::scene::Scene>,
+) -> anyhow::Result<Controller> {
     let model = manikin.load()?;
     let mut config = StepConfig::default_for(&model);
+    config.constraints = scene.map(service::constraints::ConstraintConfig::with_scene);
     config.q0 = Some(manikin.initial_q(&model));
     Controller::new(model, config).context("building the controller")
 }
@@ -149,7 +164,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             )));
         }
     }
-    let controller = controller(&a.manikin)?;
+    let scene = match (&a.scene, a.contacts) {
+        (Some(path), _) => Some(
+            service::scene::Scene::from_file(path).map_err(|e| super::bad_input(e.to_string()))?,
+        ),
+        (None, true) => Some(service::scene::Scene::default_workshop()),
+        (None, false) => None,
+    };
+    let controller = controller_in(&a.manikin, scene)?;
     let pos = |x: f64| x.is_finite() && x > 0.0;
     if !(pos(a.max_force_rate)
         && pos(a.max_device_damping)

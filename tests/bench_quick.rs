@@ -1,0 +1,144 @@
+//! Smoke test of `manikin bench --quick`: it runs to the end, writes bench.json and bench.md with the
+//! expected keys and finite numbers, and leaves no shared-memory file behind. No timing is asserted:
+//! the figures of a quick run on a shared machine are not measurements.
+
+#![allow(clippy::unwrap_used)]
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+fn number(v: &Value, path: &str) -> f64 {
+    let mut x = v;
+    for k in path.split('.') {
+        x = match k.parse::<usize>() {
+            Ok(i) => &x[i],
+            Err(_) => &x[k],
+        };
+    }
+    let n = x
+        .as_f64()
+        .unwrap_or_else(|| panic!("{path} is not a number: {x}"));
+    assert!(n.is_finite(), "{path} = {n} is not finite");
+    n
+}
+
+fn all_finite(v: &Value, path: &str) {
+    match v {
+        Value::Number(n) => {
+            let f = n.as_f64().unwrap();
+            assert!(f.is_finite(), "{path} = {f}");
+        }
+        Value::Array(a) => a
+            .iter()
+            .enumerate()
+            .for_each(|(i, x)| all_finite(x, &format!("{path}.{i}"))),
+        Value::Object(o) => o
+            .iter()
+            .for_each(|(k, x)| all_finite(x, &format!("{path}.{k}"))),
+        _ => {}
+    }
+}
+
+#[test]
+fn quick_bench_writes_its_report() {
+    let dir = std::env::temp_dir().join(format!("manikin-bench-quick-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let prefix = format!("bq{}", std::process::id());
+    let mut child = Command::new(env!("CARGO_BIN_EXE_manikin"))
+        .args(["bench", "--quick", "--prefix", &prefix, "--out"])
+        .arg(&dir)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let end = Instant::now() + Duration::from_secs(300);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if Instant::now() > end {
+            let _ = child.kill();
+            panic!("manikin bench --quick did not finish within 300 s");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(status.success(), "manikin bench --quick failed: {status}");
+
+    let report: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("bench.json")).unwrap()).unwrap();
+    all_finite(&report, "bench");
+    assert_eq!(report["quick"], Value::Bool(true));
+    let steps = report["step"].as_array().unwrap();
+    assert_eq!(steps.len(), 3);
+    for (i, s) in steps.iter().enumerate() {
+        for k in ["p50", "p99", "max"] {
+            number(s, &format!("time_us.{k}"));
+        }
+        number(s, "iterations_mean");
+        number(s, "allocations");
+        let ins = &s["instructions_per_step"];
+        assert!(ins.is_null() || ins.as_f64().is_some(), "step.{i}: {ins}");
+    }
+    for (i, c) in [0, 16, 64].iter().enumerate() {
+        assert_eq!(number(&report, &format!("step.{i}.contacts")), *c as f64);
+    }
+    let floors = report["ipc"]["floor"].as_array().unwrap();
+    assert_eq!(floors.len(), 3);
+    for f in floors {
+        for k in ["p50", "p99", "p999", "max"] {
+            number(f, &format!("round_trip_us.{k}"));
+        }
+    }
+    let trips = report["ipc"]["round_trip"].as_array().unwrap();
+    let wakes: Vec<&str> = trips.iter().map(|t| t["wake"].as_str().unwrap()).collect();
+    assert_eq!(wakes, ["block", "poll", "spin-window"]);
+    for t in trips {
+        for k in ["p50", "p99", "p999", "max"] {
+            number(t, &format!("round_trip_us.{k}"));
+        }
+        number(t, "service_cpu_share");
+        number(t, "service_cpu_share_outside_steps");
+        number(t, "ratio_p50_vs_poll_floor");
+        number(t, "ratio_minus_tick_vs_poll_floor");
+    }
+    for part in ["bare", "service"] {
+        let runs = report["jitter"][part].as_array().unwrap();
+        assert_eq!(runs.len(), 2, "jitter.{part}");
+        for r in runs {
+            for k in ["p50", "p99", "p999", "max"] {
+                number(r, &format!("lateness_us.{k}"));
+            }
+            number(r, "ticks");
+        }
+    }
+    for r in report["jitter"]["service"].as_array().unwrap() {
+        number(r, "ratio_p99_vs_bare");
+        number(r, "late_over_quarter_period");
+    }
+    number(&report, "scaling.dof_exponent");
+    number(&report, "scaling.contacts_exponent");
+    assert!(report["scaling"]["dof"].as_array().unwrap().len() >= 5);
+    number(&report, "memory.service_rss_max_growth_kb");
+    number(&report, "memory.service_loop_allocations_total");
+    for g in report["goals"].as_array().unwrap() {
+        number(g, "measured");
+        assert!(g["met"].is_boolean());
+    }
+    let md = std::fs::read_to_string(dir.join("bench.md")).unwrap();
+    assert!(
+        md.contains("| contacts |") && md.contains("**Goals**"),
+        "{md}"
+    );
+
+    let left: Vec<String> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .filter(|n| n.starts_with(&prefix) && !n.ends_with(".global_mgmt"))
+        .collect();
+    assert!(left.is_empty(), "files left in /dev/shm: {left:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
