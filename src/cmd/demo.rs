@@ -410,14 +410,22 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         mass: 75.0,
     };
     let drilling = super::drill_report::write(&out, &embedded)?;
+    let live_min = report["port"]["energy_min_j"]
+        .as_f64()
+        .unwrap_or(f64::INFINITY);
     for key in [
         "guided",
         "unguided",
         "drill_tip_axis_distance_max_m",
         "lamp_aim_error_rms_deg",
+        "hand_table_min_clearance_m",
         "port_energy_min_j",
     ] {
         report[key] = drilling[key].clone();
+    }
+    // The lowest port energy of the live session and of the drilling runs.
+    if let Some(d) = report["port_energy_min_j"].as_f64() {
+        report["port_energy_min_j"] = json!(d.min(live_min));
     }
     report["drilling"] = drilling;
     std::fs::write(

@@ -72,6 +72,27 @@ pub fn write(dir: &Path, manikin: &ManikinArgs) -> anyhow::Result<Value> {
             },
         ],
     )?;
+    let (lean, table_top, clearance) = service::drilling::lean_on_table(&model, &q0)?;
+    line_plot(
+        &dir.join("fig9_hand_table.svg"),
+        "Fig. 9: the hand leaning on the table (target 10 cm into the top)",
+        "time (s)",
+        "height (m)",
+        &[
+            Series {
+                name: "hand",
+                points: lean.iter().map(|s| (s.t_s, s.hand_z_m)).collect(),
+            },
+            Series {
+                name: "hand target",
+                points: lean.iter().map(|s| (s.t_s, s.target_z_m)).collect(),
+            },
+            Series {
+                name: "table top",
+                points: lean.iter().map(|s| (s.t_s, table_top)).collect(),
+            },
+        ],
+    )?;
     let figs = |r: &DrillingRun| {
         let f = r.figures;
         json!({
@@ -90,7 +111,8 @@ pub fn write(dir: &Path, manikin: &ManikinArgs) -> anyhow::Result<Value> {
         "drill_tip_axis_distance_max_m": guided.figures.drill_tip_axis_distance_max_m,
         "lamp_aim_error_rms_deg": guided.figures.lamp_aim_error_rms_deg,
         "port_energy_min_j": free.figures.port_energy_min_j.min(guided.figures.port_energy_min_j),
-        "plots": ["fig7_drill_angle.svg", "drill_tip_axis.svg", "lamp_aim.svg"],
+        "hand_table_min_clearance_m": clearance,
+        "plots": ["fig7_drill_angle.svg", "drill_tip_axis.svg", "lamp_aim.svg", "fig9_hand_table.svg"],
         "scenario": "in-process run of the same step (service::drilling), guides off then on, seed 2005",
     }))
 }

@@ -55,3 +55,22 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
     );
     assert!(guided.samples.iter().all(|s| s.drill_angle_deg.is_finite()));
 }
+
+#[test]
+fn fig9_the_hand_leans_on_the_workshop_table_without_entering_it() {
+    let m = default_manikin(1.75, 75.0).unwrap();
+    let q0 = standing_configuration(&m, 1.75);
+    let (samples, top, clearance) = service::drilling::lean_on_table(&m, &q0).unwrap();
+    let lowest = samples
+        .iter()
+        .map(|s| s.target_z_m)
+        .fold(f64::MAX, f64::min);
+    println!("table top {top:.3} m, target down to {lowest:.3} m, min hand-table clearance {clearance:.4} m");
+    assert!(lowest < top - 0.09, "the target goes 10 cm into the top");
+    assert!(clearance.is_finite(), "the hand reached the table");
+    assert!(
+        clearance > -1e-3,
+        "the hand entered the table by {} m",
+        -clearance
+    );
+}
