@@ -12,7 +12,7 @@ use nalgebra::{Isometry3, Translation3, Vector3};
 use service::anthropometry::{default_manikin, standing_configuration};
 use service::kinematics::{Kinematics, PointJacobian};
 use service::math::Vec6;
-use service::model::{JointKind, JointLimits, JointSpec, LinkSpec, Model, SkinShape};
+use service::model::Model;
 use service::step::{Controller, StepConfig, Target};
 
 fn summary(h: &Histogram<u64>) -> String {
@@ -38,66 +38,8 @@ fn time<F: FnMut()>(n: usize, mut f: F) -> Histogram<u64> {
     h
 }
 
-/// A synthetic manikin: a floating root and `branches` chains of 3 revolute joints (axes x, y, z)
-/// each, `1 + 3·branches` links deep chains of 0.1 m; dof = 6 + 3·branches·depth.
 fn synthetic(branches: usize, depth: usize) -> Model {
-    let mut links = vec![LinkSpec {
-        name: "root".into(),
-        mass: 10.0,
-        com: Vector3::zeros(),
-        skin: vec![],
-    }];
-    let mut joints = vec![];
-    for b in 0..branches {
-        let mut parent = "root".to_string();
-        for d in 0..depth * 3 {
-            let name = format!("b{b}_{d}");
-            links.push(LinkSpec {
-                name: name.clone(),
-                mass: 1.0,
-                com: Vector3::new(0.05, 0.0, 0.0),
-                skin: vec![SkinShape::Sphere {
-                    center: Vector3::zeros(),
-                    radius: 0.02,
-                }],
-            });
-            let angle = b as f64 * 0.7;
-            let off = if d == 0 {
-                Vector3::new(angle.cos() * 0.1, angle.sin() * 0.1, 0.0)
-            } else {
-                Vector3::new(0.1, 0.0, 0.0)
-            };
-            joints.push(JointSpec {
-                name: format!("j{b}_{d}"),
-                kind: JointKind::Revolute {
-                    axis: Vector3::ith(d % 3, 1.0),
-                },
-                parent: parent.clone(),
-                child: name.clone(),
-                origin: Isometry3::from_parts(Translation3::from(off), Default::default()),
-                limits: JointLimits::None,
-            });
-            parent = name;
-        }
-    }
-    links.insert(
-        0,
-        LinkSpec {
-            name: "world".into(),
-            mass: 0.0,
-            com: Vector3::zeros(),
-            skin: vec![],
-        },
-    );
-    joints.push(JointSpec {
-        name: "root".into(),
-        kind: JointKind::Floating,
-        parent: "world".into(),
-        child: "root".into(),
-        origin: Isometry3::identity(),
-        limits: JointLimits::None,
-    });
-    Model::new("synthetic", links, joints).unwrap()
+    service::model::synthetic_tree(branches, depth).unwrap()
 }
 
 fn step_histogram(model: Model, q0: Vec<f64>, points: StepConfig, n: usize) -> Histogram<u64> {

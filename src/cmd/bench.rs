@@ -30,7 +30,7 @@ use serde_json::{json, Value};
 use service::anthropometry::{default_manikin, standing_configuration};
 use service::control::ControlPointSpec;
 use service::math::Vec6;
-use service::model::{JointKind, JointLimits, JointSpec, LinkSpec, Model, SkinShape};
+use service::model::Model;
 use service::runloop;
 use service::step::{ConstraintConfig, Controller, StepConfig, Target};
 use shm_types::{AvatarState, DeviceState, Diagnostics, WrenchCommand};
@@ -356,64 +356,9 @@ fn instructions_per_step(exe: &Path, out: &Path, steps: u64, contacts: usize) ->
 // ---------------------------------------------------------------------------------------------
 // Scaling
 
-/// A synthetic manikin as in benches/step.rs: a floating root and `branches` chains of `3·depth`
-/// revolute joints; dof = 6 + 3·branches·depth.
+/// The synthetic trees of `service::model::synthetic_tree`.
 fn synthetic(branches: usize, depth: usize) -> anyhow::Result<Model> {
-    let mut links = vec![
-        LinkSpec {
-            name: "world".into(),
-            mass: 0.0,
-            com: Vector3::zeros(),
-            skin: vec![],
-        },
-        LinkSpec {
-            name: "root".into(),
-            mass: 10.0,
-            com: Vector3::zeros(),
-            skin: vec![],
-        },
-    ];
-    let mut joints = vec![JointSpec {
-        name: "root".into(),
-        kind: JointKind::Floating,
-        parent: "world".into(),
-        child: "root".into(),
-        origin: Isometry3::identity(),
-        limits: JointLimits::None,
-    }];
-    for b in 0..branches {
-        let mut parent = "root".to_string();
-        for d in 0..depth * 3 {
-            let name = format!("b{b}_{d}");
-            links.push(LinkSpec {
-                name: name.clone(),
-                mass: 1.0,
-                com: Vector3::new(0.05, 0.0, 0.0),
-                skin: vec![SkinShape::Sphere {
-                    center: Vector3::zeros(),
-                    radius: 0.02,
-                }],
-            });
-            let angle = b as f64 * 0.7;
-            let off = if d == 0 {
-                Vector3::new(angle.cos() * 0.1, angle.sin() * 0.1, 0.0)
-            } else {
-                Vector3::new(0.1, 0.0, 0.0)
-            };
-            joints.push(JointSpec {
-                name: format!("j{b}_{d}"),
-                kind: JointKind::Revolute {
-                    axis: Vector3::ith(d % 3, 1.0),
-                },
-                parent: parent.clone(),
-                child: name.clone(),
-                origin: Isometry3::from_parts(Translation3::from(off), Default::default()),
-                limits: JointLimits::None,
-            });
-            parent = name;
-        }
-    }
-    Model::new("synthetic", links, joints).map_err(|e| anyhow!("synthetic model: {e:?}"))
+    service::model::synthetic_tree(branches, depth).map_err(|e| anyhow!("synthetic model: {e}"))
 }
 
 /// Five control points on a synthetic tree: the chain tips, then points further up the chains.

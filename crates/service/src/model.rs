@@ -593,3 +593,64 @@ fn normalise_axis(j: &JointSpec) -> Result<JointKind, ModelError> {
         k => k,
     })
 }
+
+/// A synthetic manikin for scaling studies (benchmarks): a floating root `root` (10 kg) and
+/// `branches` chains of `3·depth` revolute joints (axes x, y, z in turn), links `b{branch}_{k}` of
+/// 1 kg and 0.1 m with a sphere skin. Degrees of freedom: `6 + 3·branches·depth`.
+pub fn synthetic_tree(branches: usize, depth: usize) -> Result<Model, ModelError> {
+    let mut links = vec![
+        LinkSpec {
+            name: "world".into(),
+            mass: 0.0,
+            com: Vector3::zeros(),
+            skin: vec![],
+        },
+        LinkSpec {
+            name: "root".into(),
+            mass: 10.0,
+            com: Vector3::zeros(),
+            skin: vec![],
+        },
+    ];
+    let mut joints = vec![JointSpec {
+        name: "root".into(),
+        kind: JointKind::Floating,
+        parent: "world".into(),
+        child: "root".into(),
+        origin: Isometry3::identity(),
+        limits: JointLimits::None,
+    }];
+    for b in 0..branches {
+        let mut parent = "root".to_string();
+        for d in 0..depth * 3 {
+            let name = format!("b{b}_{d}");
+            links.push(LinkSpec {
+                name: name.clone(),
+                mass: 1.0,
+                com: Vector3::new(0.05, 0.0, 0.0),
+                skin: vec![SkinShape::Sphere {
+                    center: Vector3::zeros(),
+                    radius: 0.02,
+                }],
+            });
+            let angle = b as f64 * 0.7;
+            let off = if d == 0 {
+                Vector3::new(angle.cos() * 0.1, angle.sin() * 0.1, 0.0)
+            } else {
+                Vector3::new(0.1, 0.0, 0.0)
+            };
+            joints.push(JointSpec {
+                name: format!("j{b}_{d}"),
+                kind: JointKind::Revolute {
+                    axis: Vector3::ith(d % 3, 1.0),
+                },
+                parent: parent.clone(),
+                child: name.clone(),
+                origin: Isometry3::from_parts(Translation3::from(off), UnitQuaternion::identity()),
+                limits: JointLimits::None,
+            });
+            parent = name;
+        }
+    }
+    Model::new("synthetic", links, joints)
+}
