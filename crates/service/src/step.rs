@@ -36,6 +36,8 @@ pub struct StepConfig {
     pub q0: Option<Vec<f64>>,
     /// Contacts, self-collision and joint limits (paper §II-B.2); `None` leaves the manikin free.
     pub constraints: Option<ConstraintConfig>,
+    /// The projected rest-posture potential of eq. 12-14; `None` (the paper's default) for none.
+    pub rest_posture: Option<crate::control::RestPosture>,
 }
 
 impl StepConfig {
@@ -80,6 +82,7 @@ impl StepConfig {
             gravity: None,
             q0: None,
             constraints: None,
+            rest_posture: None,
         }
     }
 
@@ -157,6 +160,7 @@ pub struct Controller {
     /// Per stage and point, what eq. 10 found.
     stage_states: [Vec<PointState>; 4],
     constraints: Option<ConstraintStage>,
+    rest: Option<crate::control::RestPostureStage>,
     outputs: StepOutputs,
 }
 
@@ -199,7 +203,20 @@ impl Controller {
             .constraints
             .as_ref()
             .map(|cc| ConstraintStage::new(&model, cc.clone()));
+        if let Some(r) = &config.rest_posture {
+            if r.q_rest.len() != model.nq || !r.alpha.is_finite() || !r.stiffness.is_finite() {
+                return Err(StepError::BadQ0 {
+                    got: r.q_rest.len(),
+                    want: model.nq,
+                });
+            }
+        }
+        let rest = config
+            .rest_posture
+            .clone()
+            .map(|r| crate::control::RestPostureStage::new(&model, &points, r));
         let mut c = Controller {
+            rest,
             kin: Kinematics::new(&model),
             names: config
                 .control_points
@@ -307,6 +324,7 @@ impl Controller {
             outputs,
             config,
             constraints,
+            rest,
             ..
         } = self;
         let mut failed = false;
@@ -318,6 +336,10 @@ impl Controller {
             if stage == 0 {
                 outputs.link_poses.copy_from_slice(&kin.link_poses);
             }
+            let internal = match rest.as_mut() {
+                Some(r) => Some(r.torque(model, kin, qs, points, targets, &solver.joint_damping)),
+                None => None,
+            };
             if solver
                 .solve(
                     model,
@@ -326,7 +348,7 @@ impl Controller {
                     targets,
                     tau,
                     &mut stage_states[stage],
-                    None,
+                    internal,
                     nu,
                 )
                 .is_err()

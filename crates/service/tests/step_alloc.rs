@@ -77,3 +77,65 @@ fn ten_thousand_steps_allocate_nothing() {
     drop(v);
     assert!(counts().0 > after.0, "the counting allocator counts");
 }
+
+/// The rest-posture potential of eq. 12-14 as a step option: with only the right hand held, the
+/// posture drifts towards rest in the hand's null space (the hand stays put) and the tick still
+/// allocates nothing.
+#[test]
+fn rest_posture_moves_in_the_null_space_and_allocates_nothing() {
+    use service::control::{NullSpaceProjection, RestPosture};
+    let model = default_manikin(1.75, 75.0).unwrap();
+    let q_rest = standing_configuration(&model, 1.75);
+    let mut q0 = q_rest.clone();
+    for j in &model.joints {
+        if j.kind.is_scalar() {
+            q0[j.q_index] += 0.2;
+        }
+    }
+    let run = |alpha: f64| {
+        let mut config = StepConfig::default_for(&model);
+        config.q0 = Some(q0.clone());
+        config.rest_posture = Some(RestPosture {
+            alpha,
+            stiffness: 20.0,
+            q_rest: q_rest.clone(),
+            projection: NullSpaceProjection::Weighted,
+        });
+        let mut c = Controller::new(model.clone(), config).unwrap();
+        let hand = c
+            .point_names()
+            .iter()
+            .position(|n| n == "right_hand")
+            .unwrap();
+        let mut targets: Vec<Target> = (0..c.point_names().len()).map(|_| Target::off()).collect();
+        targets[hand] = Target::hold(c.point_pose(hand));
+        let before = counts();
+        let mut worst_hand = 0.0f64;
+        for _ in 0..2000 {
+            let out = c.step(&targets);
+            assert!(!out.nonfinite);
+            worst_hand = worst_hand.max(out.points[hand].error_m);
+        }
+        let allocs = counts().0 - before.0;
+        let dist: f64 = model
+            .joints
+            .iter()
+            .filter(|j| j.kind.is_scalar())
+            .map(|j| (c.q()[j.q_index] - q_rest[j.q_index]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        (dist, worst_hand, allocs)
+    };
+    let (d_off, _, _) = run(0.0);
+    let (d_on, hand_err, allocs) = run(1.0);
+    println!("distance to rest: {d_off:.4} (alpha 0) -> {d_on:.4} (alpha 1); hand error max {hand_err:.2e} m");
+    assert_eq!(allocs, 0, "allocations with the rest posture on");
+    assert!(
+        d_on < 0.8 * d_off,
+        "the posture did not move towards rest: {d_on} vs {d_off}"
+    );
+    assert!(
+        hand_err < 2e-3,
+        "the internal potential moved the held hand by {hand_err} m"
+    );
+}
