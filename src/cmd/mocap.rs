@@ -22,9 +22,9 @@ use client::bvh::Units;
 use client::clock::{monotonic_ns, sleep_until_ns};
 use client::mocap::{LiveInput, Playback};
 use client::motion::{self, Motion, PointMap, Pose, POINTS};
-use client::retarget::{self, lowest_skin_z, Feasibility, FeasibilityConfig, Retarget};
+use client::retarget::{self, Feasibility, FeasibilityConfig, Retarget};
 use client::{Domain, MocapSource, Reader};
-use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Vector3};
 use service::step::{Controller, StepConfig};
 use shm_types::{point, topology, AvatarState, TrackedPoint};
 
@@ -254,21 +254,6 @@ fn run_scripted(a: &Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Height of the highest skin point (m), as `manikin replay` measures the stature.
-fn top_of(model: &service::model::Model, poses: &[Pose]) -> f64 {
-    let flip = Pose::from_parts(
-        nalgebra::Translation3::identity(),
-        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
-    );
-    let flipped: Vec<Pose> = poses.iter().map(|p| flip * p).collect();
-    let top = -lowest_skin_z(model, &flipped);
-    if top.is_finite() {
-        top
-    } else {
-        poses.iter().map(|p| p.translation.z).fold(0.0, f64::max)
-    }
-}
-
 /// The file, mapped and retargeted to the manikin as the service starts it.
 fn playback(a: &Args, file: &std::path::Path) -> anyhow::Result<Playback> {
     let units = Units::parse(&a.units).ok_or_else(|| {
@@ -301,7 +286,7 @@ fn playback(a: &Args, file: &std::path::Path) -> anyhow::Result<Playback> {
     config.q0 = Some(q0);
     let ctl = Controller::new(model, config).map_err(|e| bad_input(e.to_string()))?;
     let start: [Option<Pose>; 6] = std::array::from_fn(|i| index[i].map(|k| ctl.point_pose(k)));
-    let stature = top_of(ctl.model(), &ctl.outputs().link_poses);
+    let stature = client::retarget::highest_skin_z(ctl.model(), &ctl.outputs().link_poses);
     let skins = std::array::from_fn(|i| {
         point_links[i]
             .zip(index[i])

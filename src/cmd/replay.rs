@@ -243,21 +243,6 @@ fn stand_urdf(model: &Model, point_links: &[Option<usize>; 6]) -> anyhow::Result
     Ok(q)
 }
 
-/// Height of the highest skin point (m).
-fn top_of(model: &Model, poses: &[Pose]) -> f64 {
-    let flip = Pose::from_parts(
-        nalgebra::Translation3::identity(),
-        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
-    );
-    let flipped: Vec<Pose> = poses.iter().map(|p| flip * p).collect();
-    let top = -lowest_skin_z(model, &flipped);
-    if top.is_finite() {
-        top
-    } else {
-        poses.iter().map(|p| p.translation.z).fold(0.0, f64::max)
-    }
-}
-
 /// Horizontal speed of the material point `at` of a body moving with `twist` (world-aligned at
 /// `pose`'s origin).
 fn contact_speed(twist: &service::math::Vec6, pose: &Pose, at: &Vector3<f64>) -> f64 {
@@ -371,7 +356,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let dt = config.dt;
     let mut ctl = Controller::new(model, config).map_err(|e| bad_input(e.to_string()))?;
     let start: [Option<Pose>; 6] = std::array::from_fn(|i| index[i].map(|k| ctl.point_pose(k)));
-    let stature = top_of(ctl.model(), &ctl.outputs().link_poses);
+    let stature = client::retarget::highest_skin_z(ctl.model(), &ctl.outputs().link_poses);
     let skins = std::array::from_fn(|i| {
         point_links[i]
             .zip(index[i])

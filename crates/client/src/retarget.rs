@@ -241,6 +241,22 @@ pub fn link_lowest_point(link: &Link, pose: &Pose) -> Option<Vector3<f64>> {
         .min_by(|a, b| a.z.total_cmp(&b.z))
 }
 
+/// Height of the highest skin point (m) at `poses`, the stature the replay and the bridge measure
+/// (the highest link origin when there is no skin).
+pub fn highest_skin_z(model: &Model, poses: &[Pose]) -> f64 {
+    let flip = Pose::from_parts(
+        Translation3::identity(),
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+    );
+    let flipped: Vec<Pose> = poses.iter().map(|p| flip * p).collect();
+    let top = -lowest_skin_z(model, &flipped);
+    if top.is_finite() {
+        top
+    } else {
+        poses.iter().map(|p| p.translation.z).fold(0.0, f64::max)
+    }
+}
+
 /// Lowest skin height of every link at `poses` (m; +inf without skin).
 pub fn lowest_skin_z(model: &Model, poses: &[Pose]) -> f64 {
     model
