@@ -1,33 +1,6 @@
 //! `CLOCK_MONOTONIC` in nanoseconds (the timestamp clock of every sample) and absolute sleeps on it.
 
-/// Now, in `CLOCK_MONOTONIC` nanoseconds.
-pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
-
-/// Sleeps until the absolute `CLOCK_MONOTONIC` time `deadline_ns` (returns at once if it passed).
-/// A signal ends the sleep early; callers re-check their deadline and their stop flag.
-pub fn sleep_until_ns(deadline_ns: u64) {
-    let ts = libc::timespec {
-        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
-        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
-    };
-    // SAFETY: `ts` is a valid timespec; the remaining-time pointer may be null with TIMER_ABSTIME.
-    unsafe {
-        libc::clock_nanosleep(
-            libc::CLOCK_MONOTONIC,
-            libc::TIMER_ABSTIME,
-            &ts,
-            core::ptr::null_mut(),
-        )
-    };
-}
+pub use service::runloop::{monotonic_ns, sleep_until_ns};
 
 /// Sleeps until `deadline_ns - spin_ns`, then spins to `deadline_ns`; returns the wake-up time.
 pub fn sleep_then_spin_until_ns(deadline_ns: u64, spin_ns: u64) -> u64 {

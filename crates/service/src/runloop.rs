@@ -46,7 +46,9 @@ pub fn monotonic_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
-fn sleep_until_ns(deadline_ns: u64) {
+/// Sleeps until the absolute `CLOCK_MONOTONIC` time `deadline_ns` (at once if it passed); a
+/// signal ends the sleep early, callers re-check their deadline and stop flag.
+pub fn sleep_until_ns(deadline_ns: u64) {
     let ts = libc::timespec {
         tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
         tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
