@@ -13,6 +13,7 @@ pub mod integrate;
 pub mod kinematics;
 pub mod lcp;
 pub mod math;
+pub mod mocap_targets;
 pub mod model;
 pub mod ports;
 pub mod projections;

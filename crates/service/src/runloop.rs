@@ -20,7 +20,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 
 use hdrhistogram::Histogram;
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use nalgebra::Isometry3;
 use shm_types::validate::{self, SequenceTracker};
 use shm_types::{
     clock_mode, command_flags, point, point_flags, wake_mode, DeviceState, Diagnostics, MocapFrame,
@@ -28,8 +28,9 @@ use shm_types::{
 };
 
 use crate::haptic::{HapticPort, PortConfig};
-use crate::math::Vec6;
+use crate::mocap_targets::{MocapTargets, MocapTiming, Phase};
 use crate::ports::{self, Ports, PortsError};
+use crate::step::Feasibility;
 use crate::step::{Controller, Target};
 
 // ---------------------------------------------------------------------------------------------
@@ -259,8 +260,11 @@ pub struct RunConfig {
     pub count_allocations: bool,
     /// A device whose last valid state is older than this releases the hand (weight 0).
     pub device_timeout: Duration,
-    /// Mocap older than this counts as disconnected (its last targets are held).
+    /// Mocap older than this counts as disconnected: its targets hold and fade out.
     pub mocap_timeout: Duration,
+    /// How long the mocap targets take to fade out after the timeout, or in at the first frame
+    /// (their weight ramps, so the commanded force does not jump).
+    pub mocap_fade: Duration,
 }
 
 impl Default for RunConfig {
@@ -281,6 +285,7 @@ impl Default for RunConfig {
             count_allocations: false,
             device_timeout: Duration::from_millis(100),
             mocap_timeout: Duration::from_millis(500),
+            mocap_fade: Duration::from_millis(300),
         }
     }
 }
@@ -437,12 +442,24 @@ fn to_shm(p: &Isometry3<f64>) -> Pose {
     }
 }
 
-fn from_shm(p: &Pose) -> Isometry3<f64> {
-    let [x, y, z, w] = p.rotation_xyzw;
-    Isometry3::from_parts(
-        Translation3::new(p.position_m[0], p.position_m[1], p.position_m[2]),
-        UnitQuaternion::new_normalize(Quaternion::new(w, x, y, z)),
-    )
+/// [`point_flags`] of one control point after a step: active, infeasible with its reason, and
+/// whether its mocap target is held (no frame for over a period).
+fn point_state_flags(weight: f64, feasibility: Feasibility, held: bool) -> u32 {
+    let mut f = 0;
+    if weight > 0.0 {
+        f |= point_flags::ACTIVE;
+        if held {
+            f |= point_flags::HELD;
+        }
+    }
+    f | match feasibility {
+        Feasibility::Feasible => 0,
+        Feasibility::BlockedByContact => point_flags::INFEASIBLE | point_flags::REASON_CONTACT,
+        Feasibility::BlockedByJointLimit => {
+            point_flags::INFEASIBLE | point_flags::REASON_JOINT_LIMIT
+        }
+        Feasibility::OutOfReach => point_flags::INFEASIBLE | point_flags::REASON_REACH,
+    }
 }
 
 fn percentiles(h: &Histogram<u64>) -> Percentiles {
@@ -479,7 +496,8 @@ struct Loop {
     device: Option<(DeviceState, u64)>,
     /// The haptic port (guard, calibration, command shaping, passivity).
     port: HapticPort,
-    mocap: Option<(MocapFrame, u64)>,
+    /// The two newest mocap frames: targets between frames, hold and fade (see `mocap_targets`).
+    mocap: MocapTargets,
     device_seq: SequenceTracker,
     mocap_seq: SequenceTracker,
     rejected: RejectCounts,
@@ -544,7 +562,10 @@ impl Loop {
             hand,
             device: None,
             port: HapticPort::new(haptic),
-            mocap: None,
+            mocap: MocapTargets::new(MocapTiming {
+                timeout_ns: config.mocap_timeout.as_nanos() as u64,
+                fade_ns: config.mocap_fade.as_nanos() as u64,
+            }),
             device_seq: SequenceTracker::new(),
             mocap_seq: SequenceTracker::new(),
             rejected: RejectCounts::default(),
@@ -604,7 +625,7 @@ impl Loop {
         match validate::mocap_frame(f).and_then(|()| self.mocap_seq.check(f.session, f.seq)) {
             Ok(()) => {
                 self.mocap_seq.commit(f.session, f.seq);
-                self.mocap = Some((*f, now));
+                self.mocap.push(f, now);
             }
             Err(why) => self.rejected.count(why),
         }
@@ -629,18 +650,12 @@ impl Loop {
     fn tick(&mut self, tick_start_ns: u64, device_rejected: bool) {
         let now = tick_start_ns;
         let device_fresh = self.device_fresh(now);
+        self.mocap.update(now);
         for (i, t) in self.targets.iter_mut().enumerate() {
-            *t = Target::off();
-            if let Some((f, _)) = &self.mocap {
-                let id = self.point_ids[i];
-                if let Some(p) = f.points[..f.count as usize].iter().find(|p| p.point == id) {
-                    *t = Target {
-                        pose: from_shm(&p.pose),
-                        twist: Vec6::from_column_slice(&p.twist),
-                        weight: p.weight,
-                    };
-                }
-            }
+            *t = self
+                .mocap
+                .target(self.point_ids[i], now)
+                .unwrap_or_else(Target::off);
             if Some(i) == self.hand && device_fresh {
                 if let Some((target, _)) = self.port.target() {
                     *t = target;
@@ -652,7 +667,7 @@ impl Loop {
             self.nonfinite_outputs += 1;
         }
         let device_seq = self.device.map_or(0, |(d, _)| d.seq);
-        let mocap_seq = self.mocap.map_or(0, |(f, _)| f.seq);
+        let mocap_seq = self.mocap.newest().map_or(0, |f| f.seq);
 
         // The haptic port: minus the coupling wrench on the manikin's hand in the device frame,
         // saturated, rate-limited, with the passivity controller's damping; zero with the reason
@@ -702,6 +717,7 @@ impl Loop {
         self.avatar_seq += 1;
         let (seq, session, point_ids) = (self.avatar_seq, self.session, &self.point_ids);
         let targets = &self.targets;
+        let held = self.mocap.phase(now) == Phase::Holding;
         let published = self.ports.publish_avatar(|a| {
             a.seq = seq;
             a.timestamp_ns = tick_start_ns;
@@ -717,11 +733,7 @@ impl Loop {
             a.point_count = out.points.len() as u32;
             for (i, (dst, p)) in a.points.iter_mut().zip(out.points.iter()).enumerate() {
                 dst.point = point_ids[i];
-                dst.flags = if targets[i].weight > 0.0 {
-                    point_flags::ACTIVE
-                } else {
-                    0
-                };
+                dst.flags = point_state_flags(targets[i].weight, p.feasibility, held);
                 dst.pose = to_shm(&p.pose);
                 dst.twist.copy_from_slice(p.twist.as_slice());
                 dst.wrench.copy_from_slice(p.wrench.as_slice());
@@ -807,7 +819,7 @@ impl Loop {
             },
             dead_nodes_cleaned: self.dead_nodes.load(Ordering::Relaxed),
             device_seq: self.device.map_or(0, |(d, _)| d.seq),
-            mocap_seq: self.mocap.map_or(0, |(f, _)| f.seq),
+            mocap_seq: self.mocap.newest().map_or(0, |f| f.seq),
             port_energy_j,
             cpu_share,
             passivity_energy_j: self.port.observer.energy_j,
@@ -822,9 +834,7 @@ impl Loop {
             device_teleports: self.port.stats.teleports,
             device_second_publisher: self.port.stats.second_publisher,
             device_connected: u8::from(self.device_fresh(now)),
-            mocap_connected: u8::from(self.mocap.is_some_and(|(_, rx)| {
-                now.saturating_sub(rx) < self.config.mocap_timeout.as_nanos() as u64
-            })),
+            mocap_connected: u8::from(self.mocap.connected(now)),
             memory_locked: u8::from(self.realtime.memory_locked),
             realtime_scheduling: u8::from(self.realtime.realtime_scheduling),
             reserved: 0,
@@ -943,7 +953,7 @@ impl Loop {
         c.session = self.session;
         c.device_seq = self.device.map_or(0, |(d, _)| d.seq);
         c.device_session = self.device.map_or(0, |(d, _)| d.session);
-        c.mocap_seq = self.mocap.map_or(0, |(f, _)| f.seq);
+        c.mocap_seq = self.mocap.newest().map_or(0, |f| f.seq);
         c.step_index = self.controller.outputs().step_index;
         if self.ports.publish_command(&c).is_err() {
             self.port_errors += 1;
@@ -1055,6 +1065,8 @@ impl Prepared {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::mocap_targets::pose_from_wire;
+    use nalgebra::{Translation3, UnitQuaternion};
 
     #[test]
     fn poses_convert_both_ways() {
@@ -1062,7 +1074,7 @@ mod tests {
             Translation3::new(1.0, 2.0, 3.0),
             UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3),
         );
-        let back = from_shm(&to_shm(&p));
+        let back = pose_from_wire(&to_shm(&p));
         assert!((back.translation.vector - p.translation.vector).norm() < 1e-12);
         assert!(back.rotation.angle_to(&p.rotation) < 1e-12);
     }

@@ -317,6 +317,31 @@ impl Default for WrenchCommand {
 pub mod point_flags {
     /// The point had a target with weight > 0 this step.
     pub const ACTIVE: u32 = 1;
+    /// The point's error has stayed above the infeasibility thresholds for longer than the set
+    /// time (the service's constraint configuration); one `REASON_*` bit says why.
+    pub const INFEASIBLE: u32 = 2;
+    /// Infeasible: a contact on the point's chain pushes back (scene or self-collision).
+    pub const REASON_CONTACT: u32 = 4;
+    /// Infeasible: a joint of the point's chain sits at its limit.
+    pub const REASON_JOINT_LIMIT: u32 = 8;
+    /// Infeasible: neither, the target is beyond reach.
+    pub const REASON_REACH: u32 = 16;
+    /// The point's mocap target is held: no frame for more than a frame period (it fades out
+    /// after the service's mocap timeout).
+    pub const HELD: u32 = 32;
+
+    /// The reason of an infeasible point as a word (`None` when feasible).
+    pub fn reason(flags: u32) -> Option<&'static str> {
+        if flags & INFEASIBLE == 0 {
+            None
+        } else if flags & REASON_CONTACT != 0 {
+            Some("contact")
+        } else if flags & REASON_JOINT_LIMIT != 0 {
+            Some("joint_limit")
+        } else {
+            Some("reach")
+        }
+    }
 }
 
 /// One control point of the manikin after a step.
