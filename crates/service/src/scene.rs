@@ -128,7 +128,7 @@ struct RawTarget {
     normal: Option<Spanned<[f64; 3]>>,
 }
 
-fn line_of(text: &str, offset: usize) -> usize {
+pub(crate) fn line_of(text: &str, offset: usize) -> usize {
     text.as_bytes()
         .iter()
         .take(offset)
@@ -138,7 +138,7 @@ fn line_of(text: &str, offset: usize) -> usize {
 }
 
 /// The field a toml error message names (serde reports `unknown field `x``, `missing field `x``).
-fn field_of_message(message: &str) -> String {
+pub(crate) fn field_of_message(message: &str) -> String {
     for key in ["unknown field `", "missing field `", "duplicate key `"] {
         if let Some(rest) = message.split(key).nth(1) {
             if let Some(name) = rest.split('`').next() {
