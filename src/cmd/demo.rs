@@ -35,6 +35,10 @@ pub struct Args {
     /// No live status line.
     #[arg(long)]
     pub quiet: bool,
+    /// Drilling scenario file (TOML: hole, per control point tool, skin and guides); default: the
+    /// embedded `default_drilling.toml`.
+    #[arg(long, value_name = "FILE")]
+    pub scenario: Option<PathBuf>,
 }
 
 /// Children that are stopped (SIGINT, then SIGKILL after a grace period) when dropped.
@@ -253,6 +257,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             a.wake
         )));
     }
+    // The drilling scenario is read first: a bad file is refused before any process starts.
+    let scenario = match &a.scenario {
+        Some(path) => service::drilling::DrillingScenario::from_file(path),
+        None => service::drilling::DrillingScenario::default_drilling(),
+    }
+    .map_err(|e| bad_input(e.to_string()))?;
     let domain = Domain::new(&a.prefix).map_err(|e| bad_input(e.to_string()))?;
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("creating the report folder {}", a.out.display()))?;
@@ -409,7 +419,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         stature: 1.75,
         mass: 75.0,
     };
-    let drilling = super::drill_report::write(&out, &embedded)?;
+    let drilling = super::drill_report::write(&out, &embedded, &scenario)?;
     let live_min = report["port"]["energy_min_j"]
         .as_f64()
         .unwrap_or(f64::INFINITY);
@@ -417,6 +427,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "guided",
         "unguided",
         "drill_tip_axis_distance_max_m",
+        "hole_position_error_m",
+        "infeasible_intervals",
         "lamp_aim_error_rms_deg",
         "hand_table_min_clearance_m",
         "port_energy_min_j",

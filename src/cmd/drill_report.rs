@@ -1,22 +1,26 @@
 //! The drilling experiment of the paper (§IV) for `manikin demo`'s report: both runs (guides off and
-//! on) of `service::drilling` on the embedded manikin, Fig. 7 regenerated as SVG, and the report keys.
+//! on) of `service::drilling` on the embedded manikin in the scenario file's setup (the embedded
+//! default or `--scenario FILE`), Fig. 7 and Fig. 9 regenerated as SVG, and the report keys.
 
 use std::path::Path;
 
 use serde_json::{json, Value};
-use service::drilling::{run, DrillingRun, DrillingSetup};
+use service::drilling::{push_drill_into_wall, run, DrillingRun, DrillingScenario};
 
 use super::common::ManikinArgs;
 use super::plot::{line_plot, Series};
 
 /// Runs both drilling runs, writes `fig7_drill_angle.svg`, `drill_tip_axis.svg` and
 /// `lamp_aim.svg` into `dir`, and returns the report's `drilling` section.
-pub fn write(dir: &Path, manikin: &ManikinArgs) -> anyhow::Result<Value> {
+pub fn write(
+    dir: &Path,
+    manikin: &ManikinArgs,
+    scenario: &DrillingScenario,
+) -> anyhow::Result<Value> {
     let model = manikin.load()?;
     let q0 = manikin.initial_q(&model);
-    let setup = DrillingSetup::default();
-    let free = run(&model, &q0, &setup, false)?;
-    let guided = run(&model, &q0, &setup, true)?;
+    let free = run(&model, &q0, scenario, false)?;
+    let guided = run(&model, &q0, scenario, true)?;
     let series = |r: &DrillingRun,
                   f: fn(&service::drilling::DrillingSample) -> f64|
      -> Vec<(f64, f64)> { r.samples.iter().map(|s| (s.t_s, f(s))).collect() };
@@ -72,7 +76,8 @@ pub fn write(dir: &Path, manikin: &ManikinArgs) -> anyhow::Result<Value> {
             },
         ],
     )?;
-    let (lean, table_top, clearance) = service::drilling::lean_on_table(&model, &q0)?;
+    let (lean, table_top, clearance) =
+        service::drilling::lean_on_table(&model, &q0, &scenario.scene)?;
     line_plot(
         &dir.join("fig9_hand_table.svg"),
         "Fig. 9: the hand leaning on the table (target 10 cm into the top)",
@@ -99,20 +104,62 @@ pub fn write(dir: &Path, manikin: &ManikinArgs) -> anyhow::Result<Value> {
             "drill_angle_rms_deg": f.drill_angle_rms_deg,
             "drill_angle_max_deg": f.drill_angle_max_deg,
             "drill_tip_axis_distance_max_m": f.drill_tip_axis_distance_max_m,
+            "hole_position_error_m": finite(f.hole_position_error_m),
             "lamp_aim_error_rms_deg": f.lamp_aim_error_rms_deg,
             "port_energy_min_j": f.port_energy_min_j,
+            "port_energies": r.ports.iter().map(|p| json!({
+                "point": p.point, "min_j": p.min_j, "final_j": p.final_j,
+            })).collect::<Vec<_>>(),
             "operator_energy_min_j": f.operator_energy_min_j,
             "guide_stored_energy_start_j": f.guide_stored_start_j,
+            "infeasible_intervals": r.infeasible.iter().map(|i| json!({
+                "point": i.point,
+                "reason": format!("{:?}", i.reason),
+                "start_s": i.start_s,
+                "end_s": i.end_s,
+            })).collect::<Vec<_>>(),
         })
     };
+    // The tools' skins in the scene: the drill pushed 10 cm past the wall's surface.
+    let push = push_drill_into_wall(&model, &q0, scenario, 0.10)?;
     Ok(json!({
         "unguided": figs(&free),
         "guided": figs(&guided),
         "drill_tip_axis_distance_max_m": guided.figures.drill_tip_axis_distance_max_m,
+        "hole_position_error_m": finite(guided.figures.hole_position_error_m),
+        "infeasible_intervals": {
+            "guided": figs(&guided)["infeasible_intervals"],
+            "unguided": figs(&free)["infeasible_intervals"],
+        },
+        "drill_wall_push": {
+            "target_past_wall_m": 0.10,
+            "deepest_tip_past_wall_m": push.deepest_tip_m,
+            "drill_wall_min_gap_m": finite(push.min_wall_gap_m),
+        },
         "lamp_aim_error_rms_deg": guided.figures.lamp_aim_error_rms_deg,
         "port_energy_min_j": free.figures.port_energy_min_j.min(guided.figures.port_energy_min_j),
         "hand_table_min_clearance_m": clearance,
         "plots": ["fig7_drill_angle.svg", "drill_tip_axis.svg", "lamp_aim.svg", "fig9_hand_table.svg"],
-        "scenario": "in-process run of the same step (service::drilling), guides off then on, seed 2005",
+        "scenario": format!(
+            "{}: in-process run of the same step (service::drilling), guides off then on, seed {}, contacts {}",
+            scenario.name,
+            scenario.setup.seed,
+            match scenario.contacts {
+                Some(c) => format!(
+                    "on (scene; self-collision {}, joint limits {})",
+                    c.self_collision, c.joint_limits
+                ),
+                None => "off".into(),
+            }
+        ),
     }))
+}
+
+/// A number for JSON, `null` when not finite (JSON has no NaN or infinity).
+fn finite(x: f64) -> Value {
+    if x.is_finite() {
+        json!(x)
+    } else {
+        Value::Null
+    }
 }
