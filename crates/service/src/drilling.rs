@@ -1471,4 +1471,28 @@ mod tests {
             "the target jumped {max_jump} m in a step"
         );
     }
+
+    #[test]
+    fn the_scene_key_reads_a_scene_file_next_to_the_scenario() {
+        let dir = std::env::temp_dir().join(format!("manikin-scenario-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(
+            dir.join("room.toml"),
+            "name = \"room\"\n[[target]]\nname = \"drill\"\npoint = [1, 0, 1]\n",
+        )
+        .unwrap();
+        let text = DEFAULT_DRILLING_TOML.replacen(
+            "# scene = \"workshop.toml\"",
+            "scene = \"room.toml\"",
+            1,
+        );
+        std::fs::write(dir.join("s.toml"), &text).unwrap();
+        let s = DrillingScenario::from_file(&dir.join("s.toml")).unwrap();
+        assert_eq!(s.scene.name, "room");
+        std::fs::write(dir.join("s.toml"), text.replace("room.toml", "nope.toml")).unwrap();
+        let e = DrillingScenario::from_file(&dir.join("s.toml")).unwrap_err();
+        assert_eq!(e.field, "scene", "{e}");
+        assert!(e.message.contains("nope.toml"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
