@@ -1,7 +1,9 @@
 //! `manikin device-sim`: a simulated exoskeleton driver at its own 1 kHz clock, built on
 //! `client::DeviceLink` and `client::exo_sim`. The operator's hand (mass, arm stiffness and
 //! damping) follows an intent trajectory (reach by `--reach` from the manikin's right hand, by
-//! default 15 cm down, then push there, optionally tracing circles); the device renders the
+//! default 15 cm down, then push there, optionally tracing circles; `--waypoint` adds an approach
+//! before the reach, e.g. over a table's edge before reaching down through its top); the device
+//! works in its own frame, the service's `--calibration` mapping it to the world; it renders the
 //! service's wrench on it through a configurable communication delay and sample-and-hold, so the
 //! coupling can be made active on purpose. Torques are displayed but not simulated (the
 //! orientation stays at the start). At exit it prints a JSON summary: ticks, overruns, watchdog
@@ -66,6 +68,24 @@ pub struct Args {
     /// Duration of the reach, s.
     #[arg(long, value_name = "S", default_value_t = 2.0)]
     pub reach_s: f64,
+    /// A waypoint of an approach before the reach, `X,Y,Z` from the start in the device frame
+    /// (repeat for several, visited in order, each leg taking --waypoint-s); the reach then goes
+    /// from the last waypoint to --reach. For instance: lift the hand over a table's edge, move
+    /// over the table, then reach down through its top to push on it.
+    #[arg(long, value_name = "X,Y,Z", allow_hyphen_values = true)]
+    pub waypoint: Vec<String>,
+    /// Duration of each leg of the approach, s.
+    #[arg(long, value_name = "S", default_value_t = 1.0)]
+    pub waypoint_s: f64,
+    /// The calibration `T_wd` the service maps this device with (`manikin serve --calibration`,
+    /// same text): the device starts at the manikin's right hand expressed in the device frame.
+    #[arg(
+        long,
+        value_name = "X,Y,Z,QW,QX,QY,QZ",
+        default_value = "0,0,0,1,0,0,0",
+        allow_hyphen_values = true
+    )]
+    pub calibration: String,
     /// Radius of circles traced after the reach, m (0: hold still and push).
     #[arg(long, value_name = "M", default_value_t = 0.0)]
     pub amplitude_m: f64,
@@ -90,6 +110,12 @@ pub struct Args {
     /// Also write the JSON summary to this file.
     #[arg(long, value_name = "FILE")]
     pub summary: Option<PathBuf>,
+    /// The operator's wrist yields: the device reports the orientation of the manikin's hand (from
+    /// the last command, in the device frame) instead of holding the start's, so the hand's
+    /// rotational coupling exerts no torque and the hand turns with the forearm. Without it the
+    /// hand is held upright, which the wrist's range allows only for small elbow flexion.
+    #[arg(long)]
+    pub free_wrist: bool,
     /// Print nothing but the summary.
     #[arg(long)]
     pub quiet: bool,
@@ -188,12 +214,32 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             client::exo_sim::MAX_DELAY_PERIODS
         )));
     }
+    let mut waypoints = Vec::with_capacity(a.waypoint.len());
+    for w in &a.waypoint {
+        waypoints.push(
+            parse_xyz(w).ok_or_else(|| {
+                bad_input(format!("--waypoint {w:?}: expected three numbers X,Y,Z"))
+            })?,
+        );
+    }
+    if waypoints.len() > client::exo_sim::MAX_WAYPOINTS
+        || !(a.waypoint_s.is_finite() && a.waypoint_s > 0.0)
+    {
+        return Err(bad_input(format!(
+            "at most {} --waypoint, and --waypoint-s must be positive",
+            client::exo_sim::MAX_WAYPOINTS
+        )));
+    }
+    let calibration = service::haptic::parse_calibration(&a.calibration)
+        .map_err(|e| bad_input(format!("--calibration {:?}: {e}", a.calibration)))?;
     let points = super::serve::initial_points(&a.manikin)?;
-    let start = points
+    let hand = points
         .iter()
         .find(|(n, _)| n == "right_hand")
         .map(|(_, p)| *p)
         .context("the manikin has no right_hand control point for the exoskeleton")?;
+    // The device frame: T_d = T_wd⁻¹ · T_hand.
+    let start = calibration.inverse() * hand;
     let domain = Domain::new(&a.prefix).map_err(|e| bad_input(e.to_string()))?;
     client::signal::install_termination_handler();
     let period_ns = (1e9 / a.rate_hz).round() as u64;
@@ -213,7 +259,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
     }
     let dt = period_ns as f64 * 1e-9;
-    let mut sim = ExoSim::new(
+    let s0 = start.translation.vector;
+    let via: Vec<Vector3<f64>> = waypoints.iter().map(|w| s0 + w).collect();
+    let approach = client::exo_sim::Approach::through(s0, &via, a.waypoint_s)
+        .context("the approach's waypoints")?;
+    let last = via.last().copied().unwrap_or(s0);
+    let mut sim = ExoSim::with_approach(
         ExoSimConfig {
             period_s: dt,
             mass_kg: a.hand_mass_kg,
@@ -224,9 +275,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             delay_periods,
             hold_periods: a.hold_periods,
         },
+        approach,
         Intent {
-            start: start.translation.vector,
-            reach,
+            start: last,
+            reach: s0 + reach - last,
             reach_s: a.reach_s,
             circle_m: a.amplitude_m,
             circle_hz: 0.5,
@@ -246,6 +298,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         None => None,
     };
     let mut felt = Felt::default();
+    let mut orientation = start.rotation;
     let mut x_end = start.translation.vector;
     let mut rtt = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
     let mut lateness = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
@@ -309,7 +362,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 c.flags
             )?;
         }
-        let q = start.rotation.coords;
+        if a.free_wrist {
+            if let Some(c) = cmd.command.as_ref() {
+                let [x, y, z, w] = c.hand_pose.rotation_xyzw;
+                let q = nalgebra::Quaternion::new(w, x, y, z);
+                if q.coords.iter().all(|v| v.is_finite()) && q.norm() > 0.5 {
+                    orientation = calibration.rotation.inverse()
+                        * nalgebra::UnitQuaternion::new_normalize(q);
+                }
+            }
+        }
+        let q = orientation.coords;
         let m = Measurement {
             timestamp_ns: now,
             pose: Pose {
@@ -363,6 +426,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "lateness_us": pct_us(&lateness),
         "operator": {
             "reach_m": [reach.x, reach.y, reach.z],
+            "waypoints_m": waypoints.iter().map(|w| [w.x, w.y, w.z]).collect::<Vec<_>>(),
+            "calibration": service::haptic::format_calibration(&calibration),
             "delay_periods": delay_periods,
             "hold_periods": a.hold_periods,
             "max_felt_force_n": felt.max_force_n,

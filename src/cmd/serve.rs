@@ -83,6 +83,16 @@ pub struct Args {
     /// A DeviceState whose end effector moved more than this in one period zeroes the force, m.
     #[arg(long, value_name = "M", default_value_t = 0.02)]
     pub max_jump_m: f64,
+    /// The calibration `T_wd`, device frame to world: the device frame's origin in the world (m)
+    /// and the unit quaternion of its rotation, scalar first. The device's pose and twist are
+    /// mapped into the world by it, the wrench sent back is rotated into the device frame.
+    #[arg(
+        long,
+        value_name = "X,Y,Z,QW,QX,QY,QZ",
+        default_value = "0,0,0,1,0,0,0",
+        allow_hyphen_values = true
+    )]
+    pub calibration: String,
     /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
     #[arg(long, value_name = "S")]
     pub duration: Option<f64>,
@@ -185,7 +195,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
              positive, --energy-reserve-j non-negative",
         ));
     }
-    let mut haptic = PortConfig::default();
+    let calibration = service::haptic::parse_calibration(&a.calibration)
+        .map_err(|e| bad_input(format!("--calibration {:?}: {e}", a.calibration)))?;
+    let mut haptic = PortConfig {
+        calibration,
+        ..PortConfig::default()
+    };
     haptic.limits.max_force_rate_n_per_s = a.max_force_rate;
     haptic.passivity.enabled = !a.no_passivity_control;
     haptic.passivity.max_damping = a.max_device_damping;
@@ -250,7 +265,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             summary.realtime.messages.clone().into(),
         );
         o.insert("stopped".into(), "safe-stop command sent".into());
-        o.insert("haptic".into(), haptic_json(&summary.diagnostics));
+        let mut h = haptic_json(&summary.diagnostics);
+        if let Some(h) = h.as_object_mut() {
+            h.insert(
+                "calibration".into(),
+                service::haptic::format_calibration(&calibration).into(),
+            );
+        }
+        o.insert("haptic".into(), h);
     }
     let text = serde_json::to_string_pretty(&json)?;
     if let Some(path) = &a.summary {

@@ -98,6 +98,81 @@ impl Intent {
     }
 }
 
+/// Most waypoints an [`Approach`] holds.
+pub const MAX_WAYPOINTS: usize = 8;
+
+/// A path the intent follows before its [`Intent`]: from `start` through `points` (absolute, m)
+/// in order, each leg a smoothstep of `segment_s`; the intent then begins (its clock starts when
+/// the approach ends), so its `start` should be the last waypoint. For "reach over the table, then
+/// down onto it and push": the approach lifts the hand over the table's edge, the intent reaches
+/// through the table top.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Approach {
+    /// Where the device starts, m.
+    pub start: Vector3<f64>,
+    points: [Vector3<f64>; MAX_WAYPOINTS],
+    count: usize,
+    /// Duration of each leg, s.
+    pub segment_s: f64,
+}
+
+impl Approach {
+    /// No approach: the device starts at `start` and the intent begins at once.
+    pub fn none(start: Vector3<f64>) -> Approach {
+        Approach {
+            start,
+            points: [Vector3::zeros(); MAX_WAYPOINTS],
+            count: 0,
+            segment_s: 0.0,
+        }
+    }
+
+    /// From `start` through `points`, `segment_s` per leg; `None` with more than
+    /// [`MAX_WAYPOINTS`] points, or a leg duration that is not finite and positive.
+    pub fn through(
+        start: Vector3<f64>,
+        points: &[Vector3<f64>],
+        segment_s: f64,
+    ) -> Option<Approach> {
+        if points.len() > MAX_WAYPOINTS
+            || !(points.is_empty() || segment_s.is_finite() && segment_s > 0.0)
+        {
+            return None;
+        }
+        let mut a = Approach::none(start);
+        a.points[..points.len()].copy_from_slice(points);
+        a.count = points.len();
+        a.segment_s = segment_s;
+        Some(a)
+    }
+
+    /// The waypoints.
+    pub fn points(&self) -> &[Vector3<f64>] {
+        &self.points[..self.count]
+    }
+
+    /// How long the approach lasts, s.
+    pub fn duration_s(&self) -> f64 {
+        self.count as f64 * self.segment_s
+    }
+
+    /// Position and velocity at `t` s, while `t` < [`Approach::duration_s`].
+    fn at(&self, t: f64) -> (Vector3<f64>, Vector3<f64>) {
+        let k = ((t / self.segment_s).floor().max(0.0) as usize).min(self.count.saturating_sub(1));
+        let from = if k == 0 {
+            self.start
+        } else {
+            self.points[k - 1]
+        };
+        let d = self.points[k] - from;
+        let s = ((t - k as f64 * self.segment_s) / self.segment_s).clamp(0.0, 1.0);
+        (
+            from + d * (3.0 * s * s - 2.0 * s * s * s),
+            d * (6.0 * s * (1.0 - s) / self.segment_s),
+        )
+    }
+}
+
 /// One sample of the simulated device.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ExoSample {
@@ -115,6 +190,7 @@ pub struct ExoSample {
 #[derive(Clone, Debug)]
 pub struct ExoSim {
     config: ExoSimConfig,
+    approach: Approach,
     intent: Intent,
     x: Vector3<f64>,
     v: Vector3<f64>,
@@ -127,13 +203,20 @@ pub struct ExoSim {
 impl ExoSim {
     /// A device at rest at the intent's start; the delay line starts at zero wrench.
     pub fn new(config: ExoSimConfig, intent: Intent) -> ExoSim {
+        ExoSim::with_approach(config, Approach::none(intent.start), intent)
+    }
+
+    /// A device at rest at the approach's start, whose intent follows the approach and then
+    /// `intent`.
+    pub fn with_approach(config: ExoSimConfig, approach: Approach, intent: Intent) -> ExoSim {
         let mut config = config;
         config.delay_periods = config.delay_periods.min(MAX_DELAY_PERIODS);
         config.hold_periods = config.hold_periods.max(1);
         ExoSim {
             config,
+            approach,
             intent,
-            x: intent.start,
+            x: approach.start,
             v: Vector3::zeros(),
             line: [[0.0; 6]; MAX_DELAY_PERIODS + 1],
             head: 0,
@@ -150,6 +233,16 @@ impl ExoSim {
     /// Time simulated so far, s.
     pub fn time_s(&self) -> f64 {
         self.steps as f64 * self.config.period_s
+    }
+
+    /// The intent's position and velocity at `t` s: the approach, then the [`Intent`].
+    pub fn intent_at(&self, t: f64) -> (Vector3<f64>, Vector3<f64>) {
+        let ta = self.approach.duration_s();
+        if t < ta {
+            self.approach.at(t)
+        } else {
+            self.intent.at(t - ta)
+        }
     }
 
     /// One period: `received` is the wrench the driver has now (newest command, or zero from the
@@ -170,7 +263,7 @@ impl ExoSim {
             self.rendered = delayed;
         }
         let t = self.time_s();
-        let (xr, vr) = self.intent.at(t);
+        let (xr, vr) = self.intent_at(t);
         let f = Vector3::new(self.rendered[0], self.rendered[1], self.rendered[2]);
         let a = (c.arm_stiffness * (xr - self.x) + c.arm_damping * (vr - self.v) + f) / c.mass_kg;
         self.v += a * c.period_s;
@@ -180,7 +273,7 @@ impl ExoSim {
             position: self.x,
             velocity: self.v,
             applied_wrench: self.rendered,
-            intent: self.intent.at(self.time_s()).0,
+            intent: self.intent_at(self.time_s()).0,
         }
     }
 }
@@ -209,6 +302,43 @@ mod tests {
         }
         let x = last.unwrap().position;
         assert!((x.z - 0.9).abs() < 1e-4, "{x:?}");
+    }
+
+    #[test]
+    fn the_approach_visits_its_waypoints_then_the_intent_reaches() {
+        let start = Vector3::new(0.0, 0.0, 1.0);
+        let (w1, w2) = (Vector3::new(0.0, 0.0, 1.1), Vector3::new(0.2, 0.0, 1.1));
+        let a = Approach::through(start, &[w1, w2], 0.5).unwrap();
+        let intent = Intent {
+            start: w2,
+            reach: Vector3::new(0.0, 0.0, -0.3),
+            ..intent()
+        };
+        let mut s = ExoSim::with_approach(ExoSimConfig::default(), a, intent);
+        assert_eq!(s.intent_at(0.0).0, start);
+        assert!((s.intent_at(0.5).0 - w1).norm() < 1e-12);
+        assert!((s.intent_at(0.25).0 - (start + w1) / 2.0).norm() < 1e-12);
+        assert!((s.intent_at(1.0).0 - w2).norm() < 1e-12);
+        // Continuous at the legs' joints, at rest there.
+        assert!((s.intent_at(0.5 - 1e-9).0 - w1).norm() < 1e-6);
+        assert!(s.intent_at(0.5).1.norm() < 1e-12);
+        let (mut z_min, mut x_max) = (f64::INFINITY, f64::NEG_INFINITY);
+        let mut last = None;
+        for k in 0..4000 {
+            let x = s.step(&[0.0; 6]);
+            if k < 1000 {
+                z_min = z_min.min(x.position.z);
+            }
+            if k < 500 {
+                x_max = x_max.max(x.position.x);
+            }
+            last = Some(x);
+        }
+        // Up first, not forward; then forward, never down; then the reach.
+        assert!(x_max < 1e-9 && z_min > 1.0 - 1e-6, "{x_max} {z_min}");
+        assert!((last.unwrap().position - Vector3::new(0.2, 0.0, 0.8)).norm() < 1e-4);
+        assert!(Approach::through(start, &[w1; MAX_WAYPOINTS + 1], 0.5).is_none());
+        assert!(Approach::through(start, &[w1], 0.0).is_none());
     }
 
     #[test]

@@ -146,6 +146,91 @@ impl Default for PortConfig {
     }
 }
 
+/// Why a calibration text was refused (see [`parse_calibration`]).
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum CalibrationError {
+    /// Not seven values.
+    #[error(
+        "expected 7 numbers `X,Y,Z,QW,QX,QY,QZ` (the device frame's origin in the world, m, then \
+         the unit quaternion of its rotation, scalar first), got {0}"
+    )]
+    Count(usize),
+    /// A value does not parse as a number.
+    #[error("value {index} ({name}) `{text}` is not a number")]
+    NotANumber {
+        index: usize,
+        name: &'static str,
+        text: String,
+    },
+    /// A value is NaN or infinite.
+    #[error("value {index} ({name}) is {value}: every value must be finite")]
+    NonFinite {
+        index: usize,
+        name: &'static str,
+        value: f64,
+    },
+    /// The quaternion is not of unit norm.
+    #[error(
+        "the quaternion (QW,QX,QY,QZ) has norm {norm}, not 1: give a unit quaternion (within {tol:e})"
+    )]
+    NotUnit { norm: f64, tol: f64 },
+}
+
+/// How far from 1 a calibration quaternion's norm may be (printing it with 7 significant digits
+/// is enough); it is then normalised.
+pub const CALIBRATION_UNIT_TOLERANCE: f64 = 1e-6;
+
+/// Parses the calibration `T_wd` (device frame to world) from `X,Y,Z,QW,QX,QY,QZ`: the device
+/// frame's origin in the world (m), then the unit quaternion of its rotation, scalar first.
+/// Commas and/or white space separate the values. A quaternion whose norm is off by more than
+/// [`CALIBRATION_UNIT_TOLERANCE`] is refused rather than silently normalised: it is a typo, not a
+/// rounding error.
+pub fn parse_calibration(text: &str) -> Result<Isometry3<f64>, CalibrationError> {
+    const NAMES: [&str; 7] = ["X", "Y", "Z", "QW", "QX", "QY", "QZ"];
+    let parts: Vec<&str> = text
+        .split(|c: char| c == ',' || c.is_whitespace())
+        .filter(|p| !p.is_empty())
+        .collect();
+    if parts.len() != 7 {
+        return Err(CalibrationError::Count(parts.len()));
+    }
+    let mut v = [0.0; 7];
+    for (i, (p, slot)) in parts.iter().zip(v.iter_mut()).enumerate() {
+        let x: f64 = p.parse().map_err(|_| CalibrationError::NotANumber {
+            index: i + 1,
+            name: NAMES[i],
+            text: p.to_string(),
+        })?;
+        if !x.is_finite() {
+            return Err(CalibrationError::NonFinite {
+                index: i + 1,
+                name: NAMES[i],
+                value: x,
+            });
+        }
+        *slot = x;
+    }
+    let q = Quaternion::new(v[3], v[4], v[5], v[6]);
+    let norm = q.norm();
+    if (norm - 1.0).abs() > CALIBRATION_UNIT_TOLERANCE {
+        return Err(CalibrationError::NotUnit {
+            norm,
+            tol: CALIBRATION_UNIT_TOLERANCE,
+        });
+    }
+    Ok(Isometry3::from_parts(
+        Translation3::new(v[0], v[1], v[2]),
+        UnitQuaternion::new_normalize(q),
+    ))
+}
+
+/// `T_wd` as `X,Y,Z,QW,QX,QY,QZ`, the text [`parse_calibration`] reads back.
+pub fn format_calibration(t: &Isometry3<f64>) -> String {
+    let p = t.translation.vector;
+    let q = t.rotation.quaternion();
+    format!("{},{},{},{},{},{},{}", p.x, p.y, p.z, q.w, q.i, q.j, q.k)
+}
+
 /// Why a device state was refused; each has its [`command_flags`] bit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DeviceFault {
@@ -704,6 +789,43 @@ mod tests {
             c.wrench
         );
         assert_eq!(c.flags, 0);
+    }
+
+    #[test]
+    fn calibration_text_round_trips_and_bad_input_says_what_and_where() {
+        let cal = Isometry3::from_parts(
+            Translation3::new(0.4, -0.6, 0.3),
+            UnitQuaternion::from_axis_angle(
+                &nalgebra::Unit::new_normalize(Vector3::new(0.2, 0.3, 1.0)),
+                2.0,
+            ),
+        );
+        let back = parse_calibration(&format_calibration(&cal)).unwrap();
+        assert!((back.translation.vector - cal.translation.vector).norm() < 1e-15);
+        assert!(back.rotation.angle_to(&cal.rotation) < 1e-12);
+        // White space works as well as commas; the identity.
+        let id = parse_calibration(" 0 0 0  1 0 0 0 ").unwrap();
+        assert_eq!(id, Isometry3::identity());
+        assert_eq!(
+            parse_calibration("0,0,0,1,0,0"),
+            Err(CalibrationError::Count(6))
+        );
+        let e = parse_calibration("0,0,zero,1,0,0,0").unwrap_err();
+        assert!(e.to_string().contains("value 3 (Z) `zero`"), "{e}");
+        let e = parse_calibration("0,0,0,1,NaN,0,0").unwrap_err();
+        assert!(
+            matches!(e, CalibrationError::NonFinite { index: 5, .. }),
+            "{e}"
+        );
+        assert!(e.to_string().contains("(QX)"), "{e}");
+        let e = parse_calibration("0,0,0,1,1,0,0").unwrap_err();
+        assert!(
+            matches!(e, CalibrationError::NotUnit { norm, .. } if (norm - 2f64.sqrt()).abs() < 1e-12),
+            "{e}"
+        );
+        // A rounding error is no typo.
+        let h = 0.5f64.sqrt();
+        assert!(parse_calibration(&format!("0,0,0,{:.7},0,0,{:.7}", h, h)).is_ok());
     }
 
     #[test]
