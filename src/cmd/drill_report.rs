@@ -163,3 +163,57 @@ fn finite(x: f64) -> Value {
         Value::Null
     }
 }
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_report_has_every_key_of_the_drilling_experiment() {
+        let dir = std::env::temp_dir().join(format!("manikin-drill-report-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let manikin = ManikinArgs {
+            urdf: None,
+            urdf_scale: 1.0,
+            floating: false,
+            stature: 1.75,
+            mass: 75.0,
+        };
+        let r = write(
+            &dir,
+            &manikin,
+            &DrillingScenario::default_drilling().unwrap(),
+        )
+        .unwrap();
+        let num = |v: &Value, k: &str| {
+            v[k].as_f64()
+                .unwrap_or_else(|| panic!("{k} missing or not a number"))
+        };
+        for run in ["guided", "unguided"] {
+            for k in [
+                "drill_angle_rms_deg",
+                "drill_angle_max_deg",
+                "port_energy_min_j",
+            ] {
+                assert!(num(&r[run], k).is_finite(), "{run}.{k}");
+            }
+            assert!(
+                r[run]["port_energies"].as_array().unwrap().len() == 6,
+                "{run}"
+            );
+            assert!(r["infeasible_intervals"][run].is_array(), "{run}");
+        }
+        assert!(num(&r["guided"], "drill_angle_rms_deg") <= 0.5);
+        assert!(num(&r, "drill_tip_axis_distance_max_m") <= 1e-3);
+        assert!(num(&r, "hole_position_error_m") <= 1e-3);
+        assert!(num(&r, "lamp_aim_error_rms_deg") <= 1.0);
+        assert!(num(&r, "hand_table_min_clearance_m") > -1e-3);
+        assert!(num(&r, "port_energy_min_j") > -1e-6);
+        assert!(num(&r["drill_wall_push"], "drill_wall_min_gap_m") > -1e-3);
+        for f in r["plots"].as_array().unwrap() {
+            assert!(dir.join(f.as_str().unwrap()).exists(), "{f}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
