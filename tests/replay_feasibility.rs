@@ -83,7 +83,21 @@ fn hands_up_bvh() -> String {
 
 #[test]
 fn a_tall_actors_hands_up_are_infeasible_for_a_short_manikin_and_the_feet_hold() {
-    let dir = std::env::temp_dir().join(format!("manikin-replay-feas-{}", std::process::id()));
+    hands_up(&[], "reach");
+}
+
+/// With the joint-limit rows on, the straight arm is held by the elbow's extension limit: the
+/// step's own diagnosis names the reason.
+#[test]
+fn with_joint_limits_the_hands_up_are_infeasible_by_a_joint_limit() {
+    hands_up(&["--joint-limits"], "joint_limit");
+}
+
+fn hands_up(extra: &[&str], reason: &str) {
+    let dir = std::env::temp_dir().join(format!(
+        "manikin-replay-feas-{}-{reason}",
+        std::process::id()
+    ));
     std::fs::create_dir_all(&dir).unwrap();
     let motion = dir.join("hands_up.bvh");
     std::fs::write(&motion, hands_up_bvh()).unwrap();
@@ -101,6 +115,7 @@ fn a_tall_actors_hands_up_are_infeasible_for_a_short_manikin_and_the_feet_hold()
         .arg(&config)
         .arg("--report")
         .arg(&report)
+        .args(extra)
         .output()
         .unwrap();
     assert!(
@@ -148,7 +163,7 @@ fn a_tall_actors_hands_up_are_infeasible_for_a_short_manikin_and_the_feet_hold()
             mine[0]["start"].as_f64().unwrap(),
             mine[0]["end"].as_f64().unwrap(),
         );
-        assert_eq!(mine[0]["reason"], "reach");
+        assert_eq!(mine[0]["reason"], reason);
         assert!(
             (s - start).abs() < 0.15 && (e - end).abs() < 0.15,
             "{hand}: flagged {s:.3}-{e:.3}, predicted {start:.3}-{end:.3}"

@@ -359,7 +359,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                     "\r\x1b[2K[{:>4.1}/{:.0} s] {}",
                     (now - t0) as f64 * 1e-9,
                     a.duration,
-                    super::watch::status_line(d)
+                    super::watch::status_line(d, None)
                 );
             }
         }

@@ -350,7 +350,12 @@ fn run_file(a: &Args, file: &std::path::Path) -> anyhow::Result<()> {
                         continue;
                     }
                     let lift = pb.target(i, t).map_or(0.0, |(_, l)| l);
-                    feas.update(i, tm, p.error_m, lift > a.infeasible_m);
+                    let reason = if lift > a.infeasible_m {
+                        Some(retarget::Reason::Contact)
+                    } else {
+                        retarget::Reason::from_point_flags(p.flags)
+                    };
+                    feas.update(i, tm, p.error_m, reason);
                     let now = feas.is_infeasible(i, tm);
                     if now != flagged[i] && !quiet {
                         eprintln!(

@@ -473,7 +473,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             s.sq_rad += p.error_rad * p.error_rad;
             s.max_m = s.max_m.max(p.error_m);
             s.max_rad = s.max_rad.max(p.error_rad);
-            feas.update(k, tm, p.error_m, lifts[k] > feas_cfg.threshold_m);
+            let reason = if lifts[k] > feas_cfg.threshold_m {
+                Some(retarget::Reason::Contact)
+            } else {
+                retarget::Reason::from_step(p.feasibility)
+            };
+            feas.update(k, tm, p.error_m, reason);
         }
         for (f, (point, _)) in feet.iter().enumerate() {
             let (Some(k), Some(l)) = (index[*point], point_links[*point]) else {

@@ -83,6 +83,12 @@ pub struct Args {
     /// A DeviceState whose end effector moved more than this in one period zeroes the force, m.
     #[arg(long, value_name = "M", default_value_t = 0.02)]
     pub max_jump_m: f64,
+    /// No mocap frame for this long: its targets hold and fade out, ms.
+    #[arg(long, value_name = "MS", default_value_t = 500.0)]
+    pub mocap_timeout_ms: f64,
+    /// Length of the mocap targets' fade out (after the timeout) and fade in, ms; 0: no fade.
+    #[arg(long, value_name = "MS", default_value_t = 300.0)]
+    pub mocap_fade_ms: f64,
     /// The calibration `T_wd`, device frame to world: the device frame's origin in the world (m)
     /// and the unit quaternion of its rotation, scalar first. The device's pose and twist are
     /// mapped into the world by it, the wrench sent back is rotated into the device frame.
@@ -195,6 +201,19 @@ pub fn run(a: Args) -> anyhow::Result<()> {
              positive, --energy-reserve-j non-negative",
         ));
     }
+    let ms = |x: f64| x.is_finite() && (0.0..1e9).contains(&x);
+    if !(ms(a.mocap_timeout_ms) && a.mocap_timeout_ms > 0.0) {
+        return Err(bad_input(format!(
+            "--mocap-timeout-ms {}: must be a positive number of milliseconds below 1e9",
+            a.mocap_timeout_ms
+        )));
+    }
+    if !ms(a.mocap_fade_ms) {
+        return Err(bad_input(format!(
+            "--mocap-fade-ms {}: must be a non-negative number of milliseconds below 1e9",
+            a.mocap_fade_ms
+        )));
+    }
     let calibration = service::haptic::parse_calibration(&a.calibration)
         .map_err(|e| bad_input(format!("--calibration {:?}: {e}", a.calibration)))?;
     let mut haptic = PortConfig {
@@ -240,6 +259,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         fifo_priority: a.fifo,
         cleanup_interval: Duration::from_millis(a.cleanup_interval_ms.max(10)),
         count_allocations: true,
+        mocap_timeout: Duration::from_secs_f64(a.mocap_timeout_ms * 1e-3),
+        mocap_fade: Duration::from_secs_f64(a.mocap_fade_ms * 1e-3),
         ..RunConfig::default()
     };
     runloop::install_termination_handler();

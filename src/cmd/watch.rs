@@ -1,12 +1,14 @@
 //! `manikin watch`: live status of a running service from its Diagnostics (rates, step time and
-//! lateness percentiles, energy, warnings); `--once --json` prints one snapshot and exits.
+//! lateness percentiles, energy, warnings) and its AvatarState (control points that are
+//! infeasible, with the reason, or whose mocap target is held); `--once --json` prints one
+//! snapshot and exits.
 
 use std::io::Write;
 use std::time::Duration;
 
 use client::{Domain, Reader};
 use serde_json::{json, Value};
-use shm_types::{clock_mode, wake_mode, Diagnostics, Percentiles};
+use shm_types::{clock_mode, point, point_flags, wake_mode, AvatarState, Diagnostics, Percentiles};
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct Args {
@@ -105,9 +107,63 @@ pub fn warnings(d: &Diagnostics) -> Vec<String> {
     w
 }
 
+fn point_name(id: u32) -> String {
+    point::NAMES
+        .get(id as usize)
+        .map_or_else(|| format!("point {id}"), |n| (*n).to_string())
+}
+
+/// The control points of an AvatarState as JSON: name, active, infeasibility reason (or null),
+/// held mocap target, and the tracking error.
+pub fn points_json(a: &AvatarState) -> Value {
+    let n = (a.point_count as usize).min(a.points.len());
+    Value::Array(
+        a.points[..n]
+            .iter()
+            .map(|p| {
+                json!({
+                    "point": point_name(p.point),
+                    "active": p.flags & point_flags::ACTIVE != 0,
+                    "infeasible": point_flags::reason(p.flags),
+                    "held": p.flags & point_flags::HELD != 0,
+                    "error_m": p.error_m,
+                    "error_rad": p.error_rad,
+                })
+            })
+            .collect(),
+    )
+}
+
+/// Warnings about control points: infeasible ones with their reason, held mocap targets.
+pub fn point_warnings(a: &AvatarState) -> Vec<String> {
+    let n = (a.point_count as usize).min(a.points.len());
+    let mut w = Vec::new();
+    for p in &a.points[..n] {
+        if let Some(r) = point_flags::reason(p.flags) {
+            w.push(format!(
+                "{} infeasible ({r}, off by {:.3} m)",
+                point_name(p.point),
+                p.error_m
+            ));
+        }
+    }
+    let held: Vec<String> = a.points[..n]
+        .iter()
+        .filter(|p| p.flags & point_flags::HELD != 0)
+        .map(|p| point_name(p.point))
+        .collect();
+    if !held.is_empty() {
+        w.push(format!("mocap held: {}", held.join(" ")));
+    }
+    w
+}
+
 /// A one-line status.
-pub fn status_line(d: &Diagnostics) -> String {
-    let w = warnings(d);
+pub fn status_line(d: &Diagnostics, avatar: Option<&AvatarState>) -> String {
+    let mut w = warnings(d);
+    if let Some(a) = avatar {
+        w.extend(point_warnings(a));
+    }
     format!(
         "{:>7.1} Hz  ticks {:>8}  step p50 {:>6.1} p99 {:>6.1} us  late p99 {:>7.1} max {:>7.1} us  energy {:>+8.3} J  cpu {:>4.0}%{}{}",
         d.tick_rate_hz,
@@ -127,6 +183,28 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let domain = Domain::new(&a.prefix).map_err(|e| super::bad_input(e.to_string()))?;
     client::signal::install_termination_handler();
     let mut reader = Reader::<Diagnostics>::diagnostics(&domain)?;
+    // The avatar stream is optional (an older service, or one without it): watch still shows
+    // the diagnostics.
+    let mut avatars = Reader::<AvatarState>::avatar(&domain).ok();
+    let mut avatar = |wait: bool| -> Option<AvatarState> {
+        let r = avatars.as_mut()?;
+        let got = if wait {
+            r.wait_latest(Duration::from_millis(200), Duration::from_millis(5))
+        } else {
+            r.latest()
+        };
+        match got {
+            Ok(Some(a)) => Some(a),
+            _ => r.last().copied(),
+        }
+    };
+    let snapshot = |d: &Diagnostics, a: Option<&AvatarState>| -> Value {
+        let mut j = diagnostics_json(d);
+        if let (Some(o), Some(a)) = (j.as_object_mut(), a) {
+            o.insert("points".into(), points_json(a));
+        }
+        j
+    };
     let poll = Duration::from_millis(5);
     let first = reader.wait_latest(Duration::from_millis(a.timeout_ms), poll)?;
     let Some(mut d) = first else {
@@ -138,19 +216,24 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
     };
     if a.once {
+        let av = avatar(true);
         if a.json {
-            println!("{}", serde_json::to_string_pretty(&diagnostics_json(&d))?);
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&snapshot(&d, av.as_ref()))?
+            );
         } else {
-            println!("{}", status_line(&d));
+            println!("{}", status_line(&d, av.as_ref()));
         }
         return Ok(());
     }
     let mut out = std::io::stdout();
     while !client::signal::termination_requested() {
+        let av = avatar(false);
         if a.json {
-            writeln!(out, "{}", diagnostics_json(&d))?;
+            writeln!(out, "{}", snapshot(&d, av.as_ref()))?;
         } else {
-            write!(out, "\r\x1b[2K{}", status_line(&d))?;
+            write!(out, "\r\x1b[2K{}", status_line(&d, av.as_ref()))?;
         }
         out.flush()?;
         std::thread::sleep(Duration::from_millis(a.interval_ms.max(10)));

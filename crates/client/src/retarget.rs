@@ -534,18 +534,46 @@ impl Default for FeasibilityConfig {
 }
 
 /// Why a point could not follow.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Reason {
     /// Out of the manikin's reach (the default when nothing else is known).
     Reach,
-    /// The target went under the floor.
+    /// A joint of the point's chain held at its limit (the step's joint-limit rows pushing).
+    JointLimit,
+    /// The target went under the floor, or a contact on the point's chain pushed back.
     Contact,
 }
 
 impl Reason {
+    /// The step's diagnosis of a point (`service::step::Feasibility`) as a reason, if it has one.
+    pub fn from_step(f: service::step::Feasibility) -> Option<Reason> {
+        use service::step::Feasibility as F;
+        match f {
+            F::Feasible => None,
+            F::BlockedByContact => Some(Reason::Contact),
+            F::BlockedByJointLimit => Some(Reason::JointLimit),
+            F::OutOfReach => Some(Reason::Reach),
+        }
+    }
+
+    /// The reason bits of an AvatarState point (`shm_types::point_flags`), if it is infeasible.
+    pub fn from_point_flags(flags: u32) -> Option<Reason> {
+        use shm_types::point_flags as pf;
+        if flags & pf::INFEASIBLE == 0 {
+            None
+        } else if flags & pf::REASON_CONTACT != 0 {
+            Some(Reason::Contact)
+        } else if flags & pf::REASON_JOINT_LIMIT != 0 {
+            Some(Reason::JointLimit)
+        } else {
+            Some(Reason::Reach)
+        }
+    }
+
     pub fn as_str(self) -> &'static str {
         match self {
             Reason::Reach => "reach",
+            Reason::JointLimit => "joint_limit",
             Reason::Contact => "contact",
         }
     }
@@ -564,7 +592,8 @@ pub struct Interval {
 #[derive(Debug, Clone, Default)]
 struct Watch {
     since: Option<f64>,
-    contact: bool,
+    /// The strongest reason seen during the interval (contact over joint limit over reach).
+    reason: Option<Reason>,
     max_error: f64,
 }
 
@@ -596,15 +625,16 @@ impl Feasibility {
             .is_some_and(|s| t - s > self.cfg.min_duration_s)
     }
 
-    /// Feeds point `i`'s error at time `t`; `below_floor` when its target was under the floor.
-    pub fn update(&mut self, i: usize, t: f64, error_m: f64, below_floor: bool) {
+    /// Feeds point `i`'s error at time `t`, with the reason known this step if any (the target
+    /// under the floor, or the step's own diagnosis: a contact or a joint limit on the chain).
+    pub fn update(&mut self, i: usize, t: f64, error_m: f64, reason: Option<Reason>) {
         let min = self.cfg.min_duration_s;
         let Some(w) = self.watch.get_mut(i) else {
             return;
         };
         if error_m > self.cfg.threshold_m || !error_m.is_finite() {
             w.since.get_or_insert(t);
-            w.contact |= below_floor;
+            w.reason = w.reason.max(reason);
             w.max_error = w.max_error.max(error_m);
         } else if let Some(since) = w.since.take() {
             if t - since > min {
@@ -612,11 +642,7 @@ impl Feasibility {
                     start_s: since,
                     end_s: t,
                     point: self.names[i].clone(),
-                    reason: if w.contact {
-                        Reason::Contact
-                    } else {
-                        Reason::Reach
-                    },
+                    reason: w.reason.unwrap_or(Reason::Reach),
                     max_error_m: w.max_error,
                 });
             }
@@ -627,7 +653,7 @@ impl Feasibility {
     /// Closes the open intervals at `t`.
     pub fn finish(&mut self, t: f64) {
         for i in 0..self.watch.len() {
-            self.update(i, t, 0.0, false);
+            self.update(i, t, 0.0, None);
         }
         self.intervals
             .sort_by(|a, b| a.start_s.total_cmp(&b.start_s));
@@ -654,7 +680,7 @@ mod tests {
             } else {
                 0.0
             };
-            f.update(0, t, e, false);
+            f.update(0, t, e, None);
             if k == 150 || k == 500 || k == 900 {
                 assert!(!f.is_infeasible(0, t), "{t}");
             }

@@ -62,6 +62,8 @@ impl Default for MocapTiming {
 pub enum Phase {
     /// No frame yet.
     Empty,
+    /// One frame of this session (the first, or after a restart): its pose, zero twist.
+    Single,
     /// Between the two newest frames.
     Interpolating,
     /// Past the newest frame, for at most one period.
@@ -182,7 +184,8 @@ impl MocapTargets {
         match self.render(now_ns) {
             Some((past, _)) if past <= 0 => Phase::Interpolating,
             Some((past, period)) if past <= period as i64 => Phase::Extrapolating,
-            _ => Phase::Holding,
+            Some(_) => Phase::Holding,
+            None => Phase::Single,
         }
     }
 
@@ -415,12 +418,12 @@ mod tests {
         let mut other = frame(0, 32 * MS);
         other.session = 8;
         m.push(&other, 42 * MS);
-        assert_eq!(m.phase(43 * MS), Phase::Holding);
+        assert_eq!(m.phase(43 * MS), Phase::Single);
         m.update(43 * MS);
         let t = m.target(3, 43 * MS).unwrap();
         assert_eq!(t.twist, Vec6::zeros());
         m.push(&frame(1, 32 * MS + MAX_INTERPOLATED_PERIOD_NS + 1), 50 * MS);
-        assert_eq!(m.phase(51 * MS), Phase::Holding);
+        assert_eq!(m.phase(51 * MS), Phase::Single);
         assert!(m.target(4, 51 * MS).is_none(), "untracked point");
     }
 
