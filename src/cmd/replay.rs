@@ -22,6 +22,7 @@ use hdrhistogram::Histogram;
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 use serde_json::{json, Value};
+use service::collision::ContactOther;
 use service::control::Target;
 use service::kinematics::Kinematics;
 use service::model::{set_quat_at, JointKind, Model};
@@ -488,16 +489,24 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let Some(low) = link_lowest_point(&ctl.model().links[l], &link_pose) else {
                 continue;
             };
-            if low.z < 0.02 {
+            // In contact: the floor (or a scene shape) pushes on the foot, its contact multiplier
+            // positive, so a swing foot passing low does not count. Without contacts: within 2 cm.
+            let supported = if !a.no_contacts {
+                ctl.contacts().iter().any(|c| {
+                    c.link == l && !matches!(c.other, ContactOther::Link(_)) && c.lambda > 0.0
+                })
+            } else {
+                low.z < 0.02
+            };
+            if supported {
                 let p = &out.points[k];
                 skate[f].0 += contact_speed(&p.twist, &p.pose, &low);
                 skate[f].1 += 1;
-            }
-            // The same measure on the targets: the skate the motion itself asks for.
-            let tg = &targets[k];
-            let tl = tg.pose * specs[k].offset.inverse();
-            if let Some(low) = link_lowest_point(&ctl.model().links[l], &tl) {
-                if low.z < 0.02 {
+                // The same measure on the targets over the same steps: the sliding the motion
+                // itself asks for while the manikin's foot stands.
+                let tg = &targets[k];
+                let tl = tg.pose * specs[k].offset.inverse();
+                if let Some(low) = link_lowest_point(&ctl.model().links[l], &tl) {
                     skate_ref[f].0 += contact_speed(&tg.twist, &tg.pose, &low);
                     skate_ref[f].1 += 1;
                 }
