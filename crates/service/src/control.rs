@@ -1,6 +1,16 @@
 //! The passive controller of paper §II: control points pulled to their targets by 6-D damped springs
 //! (eq. 9), the first-order manikin dynamics `B_a q' = Γ` (eq. 2), and their combination solved for
-//! the velocity (eq. 10) by a Cholesky factorisation (faer, `Par::Seq`, scratch sized once).
+//! the velocity (eq. 10) by a Cholesky factorisation, sized once and allocation-free.
+//!
+//! Which Cholesky: eq. 10's matrix `H = B_a + Σ JᵀB_cJ` has the sparsity of the kinematic tree
+//! (`B_a` is diagonal, and a point's Jacobian is non-zero only on its support chain, so `H_ij ≠ 0`
+//! only when dof i is an ancestor of dof j or the reverse). The tick therefore factors it with
+//! Featherstone's tree-structured `H = LᵀL` ([`TreeLtl`]; R. Featherstone, "Efficient factorization
+//! of the joint-space inertia matrix for branched kinematic trees", IJRR 24(6), 2005), which has no
+//! fill-in and costs O(n d²) for depth d, instead of faer's dense O(n³) Cholesky: about ten times
+//! faster at the manikin's 39 dof. faer's dense Cholesky (`Par::Seq`) stays: it is the oracle the
+//! tree factor is tested against, the fallback ([`Eq10Factorization::DenseFaer`], also taken for a
+//! dof order that does not put parents first) and the solver of the dense projections.
 //!
 //! Also the two projections the paper studies for their effect on passivity: the rest-posture
 //! potential projected into the null space of the external tasks (eq. 12-14) and the prioritised
@@ -183,13 +193,211 @@ pub struct PointState {
     pub error: Vec6,
 }
 
+/// Which factorisation of eq. 10's matrix [`Eq10Solver`] uses (module doc).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Eq10Factorization {
+    /// Featherstone's tree-structured `LᵀL` ([`TreeLtl`]), the default.
+    Tree,
+    /// faer's dense Cholesky `LLᵀ`, the reference.
+    DenseFaer,
+}
+
+/// Featherstone's `H = LᵀL` factorisation of a symmetric positive definite matrix with the sparsity
+/// of a kinematic tree (IJRR 2005, Table 2 / RBDA Table 6.3): `H_ij ≠ 0` only when dof `j` is dof
+/// `i` or one of its ancestors (or the reverse). `L` is lower triangular with the same sparsity, so
+/// the factorisation fills nothing in. Storage is one row per dof, `[H_ii, H_iλ(i), H_iλ²(i), ...]`
+/// (the dof and then its ancestors up to the root), sized at construction; nothing allocates after.
+#[derive(Debug, Clone)]
+pub struct TreeLtl {
+    /// `λ(i)`, the parent dof, `usize::MAX` at the root.
+    parent: Vec<usize>,
+    /// Number of ancestors of each dof.
+    depth: Vec<usize>,
+    /// Start of each dof's row in `data`.
+    offset: Vec<usize>,
+    data: Vec<f64>,
+    /// True when every parent dof precedes its children (the factorisation needs it).
+    ordered: bool,
+}
+
+const NO_PARENT: usize = usize::MAX;
+
+impl TreeLtl {
+    /// The sparsity of `model`: dof `v+k` of a joint has parent `v+k-1`, its first dof the last dof
+    /// of the nearest ancestor joint that has any.
+    pub fn new(model: &Model) -> TreeLtl {
+        let n = model.nv;
+        let mut parent = vec![NO_PARENT; n];
+        for j in &model.joints {
+            let nv = j.kind.nv();
+            if nv == 0 {
+                continue;
+            }
+            parent[j.v_index] = model.support[j.parent_link]
+                .last()
+                .map(|&a| model.joints[a].v_index + model.joints[a].kind.nv() - 1)
+                .unwrap_or(NO_PARENT);
+            for k in 1..nv {
+                parent[j.v_index + k] = j.v_index + k - 1;
+            }
+        }
+        let ordered = parent
+            .iter()
+            .enumerate()
+            .all(|(i, &p)| p == NO_PARENT || p < i);
+        let mut depth = vec![0; n];
+        let mut offset = vec![0; n];
+        let mut len = 0;
+        for i in 0..n {
+            if ordered && parent[i] != NO_PARENT {
+                depth[i] = depth[parent[i]] + 1;
+            }
+            offset[i] = len;
+            len += depth[i] + 1;
+        }
+        TreeLtl {
+            parent,
+            depth,
+            offset,
+            data: vec![0.0; len],
+            ordered,
+        }
+    }
+
+    /// Size of the matrix.
+    pub fn dim(&self) -> usize {
+        self.parent.len()
+    }
+
+    /// Whether dof `j` is dof `i` or an ancestor of it.
+    pub fn is_ancestor_or_self(&self, j: usize, mut i: usize) -> bool {
+        while i != NO_PARENT && i >= j {
+            if i == j {
+                return true;
+            }
+            i = self.parent[i];
+        }
+        false
+    }
+
+    /// Sets every stored entry to zero.
+    pub fn clear(&mut self) {
+        self.data.fill(0.0);
+    }
+
+    /// Number of ancestors of dof `i` (0 for an index out of range).
+    #[inline]
+    pub fn depth(&self, i: usize) -> usize {
+        self.depth.get(i).copied().unwrap_or(0)
+    }
+
+    /// The stored row of dof `i`: `[H_ii, H_iλ(i), H_iλ²(i), ...]`, `depth(i) + 1` entries.
+    #[inline]
+    pub fn row_mut(&mut self, i: usize) -> &mut [f64] {
+        match (self.offset.get(i), self.depth.get(i)) {
+            (Some(&o), Some(&d)) => &mut self.data[o..=o + d],
+            _ => &mut [],
+        }
+    }
+
+    /// `H_ij += v` (and `H_ji`), for `j` equal to `i` or an ancestor of it. Other pairs are outside
+    /// the pattern and ignored.
+    #[inline]
+    pub fn add(&mut self, i: usize, j: usize, v: f64) {
+        if let (Some(&di), Some(&dj)) = (self.depth.get(i), self.depth.get(j)) {
+            if di >= dj {
+                self.data[self.offset[i] + di - dj] += v;
+            }
+        }
+    }
+
+    /// `H_ij` for `j` equal to `i` or an ancestor of it (or `L_ij` after [`Self::factor`]); zero
+    /// outside the pattern.
+    pub fn get(&self, i: usize, j: usize) -> f64 {
+        let (lo, hi) = if i >= j { (j, i) } else { (i, j) };
+        if hi >= self.dim() || !self.is_ancestor_or_self(lo, hi) {
+            return 0.0;
+        }
+        self.data[self.offset[hi] + self.depth[hi] - self.depth[lo]]
+    }
+
+    /// Factors `H = LᵀL` in place. Errors with the dof whose pivot is not positive (or not finite).
+    pub fn factor(&mut self) -> Result<(), usize> {
+        let n = self.dim();
+        for k in (0..n).rev() {
+            let (d, start) = (self.depth[k], self.offset[k]);
+            let (before, row_k) = self.data.split_at_mut(start);
+            let row_k = &mut row_k[..=d];
+            let pivot = row_k[0];
+            if !(pivot > 0.0 && pivot.is_finite()) {
+                return Err(k);
+            }
+            let s = pivot.sqrt();
+            row_k[0] = s;
+            let inv = 1.0 / s;
+            for x in row_k[1..].iter_mut() {
+                *x *= inv;
+            }
+            // H_ij -= L_ki L_kj for i an ancestor of k at distance p and j = i or an ancestor of i:
+            // row i holds exactly the tail of row k from p on, so the update is one contiguous axpy.
+            // Short loops (mean length d/2): plain indexed loops, no iterator set-up.
+            let mut i = self.parent[k];
+            for p in 1..=d {
+                let tail = &row_k[p..];
+                let a = tail[0];
+                let ri = self.offset[i];
+                let row_i = &mut before[ri..ri + tail.len()];
+                for q in 0..tail.len() {
+                    row_i[q] -= a * tail[q];
+                }
+                i = self.parent[i];
+            }
+        }
+        Ok(())
+    }
+
+    /// Solves `H x = b` in place with the factor of the last successful [`Self::factor`]:
+    /// `Lᵀ y = b` from the leaves up, then `L x = y` from the root down.
+    pub fn solve_in_place(&self, b: &mut [f64]) {
+        let n = self.dim();
+        if b.len() < n {
+            return;
+        }
+        for k in (0..n).rev() {
+            let row = &self.data[self.offset[k]..=self.offset[k] + self.depth[k]];
+            let y = b[k] / row[0];
+            b[k] = y;
+            let mut i = self.parent[k];
+            for l in &row[1..] {
+                b[i] -= l * y;
+                i = self.parent[i];
+            }
+        }
+        for k in 0..n {
+            let row = &self.data[self.offset[k]..=self.offset[k] + self.depth[k]];
+            let mut s = b[k];
+            let mut j = self.parent[k];
+            for l in &row[1..] {
+                s -= l * b[j];
+                j = self.parent[j];
+            }
+            b[k] = s / row[0];
+        }
+    }
+}
+
 /// The eq. 10 solver: assembles `H = B_a + Σ JᵀB_cJ` and `Σ Jᵀ(K e + B_c v_d) + Γ_g`, factors H by
-/// Cholesky and solves for ν, all in storage sized at construction.
+/// Cholesky and solves for ν, all in storage sized at construction. `H` is assembled on the
+/// points' support columns only, into the tree storage of [`TreeLtl`], and factored there (or copied
+/// into a dense faer matrix with [`Eq10Factorization::DenseFaer`]).
 pub struct Eq10Solver {
     pub joint_damping: Vec<f64>,
     pub gravity: Option<Vector3<f64>>,
+    factorization: Eq10Factorization,
+    tree: TreeLtl,
+    /// Dense copy for [`Eq10Factorization::DenseFaer`] (0 x 0 otherwise).
     h: Mat<f64>,
-    rhs: Mat<f64>,
+    rhs: Vec<f64>,
     stack: MemBuffer,
     /// Subtree masses and first moments, for the gravity torque.
     sub_m: Vec<f64>,
@@ -206,23 +414,54 @@ pub enum SolveError {
 }
 
 impl Eq10Solver {
+    /// With the tree factorisation ([`Eq10Factorization::Tree`]).
     pub fn new(
         model: &Model,
         joint_damping: Vec<f64>,
         gravity: Option<Vector3<f64>>,
     ) -> Eq10Solver {
+        Eq10Solver::with_factorization(model, joint_damping, gravity, Eq10Factorization::Tree)
+    }
+
+    /// With the given factorisation; `Tree` falls back to `DenseFaer` when the model's dof order
+    /// does not put every parent before its children (never for [`Model`]'s own ordering).
+    pub fn with_factorization(
+        model: &Model,
+        joint_damping: Vec<f64>,
+        gravity: Option<Vector3<f64>>,
+        factorization: Eq10Factorization,
+    ) -> Eq10Solver {
         let n = model.nv;
-        let req = factor::cholesky_in_place_scratch::<f64>(n, Par::Seq, Default::default())
-            .or(solve::solve_in_place_scratch::<f64>(n, 1, Par::Seq));
+        let tree = TreeLtl::new(model);
+        let factorization = if tree.ordered {
+            factorization
+        } else {
+            Eq10Factorization::DenseFaer
+        };
+        let (h, req) = match factorization {
+            Eq10Factorization::Tree => (Mat::zeros(0, 0), faer::dyn_stack::StackReq::EMPTY),
+            Eq10Factorization::DenseFaer => (
+                Mat::zeros(n, n),
+                factor::cholesky_in_place_scratch::<f64>(n, Par::Seq, Default::default())
+                    .or(solve::solve_in_place_scratch::<f64>(n, 1, Par::Seq)),
+            ),
+        };
         Eq10Solver {
             joint_damping,
             gravity,
-            h: Mat::zeros(n, n),
-            rhs: Mat::zeros(n, 1),
+            factorization,
+            tree,
+            h,
+            rhs: vec![0.0; n],
             stack: MemBuffer::new(req),
             sub_m: vec![0.0; model.links.len()],
             sub_mc: vec![Vector3::zeros(); model.links.len()],
         }
+    }
+
+    /// The factorisation in use.
+    pub fn factorization(&self) -> Eq10Factorization {
+        self.factorization
     }
 
     /// Evaluates eq. 9-10 at the poses in `kin` (already forward-computed for the configuration) and
@@ -242,10 +481,10 @@ impl Eq10Solver {
         nu: &mut [f64],
     ) -> Result<(), SolveError> {
         let n = model.nv;
-        self.h.fill(0.0);
+        self.tree.clear();
         self.rhs.fill(0.0);
         for i in 0..n {
-            self.h[(i, i)] = self.joint_damping[i];
+            self.tree.add(i, i, self.joint_damping[i]);
         }
         for ((cp, tg), st) in points.iter_mut().zip(targets).zip(states.iter_mut()) {
             let pose = kin.link_poses[cp.jacobian.link] * cp.spec.offset;
@@ -259,51 +498,72 @@ impl Eq10Solver {
             }
             let k = cp.spec.stiffness * tg.weight;
             let b = cp.spec.coupling_damping * tg.weight;
-            // Σ Jᵀ B_c J (eq. 10's left side), on the point's non-zero columns only.
+            // Σ Jᵀ B_c J (eq. 10's left side), on the point's support columns only: they form one
+            // chain from the root, so every pair (later, earlier) is (dof, ancestor) and lies in the
+            // tree pattern.
+            // Column ka is the dof at depth ka, so its row holds columns ka, ka-1, ..., 0 in order.
             let jac = &cp.jacobian;
-            for (a, &ia) in jac.cols.iter().zip(&jac.v_indices) {
+            for (ka, (a, &ia)) in jac.cols.iter().zip(&jac.v_indices).enumerate() {
                 let ba = b.component_mul(a);
-                for (c, &ic) in jac.cols.iter().zip(&jac.v_indices) {
-                    if ic <= ia {
-                        self.h[(ia, ic)] += ba.dot(c);
+                if self.tree.depth(ia) == ka {
+                    let row = self.tree.row_mut(ia);
+                    for (h, c) in row.iter_mut().zip(jac.cols[..=ka].iter().rev()) {
+                        *h += ba.dot(c);
+                    }
+                } else {
+                    for (c, &ic) in jac.cols[..=ka].iter().zip(&jac.v_indices[..=ka]) {
+                        self.tree.add(ia, ic, ba.dot(c));
                     }
                 }
             }
             // Σ Jᵀ (K e + B_c v_d) (eq. 10's right side).
             let f = k.component_mul(&st.error) + b.component_mul(&tg.twist);
-            for (a, &ia) in jac.cols.iter().zip(&jac.v_indices) {
-                self.rhs[(ia, 0)] += a.dot(&f);
-            }
+            jac.add_transpose_times(&f, &mut self.rhs);
         }
         if let Some(g) = self.gravity {
             self.add_gravity(model, kin, &g);
         }
         if let Some(t) = extra_tau {
-            for (i, x) in t.iter().enumerate().take(n) {
-                self.rhs[(i, 0)] += x;
+            for (r, x) in self.rhs.iter_mut().zip(t) {
+                *r += x;
             }
         }
-        let stack = MemStack::new(&mut self.stack);
-        // Only the lower triangle is read by the factorisation.
-        factor::cholesky_in_place(
-            self.h.as_mut(),
-            Default::default(),
-            Par::Seq,
-            stack,
-            Default::default(),
-        )
-        .map_err(|e| match e {
-            faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index } => {
-                SolveError::NotPositiveDefinite(index)
+        let Some(nu) = nu.get_mut(..n) else {
+            return Err(SolveError::NonFinite);
+        };
+        nu.copy_from_slice(&self.rhs);
+        match self.factorization {
+            Eq10Factorization::Tree => {
+                self.tree
+                    .factor()
+                    .map_err(SolveError::NotPositiveDefinite)?;
+                self.tree.solve_in_place(nu);
             }
-        })?;
-        solve::solve_in_place(self.h.as_ref(), self.rhs.as_mut(), Par::Seq, stack);
-        let mut finite = true;
-        for (i, v) in nu.iter_mut().enumerate().take(n) {
-            *v = self.rhs[(i, 0)];
-            finite &= v.is_finite();
+            Eq10Factorization::DenseFaer => {
+                // Lower triangle only: that is all the factorisation reads.
+                for i in 0..n {
+                    for j in 0..=i {
+                        self.h[(i, j)] = self.tree.get(i, j);
+                    }
+                }
+                let stack = MemStack::new(&mut self.stack);
+                factor::cholesky_in_place(
+                    self.h.as_mut(),
+                    Default::default(),
+                    Par::Seq,
+                    stack,
+                    Default::default(),
+                )
+                .map_err(|e| match e {
+                    faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index } => {
+                        SolveError::NotPositiveDefinite(index)
+                    }
+                })?;
+                let col = faer::MatMut::from_column_major_slice_mut(nu, n, 1);
+                solve::solve_in_place(self.h.as_ref(), col, Par::Seq, stack);
+            }
         }
-        if !finite {
+        if !nu.iter().all(|v| v.is_finite()) {
             return Err(SolveError::NonFinite);
         }
         for ((cp, tg), st) in points.iter().zip(targets).zip(states.iter_mut()) {
@@ -318,21 +578,30 @@ impl Eq10Solver {
         Ok(())
     }
 
-    /// Solves `H x = b` in place with the Cholesky factor of the last successful [`Self::solve`]
+    /// Solves `H x = b` in place with the factor of the last successful [`Self::solve`]
     /// (`H = B_a + Σ JᵀB_cJ`, eq. 10), for `rhs.len() / nv` right-hand sides stored one after the
     /// other (column-major `nv x k`). Allocation-free; does nothing if `rhs.len()` is not a multiple
-    /// of `nv`. Used by the constraint stage for `A nᵀ` with `A = H⁻¹`. With more than one column
-    /// faer goes through gemm, which allocates a thread-local scratch on its first use in a thread:
-    /// call it with one column at a time in the loop.
+    /// of `nv`. Used by the constraint stage for `A nᵀ` with `A = H⁻¹`. With the dense factor and
+    /// more than one column faer goes through gemm, which allocates a thread-local scratch on its
+    /// first use in a thread: call it with one column at a time in the loop.
     pub fn solve_factored(&mut self, rhs: &mut [f64]) {
-        let n = self.h.nrows();
+        let n = self.tree.dim();
         if n == 0 || rhs.is_empty() || !rhs.len().is_multiple_of(n) {
             return;
         }
-        let k = rhs.len() / n;
-        let mat = faer::MatMut::from_column_major_slice_mut(rhs, n, k);
-        let stack = MemStack::new(&mut self.stack);
-        solve::solve_in_place(self.h.as_ref(), mat, Par::Seq, stack);
+        match self.factorization {
+            Eq10Factorization::Tree => {
+                for col in rhs.chunks_exact_mut(n) {
+                    self.tree.solve_in_place(col);
+                }
+            }
+            Eq10Factorization::DenseFaer => {
+                let k = rhs.len() / n;
+                let mat = faer::MatMut::from_column_major_slice_mut(rhs, n, k);
+                let stack = MemStack::new(&mut self.stack);
+                solve::solve_in_place(self.h.as_ref(), mat, Par::Seq, stack);
+            }
+        }
     }
 
     /// Γ_g = Σ_links J_comᵀ m g, by one backward pass of subtree masses and first moments.
@@ -360,19 +629,19 @@ impl Eq10Solver {
             match j.kind {
                 JointKind::Fixed => {}
                 JointKind::Revolute { axis } | JointKind::Continuous { axis } => {
-                    self.rhs[(v, 0)] += (t.rotation * axis).dot(&moment)
+                    self.rhs[v] += (t.rotation * axis).dot(&moment)
                 }
-                JointKind::Prismatic { axis } => self.rhs[(v, 0)] += (t.rotation * axis).dot(&f),
+                JointKind::Prismatic { axis } => self.rhs[v] += (t.rotation * axis).dot(&f),
                 JointKind::Spherical => {
                     let m = t.rotation.to_rotation_matrix();
                     for k in 0..3 {
-                        self.rhs[(v + k, 0)] += m.matrix().column(k).dot(&moment);
+                        self.rhs[v + k] += m.matrix().column(k).dot(&moment);
                     }
                 }
                 JointKind::Floating => {
                     for k in 0..3 {
-                        self.rhs[(v + k, 0)] += f[k];
-                        self.rhs[(v + 3 + k, 0)] += moment[k];
+                        self.rhs[v + k] += f[k];
+                        self.rhs[v + 3 + k] += moment[k];
                     }
                 }
             }

@@ -332,7 +332,11 @@ impl Controller {
         q_prev.copy_from_slice(q);
         let mut ok_stage = true;
         rk.step(model, q, config.dt, |qs, tau, stage, nu| {
-            kin.forward(model, qs);
+            // Stage 0 runs at q itself, whose poses are already in `kin`: every path that changes q
+            // (`new`, `set_q`, the end of `step`) runs the forward pass after.
+            if stage != 0 {
+                kin.forward(model, qs);
+            }
             if stage == 0 {
                 outputs.link_poses.copy_from_slice(&kin.link_poses);
             }
