@@ -123,6 +123,12 @@ pub struct Args {
     /// Run the contact and joint-limit stage (LCP) in the embedded workshop scene, or in --scene.
     #[arg(long)]
     pub contacts: bool,
+    /// The step's settings as JSON: `{"points": {"left_foot": {"stiffness_scale": 2,
+    /// "damping_scale": 2}}, "gravity": false, "joint_limits": true, "self_collision": true,
+    /// "feasibility": {"error_m": 0.03, "error_rad": 0.3, "after_ms": 100}}` (every key optional;
+    /// the last three apply with --contacts or --scene).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
     /// Scene file (TOML, see README); implies --contacts.
     #[arg(long, value_name = "FILE")]
     pub scene: Option<std::path::PathBuf>,
@@ -138,9 +144,155 @@ pub fn controller_in(
     manikin: &ManikinArgs,
     scene: Option<service::scene::Scene>,
 ) -> anyhow::Result<Controller> {
+    controller_with(manikin, scene, &ServeConfig::default(), "")
+}
+
+/// Per control point, scales of its default gains (eq. 9).
+#[derive(Debug, Clone, Copy, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PointScales {
+    pub stiffness_scale: f64,
+    pub damping_scale: f64,
+}
+
+impl Default for PointScales {
+    fn default() -> Self {
+        PointScales {
+            stiffness_scale: 1.0,
+            damping_scale: 1.0,
+        }
+    }
+}
+
+/// When a control point is reported infeasible (see `ConstraintConfig`).
+#[derive(Debug, Clone, Copy, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FeasibilitySettings {
+    pub error_m: f64,
+    pub error_rad: f64,
+    pub after_ms: f64,
+}
+
+/// `serve --config FILE`: the step's settings.
+#[derive(Debug, Clone, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServeConfig {
+    pub points: std::collections::BTreeMap<String, PointScales>,
+    pub gravity: Option<bool>,
+    pub joint_limits: Option<bool>,
+    pub self_collision: Option<bool>,
+    pub feasibility: Option<FeasibilitySettings>,
+}
+
+impl ServeConfig {
+    /// Reads and checks a configuration file; errors name the file, the line and the key.
+    pub fn from_file(path: &std::path::Path) -> anyhow::Result<ServeConfig> {
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            bad_input(format!(
+                "cannot read the configuration {}: {e}",
+                path.display()
+            ))
+        })?;
+        let c: ServeConfig = serde_json::from_str(&text).map_err(|e| {
+            bad_input(format!(
+                "{}: line {}, column {}: {e}",
+                path.display(),
+                e.line(),
+                e.column()
+            ))
+        })?;
+        let w = path.display();
+        for (name, p) in &c.points {
+            let ok = |x: f64| x.is_finite() && (0.0..=100.0).contains(&x);
+            if !ok(p.stiffness_scale) || !ok(p.damping_scale) {
+                return Err(bad_input(format!(
+                    "{w}: `points.{name}`: stiffness_scale and damping_scale must be numbers in [0, 100]"
+                )));
+            }
+        }
+        if let Some(f) = &c.feasibility {
+            let pos = |x: f64| x.is_finite() && x > 0.0;
+            if !(pos(f.error_m) && pos(f.error_rad) && f.after_ms.is_finite() && f.after_ms >= 0.0)
+            {
+                return Err(bad_input(format!(
+                    "{w}: `feasibility`: error_m and error_rad must be positive, after_ms non-negative"
+                )));
+            }
+        }
+        Ok(c)
+    }
+}
+
+/// The step's settings a run used, for its summary.
+fn step_settings_json(c: &StepConfig) -> serde_json::Value {
+    serde_json::json!({
+        "gravity": c.gravity.is_some(),
+        "control_points": c.control_points.iter().map(|p| serde_json::json!({
+            "name": p.name,
+            "link": p.link,
+            "stiffness": p.stiffness.as_slice(),
+            "damping": p.coupling_damping.as_slice(),
+        })).collect::<Vec<_>>(),
+        "constraints": c.constraints.as_ref().map(|k| serde_json::json!({
+            "scene": k.scene.name,
+            "joint_limits": k.joint_limits,
+            "self_collision": k.collision.self_collision,
+            "infeasible_error_m": k.infeasible_error_m,
+            "infeasible_error_rad": k.infeasible_error_rad,
+            "infeasible_after_steps": k.infeasible_after_steps,
+        })),
+    })
+}
+
+/// The controller of `manikin`, with `scene` for the constraint stage and the settings of `file`
+/// (`origin` names the file in errors).
+pub fn controller_with(
+    manikin: &ManikinArgs,
+    scene: Option<service::scene::Scene>,
+    file: &ServeConfig,
+    origin: &str,
+) -> anyhow::Result<Controller> {
     let model = manikin.load()?;
     let mut config = StepConfig::default_for(&model);
+    for (name, s) in &file.points {
+        let p = config
+            .control_points
+            .iter_mut()
+            .find(|p| &p.name == name)
+            .ok_or_else(|| {
+                bad_input(format!(
+                    "{origin}: `points.{name}`: not a control point of this manikin (one of {})",
+                    StepConfig::default_for(&model)
+                        .control_points
+                        .iter()
+                        .map(|p| p.name.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ))
+            })?;
+        p.stiffness *= s.stiffness_scale;
+        p.coupling_damping *= s.damping_scale;
+    }
+    match file.gravity {
+        // The embedded manikin and the scenes are Z up.
+        Some(true) => config.gravity = Some(nalgebra::Vector3::new(0.0, 0.0, -9.81)),
+        Some(false) => config.gravity = None,
+        None => {}
+    }
     config.constraints = scene.map(service::constraints::ConstraintConfig::with_scene);
+    if let Some(c) = config.constraints.as_mut() {
+        if let Some(j) = file.joint_limits {
+            c.joint_limits = j;
+        }
+        if let Some(sc) = file.self_collision {
+            c.collision.self_collision = sc;
+        }
+        if let Some(f) = &file.feasibility {
+            c.infeasible_error_m = f.error_m;
+            c.infeasible_error_rad = f.error_rad;
+            c.infeasible_after_steps = (f.after_ms * 1e-3 / config.dt).round().min(1e9) as u32;
+        }
+    }
     config.q0 = Some(manikin.initial_q(&model));
     Controller::new(model, config).context("building the controller")
 }
@@ -187,7 +339,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         (None, true) => Some(service::scene::Scene::default_workshop()),
         (None, false) => None,
     };
-    let controller = controller_in(&a.manikin, scene)?;
+    let (file, origin) = match &a.config {
+        Some(p) => (ServeConfig::from_file(p)?, p.display().to_string()),
+        None => (ServeConfig::default(), String::new()),
+    };
+    let controller = controller_with(&a.manikin, scene, &file, &origin)?;
+    let step_json = step_settings_json(controller.config());
     let pos = |x: f64| x.is_finite() && x > 0.0;
     if !(pos(a.max_force_rate)
         && pos(a.max_device_damping)
@@ -280,6 +437,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let summary = prepared.run();
     let mut json = super::watch::diagnostics_json(&summary.diagnostics);
     if let Some(o) = json.as_object_mut() {
+        o.insert("step".into(), step_json);
         o.insert("port_errors".into(), summary.port_errors.into());
         o.insert(
             "realtime_messages".into(),
