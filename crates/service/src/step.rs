@@ -38,6 +38,9 @@ pub struct StepConfig {
     pub constraints: Option<ConstraintConfig>,
     /// The projected rest-posture potential of eq. 12-14; `None` (the paper's default) for none.
     pub rest_posture: Option<crate::control::RestPosture>,
+    /// The prioritised external tasks of eq. 3 (first-priority points by name, the others projected
+    /// into their null space); `None` (the paper's default) for the plain eq. 10 solve.
+    pub priority: Option<crate::control::TaskPriority>,
 }
 
 impl StepConfig {
@@ -83,6 +86,7 @@ impl StepConfig {
             q0: None,
             constraints: None,
             rest_posture: None,
+            priority: None,
         }
     }
 
@@ -106,6 +110,8 @@ pub enum StepError {
     BadDt(f64),
     #[error("the initial configuration has {got} entries, the manikin needs {want}")]
     BadQ0 { got: usize, want: usize },
+    #[error("the task priority names `{0}`, which is not a control point")]
+    UnknownPriorityPoint(String),
 }
 
 /// What one control point did during the step.
@@ -161,6 +167,9 @@ pub struct Controller {
     stage_states: [Vec<PointState>; 4],
     constraints: Option<ConstraintStage>,
     rest: Option<crate::control::RestPostureStage>,
+    priority: Option<crate::control::PriorityStage>,
+    /// ν at the first stage of the last step.
+    nu0: Vec<f64>,
     outputs: StepOutputs,
 }
 
@@ -215,8 +224,32 @@ impl Controller {
             .rest_posture
             .clone()
             .map(|r| crate::control::RestPostureStage::new(&model, &points, r));
+        let priority = match &config.priority {
+            None => None,
+            Some(tp) => {
+                let mut first = Vec::with_capacity(tp.first.len());
+                for name in &tp.first {
+                    let i = config
+                        .control_points
+                        .iter()
+                        .position(|p| &p.name == name)
+                        .ok_or_else(|| StepError::UnknownPriorityPoint(name.clone()))?;
+                    if !first.contains(&i) {
+                        first.push(i);
+                    }
+                }
+                Some(crate::control::PriorityStage::new(
+                    &model,
+                    np,
+                    first,
+                    tp.projection,
+                ))
+            }
+        };
         let mut c = Controller {
             rest,
+            priority,
+            nu0: vec![0.0; model.nv],
             kin: Kinematics::new(&model),
             names: config
                 .control_points
@@ -276,6 +309,12 @@ impl Controller {
         &self.solver.joint_damping
     }
 
+    /// The velocity ν of the first RKMK stage of the last step (eq. 10, or eq. 3 with the task
+    /// priority on), after the constraint correction.
+    pub fn velocity(&self) -> &[f64] {
+        &self.nu0
+    }
+
     /// The outputs of the last step.
     pub fn outputs(&self) -> &StepOutputs {
         &self.outputs
@@ -325,6 +364,8 @@ impl Controller {
             config,
             constraints,
             rest,
+            priority,
+            nu0,
             ..
         } = self;
         let mut failed = false;
@@ -344,8 +385,9 @@ impl Controller {
                 Some(r) => Some(r.torque(model, kin, qs, points, targets, &solver.joint_damping)),
                 None => None,
             };
-            if solver
-                .solve(
+            let solved = match priority.as_mut() {
+                Some(ps) => ps.solve(
+                    solver,
                     model,
                     kin,
                     points,
@@ -354,9 +396,19 @@ impl Controller {
                     &mut stage_states[stage],
                     internal,
                     nu,
-                )
-                .is_err()
-            {
+                ),
+                None => solver.solve(
+                    model,
+                    kin,
+                    points,
+                    targets,
+                    tau,
+                    &mut stage_states[stage],
+                    internal,
+                    nu,
+                ),
+            };
+            if solved.is_err() {
                 ok_stage = false;
                 nu.fill(0.0);
                 return;
@@ -386,6 +438,9 @@ impl Controller {
                         Vec6::zeros()
                     };
                 }
+            }
+            if stage == 0 {
+                nu0.copy_from_slice(nu);
             }
         });
         if !ok_stage || !q.iter().all(|x| x.is_finite()) {

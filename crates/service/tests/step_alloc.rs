@@ -139,3 +139,41 @@ fn rest_posture_moves_in_the_null_space_and_allocates_nothing() {
         "the internal potential moved the held hand by {hand_err} m"
     );
 }
+
+/// The prioritised tasks of eq. 3 as a step option: 1000 steps with the right hand first and the
+/// other points projected into its null space, gravity on, allocate nothing.
+#[test]
+fn prioritized_tasks_allocate_nothing() {
+    use service::control::{NullSpaceProjection, TaskPriority};
+    let model = default_manikin(1.75, 75.0).unwrap();
+    let mut config = StepConfig::default_for(&model);
+    config.q0 = Some(standing_configuration(&model, 1.75));
+    config.gravity = Some(nalgebra::Vector3::new(0.0, 0.0, -9.81));
+    config.priority = Some(TaskPriority {
+        first: vec!["right_hand".into()],
+        projection: NullSpaceProjection::Weighted,
+    });
+    let mut c = Controller::new(model, config).unwrap();
+    let np = c.point_names().len();
+    let start: Vec<Isometry3<f64>> = (0..np).map(|i| c.point_pose(i)).collect();
+    let mut targets: Vec<Target> = start.iter().map(|p| Target::hold(*p)).collect();
+    let before = counts();
+    for k in 0..1000 {
+        let d = 0.05 * (k as f64 * 1e-2).sin();
+        for (i, tg) in targets.iter_mut().enumerate() {
+            tg.pose = Isometry3::from_parts(
+                Translation3::from(start[i].translation.vector + nalgebra::Vector3::new(d, d, 0.0)),
+                start[i].rotation,
+            );
+        }
+        let out = c.step(&targets);
+        assert!(!out.nonfinite);
+    }
+    let after = counts();
+    assert_eq!(
+        after.0 - before.0,
+        0,
+        "allocations during 1000 prioritised steps"
+    );
+    assert!(c.outputs().points.iter().all(|p| p.energy_j.is_finite()));
+}
