@@ -78,12 +78,16 @@ impl ConstraintConfig {
                 tolerance: 1e-9,
                 warm_start: true,
             },
-            infeasible_error_m: 0.03,
-            infeasible_error_rad: 0.3,
-            infeasible_after_steps: 100,
+            infeasible_error_m: DEFAULT_INFEASIBILITY.0,
+            infeasible_error_rad: DEFAULT_INFEASIBILITY.1,
+            infeasible_after_steps: DEFAULT_INFEASIBILITY.2,
         }
     }
 }
+
+/// Default infeasibility thresholds (position error m, rotation error rad, consecutive steps),
+/// also used by the step without a constraint stage.
+pub const DEFAULT_INFEASIBILITY: (f64, f64, u32) = (0.03, 0.3, 100);
 
 /// Why a control point does not reach its target.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Hash)]

@@ -13,7 +13,9 @@ use thiserror::Error;
 
 use crate::collision::Contact;
 use crate::constraints::ConstraintStage;
-pub use crate::constraints::{ConstraintConfig, ConstraintReport, Feasibility};
+pub use crate::constraints::{
+    ConstraintConfig, ConstraintReport, Feasibility, DEFAULT_INFEASIBILITY,
+};
 pub use crate::control::Target;
 use crate::control::{
     joint_damping, ControlPoint, ControlPointSpec, Eq10Solver, JointDampingSpec, PointState,
@@ -463,21 +465,33 @@ impl Controller {
             out.error_m = Vector3::new(s0.error[0], s0.error[1], s0.error[2]).norm();
             out.error_rad = Vector3::new(s0.error[3], s0.error[4], s0.error[5]).norm();
             out.feasibility = Feasibility::Feasible;
-            match constraints.as_ref() {
-                Some(cs) if targets[i].weight > 0.0 => {
-                    let cc = cs.config();
-                    if out.error_m > cc.infeasible_error_m
-                        || out.error_rad > cc.infeasible_error_rad
-                    {
-                        out.off_target_steps = out.off_target_steps.saturating_add(1);
-                    } else {
-                        out.off_target_steps = 0;
+            if targets[i].weight > 0.0 {
+                // The thresholds of the constraint configuration, or its defaults without one
+                // (then nothing but reach can hold a point back).
+                let (error_m, error_rad, after) = match constraints.as_ref() {
+                    Some(cs) => {
+                        let cc = cs.config();
+                        (
+                            cc.infeasible_error_m,
+                            cc.infeasible_error_rad,
+                            cc.infeasible_after_steps,
+                        )
                     }
-                    if out.off_target_steps >= cc.infeasible_after_steps {
-                        out.feasibility = cs.blocking(model, points[i].jacobian.link);
-                    }
+                    None => DEFAULT_INFEASIBILITY,
+                };
+                if out.error_m > error_m || out.error_rad > error_rad {
+                    out.off_target_steps = out.off_target_steps.saturating_add(1);
+                } else {
+                    out.off_target_steps = 0;
                 }
-                _ => out.off_target_steps = 0,
+                if out.off_target_steps >= after {
+                    out.feasibility = match constraints.as_ref() {
+                        Some(cs) => cs.blocking(model, points[i].jacobian.link),
+                        None => Feasibility::OutOfReach,
+                    };
+                }
+            } else {
+                out.off_target_steps = 0;
             }
         }
         outputs.constraints = match constraints.as_mut() {

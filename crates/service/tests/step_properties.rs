@@ -323,3 +323,64 @@ fn eq2_with_pd_ports_is_passive_under_random_wrenches() {
         );
     }
 }
+
+/// Without a constraint stage, a point held off its target beyond the default thresholds for
+/// their number of steps is reported out of reach, not before, and recovers when the target
+/// comes back.
+#[test]
+fn an_unreachable_target_is_reported_out_of_reach_after_the_set_time() {
+    use service::step::{Feasibility, DEFAULT_INFEASIBILITY};
+    let (model, q0) = manikin();
+    let mut config = StepConfig::default_for(&model);
+    config.q0 = Some(q0);
+    // A soft hand (a twentieth of its gains), so that it does not drag the others off theirs.
+    for p in config
+        .control_points
+        .iter_mut()
+        .filter(|p| p.name == "left_hand")
+    {
+        p.stiffness *= 0.05;
+        p.coupling_damping *= 0.05;
+    }
+    let mut c = Controller::new(model, config).unwrap();
+    assert!(c.config().constraints.is_none());
+    let hand = c
+        .point_names()
+        .iter()
+        .position(|n| n == "left_hand")
+        .unwrap();
+    let held: Vec<Target> = (0..c.point_names().len())
+        .map(|i| Target::hold(c.point_pose(i)))
+        .collect();
+    let mut far = held.clone();
+    far[hand].pose.translation.vector.y += 1.2;
+    let after = DEFAULT_INFEASIBILITY.2 as usize;
+    let mut first_flagged = None;
+    for k in 0..3 * after {
+        let f = c.step(&far).points[hand].feasibility;
+        if f != Feasibility::Feasible && first_flagged.is_none() {
+            first_flagged = Some(k);
+            assert_eq!(f, Feasibility::OutOfReach);
+        }
+    }
+    let k = first_flagged.expect("never flagged");
+    // The error crosses 3 cm within a few steps, then `after` steps must pass.
+    assert!(k + 1 >= after && k < after + 50, "flagged at step {k}");
+    for (i, p) in c.outputs().points.iter().enumerate() {
+        eprintln!(
+            "{}: error {:.4} m {:.4} rad",
+            c.point_names()[i],
+            p.error_m,
+            p.error_rad
+        );
+    }
+    for (i, p) in c.outputs().points.iter().enumerate() {
+        if i != hand {
+            assert_eq!(p.feasibility, Feasibility::Feasible, "point {i}");
+        }
+    }
+    for _ in 0..2000 {
+        c.step(&held);
+    }
+    assert_eq!(c.outputs().points[hand].feasibility, Feasibility::Feasible);
+}
