@@ -1,0 +1,120 @@
+//! `manikin demo` end to end (real processes, the default 10 s live session and the in-process
+//! drilling runs): the live session pushes the exoskeleton-worn right hand onto the workshop table
+//! and the report says so from the live streams (issue 5). Asserted on `report.json`:
+//! - the felt force rose to balance the push: at rest on the table the operator's arm and the
+//!   hand's coupling are springs in series between the intent and the hand, so the felt vertical
+//!   force must be near `k_op K/(k_op+K) (z_hand − z_intent)` (the demo reports both; here within
+//!   10 %, and a real push: more than 10 N);
+//! - the hand's skin rested on the table top and never went more than 1 mm into it;
+//! - the port stayed passive (`E >= −ε`, from the commands and from the driver's log), the energy
+//!   the passivity controller dissipated is reported, every felt force within the device's limit;
+//! - issue 7's keys are still there, and the plots are written;
+//! - the demo's processes leave nothing in /dev/shm.
+
+#![allow(clippy::unwrap_used)] // tests: a panic is a failure report
+
+mod ipc_support;
+
+use std::time::Duration;
+
+use ipc_support::{serial, Instance};
+use serde_json::Value;
+
+/// Port energy floor, J, as in `haptic_e2e`. Measured: −5e-5 J (the first periods' transient) on
+/// a quiet machine; −0.021 J once on a loaded one (the resting hand crept up 2 mm against the
+/// 29 N push in 0.1 s; the passivity controller brought E back within 0.4 s).
+const EPS_J: f64 = 0.03;
+/// The device's force limit (serve's default), N.
+const MAX_FORCE_N: f64 = 40.0;
+
+fn num(v: &Value, path: &str) -> f64 {
+    let mut x = v;
+    for k in path.split('.') {
+        x = &x[k];
+    }
+    x.as_f64()
+        .unwrap_or_else(|| panic!("{path} missing or not a number: {x}"))
+}
+
+#[test]
+fn demo_pushes_the_hand_onto_the_table_and_reports_the_balance_the_clearance_and_the_energy() {
+    let _g = serial();
+    let inst = Instance::new("demo", Duration::from_secs(120));
+    let dir = std::env::temp_dir().join(format!("manikin-demo-report-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let demo = inst.spawn("demo", &["demo", "--out", dir.to_str().unwrap()]);
+    let (status, _out, err) = inst.finish(demo, Duration::from_secs(90));
+    assert!(status.success(), "demo failed: {err}");
+    let r: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap();
+    let p = &r["push"];
+    eprintln!("push: {}", serde_json::to_string_pretty(p).unwrap());
+    eprintln!(
+        "port: {}",
+        serde_json::to_string_pretty(&r["port"]).unwrap()
+    );
+
+    assert_eq!(
+        p["complete"], true,
+        "the live session ended before the push settled"
+    );
+    assert!(num(p, "states") > 1000.0 && num(p, "commands") > 1000.0);
+    // The felt force balances the push.
+    let felt = num(p, "felt_force_up_n");
+    let expected = num(p, "felt_force_expected_n");
+    assert!(expected > 10.0, "hardly a push: {expected} N expected");
+    assert!(
+        (felt - expected).abs() < 0.10 * expected,
+        "felt {felt:.2} N up, expected {expected:.2} N"
+    );
+    assert!(
+        num(p, "felt_force_horizontal_n") < 0.3 * expected,
+        "felt force not vertical: {p}"
+    );
+    assert!(num(p, "felt_force_max_n") <= MAX_FORCE_N + 1e-6);
+    // The driver's log rounds each component to 0.1 mN.
+    assert!(num(&r, "port.max_felt_force_n") <= MAX_FORCE_N + 1e-3);
+    // The hand rests on the table and never enters it.
+    let min_clear = num(p, "hand_table_min_clearance_m");
+    assert!(
+        min_clear >= -1e-3,
+        "the hand's skin went {:.2} mm into the table",
+        -min_clear * 1e3
+    );
+    let resting = num(p, "hand_table_resting_clearance_m");
+    assert!(
+        (-1e-3..2e-3).contains(&resting),
+        "the hand does not rest on the table: {resting} m"
+    );
+    // The port stays passive; the dissipated energy is reported.
+    assert!(num(p, "port_energy_min_j") >= -EPS_J, "{p}");
+    assert!(num(&r, "port.energy_min_j") >= -EPS_J);
+    assert!(num(&r, "port.passivity.passivity_energy_min_j") >= -EPS_J);
+    assert!(num(&r, "port.passivity.passivity_dissipated_j") >= 0.0);
+    assert!(num(p, "port_dissipated_j") >= 0.0);
+    // Issue 7's keys, unchanged.
+    for k in [
+        "hand_table_min_clearance_m",
+        "port_energy_min_j",
+        "drill_tip_axis_distance_max_m",
+        "lamp_aim_error_rms_deg",
+    ] {
+        assert!(num(&r, k).is_finite(), "{k}");
+    }
+    assert!(num(&r, "hand_table_min_clearance_m") > -1e-3);
+    assert!(num(&r, "port_energy_min_j") >= -EPS_J);
+    for f in [
+        "push.svg",
+        "port_energy.svg",
+        "hand_error.svg",
+        "fig9_hand_table.svg",
+    ] {
+        let text = std::fs::read_to_string(dir.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert!(text.contains("<svg") && text.contains("<polyline"), "{f}");
+    }
+    assert_eq!(r["exit_codes"]["serve"], 0, "{}", r["exit_codes"]);
+    assert_eq!(r["exit_codes"]["device-sim"], 0, "{}", r["exit_codes"]);
+    let left = inst.leftover_files();
+    assert!(left.is_empty(), "left behind: {left:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
