@@ -7,6 +7,12 @@
 //! the manikin is massless and damped (`B_a q' = Γ`), so a point moving at speed `v` trails its
 //! target by about `B_a v / ΣK` (the floating root's 750 N·s/m over the springs' 60 kN/m gives
 //! 1.3 cm at 1 m/s); the run (3.5 m/s) trails most.
+//!
+//! Foot skate (issue 6): the mean horizontal speed of each foot's lowest skin point while the floor
+//! pushes on it. With the retargeting's foot lock (on by default) the default manikin measures
+//! 0.031 / 0.031 m/s (left / right) on the walk and 0.145 / 0.204 m/s on the run; without it
+//! (`--no-foot-lock`) 0.237 / 0.108 and 1.235 / 0.415. The bounds (walk 0.05, run 0.3 m/s per foot)
+//! keep about 50 % margin over the locked figures and sit well under the unlocked ones.
 
 #![allow(clippy::unwrap_used)] // tests: a panic is a failure report
 
@@ -114,6 +120,63 @@ const WALK_MANIKIN: Bounds = &[
     ("left_foot", 0.012, 0.02),
     ("right_foot", 0.012, 0.02),
 ];
+
+/// Foot skate bounds of the default manikin (m/s per foot): measured and targets' own.
+const WALK_SKATE: (f64, f64) = (0.05, 0.02);
+const RUN_SKATE: (f64, f64) = (0.3, 0.1);
+
+fn check_skate(r: &Value, what: &str, (measured, targets): (f64, f64)) {
+    assert_eq!(
+        r["retarget"]["foot_lock"], true,
+        "{what}: foot lock on by default"
+    );
+    for f in ["left_foot", "right_foot"] {
+        let (m, t) = (
+            num(r, &["foot_skate_m_per_s", f]),
+            num(r, &["foot_skate_targets_m_per_s", f]),
+        );
+        assert!(
+            num(r, &["foot_skate_m_per_s", &format!("{f}_contact_s")]) > 0.02,
+            "{what}: {f} hardly touches the floor"
+        );
+        assert!(
+            m <= measured && t <= targets,
+            "{what}: {f} skate {m:.3} m/s (bound {measured}), targets {t:.3} (bound {targets})"
+        );
+    }
+}
+
+#[test]
+fn foot_lock_keeps_the_feet_from_sliding() {
+    for (clip, bounds) in [("walk", WALK_SKATE), ("run", RUN_SKATE)] {
+        let motion = data(&format!("deepmimic/humanoid3d_{clip}.txt"));
+        let (r, _) = replay(&["--motion", &motion], &format!("lock-{clip}"));
+        check_skate(&r, &format!("{clip} on the default manikin"), bounds);
+        // Without the lock the targets slide as the clip has them: the flag does switch it off.
+        let (f, _) = replay(
+            &["--motion", &motion, "--no-foot-lock"],
+            &format!("free-{clip}"),
+        );
+        assert_eq!(f["retarget"]["foot_lock"], false);
+        let slide = |r: &Value| {
+            num(r, &["foot_skate_targets_m_per_s", "left_foot"])
+                + num(r, &["foot_skate_targets_m_per_s", "right_foot"])
+        };
+        assert!(
+            slide(&f) > 2.0 * slide(&r),
+            "{clip}: unlocked targets slide {:.3} m/s, locked {:.3}",
+            slide(&f),
+            slide(&r)
+        );
+        eprintln!(
+            "{clip}, --no-foot-lock: skate {:.3}/{:.3} m/s (targets {:.3}/{:.3})",
+            num(&f, &["foot_skate_m_per_s", "left_foot"]),
+            num(&f, &["foot_skate_m_per_s", "right_foot"]),
+            num(&f, &["foot_skate_targets_m_per_s", "left_foot"]),
+            num(&f, &["foot_skate_targets_m_per_s", "right_foot"]),
+        );
+    }
+}
 
 #[test]
 fn deepmimic_clips_drive_the_default_manikin() {
@@ -254,6 +317,7 @@ fn replay_twice_prints_the_same_hash() {
     );
     // The embedded default is the walk clip on the default manikin.
     check(&a, "default replay", WALK_MANIKIN);
+    check_skate(&a, "default replay", WALK_SKATE);
 }
 
 #[test]

@@ -75,6 +75,10 @@ pub struct Args {
     /// Seconds over which the targets blend from the manikin's start pose to the file's first frame.
     #[arg(long, value_name = "S", default_value_t = 1.0)]
     pub lead_in_s: f64,
+    /// Let the feet's targets slide as the file has them (by default a foot standing on the floor
+    /// is locked there, `client::retarget::FootLockConfig`).
+    #[arg(long)]
+    pub no_foot_lock: bool,
     /// Joint map of the file: a built-in (deepmimic, mocapbank, mixamo, cmu) or a file of
     /// `point = joint` lines. Default: detected from the joint names.
     #[arg(long, value_name = "NAME|FILE")]
@@ -272,10 +276,11 @@ fn playback(a: &Args, file: &std::path::Path) -> anyhow::Result<Playback> {
         None => PointMap::detect(&data.names),
     };
     let motion = Motion::new(&data, &map).map_err(|e| bad_input(e.to_string()))?;
-    let rcfg = retarget::RetargetConfig {
+    let mut rcfg = retarget::RetargetConfig {
         lead_in_s: a.lead_in_s,
         ..retarget::RetargetConfig::default()
     };
+    rcfg.foot_lock.enabled = !a.no_foot_lock;
     let model = a.manikin.load()?;
     let (specs, index) = retarget::control_points(&model, &rcfg);
     let point_links: [Option<usize>; 6] =

@@ -45,7 +45,9 @@ pub struct Args {
     /// JSON settings: {"scale": "segments"|"legs"|"stature"|"none"|FACTOR, "points": {"left_hand":
     /// {"anchor": "body"|"world", "stiffness_scale": 1, "damping_scale": 1}}, "feasibility":
     /// {"threshold_m": 0.05, "min_duration_s": 0.25}, "lead_in_s": 1, "floor_clamp": true,
-    /// "cycles": 1, "units": "auto", "map": {"pelvis": "Hips", ...}}.
+    /// "foot_lock": {"enabled": true, "engage_height_m": 0.005, "release_height_m": 0.02,
+    /// "max_speed_m_per_s": 1.5, "max_drift_m": 0.1, "release_s": 0.2}, "cycles": 1, "units": "auto",
+    /// "map": {"pelvis": "Hips", ...}}.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Joint map: a built-in (deepmimic, mocapbank, mixamo, cmu) or a file of `point = joint` lines.
@@ -78,6 +80,10 @@ pub struct Args {
     /// Also keep the skins from passing through each other.
     #[arg(long)]
     pub self_collision: bool,
+    /// Let the feet's targets slide as the motion has them (no foot locking; `foot_lock.enabled`
+    /// in the configuration does the same).
+    #[arg(long)]
+    pub no_foot_lock: bool,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -88,6 +94,7 @@ struct FileConfig {
     feasibility: Option<FeasibilityConfig>,
     lead_in_s: Option<f64>,
     floor_clamp: Option<bool>,
+    foot_lock: Option<retarget::FootLockConfig>,
     cycles: Option<u32>,
     units: Option<String>,
     map: Option<BTreeMap<String, String>>,
@@ -162,6 +169,14 @@ fn read_config(a: &Args) -> anyhow::Result<(RetargetConfig, FeasibilityConfig, F
     }
     if let Some(f) = fc.floor_clamp {
         rc.floor_clamp = f;
+    }
+    if let Some(l) = fc.foot_lock {
+        l.validate()
+            .map_err(|e| bad_input(format!("{}: {e}", where_())))?;
+        rc.foot_lock = l;
+    }
+    if a.no_foot_lock {
+        rc.foot_lock.enabled = false;
     }
     let feas = fc.feasibility.unwrap_or_default();
     if !(feas.threshold_m.is_finite()
@@ -568,7 +583,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "motion_frame_rate_hz": motion.frame_rate_hz(),
         "lead_in_s": lead,
         "manikin": ctl.model().name,
-        "retarget": {"leg_scale": rt.leg_scale, "point_scale": POINTS.iter().zip(rt.point_scale).map(|(n, s)| (n.to_string(), json!(s))).collect::<serde_json::Map<_, _>>()},
+        "retarget": {"foot_lock": rcfg.foot_lock.enabled, "leg_scale": rt.leg_scale, "point_scale": POINTS.iter().zip(rt.point_scale).map(|(n, s)| (n.to_string(), json!(s))).collect::<serde_json::Map<_, _>>()},
         "control_points": cps,
         "max_penetration_m": max_pen.max(0.0),
         "max_penetration_floor_m": max_pen.max(0.0),

@@ -15,6 +15,17 @@
 //!
 //! Rotations are carried over relative to each skeleton's rest posture (both rigs stand with arms
 //! hanging at rest; a mocap rest pose with the arms out is corrected for the hands).
+//!
+//! # Foot locking
+//! A foot target that stands on the floor is kept from sliding ([`FootLockConfig`], footplant
+//! cleanup after Kovar, Schreiner and Gleicher, "Footskate cleanup for motion capture editing",
+//! SCA 2002, reduced to the feet's targets: the legs follow through the springs). The clips' feet
+//! slide mostly while they roll: the actor's foot pitches about its ankle and ball, the manikin's
+//! box sole about its heel or toe edge, so the edge on the floor is dragged at the pitch rate times
+//! the ankle's height. The lock cancels the horizontal motion of the material point of the sole
+//! that touches the floor, so the foot may still roll over that point but not slide; on release it
+//! blends back to the motion. It is computed once over the motion (a function of time, the same
+//! for `manikin replay`, the live bridge and a looping playback).
 
 use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
@@ -77,7 +88,92 @@ pub struct RetargetConfig {
     pub floor_clamp: bool,
     /// Blend from the manikin's start poses to the motion's first frame over this time (s).
     pub lead_in_s: f64,
+    /// Keep the feet's targets from sliding while they stand on the floor.
+    pub foot_lock: FootLockConfig,
 }
+
+/// Foot locking (see the module documentation). A foot's target locks when the lowest point of
+/// its skin comes within `engage_height_m` of the floor while that point moves slower than
+/// `max_speed_m_per_s` (a swing foot passing low is not locked); while locked, the target is shifted
+/// horizontally so that the material point of the sole on the floor stays where it is; the lock is
+/// released when the foot rises above `release_height_m` or the shift exceeds `max_drift_m` (then
+/// not locked again before the foot lifts), and the shift returns to zero over `release_s`
+/// (smoothstep, so the target does not jump).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FootLockConfig {
+    pub enabled: bool,
+    pub engage_height_m: f64,
+    pub release_height_m: f64,
+    pub max_speed_m_per_s: f64,
+    pub max_drift_m: f64,
+    pub release_s: f64,
+}
+
+impl Default for FootLockConfig {
+    fn default() -> Self {
+        FootLockConfig {
+            enabled: true,
+            engage_height_m: 0.005,
+            release_height_m: 0.02,
+            max_speed_m_per_s: 1.5,
+            max_drift_m: 0.1,
+            release_s: 0.2,
+        }
+    }
+}
+
+impl FootLockConfig {
+    /// Checks the settings; the reason when they are unusable.
+    pub fn validate(&self) -> Result<(), String> {
+        let ok = |x: f64, hi: f64| x.is_finite() && (0.0..=hi).contains(&x);
+        if !(ok(self.engage_height_m, 1.0)
+            && ok(self.release_height_m, 1.0)
+            && ok(self.max_speed_m_per_s, 100.0)
+            && ok(self.max_drift_m, 10.0)
+            && ok(self.release_s, 10.0))
+        {
+            return Err("the foot_lock settings must be finite, non-negative numbers (heights up to 1 m, speed up to 100 m/s, drift up to 10 m, release up to 10 s)".into());
+        }
+        if self.release_height_m < self.engage_height_m {
+            return Err(format!(
+                "foot_lock.release_height_m ({}) must not be below engage_height_m ({})",
+                self.release_height_m, self.engage_height_m
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// A foot's lock over the motion: the horizontal shift of its target on a regular grid of motion
+/// time (linear between samples).
+#[derive(Debug, Clone, Default)]
+pub struct FootLockTrack {
+    pub step_s: f64,
+    pub shift: Vec<[f64; 2]>,
+    /// Per sample: true while locked.
+    pub locked: Vec<bool>,
+}
+
+impl FootLockTrack {
+    /// The shift at motion time `t` (m).
+    pub fn at(&self, t: f64) -> Vector3<f64> {
+        let n = self.shift.len();
+        if n == 0 || self.step_s <= 0.0 || !t.is_finite() {
+            return Vector3::zeros();
+        }
+        let x = (t / self.step_s).clamp(0.0, (n - 1) as f64);
+        let k = (x.floor() as usize).min(n - 1);
+        let (a, b) = (self.shift[k], self.shift[(k + 1).min(n - 1)]);
+        let u = x - k as f64;
+        Vector3::new(a[0] + (b[0] - a[0]) * u, a[1] + (b[1] - a[1]) * u, 0.0)
+    }
+}
+
+/// Grid step of the foot lock (s), and the most samples per foot (a 10 000-cycle clip gets a
+/// coarser grid rather than hundreds of megabytes).
+const LOCK_STEP_S: f64 = 2e-3;
+const LOCK_MAX_SAMPLES: usize = 1 << 19;
 
 impl Default for RetargetConfig {
     fn default() -> Self {
@@ -86,6 +182,7 @@ impl Default for RetargetConfig {
             points: [PointSettings::default(); 6],
             floor_clamp: true,
             lead_in_s: 1.0,
+            foot_lock: FootLockConfig::default(),
         }
     }
 }
@@ -290,6 +387,8 @@ pub struct Retarget {
     /// Per point: the manikin link's skin (for the floor) and the point's offset on it.
     skins: [Option<(Link, Pose)>; 6],
     fd_half_step: f64,
+    /// The feet's locks (empty tracks when locking is off or a foot has no skin).
+    pub foot_locks: [FootLockTrack; 6],
 }
 
 fn ratio(a: f64, b: f64) -> f64 {
@@ -389,7 +488,8 @@ impl Retarget {
             (Some(s), Some(p)) => s.translation.vector - yaw_c * (p.translation.vector - origin_c),
             _ => Vector3::zeros(),
         });
-        Retarget {
+        let mut rt = Retarget {
+            foot_locks: Default::default(),
             world_offset,
             leg_scale,
             point_scale,
@@ -409,7 +509,88 @@ impl Retarget {
                 1e-3
             },
             cfg,
+        };
+        if rt.cfg.foot_lock.enabled {
+            for i in [LEFT_FOOT, RIGHT_FOOT] {
+                rt.foot_locks[i] = rt.compute_foot_lock(motion, i);
+            }
         }
+        rt
+    }
+
+    /// The lock of foot `i` over the whole motion (see [`FootLockConfig`]).
+    fn compute_foot_lock(&self, motion: &Motion, i: usize) -> FootLockTrack {
+        let c = self.cfg.foot_lock;
+        let Some((link, offset)) = &self.skins[i] else {
+            return FootLockTrack::default();
+        };
+        let dur = motion.duration();
+        if !(dur.is_finite() && dur > 0.0) {
+            return FootLockTrack::default();
+        }
+        let n = ((dur / LOCK_STEP_S).ceil() as usize).clamp(1, LOCK_MAX_SAMPLES - 1) + 1;
+        let step = dur / (n - 1) as f64;
+        let mut track = FootLockTrack {
+            step_s: step,
+            shift: Vec::with_capacity(n),
+            locked: Vec::with_capacity(n),
+        };
+        let mut shift = Vector3::zeros();
+        let (mut locked, mut blocked) = (false, false);
+        let mut release: Option<(f64, Vector3<f64>)> = None;
+        // The sole's point on the floor at the previous sample: in the link's frame and in the world.
+        let mut prev: Option<(Point3<f64>, Vector3<f64>)> = None;
+        for k in 0..n {
+            let t = k as f64 * step;
+            let low = self.motion_pose(motion, i, t).and_then(|p| {
+                let link_pose = self.floor(i, p).0 * offset.inverse();
+                link_lowest_point(link, &link_pose)
+                    .map(|c| (link_pose, c, link_pose.inverse() * Point3::from(c)))
+            });
+            let Some((link_pose, low, local)) = low else {
+                track.shift.push([shift.x, shift.y]);
+                track.locked.push(locked);
+                continue;
+            };
+            // Horizontal displacement of last sample's contact point (a material point of the
+            // sole): zero for a foot rolling over it, the sliding otherwise.
+            let mut slip = prev.map_or(Vector3::zeros(), |(x, c)| (link_pose * x).coords - c);
+            slip.z = 0.0;
+            prev = Some((local, low));
+            let speed = slip.norm() / step;
+            if low.z > c.release_height_m {
+                blocked = false;
+                if locked {
+                    locked = false;
+                    release = Some((t, shift));
+                }
+            }
+            if locked {
+                shift -= slip;
+                if shift.norm() > c.max_drift_m {
+                    locked = false;
+                    blocked = true;
+                    release = Some((t, shift));
+                }
+            } else if !blocked && low.z <= c.engage_height_m && speed <= c.max_speed_m_per_s {
+                locked = true;
+                release = None;
+            }
+            if let Some((tr, from)) = release {
+                let u = if c.release_s > 0.0 {
+                    ((t - tr) / c.release_s).clamp(0.0, 1.0)
+                } else {
+                    1.0
+                };
+                shift = from * (1.0 - u * u * (3.0 - 2.0 * u));
+                if u >= 1.0 {
+                    release = None;
+                }
+            }
+            track.shift.push([shift.x, shift.y]);
+            track.locked.push(locked);
+        }
+        track
     }
 
     fn align(&self, p: &Vector3<f64>) -> Vector3<f64> {
@@ -479,7 +660,9 @@ impl Retarget {
                 slerp(&start.rotation, &first.rotation, s),
             )
         } else {
-            self.motion_pose(motion, i, t - lead)?
+            let mut p = self.motion_pose(motion, i, t - lead)?;
+            p.translation.vector += self.foot_locks[i].at(t - lead);
+            p
         };
         Some(self.floor(i, pose))
     }
@@ -697,6 +880,175 @@ mod tests {
                 && iv.reason == Reason::Reach,
             "{iv:?}"
         );
+    }
+
+    /// A walker whose left foot slides forward at 0.1 m/s on the floor for 0.8 s, swings (lifted
+    /// 10 cm, 1 m/s) for 0.4 s and slides again; the right foot stands. File axes Y up.
+    fn sliding_walker() -> Motion {
+        use crate::motion::{MotionData, PointMap};
+        let p = |x: f64, y: f64, z: f64| Pose::translation(x, y, z);
+        let names = ["Hips", "LFoot", "RFoot", "LToe", "RToe"]
+            .map(String::from)
+            .to_vec();
+        let parents = vec![None, Some(0), Some(0), Some(1), Some(2)];
+        let rest = vec![
+            p(0.0, 1.0, 0.0),
+            p(0.1, 0.08, 0.0),
+            p(-0.1, 0.08, 0.0),
+            p(0.1, 0.0, 0.1),
+            p(-0.1, 0.0, 0.1),
+        ];
+        let (mut times, mut frames) = (Vec::new(), Vec::new());
+        for k in 0..=200 {
+            let t = k as f64 * 0.01;
+            let (fwd, up) = if t <= 0.8 {
+                (0.1 * t, 0.0)
+            } else if t <= 1.2 {
+                let u = (t - 0.8) / 0.4;
+                (0.08 + 0.4 * u, 0.1 * (std::f64::consts::PI * u).sin())
+            } else {
+                (0.48 + 0.1 * (t - 1.2), 0.0)
+            };
+            times.push(t);
+            frames.push(vec![
+                p(0.0, 1.0, 0.3 * t),
+                p(0.1, 0.08 + up, fwd),
+                p(-0.1, 0.08, 0.0),
+                p(0.1, up, fwd + 0.1),
+                p(-0.1, 0.0, 0.1),
+            ]);
+        }
+        let data = MotionData::new("walker", names, parents, rest, times, frames, false).unwrap();
+        let map = PointMap::parse(
+            "pelvis = Hips\nleft_foot = LFoot\nright_foot = RFoot\n",
+            "test",
+        )
+        .unwrap();
+        Motion::new(&data, &map).unwrap()
+    }
+
+    fn walker_retarget(motion: &Motion, lock: FootLockConfig) -> Retarget {
+        let mut start = [None; 6];
+        start[PELVIS] = Some(Pose::translation(0.0, 0.0, 1.0));
+        start[LEFT_FOOT] = Some(Pose::translation(0.0, 0.1, 0.08));
+        start[RIGHT_FOOT] = Some(Pose::translation(0.0, -0.1, 0.08));
+        let foot = Link {
+            name: "foot".into(),
+            mass: 1.0,
+            com: Vector3::zeros(),
+            skin: vec![SkinShape::Sphere {
+                center: Vector3::zeros(),
+                radius: 0.08,
+            }],
+            parent_joint: None,
+            parent_link: None,
+        };
+        let mut skins: [Option<(Link, Pose)>; 6] = Default::default();
+        skins[LEFT_FOOT] = Some((foot.clone(), Pose::identity()));
+        skins[RIGHT_FOOT] = Some((foot, Pose::identity()));
+        let cfg = RetargetConfig {
+            lead_in_s: 0.0,
+            foot_lock: lock,
+            ..RetargetConfig::default()
+        };
+        Retarget::new(motion, start, 1.7, [None; 6], skins, cfg)
+    }
+
+    /// Horizontal speed of the left foot's target between `t` and `t + 1 ms`, and its full step.
+    fn step_of(rt: &Retarget, m: &Motion, t: f64) -> (f64, f64) {
+        let at = |t: f64| rt.pose_at(m, LEFT_FOOT, t).unwrap().0.translation.vector;
+        let d = at(t + 1e-3) - at(t);
+        (d.xy().norm() / 1e-3, d.norm())
+    }
+
+    #[test]
+    fn foot_lock_pins_a_sliding_stance_and_releases_without_a_jump() {
+        let m = sliding_walker();
+        let free = walker_retarget(
+            &m,
+            FootLockConfig {
+                enabled: false,
+                ..FootLockConfig::default()
+            },
+        );
+        let rt = walker_retarget(&m, FootLockConfig::default());
+        assert!((free.leg_scale - 1.0).abs() < 1e-9, "{}", free.leg_scale);
+        let mut max_free_step: f64 = 0.0;
+        let mut max_step: f64 = 0.0;
+        for k in 0..1999 {
+            let t = k as f64 * 1e-3;
+            let (vf, sf) = step_of(&free, &m, t);
+            let (v, s) = step_of(&rt, &m, t);
+            max_free_step = max_free_step.max(sf);
+            max_step = max_step.max(s);
+            let stance = (0.02..0.78).contains(&t) || (1.22..1.98).contains(&t);
+            if stance {
+                // The motion slides at 0.1 m/s; the locked target stands.
+                assert!((vf - 0.1).abs() < 0.02, "t {t}: free {vf}");
+                assert!(v < 1e-3, "t {t}: locked foot moves at {v} m/s");
+            }
+        }
+        // Released as the foot lifts, blended back to the motion over release_s.
+        let lock = FootLockConfig::default();
+        let shift = |t: f64| rt.foot_locks[LEFT_FOOT].at(t).norm();
+        assert!((shift(0.8) - 0.08).abs() < 5e-3, "{}", shift(0.8));
+        assert!(shift(1.1) < 1e-12, "{}", shift(1.1));
+        let (a, b) = (
+            rt.pose_at(&m, LEFT_FOOT, 1.1).unwrap().0,
+            free.pose_at(&m, LEFT_FOOT, 1.1).unwrap().0,
+        );
+        assert!((a.translation.vector - b.translation.vector).norm() < 1e-12);
+        // No jump: per 1 ms step the locked target moves at most as far as the motion does plus
+        // the blend's peak rate (1.5 x shift / release_s).
+        let blend = 1.5 * 0.08 / lock.release_s * 1e-3;
+        assert!(
+            max_step <= max_free_step + blend + 1e-6,
+            "step {max_step} m vs free {max_free_step} m + blend {blend} m"
+        );
+        // The twist the controller gets agrees: the stance target is at rest.
+        let (tg, _) = rt.target(&m, LEFT_FOOT, 0.4).unwrap();
+        assert!(tg.twist.fixed_rows::<2>(0).norm() < 1e-3, "{:?}", tg.twist);
+        // The live bridge's playback plays the same locked targets.
+        let pb = crate::mocap::Playback::new(m.clone(), rt.clone(), false);
+        let (tp, _) = pb.target(LEFT_FOOT, 0.4).unwrap();
+        assert!(tp.twist.fixed_rows::<2>(0).norm() < 1e-3, "{:?}", tp.twist);
+        assert!((tp.pose.translation.vector - tg.pose.translation.vector).norm() < 1e-12);
+    }
+
+    #[test]
+    fn foot_lock_lets_go_of_a_foot_that_drifts_too_far() {
+        let m = sliding_walker();
+        let lock = FootLockConfig {
+            max_drift_m: 0.03,
+            ..FootLockConfig::default()
+        };
+        let rt = walker_retarget(&m, lock);
+        let tr = &rt.foot_locks[LEFT_FOOT];
+        // 3 cm at 0.1 m/s: released at 0.3 s, not locked again in that stance.
+        let k = |t: f64| (t / tr.step_s).round() as usize;
+        assert!(tr.locked[k(0.2)] && !tr.locked[k(0.35)] && !tr.locked[k(0.7)]);
+        assert!(tr.at(0.3).norm() <= 0.03 + 1e-9);
+        assert!(tr.at(0.3 + lock.release_s + 0.01).norm() < 1e-12);
+        assert!(tr.locked[k(1.35)], "locked again in the next stance");
+        let mut prev = rt.pose_at(&m, LEFT_FOOT, 0.0).unwrap().0.translation.vector;
+        for j in 1..800 {
+            let p = rt
+                .pose_at(&m, LEFT_FOOT, j as f64 * 1e-3)
+                .unwrap()
+                .0
+                .translation
+                .vector;
+            let d = (p - prev).norm();
+            assert!(d < 1e-3 * (0.1 + 1.5 * 0.031 / lock.release_s), "{j}: {d}");
+            prev = p;
+        }
+        assert!(FootLockConfig::default().validate().is_ok());
+        assert!(FootLockConfig {
+            release_height_m: 0.001,
+            ..FootLockConfig::default()
+        }
+        .validate()
+        .is_err());
     }
 
     #[test]
