@@ -363,12 +363,12 @@ fn push_report(out: &Path, push: &TablePush, log: &PushLog, t_end: f64) -> anyho
                 y_label: "clearance (mm)",
                 series: vec![
                     PlotSeries {
-                        name: "hand skin above the table (< 0: penetration)",
+                        name: "hand skin above the table, clipped at 50 mm (< 0: penetration)",
                         points: log
                             .clearance
                             .iter()
                             .step_by(every_s)
-                            .map(|c| (c.0 - t_dev, (c.1 * 1e3).min(100.0)))
+                            .map(|c| (c.0 - t_dev, (c.1 * 1e3).min(50.0)))
                             .collect(),
                     },
                     PlotSeries {
@@ -509,8 +509,15 @@ fn spawn_with(
     out: &Path,
     stdin: Stdio,
 ) -> anyhow::Result<Child> {
-    let exe =
-        std::env::current_exe().context("finding the manikin binary to start the processes")?;
+    // The running binary itself: `/proc/self/exe` still names it when a rebuild has replaced the
+    // file on disk meanwhile (then `current_exe` is a deleted path, and the processes would not
+    // start, or would start another build).
+    let proc_exe = PathBuf::from("/proc/self/exe");
+    let exe = if proc_exe.exists() {
+        proc_exe
+    } else {
+        std::env::current_exe().context("finding the manikin binary to start the processes")?
+    };
     let log = std::fs::File::create(out.join(format!("{name}.log")))?;
     Command::new(exe)
         .args(args)
