@@ -33,10 +33,9 @@ mod ipc_support;
 use std::time::Duration;
 
 use client::{MocapSource, Reader};
-use ipc_support::{diagnostics_until, serial, Instance};
+use ipc_support::{diagnostics_until, serial, standing_controller, Instance};
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, Unit, UnitQuaternion, Vector3};
 use service::model::SkinShape;
-use service::step::{Controller, StepConfig};
 use shm_types::{point, AvatarState, Diagnostics, Pose, TrackedPoint, WrenchCommand};
 
 /// Port energy floor, J.
@@ -122,16 +121,15 @@ fn device_sim_pushes_the_hand_onto_the_table_the_felt_force_balances_and_the_por
     let log = dir.join("device.csv");
 
     // The standing manikin, as `manikin serve` starts it.
-    let model = service::anthropometry::default_manikin(1.75, 75.0).unwrap();
-    let mut config = StepConfig::default_for(&model);
-    config.q0 = Some(service::anthropometry::standing_configuration(&model, 1.75));
-    let k_hand = config
+    let c = standing_controller();
+    let model = c.model().clone();
+    let k_hand = c
+        .config()
         .control_points
         .iter()
         .find(|p| p.name == "right_hand")
         .unwrap()
         .stiffness[0];
-    let c = Controller::new(model.clone(), config).unwrap();
     let hand_i = c
         .point_names()
         .iter()

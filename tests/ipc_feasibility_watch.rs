@@ -12,18 +12,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use client::mocap::to_wire_pose as wire;
 use client::{MocapSource, Reader};
-use ipc_support::{diagnostics_until, serial, wait_for, Instance};
-use service::step::{Controller, StepConfig};
-use shm_types::{point, point_flags, AvatarState, Diagnostics, Pose, TrackedPoint};
-
-fn wire(p: &nalgebra::Isometry3<f64>) -> Pose {
-    let (t, q) = (p.translation.vector, p.rotation.coords);
-    Pose {
-        position_m: [t.x, t.y, t.z],
-        rotation_xyzw: [q[0], q[1], q[2], q[3]],
-    }
-}
+use ipc_support::{
+    diagnostics_until, serial, standing_controller, standing_points, wait_for, Instance,
+};
+use shm_types::{point, point_flags, AvatarState, Diagnostics, TrackedPoint};
 
 fn flags_of(a: &AvatarState, id: u32) -> u32 {
     a.points[..a.point_count as usize]
@@ -60,16 +54,7 @@ fn an_unreachable_hand_is_flagged_infeasible_in_avatar_state_and_by_watch() {
         |_| true,
     );
 
-    let model = service::anthropometry::default_manikin(1.75, 75.0).unwrap();
-    let mut config = StepConfig::default_for(&model);
-    config.q0 = Some(service::anthropometry::standing_configuration(&model, 1.75));
-    let c = Controller::new(model, config).unwrap();
-    let standing: Vec<(u32, nalgebra::Isometry3<f64>)> = c
-        .point_names()
-        .iter()
-        .enumerate()
-        .map(|(i, n)| (point::id_of(n).unwrap(), c.point_pose(i)))
-        .collect();
+    let standing = standing_points(&standing_controller());
     // How far out the left hand's target is (m, to the manikin's left, +y).
     let out = Arc::new(Mutex::new(1.2f64));
     let stop = Arc::new(AtomicBool::new(false));

@@ -12,23 +12,15 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
+use client::mocap::to_wire_pose as wire;
 use client::{MocapSource, Reader};
-use ipc_support::{diagnostics_until, serial, Instance};
-use service::step::{Controller, StepConfig};
-use shm_types::{point, point_flags, AvatarState, Diagnostics, Pose, TrackedPoint};
+use ipc_support::{diagnostics_until, serial, standing_controller, standing_points, Instance};
+use shm_types::{point, point_flags, AvatarState, Diagnostics, TrackedPoint};
 
 const PERIOD_S: f64 = 1.0 / 30.0;
 /// The sway of the left hand: amplitude (m) and frequency (Hz); peak speed 2π·0.06·0.5 = 0.19 m/s.
 const SWAY_M: f64 = 0.06;
 const SWAY_HZ: f64 = 0.5;
-
-fn wire(p: &nalgebra::Isometry3<f64>) -> Pose {
-    let (t, q) = (p.translation.vector, p.rotation.coords);
-    Pose {
-        position_m: [t.x, t.y, t.z],
-        rotation_xyzw: [q[0], q[1], q[2], q[3]],
-    }
-}
 
 #[test]
 fn targets_are_interpolated_between_30_hz_frames_then_held_and_faded_without_force_jumps() {
@@ -55,22 +47,17 @@ fn targets_are_interpolated_between_30_hz_frames_then_held_and_faded_without_for
 
     // The standing poses of the control points, as `manikin serve` starts the manikin, and the
     // left hand's stiffness.
-    let model = service::anthropometry::default_manikin(1.75, 75.0).unwrap();
-    let mut config = StepConfig::default_for(&model);
-    config.q0 = Some(service::anthropometry::standing_configuration(&model, 1.75));
-    let k_left = config
+    let c = standing_controller();
+    let k_left = c
+        .config()
         .control_points
         .iter()
         .find(|p| p.name == "left_hand")
         .unwrap()
         .stiffness[0];
-    let c = Controller::new(model, config).unwrap();
-    let standing: Vec<(u32, nalgebra::Isometry3<f64>)> = c
-        .point_names()
-        .iter()
-        .enumerate()
-        .filter(|(_, n)| n.as_str() != "right_hand")
-        .map(|(i, n)| (point::id_of(n).unwrap(), c.point_pose(i)))
+    let standing: Vec<_> = standing_points(&c)
+        .into_iter()
+        .filter(|(id, _)| *id != point::RIGHT_HAND)
         .collect();
 
     let stop = Arc::new(AtomicBool::new(false));

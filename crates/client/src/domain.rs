@@ -53,28 +53,8 @@ pub enum AttachError {
     },
 }
 
-/// A failure while exchanging samples on an attached port.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
-pub enum IoError {
-    /// No sample could be loaned from the publisher's pool.
-    #[error("cannot loan a sample: {0:?}")]
-    Loan(iceoryx2::port::LoanError),
-    /// A sample could not be delivered.
-    #[error("cannot send a sample: {0:?}")]
-    Send(iceoryx2::port::SendError),
-    /// Receiving failed.
-    #[error("cannot receive a sample: {0:?}")]
-    Receive(iceoryx2::port::ReceiveError),
-    /// An event could not be sent.
-    #[error("cannot notify: {0:?}")]
-    Notify(iceoryx2::port::notifier::NotifierNotifyError),
-    /// Waiting on an event failed.
-    #[error("cannot wait on an event: {0:?}")]
-    Wait(iceoryx2::port::listener::ListenerWaitError),
-    /// More tracked points than a frame holds.
-    #[error("{0} tracked points exceed the capacity of a MocapFrame")]
-    TooManyPoints(usize),
-}
+/// A failure while exchanging samples on an attached port: the service's own port error.
+pub use service::ports::PortError as IoError;
 
 /// One manikin instance, named by its prefix.
 #[derive(Debug, Clone)]
@@ -92,13 +72,11 @@ impl Domain {
             reason,
         })?;
         set_log_level_from_env_or(LogLevel::Error);
-        let mut config = Config::global_config().clone();
-        let file_prefix = format!("{prefix}_");
-        config.global.prefix =
-            FileName::new(file_prefix.as_bytes()).map_err(|e| AttachError::Prefix {
-                prefix: format!("{prefix} ({e:?})"),
-                reason: topology::PrefixError::BadCharacter,
-            })?;
+        // The same configuration as the service's (files named `PREFIX_...`).
+        let config = service::ports::domain_config(prefix).map_err(|e| AttachError::Prefix {
+            prefix: format!("{prefix} ({e})"),
+            reason: topology::PrefixError::BadCharacter,
+        })?;
         Ok(Domain {
             prefix: prefix.to_string(),
             config,

@@ -563,19 +563,7 @@ impl Eq10Solver {
                 solve::solve_in_place(self.h.as_ref(), col, Par::Seq, stack);
             }
         }
-        if !nu.iter().all(|v| v.is_finite()) {
-            return Err(SolveError::NonFinite);
-        }
-        for ((cp, tg), st) in points.iter().zip(targets).zip(states.iter_mut()) {
-            st.twist = cp.jacobian.twist(nu);
-            st.wrench = if tg.weight > 0.0 {
-                (cp.spec.stiffness * tg.weight).component_mul(&st.error)
-                    + (cp.spec.coupling_damping * tg.weight).component_mul(&(tg.twist - st.twist))
-            } else {
-                Vec6::zeros()
-            };
-        }
-        Ok(())
+        port_wrenches(points, targets, states, nu)
     }
 
     /// Solves `H x = b` in place with the factor of the last successful [`Self::solve`]
@@ -1017,19 +1005,7 @@ impl PriorityStage {
             }
             *v += s;
         }
-        if !nu.iter().all(|v| v.is_finite()) {
-            return Err(SolveError::NonFinite);
-        }
-        for ((cp, tg), st) in points.iter().zip(targets).zip(states.iter_mut()) {
-            st.twist = cp.jacobian.twist(nu);
-            st.wrench = if tg.weight > 0.0 {
-                (cp.spec.stiffness * tg.weight).component_mul(&st.error)
-                    + (cp.spec.coupling_damping * tg.weight).component_mul(&(tg.twist - st.twist))
-            } else {
-                Vec6::zeros()
-            };
-        }
-        Ok(())
+        port_wrenches(points, targets, states, nu)
     }
 }
 
@@ -1074,4 +1050,27 @@ fn lu_solve_in_place(a: &mut Mat<f64>, b: &mut [f64]) -> Option<()> {
         b[k] = s / a[(k, k)];
     }
     Some(())
+}
+
+/// With the velocity ν solved: each point's twist `J ν` and its port wrench, the spring-damper of
+/// eq. 9 `W = K e + B_c (v_d - J ν)` (both scaled by the target's weight). Refuses a non-finite ν.
+fn port_wrenches(
+    points: &[ControlPoint],
+    targets: &[Target],
+    states: &mut [PointState],
+    nu: &[f64],
+) -> Result<(), SolveError> {
+    if !nu.iter().all(|v| v.is_finite()) {
+        return Err(SolveError::NonFinite);
+    }
+    for ((cp, tg), st) in points.iter().zip(targets).zip(states.iter_mut()) {
+        st.twist = cp.jacobian.twist(nu);
+        st.wrench = if tg.weight > 0.0 {
+            (cp.spec.stiffness * tg.weight).component_mul(&st.error)
+                + (cp.spec.coupling_damping * tg.weight).component_mul(&(tg.twist - st.twist))
+        } else {
+            Vec6::zeros()
+        };
+    }
+    Ok(())
 }

@@ -51,7 +51,8 @@ pub enum PortsError {
     },
 }
 
-/// A failure exchanging samples; the loop counts these, it does not stop on them.
+/// A failure exchanging samples; the loop counts these, it does not stop on them. The client
+/// library's ports report the same (`client::IoError`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum PortError {
     /// Loaning a sample failed.
@@ -69,6 +70,9 @@ pub enum PortError {
     /// Waiting failed.
     #[error("cannot wait on an event: {0:?}")]
     Wait(iceoryx2::port::listener::ListenerWaitError),
+    /// More tracked points than a frame holds (a mocap source's input).
+    #[error("{0} tracked points exceed the capacity of a MocapFrame")]
+    TooManyPoints(usize),
 }
 
 /// Every port of the running service.
