@@ -123,6 +123,9 @@ fn bad_configs_are_refused_and_a_good_one_sets_the_step() {
     for n in left.iter().filter(|n| n.ends_with(".global_mgmt")) {
         let _ = std::fs::remove_file(format!("/dev/shm/{n}"));
     }
-    let left: Vec<&String> = left.iter().filter(|n| !n.ends_with(".global_mgmt")).collect();
+    let left: Vec<&String> = left
+        .iter()
+        .filter(|n| !n.ends_with(".global_mgmt"))
+        .collect();
     assert!(left.is_empty(), "left in /dev/shm: {left:?}");
 }

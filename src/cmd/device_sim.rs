@@ -367,8 +367,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 let [x, y, z, w] = c.hand_pose.rotation_xyzw;
                 let q = nalgebra::Quaternion::new(w, x, y, z);
                 if q.coords.iter().all(|v| v.is_finite()) && q.norm() > 0.5 {
-                    orientation = calibration.rotation.inverse()
-                        * nalgebra::UnitQuaternion::new_normalize(q);
+                    orientation =
+                        calibration.rotation.inverse() * nalgebra::UnitQuaternion::new_normalize(q);
                 }
             }
         }
