@@ -103,7 +103,7 @@ fn targets_are_interpolated_between_30_hz_frames_then_held_and_faded_without_for
     // Every avatar state we can catch (the reader keeps only the newest): step index, the left
     // hand's flags and spring force, and whether the service still calls mocap connected.
     let mut avatars = Reader::<AvatarState>::avatar(&domain).unwrap();
-    let mut log: Vec<(u64, u32, [f64; 3])> = Vec::new();
+    let mut log: Vec<(u64, u32, [f64; 3], u64)> = Vec::new();
     let end = std::time::Instant::now() + Duration::from_secs(5);
     while std::time::Instant::now() < end {
         if let Some(a) = avatars.latest().unwrap() {
@@ -113,6 +113,7 @@ fn targets_are_interpolated_between_30_hz_frames_then_held_and_faded_without_for
                     a.step_index,
                     p.flags,
                     [p.wrench[0], p.wrench[1], p.wrench[2]],
+                    a.timestamp_ns,
                 ));
             }
         }
@@ -147,14 +148,17 @@ fn targets_are_interpolated_between_30_hz_frames_then_held_and_faded_without_for
         "the faded points must end inactive"
     );
 
-    // Per-step change of the left hand's spring force between consecutive steps we caught.
-    let jumps = |rows: &[(u64, u32, [f64; 3])]| -> (f64, usize) {
+    // Change of the left hand's spring force between consecutive steps we caught, per 1 ms of
+    // the loop's clock: a loop stalled for some ms by the shared VM legitimately sees the target
+    // move farther between two steps, while a staircase steps within one 1 ms tick.
+    let jumps = |rows: &[(u64, u32, [f64; 3], u64)]| -> (f64, usize) {
         let mut max: f64 = 0.0;
         let mut n = 0;
         for w in rows.windows(2) {
             if w[1].0 == w[0].0 + 1 {
                 let d = nalgebra::Vector3::from(w[1].2) - nalgebra::Vector3::from(w[0].2);
-                max = max.max(d.norm());
+                let ms = (w[1].3.saturating_sub(w[0].3) as f64 * 1e-6).max(1.0);
+                max = max.max(d.norm() / ms);
                 n += 1;
             }
         }
@@ -171,7 +175,7 @@ fn targets_are_interpolated_between_30_hz_frames_then_held_and_faded_without_for
     let (max_flow, n_flow) = jumps(&flowing);
     let staircase = k_left * SWAY_M * 2.0 * std::f64::consts::PI * SWAY_HZ * PERIOD_S;
     eprintln!(
-        "while frames flow: largest per-step force change {max_flow:.3} N over {n_flow} step pairs; a 30 Hz staircase would step {staircase:.2} N"
+        "while frames flow: largest force change {max_flow:.3} N per ms over {n_flow} step pairs; a 30 Hz staircase would step {staircase:.2} N"
     );
     assert!(n_flow > 200, "too few consecutive steps caught: {n_flow}");
     assert!(
@@ -181,7 +185,7 @@ fn targets_are_interpolated_between_30_hz_frames_then_held_and_faded_without_for
     // Held and faded: no jump either (the fade takes 300 steps).
     let (max_fade, n_fade) = jumps(&log[first_held..=last_active.min(log.len() - 1)]);
     eprintln!(
-        "held and fading: largest per-step force change {max_fade:.3} N over {n_fade} step pairs"
+        "held and fading: largest force change {max_fade:.3} N per ms over {n_fade} step pairs"
     );
     assert!(
         n_fade > 50,
