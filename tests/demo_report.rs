@@ -116,5 +116,8 @@ fn demo_pushes_the_hand_onto_the_table_and_reports_the_balance_the_clearance_and
     assert_eq!(r["exit_codes"]["device-sim"], 0, "{}", r["exit_codes"]);
     let left = inst.leftover_files();
     assert!(left.is_empty(), "left behind: {left:?}");
+    // The demo owns its instance: not even iceoryx2's management segment stays.
+    let all = client::domain::instance_files(&inst.prefix);
+    assert!(all.is_empty(), "left behind by the demo: {all:?}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

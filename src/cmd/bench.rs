@@ -23,6 +23,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context};
 use client::clock::{monotonic_ns, sleep_then_spin_until_ns, sleep_until_ns};
+use client::domain::remove_instance_files;
 use client::{Domain, Reader};
 use hdrhistogram::Histogram;
 use nalgebra::{Isometry3, Translation3, Vector3};
@@ -572,57 +573,6 @@ fn read_json(path: &Path) -> Value {
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or(Value::Null)
-}
-
-/// Removes every file of instance `prefix` from /dev/shm and /tmp/iceoryx2 (after its processes
-/// ended and their dead nodes were cleaned).
-fn remove_instance_files(prefix: &str) {
-    if let Ok(d) = Domain::new(prefix) {
-        if let Ok(node) = d.node("bench-cleanup") {
-            Domain::cleanup_dead_nodes(&node, Duration::from_millis(200));
-        }
-    }
-    let p = format!("{prefix}_");
-    if let Ok(rd) = std::fs::read_dir("/tmp/iceoryx2/nodes") {
-        for e in rd.flatten() {
-            let entries: Vec<String> = std::fs::read_dir(e.path())
-                .map(|d| {
-                    d.flatten()
-                        .map(|x| x.file_name().to_string_lossy().to_string())
-                        .collect()
-                })
-                .unwrap_or_default();
-            if !entries.is_empty() && entries.iter().all(|n| n.starts_with(&p)) {
-                let _ = std::fs::remove_dir_all(e.path());
-            }
-        }
-    }
-    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
-        for e in rd.flatten() {
-            if e.file_name().to_string_lossy().starts_with(&p) {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
-    }
-    let mut found = Vec::new();
-    walk(Path::new("/tmp/iceoryx2"), &p, &mut found);
-    for f in found.iter().rev() {
-        let _ = std::fs::remove_dir_all(f).or_else(|_| std::fs::remove_file(f));
-    }
-}
-
-fn walk(dir: &Path, prefix: &str, found: &mut Vec<PathBuf>) {
-    if let Ok(rd) = std::fs::read_dir(dir) {
-        for e in rd.flatten() {
-            let path = e.path();
-            if e.file_name().to_string_lossy().starts_with(prefix) {
-                found.push(path.clone());
-            }
-            if path.is_dir() {
-                walk(&path, prefix, found);
-            }
-        }
-    }
 }
 
 /// A unique instance prefix for one run; its files are removed on drop.

@@ -837,6 +837,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     let mocap_status = children.stop("mocap", Duration::from_secs(5));
     drop(children);
+    // Every process of the instance has ended: leave nothing of it in /dev/shm or /tmp/iceoryx2
+    // (iceoryx2 itself keeps the domain's management segment).
+    drop(domain);
+    client::domain::remove_instance_files(&a.prefix);
 
     svg_plot(&samples, &out.join("hand_error.svg"))?;
     let port = port_plots(&out, &log)?;

@@ -37,7 +37,7 @@ impl Instance {
     /// A fresh instance; children are SIGKILLed after `limit` whatever happens.
     pub fn new(test: &str, limit: Duration) -> Instance {
         let prefix = format!("it{}_{}", std::process::id(), test);
-        remove_files(&prefix);
+        client::domain::remove_instance_files(&prefix);
         let procs: Arc<Mutex<Vec<Proc>>> = Arc::new(Mutex::new(Vec::new()));
         let done = Arc::new(AtomicBool::new(false));
         {
@@ -137,64 +137,14 @@ impl Instance {
 
     /// Files of this instance left in /dev/shm (except iceoryx2's global management segment)
     /// and in /tmp/iceoryx2.
+    /// The instance's files still in /dev/shm or /tmp/iceoryx2, but iceoryx2's per-domain
+    /// management segment (it keeps that on purpose; [`Drop`] removes it).
     pub fn leftover_files(&self) -> Vec<String> {
-        let mut found = Vec::new();
-        let p = format!("{}_", self.prefix);
-        if let Ok(rd) = std::fs::read_dir("/dev/shm") {
-            for e in rd.flatten() {
-                let n = e.file_name().to_string_lossy().to_string();
-                if n.starts_with(&p) && !n.ends_with(".global_mgmt") {
-                    found.push(format!("/dev/shm/{n}"));
-                }
-            }
-        }
-        walk("/tmp/iceoryx2".as_ref(), &p, &mut found);
-        found
-    }
-}
-
-fn walk(dir: &std::path::Path, prefix: &str, found: &mut Vec<String>) {
-    if let Ok(rd) = std::fs::read_dir(dir) {
-        for e in rd.flatten() {
-            let path = e.path();
-            if e.file_name().to_string_lossy().starts_with(prefix) {
-                found.push(path.display().to_string());
-            }
-            if path.is_dir() {
-                walk(&path, prefix, found);
-            }
-        }
-    }
-}
-
-fn remove_files(prefix: &str) {
-    let p = format!("{prefix}_");
-    // Node directories are named by node id; they are ours when every entry has our prefix.
-    if let Ok(rd) = std::fs::read_dir("/tmp/iceoryx2/nodes") {
-        for e in rd.flatten() {
-            let entries: Vec<String> = std::fs::read_dir(e.path())
-                .map(|d| {
-                    d.flatten()
-                        .map(|x| x.file_name().to_string_lossy().to_string())
-                        .collect()
-                })
-                .unwrap_or_default();
-            if !entries.is_empty() && entries.iter().all(|n| n.starts_with(&p)) {
-                let _ = std::fs::remove_dir_all(e.path());
-            }
-        }
-    }
-    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
-        for e in rd.flatten() {
-            if e.file_name().to_string_lossy().starts_with(&p) {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
-    }
-    let mut found = Vec::new();
-    walk("/tmp/iceoryx2".as_ref(), &p, &mut found);
-    for f in found.iter().rev() {
-        let _ = std::fs::remove_dir_all(f).or_else(|_| std::fs::remove_file(f));
+        client::domain::instance_files(&self.prefix)
+            .iter()
+            .map(|p| p.display().to_string())
+            .filter(|n| !n.ends_with(".global_mgmt"))
+            .collect()
     }
 }
 
@@ -217,12 +167,7 @@ impl Drop for Instance {
             let _ = p.child.wait();
         }
         drop(procs);
-        if let Ok(d) = client::Domain::new(&self.prefix) {
-            if let Ok(node) = d.node("test-cleanup") {
-                client::Domain::cleanup_dead_nodes(&node, Duration::from_millis(500));
-            }
-        }
-        remove_files(&self.prefix);
+        client::domain::remove_instance_files(&self.prefix);
     }
 }
 

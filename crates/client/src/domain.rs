@@ -262,6 +262,67 @@ fn open_event(
         })
 }
 
+/// The files of instance `prefix` that iceoryx2 left in /dev/shm and /tmp/iceoryx2 (named
+/// `PREFIX_...`), including the per-domain management segment (`*.global_mgmt`) iceoryx2 keeps
+/// on purpose.
+pub fn instance_files(prefix: &str) -> Vec<std::path::PathBuf> {
+    let p = format!("{prefix}_");
+    let mut found = Vec::new();
+    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+        for e in rd.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&p) {
+                found.push(e.path());
+            }
+        }
+    }
+    walk(std::path::Path::new("/tmp/iceoryx2"), &p, &mut found);
+    found
+}
+
+fn walk(dir: &std::path::Path, prefix: &str, found: &mut Vec<std::path::PathBuf>) {
+    if let Ok(rd) = std::fs::read_dir(dir) {
+        for e in rd.flatten() {
+            let path = e.path();
+            if e.file_name().to_string_lossy().starts_with(prefix) {
+                found.push(path.clone());
+            }
+            if path.is_dir() {
+                walk(&path, prefix, found);
+            }
+        }
+    }
+}
+
+/// Removes every file of instance `prefix` once its processes have ended: first the dead nodes'
+/// resources the iceoryx2 way, then what is left (node directories whose entries are all the
+/// instance's, `PREFIX_*` files in /dev/shm and /tmp/iceoryx2, the management segment included).
+/// Call it only when no process of the instance is alive.
+pub fn remove_instance_files(prefix: &str) {
+    if let Ok(d) = Domain::new(prefix) {
+        if let Ok(node) = d.node("cleanup") {
+            Domain::cleanup_dead_nodes(&node, Duration::from_millis(200));
+        }
+    }
+    let p = format!("{prefix}_");
+    if let Ok(rd) = std::fs::read_dir("/tmp/iceoryx2/nodes") {
+        for e in rd.flatten() {
+            let entries: Vec<String> = std::fs::read_dir(e.path())
+                .map(|d| {
+                    d.flatten()
+                        .map(|x| x.file_name().to_string_lossy().to_string())
+                        .collect()
+                })
+                .unwrap_or_default();
+            if !entries.is_empty() && entries.iter().all(|n| n.starts_with(&p)) {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
+    for f in instance_files(prefix).iter().rev() {
+        let _ = std::fs::remove_dir_all(f).or_else(|_| std::fs::remove_file(f));
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
