@@ -227,17 +227,7 @@ fn open_pubsub<T: Debug + ZeroCopySend + Copy + 'static>(
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
     AttachError,
 > {
-    node.service_builder(name)
-        .publish_subscribe::<T>()
-        .enable_safe_overflow(true)
-        .history_size(topology::HISTORY_SIZE)
-        .subscriber_max_buffer_size(topology::SUBSCRIBER_BUFFER_SIZE)
-        .subscriber_max_borrowed_samples(topology::SUBSCRIBER_MAX_BORROWED_SAMPLES)
-        .max_publishers(topology::MAX_PUBLISHERS)
-        .max_subscribers(topology::MAX_SUBSCRIBERS)
-        .max_nodes(topology::MAX_NODES)
-        .open_or_create()
-        .map_err(|e| AttachError::Service {
+    service::ports::open_or_create_pubsub::<T>(node, name).map_err(|e| AttachError::Service {
             service: full.to_string(),
             detail: format!(
                 "{e:?} (a process built from another version of the wire types, or with other settings, holds it)"
@@ -250,16 +240,10 @@ fn open_event(
     full: &str,
     name: &ServiceName,
 ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, AttachError> {
-    node.service_builder(name)
-        .event()
-        .max_notifiers(topology::MAX_EVENT_PORTS)
-        .max_listeners(topology::MAX_EVENT_PORTS)
-        .max_nodes(topology::MAX_NODES)
-        .open_or_create()
-        .map_err(|e| AttachError::Service {
-            service: full.to_string(),
-            detail: format!("{e:?}"),
-        })
+    service::ports::open_or_create_event(node, name).map_err(|e| AttachError::Service {
+        service: full.to_string(),
+        detail: format!("{e:?}"),
+    })
 }
 
 /// The files of instance `prefix` that iceoryx2 left in /dev/shm and /tmp/iceoryx2 (named

@@ -150,14 +150,17 @@ fn name(prefix: &str, leaf: &str) -> Result<(String, ServiceName), PortsError> {
     Ok((full, sn))
 }
 
-fn pubsub<T: Debug + ZeroCopySend + Copy + 'static>(
+/// Opens or creates the publish-subscribe service `sn` with the instance's settings
+/// (`shm_types::topology`). Every process opens its services through this one function (the
+/// client library too): iceoryx2 refuses to open a service with other settings.
+pub fn open_or_create_pubsub<T: Debug + ZeroCopySend + Copy + 'static>(
     node: &Node<ipc::Service>,
-    prefix: &str,
-    leaf: &str,
-) -> Result<(String, PubSubFactory<ipc::Service, T, ()>), PortsError> {
-    let (full, sn) = name(prefix, leaf)?;
-    let f = node
-        .service_builder(&sn)
+    sn: &ServiceName,
+) -> Result<
+    PubSubFactory<ipc::Service, T, ()>,
+    iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError,
+> {
+    node.service_builder(sn)
         .publish_subscribe::<T>()
         .enable_safe_overflow(true)
         .history_size(topology::HISTORY_SIZE)
@@ -167,6 +170,29 @@ fn pubsub<T: Debug + ZeroCopySend + Copy + 'static>(
         .max_subscribers(topology::MAX_SUBSCRIBERS)
         .max_nodes(topology::MAX_NODES)
         .open_or_create()
+}
+
+/// Opens or creates the event service `sn` with the instance's settings (see
+/// [`open_or_create_pubsub`]).
+pub fn open_or_create_event(
+    node: &Node<ipc::Service>,
+    sn: &ServiceName,
+) -> Result<EventFactory<ipc::Service>, iceoryx2::service::builder::event::EventOpenOrCreateError> {
+    node.service_builder(sn)
+        .event()
+        .max_notifiers(topology::MAX_EVENT_PORTS)
+        .max_listeners(topology::MAX_EVENT_PORTS)
+        .max_nodes(topology::MAX_NODES)
+        .open_or_create()
+}
+
+fn pubsub<T: Debug + ZeroCopySend + Copy + 'static>(
+    node: &Node<ipc::Service>,
+    prefix: &str,
+    leaf: &str,
+) -> Result<(String, PubSubFactory<ipc::Service, T, ()>), PortsError> {
+    let (full, sn) = name(prefix, leaf)?;
+    let f = open_or_create_pubsub::<T>(node, &sn)
         .map_err(|e| PortsError::Iceoryx {
             what: "service",
             service: full.clone(),
@@ -183,18 +209,11 @@ fn event(
     leaf: &str,
 ) -> Result<(String, EventFactory<ipc::Service>), PortsError> {
     let (full, sn) = name(prefix, leaf)?;
-    let f = node
-        .service_builder(&sn)
-        .event()
-        .max_notifiers(topology::MAX_EVENT_PORTS)
-        .max_listeners(topology::MAX_EVENT_PORTS)
-        .max_nodes(topology::MAX_NODES)
-        .open_or_create()
-        .map_err(|e| PortsError::Iceoryx {
-            what: "event service",
-            service: full.clone(),
-            detail: format!("{e:?}"),
-        })?;
+    let f = open_or_create_event(node, &sn).map_err(|e| PortsError::Iceoryx {
+        what: "event service",
+        service: full.clone(),
+        detail: format!("{e:?}"),
+    })?;
     Ok((full, f))
 }
 
