@@ -38,13 +38,6 @@ fn bad_calibrations_are_refused_with_what_and_where() {
         }
     }
     let prefix = format!("it{}_calib", std::process::id());
-    let left: Vec<String> = std::fs::read_dir("/dev/shm")
-        .map(|d| {
-            d.filter_map(|e| e.ok())
-                .map(|e| e.file_name().to_string_lossy().into_owned())
-                .filter(|n| n.starts_with(&prefix))
-                .collect()
-        })
-        .unwrap_or_default();
-    assert!(left.is_empty(), "left in /dev/shm: {left:?}");
+    let left = client::domain::instance_files(&prefix);
+    assert!(left.is_empty(), "left behind: {left:?}");
 }

@@ -113,19 +113,11 @@ fn bad_configs_are_refused_and_a_good_one_sets_the_step() {
         );
     }
     let _ = std::fs::remove_dir_all(&dir);
-    let left: Vec<String> = std::fs::read_dir("/dev/shm")
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .filter(|n| n.starts_with(&prefix))
-        .collect();
     // iceoryx2 keeps one management segment per domain on purpose; remove it, refuse the rest.
-    for n in left.iter().filter(|n| n.ends_with(".global_mgmt")) {
-        let _ = std::fs::remove_file(format!("/dev/shm/{n}"));
-    }
-    let left: Vec<&String> = left
-        .iter()
-        .filter(|n| !n.ends_with(".global_mgmt"))
+    let left: Vec<_> = client::domain::instance_files(&prefix)
+        .into_iter()
+        .filter(|p| !p.to_string_lossy().ends_with(".global_mgmt"))
         .collect();
-    assert!(left.is_empty(), "left in /dev/shm: {left:?}");
+    client::domain::remove_instance_files(&prefix);
+    assert!(left.is_empty(), "left behind: {left:?}");
 }

@@ -254,6 +254,11 @@ pub fn controller_with(
 ) -> anyhow::Result<Controller> {
     let model = manikin.load()?;
     let mut config = StepConfig::default_for(&model);
+    let names: Vec<String> = config
+        .control_points
+        .iter()
+        .map(|p| p.name.clone())
+        .collect();
     for (name, s) in &file.points {
         let p = config
             .control_points
@@ -262,12 +267,7 @@ pub fn controller_with(
             .ok_or_else(|| {
                 bad_input(format!(
                     "{origin}: `points.{name}`: not a control point of this manikin (one of {})",
-                    StepConfig::default_for(&model)
-                        .control_points
-                        .iter()
-                        .map(|p| p.name.as_str())
-                        .collect::<Vec<_>>()
-                        .join(", ")
+                    names.join(", ")
                 ))
             })?;
         p.stiffness *= s.stiffness_scale;
