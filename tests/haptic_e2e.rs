@@ -34,8 +34,9 @@ use std::time::Duration;
 
 use client::{MocapSource, Reader};
 use ipc_support::{diagnostics_until, serial, standing_controller, Instance};
-use nalgebra::{Isometry3, Point3, Quaternion, Translation3, Unit, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Translation3, Unit, UnitQuaternion, Vector3};
 use service::model::SkinShape;
+use service::ports::pose_from_wire;
 use shm_types::{point, AvatarState, Diagnostics, Pose, TrackedPoint, WrenchCommand};
 
 /// Port energy floor, J.
@@ -60,14 +61,6 @@ const HARMLESS_FLAGS: u32 = shm_types::command_flags::SATURATED
     | shm_types::command_flags::PASSIVITY_ACTIVE;
 /// Where contacts settle above a surface (service::constraints' default `rest_gap`), m.
 const REST_GAP_M: f64 = 5e-4;
-
-fn iso(p: &Pose) -> Isometry3<f64> {
-    let [x, y, z, w] = p.rotation_xyzw;
-    Isometry3::from_parts(
-        Translation3::new(p.position_m[0], p.position_m[1], p.position_m[2]),
-        UnitQuaternion::new_normalize(Quaternion::new(w, x, y, z)),
-    )
-}
 
 /// The points of the hand's skin that can touch a table from above, each with the radius around
 /// it: a skin box is rounded by `SKIN_BOX_ROUNDING` (its outer size kept) as the service's
@@ -295,7 +288,7 @@ fn device_sim_pushes_the_hand_onto_the_table_the_felt_force_balances_and_the_por
         if let Some(s) = avatar.latest().unwrap() {
             if s.link_count as usize > hand_link && s.device_seq > 0 {
                 n_states += 1;
-                let pts = skin_points(&skin, &iso(&s.links[hand_link]));
+                let pts = skin_points(&skin, &pose_from_wire(&s.links[hand_link]));
                 let over: Vec<f64> = pts
                     .iter()
                     .filter(|(p, _)| table.over(p))
@@ -313,7 +306,7 @@ fn device_sim_pushes_the_hand_onto_the_table_the_felt_force_balances_and_the_por
         if let Some(cmd) = commands.latest().unwrap() {
             n_commands += 1;
             if cmd.device_seq > 0 && cmd.flags & !HARMLESS_FLAGS == 0 {
-                hand_z.push(iso(&cmd.hand_pose).translation.z);
+                hand_z.push(pose_from_wire(&cmd.hand_pose).translation.z);
             }
             let w = cmd.wrench;
             assert!(

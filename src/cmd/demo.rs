@@ -18,9 +18,10 @@ use std::time::Duration;
 use anyhow::Context;
 use client::clock::monotonic_ns;
 use client::{Domain, Reader};
-use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Vector3};
 use serde_json::{json, Value};
 use service::model::SkinShape;
+use service::ports::pose_from_wire;
 use service::scene::SceneBox;
 use shm_types::{point, AvatarState, Diagnostics, WrenchCommand};
 
@@ -235,19 +236,11 @@ fn since(t0_ns: u64, ns: u64) -> f64 {
     (ns as f64 - t0_ns as f64) * 1e-9
 }
 
-fn iso(p: &shm_types::Pose) -> Isometry3<f64> {
-    let [x, y, z, w] = p.rotation_xyzw;
-    Isometry3::from_parts(
-        Translation3::new(p.position_m[0], p.position_m[1], p.position_m[2]),
-        UnitQuaternion::new_normalize(Quaternion::new(w, x, y, z)),
-    )
-}
-
 impl PushLog {
     fn record_state(&mut self, push: &TablePush, t0: u64, st: &AvatarState) {
         let n = (st.link_count as usize).min(st.links.len());
         if st.device_seq > 0 && push.hand_link < n {
-            let c = push.clearance(&iso(&st.links[push.hand_link]));
+            let c = push.clearance(&pose_from_wire(&st.links[push.hand_link]));
             if c.is_finite() {
                 self.clearance.push((since(t0, st.timestamp_ns), c));
             }

@@ -86,14 +86,8 @@ impl MocapSource {
     }
 }
 
-/// The wire pose of a pose (nalgebra's quaternion coordinates are already `[x, y, z, w]`).
-pub fn to_wire_pose(p: &crate::motion::Pose) -> shm_types::Pose {
-    let q = p.rotation.coords;
-    shm_types::Pose {
-        position_m: [p.translation.x, p.translation.y, p.translation.z],
-        rotation_xyzw: [q[0], q[1], q[2], q[3]],
-    }
-}
+/// The wire pose of a pose: the service's conversion.
+pub use service::ports::pose_to_wire as to_wire_pose;
 
 /// The wire form of point `i`'s (index into [`crate::motion::POINTS`]) target.
 pub fn tracked_point(i: usize, t: &service::control::Target) -> TrackedPoint {

@@ -40,6 +40,8 @@
 //! generated energy as readily as dissipated energy and certifies nothing. It costs no memory.
 
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+
+use crate::ports::pose_from_wire;
 use shm_types::{command_flags, validate, DeviceState};
 
 use crate::control::Target;
@@ -456,14 +458,6 @@ pub struct HapticPort {
     last_coupling: Vec6,
 }
 
-fn to_iso(p: &shm_types::Pose) -> Isometry3<f64> {
-    let [x, y, z, w] = p.rotation_xyzw;
-    Isometry3::from_parts(
-        Translation3::new(p.position_m[0], p.position_m[1], p.position_m[2]),
-        UnitQuaternion::new_normalize(Quaternion::new(w, x, y, z)),
-    )
-}
-
 impl HapticPort {
     /// A port with nothing received yet.
     pub fn new(config: PortConfig) -> HapticPort {
@@ -567,7 +561,7 @@ impl HapticPort {
             .controller
             .alpha(e, &twist, s.period_ns as f64 * 1e-9, pc);
         let cal = &self.config.calibration;
-        let pose = cal * to_iso(&s.pose);
+        let pose = cal * pose_from_wire(&s.pose);
         let r = cal.rotation;
         let lin = r * twist.fixed_rows::<3>(0).into_owned();
         let ang = r * twist.fixed_rows::<3>(3).into_owned();

@@ -21,23 +21,15 @@
 //!
 //! The type reads no clock (the loop passes `now`), allocates nothing and is deterministic.
 
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
-use shm_types::{MocapFrame, Pose, TrackedPoint};
+use nalgebra::{Isometry3, Translation3, Vector3};
+use shm_types::{MocapFrame, TrackedPoint};
 
 use crate::control::Target;
 use crate::math::{so3_exp, so3_log, Vec6};
+use crate::ports::pose_from_wire;
 
 /// Longest source period that is still interpolated; a longer gap restarts from the new frame.
 pub const MAX_INTERPOLATED_PERIOD_NS: u64 = 250_000_000;
-
-/// A wire pose as an isometry (the quaternion renormalised; validation has bounded its norm).
-pub fn pose_from_wire(p: &Pose) -> Isometry3<f64> {
-    let [x, y, z, w] = p.rotation_xyzw;
-    Isometry3::from_parts(
-        Translation3::new(p.position_m[0], p.position_m[1], p.position_m[2]),
-        UnitQuaternion::new_normalize(Quaternion::new(w, x, y, z)),
-    )
-}
 
 /// Timing of [`MocapTargets`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -263,6 +255,8 @@ fn extrapolate(b: &TrackedPoint, s: f64, period: f64) -> Target {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+    use nalgebra::UnitQuaternion;
+    use shm_types::Pose;
 
     const MS: u64 = 1_000_000;
 

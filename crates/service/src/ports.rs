@@ -98,6 +98,24 @@ pub struct Ports {
     dead_nodes_cleaned_at_start: u64,
 }
 
+/// A wire pose as an isometry (the quaternion renormalised; validation has bounded its norm).
+pub fn pose_from_wire(p: &shm_types::Pose) -> nalgebra::Isometry3<f64> {
+    let [x, y, z, w] = p.rotation_xyzw;
+    nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::new(p.position_m[0], p.position_m[1], p.position_m[2]),
+        nalgebra::UnitQuaternion::new_normalize(nalgebra::Quaternion::new(w, x, y, z)),
+    )
+}
+
+/// The wire form of a pose (nalgebra's quaternion coordinates are already `[x, y, z, w]`).
+pub fn pose_to_wire(p: &nalgebra::Isometry3<f64>) -> shm_types::Pose {
+    let (t, q) = (p.translation.vector, p.rotation.coords);
+    shm_types::Pose {
+        position_m: [t.x, t.y, t.z],
+        rotation_xyzw: [q[0], q[1], q[2], q[3]],
+    }
+}
+
 /// The iceoryx2 configuration of the instance `prefix`: files named `PREFIX_...`.
 pub fn domain_config(prefix: &str) -> Result<Config, PortsError> {
     topology::check_prefix(prefix).map_err(|e| PortsError::Prefix {

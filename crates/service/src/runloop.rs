@@ -20,7 +20,6 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 
 use hdrhistogram::Histogram;
-use nalgebra::Isometry3;
 use shm_types::validate::{self, SequenceTracker};
 use shm_types::{
     clock_mode, command_flags, point, point_flags, wake_mode, DeviceState, Diagnostics, MocapFrame,
@@ -29,7 +28,7 @@ use shm_types::{
 
 use crate::haptic::{HapticPort, PortConfig};
 use crate::mocap_targets::{MocapTargets, MocapTiming, Phase};
-use crate::ports::{self, Ports, PortsError};
+use crate::ports::{self, pose_to_wire, Ports, PortsError};
 use crate::step::Feasibility;
 use crate::step::{Controller, Target};
 
@@ -433,15 +432,6 @@ fn prefault_stack() {
 
 const DIAGNOSTICS_PERIOD_NS: u64 = 100_000_000;
 
-fn to_shm(p: &Isometry3<f64>) -> Pose {
-    let t = p.translation.vector;
-    let q = p.rotation.coords;
-    Pose {
-        position_m: [t.x, t.y, t.z],
-        rotation_xyzw: [q[0], q[1], q[2], q[3]],
-    }
-}
-
 /// [`point_flags`] of one control point after a step: active, infeasible with its reason, and
 /// whether its mocap target is held (no frame for over a period).
 fn point_state_flags(weight: f64, feasibility: Feasibility, held: bool) -> u32 {
@@ -676,7 +666,7 @@ impl Loop {
         let pc = match self.hand {
             Some(h) => {
                 let p = &out.points[h];
-                hand_pose = to_shm(&p.pose);
+                hand_pose = pose_to_wire(&p.pose);
                 let w = (!out.nonfinite).then_some(&p.wrench);
                 self.port.command(w, now)
             }
@@ -734,7 +724,7 @@ impl Loop {
             for (i, (dst, p)) in a.points.iter_mut().zip(out.points.iter()).enumerate() {
                 dst.point = point_ids[i];
                 dst.flags = point_state_flags(targets[i].weight, p.feasibility, held);
-                dst.pose = to_shm(&p.pose);
+                dst.pose = pose_to_wire(&p.pose);
                 dst.twist.copy_from_slice(p.twist.as_slice());
                 dst.wrench.copy_from_slice(p.wrench.as_slice());
                 dst.error_m = p.error_m;
@@ -744,7 +734,7 @@ impl Loop {
             }
             a.link_count = out.link_poses.len() as u32;
             for (dst, l) in a.links.iter_mut().zip(out.link_poses.iter()) {
-                *dst = to_shm(l);
+                *dst = pose_to_wire(l);
             }
         });
         if published.is_err() {
@@ -1065,8 +1055,8 @@ impl Prepared {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mocap_targets::pose_from_wire;
-    use nalgebra::{Translation3, UnitQuaternion};
+    use crate::ports::pose_from_wire;
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
     #[test]
     fn poses_convert_both_ways() {
@@ -1074,7 +1064,7 @@ mod tests {
             Translation3::new(1.0, 2.0, 3.0),
             UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3),
         );
-        let back = pose_from_wire(&to_shm(&p));
+        let back = pose_from_wire(&pose_to_wire(&p));
         assert!((back.translation.vector - p.translation.vector).norm() < 1e-12);
         assert!(back.rotation.angle_to(&p.rotation) < 1e-12);
     }
