@@ -10,6 +10,21 @@
 //! mechanism's Jacobian (object twist per coordinate rate), `e_op`, `e_t` the pose errors from the
 //! object to the operator's target and to the manikin's tool, and `v_op`, `v_t` their twists.
 //! Allocation-free and clock-free: `dt` and every pose arrive as inputs.
+//!
+//! # Energy (issue 13)
+//! Each step records the guide's balance in [`GuideEnergy`], from the same velocities the object
+//! moved with. With `w_op = K_op e_op + B_op (v_op − v)` the operator coupling's wrench, `v = J_m ṡ`
+//! the object's twist and `f_t = K_t e_t + B_t (v_t − v)` the tool coupling's wrench on the object,
+//! - the operator supplies `w_op·v_op`, which goes into the operator spring `(K_op e_op)·(v_op − v)`,
+//!   its damper `(v_op − v)ᵀB_op(v_op − v)` and the object, `w_op·v`;
+//! - the object's balance `B_v ṡ = J_mᵀ(w_op + f_t)` (the equation above) splits `w_op·v` into its
+//!   damping `ṡᵀB_vṡ`, the end stops' work and what it **delivers** to the tool coupling, `−f_t·v`.
+//!
+//! What is delivered is what the manikin's control point should receive through its target. It
+//! does not exactly (the point's spring is evaluated at the step's RK stages, the object here with
+//! the previous step's tool pose, and during an engage or release ramp the point's target is a
+//! blend of the operator's target and the object): the difference is the guide's injected energy,
+//! measured by the drilling run (`scenario::drilling::run`).
 
 use nalgebra::{Matrix3, Matrix6x3, Unit, UnitQuaternion, Vector3};
 
@@ -73,6 +88,46 @@ impl Default for GuideGains {
     }
 }
 
+/// A guide's energy in one step, or summed over steps (J; module doc, "Energy"). Exactly, to
+/// rounding: `supplied = spring_stored + operator_damper_dissipated + object_damper_dissipated +
+/// stop_absorbed + delivered`.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct GuideEnergy {
+    /// `w_op·v_op Δt`: what the operator's target put into the operator coupling.
+    pub supplied: f64,
+    /// `(K_op e_op)·(v_op − v) Δt`: into the operator coupling's spring (power form).
+    pub spring_stored: f64,
+    /// `(v_op − v)ᵀ B_op (v_op − v) Δt ≥ 0`.
+    pub operator_damper_dissipated: f64,
+    /// `ṡᵀ B_v ṡ Δt ≥ 0`: the object's own damping.
+    pub object_damper_dissipated: f64,
+    /// Absorbed by the end stops (an inelastic stop, ≥ 0) and by a singular aiming solve.
+    pub stop_absorbed: f64,
+    /// `−f_t·v Δt`: what the object gave the tool coupling, i.e. the manikin's control point.
+    pub delivered: f64,
+}
+
+impl GuideEnergy {
+    /// `supplied − (everything it went to)`: 0 to rounding.
+    pub fn residual(&self) -> f64 {
+        self.supplied
+            - self.spring_stored
+            - self.operator_damper_dissipated
+            - self.object_damper_dissipated
+            - self.stop_absorbed
+            - self.delivered
+    }
+
+    fn accumulate(&mut self, e: &GuideEnergy) {
+        self.supplied += e.supplied;
+        self.spring_stored += e.spring_stored;
+        self.operator_damper_dissipated += e.operator_damper_dissipated;
+        self.object_damper_dissipated += e.object_damper_dissipated;
+        self.stop_absorbed += e.stop_absorbed;
+        self.delivered += e.delivered;
+    }
+}
+
 /// A virtual mechanism and its object's state.
 #[derive(Debug, Clone, PartialEq)]
 pub struct VirtualMechanism {
@@ -89,8 +144,10 @@ pub struct VirtualMechanism {
     /// 0 = released (the manikin follows the operator), 1 = engaged; ramps between.
     engagement: f64,
     engaged: bool,
-    /// Energy supplied by the operator through its coupling (J).
-    pub operator_energy_j: f64,
+    /// The last step's energies.
+    pub energy: GuideEnergy,
+    /// The energies summed since the guide was built.
+    pub energy_total: GuideEnergy,
 }
 
 impl VirtualMechanism {
@@ -105,7 +162,8 @@ impl VirtualMechanism {
             twist: Vec6::zeros(),
             engagement: 0.0,
             engaged: false,
-            operator_energy_j: 0.0,
+            energy: GuideEnergy::default(),
+            energy_total: GuideEnergy::default(),
         };
         if let Mechanism::Prismatic {
             origin,
@@ -171,6 +229,13 @@ impl VirtualMechanism {
     /// (`tool_pose`, `tool_twist`, and the tool coupling's gains `k_t`, `b_t`, i.e. the control
     /// point's K and B_c), and returns the target for the manikin's control point: the object's pose
     /// and twist, blended with the operator's target while the guide ramps.
+    ///
+    /// The engagement `t` first moves one ramp step towards its goal; the manikin's target is then
+    /// `blend(operator, object, t)` and the object feels the share `t` of the tool coupling
+    /// (`t K_t`, `t B_t`): what the manikin's spring pulls towards the object is what pulls the
+    /// object back. A released guide (`t = 0`) is therefore coupled to the operator only and is
+    /// not dragged by a tool that does not feel it (issue 13: before, the object felt the whole
+    /// reaction while the target was blended).
     #[allow(clippy::too_many_arguments)]
     pub fn step(
         &mut self,
@@ -181,6 +246,11 @@ impl VirtualMechanism {
         k_t: &Vec6,
         b_t: &Vec6,
     ) -> Target {
+        // Ramp the engagement so that engaging or releasing never makes the commanded force jump.
+        let goal = if self.engaged { 1.0 } else { 0.0 };
+        let ramp = self.gains.ramp_per_s * dt;
+        self.engagement += (goal - self.engagement).clamp(-ramp, ramp);
+        let (k_t, b_t) = (&(k_t * self.engagement), &(b_t * self.engagement));
         let x = self.pose();
         let g = self.gains;
         let e_op = pose_error(
@@ -200,6 +270,8 @@ impl VirtualMechanism {
             + k_t.component_mul(&e_t)
             + b_t.component_mul(tool_twist);
         let b = g.operator_damping + b_t;
+        // ṡᵀ B_v ṡ of the object's coordinates (module doc, "Energy").
+        let object_dissipation;
         match self.mechanism {
             Mechanism::Prismatic {
                 axis, s_min, s_max, ..
@@ -217,6 +289,7 @@ impl VirtualMechanism {
                     self.s = next;
                 }
                 self.twist = jm * sdot;
+                object_dissipation = g.object_damping * sdot * sdot;
             }
             Mechanism::Aiming { point, tool_axis } => {
                 let jm = aiming_jacobian(&self.p, &point);
@@ -232,10 +305,14 @@ impl VirtualMechanism {
                     .unwrap_or_else(Vector3::zeros);
                 self.p += pdot * dt;
                 self.twist = jm * pdot;
+                object_dissipation = g.object_damping * pdot.norm_squared();
                 let w = ang(&self.twist) * dt;
                 self.r = aim(&(so3_exp(&w) * self.r), &tool_axis, &(point - self.p));
             }
-            Mechanism::Fixed { .. } => self.twist = Vec6::zeros(),
+            Mechanism::Fixed { .. } => {
+                self.twist = Vec6::zeros();
+                object_dissipation = 0.0;
+            }
         }
         // Power the operator supplies at this port: the coupling's wrench on the operator's side times
         // the operator's velocity. The guide is passive when this never drops below minus the
@@ -243,11 +320,19 @@ impl VirtualMechanism {
         let w_op = g.operator_stiffness.component_mul(&e_op)
             + g.operator_damping
                 .component_mul(&(operator.twist - self.twist));
-        self.operator_energy_j += w_op.dot(&operator.twist) * dt;
-        // Ramp the engagement so that engaging or releasing never makes the commanded force jump.
-        let goal = if self.engaged { 1.0 } else { 0.0 };
-        let step = g.ramp_per_s * dt;
-        self.engagement += (goal - self.engagement).clamp(-step, step);
+        let v = self.twist;
+        let slip = operator.twist - v;
+        let f_t = k_t.component_mul(&e_t) + b_t.component_mul(&(tool_twist - v));
+        let into_object = w_op.dot(&v);
+        self.energy = GuideEnergy {
+            supplied: w_op.dot(&operator.twist) * dt,
+            spring_stored: g.operator_stiffness.component_mul(&e_op).dot(&slip) * dt,
+            operator_damper_dissipated: slip.dot(&g.operator_damping.component_mul(&slip)) * dt,
+            object_damper_dissipated: object_dissipation * dt,
+            stop_absorbed: (into_object + f_t.dot(&v) - object_dissipation) * dt,
+            delivered: -f_t.dot(&v) * dt,
+        };
+        self.energy_total.accumulate(&self.energy);
         blend(
             operator,
             &Target {

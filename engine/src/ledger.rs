@@ -33,7 +33,7 @@
 //!   solver uses (`control::add_gravity_torque`); its independent check is the test that gravity's
 //!   stored energy equals the potential's change;
 //! - **contacts injected** `ν·f_c` and **rest posture injected** `ν·Γ_int`: neither is passive by
-//!   construction (the contact bias `(g − rest_gap)/Δt` below the rest gap does positive work; the
+//!   construction (the contact push-out, `(g − push_out_gap)/Δt` below the dead band, does positive work; the
 //!   projected potential of eq. 12-14 is not the gradient of a potential in the projected space).
 //!   They are never netted against the rest, and each is also split, stage by stage, into its
 //!   positive part (**created**) and negative part (**absorbed**), so an element that creates

@@ -453,14 +453,12 @@ impl Controller {
                 ledger_scratch.nu_free.copy_from_slice(&nu[..model.nv]);
             }
             if let Some(cs) = constraints.as_mut() {
-                // Solved once, at the step's start; the same correction at every stage (module doc
-                // of `constraints`).
+                // Rows built at the step's start; each stage solves them with its own factor and
+                // free velocity (module doc of `constraints`, "Integration").
                 if stage == 0 {
                     cs.solve(model, kin, solver, qs, nu, config.dt);
                 } else {
-                    for (v, d) in nu.iter_mut().zip(cs.delta_nu()) {
-                        *v += d;
-                    }
+                    cs.solve_stage(solver, nu);
                 }
                 // The ports see the constrained motion: twist and wrench from the corrected ν.
                 for ((cp, tg), st) in points

@@ -1,7 +1,7 @@
 //! The step's energy ledger (issue 13, `engine::ledger`): `supplied + injected = Δstored +
 //! dissipated` per step to 1e-9 of the step's largest term, with moving targets, gravity, the
 //! workshop's contacts (a hand pressed into the table) and the rest posture of eq. 12-14; it
-//! allocates nothing; and the contacts' injected energy at rest and in the Fig. 9 lean, measured.
+//! allocates nothing; and the contacts create no energy at rest and in the Fig. 9 lean.
 
 #![allow(clippy::unwrap_used)] // a failed unwrap in a test is a failed test
 
@@ -30,13 +30,22 @@ fn smooth(s: f64) -> (f64, f64) {
 /// The default manikin standing in the workshop, five points, gravity on, optionally the rest
 /// posture of eq. 12-14 (weighted projector, as `step_alloc.rs` configures it).
 fn controller(rest: bool) -> Controller {
+    controller_with(rest, None)
+}
+
+/// [`controller`], with the contacts' `push_out_gap` replaced when given.
+fn controller_with(rest: bool, push_out_gap: Option<f64>) -> Controller {
     let model = default_manikin(1.75, 75.0).unwrap();
     let q0 = standing_configuration(&model, 1.75);
     let mut config = StepConfig::default_for(&model);
     config.control_points.truncate(5);
     config.q0 = Some(q0.clone());
     config.gravity = Some(Vector3::new(0.0, 0.0, -9.81));
-    config.constraints = Some(ConstraintConfig::default_workshop());
+    let mut constraints = ConstraintConfig::default_workshop();
+    if let Some(g) = push_out_gap {
+        constraints.push_out_gap = g;
+    }
+    config.constraints = Some(constraints);
     if rest {
         let mut q_rest = q0;
         for j in &model.joints {
@@ -334,32 +343,37 @@ fn injected_rate(
         }
     }
     let span = steps as f64 * dt - from;
+
     (cr / span, ab / span, (cr - ab) / span)
 }
 
-/// The issue's target is ≤ 1e-6 J/s of injected energy at rest. Today's bias `(g − rest_gap)/Δt`
-/// below the rest gap does positive work (`λᵀNν = −λᵀb > 0`): measured and printed, asserted only
-/// against a sanity bound (below the weight's power when the hand sinks 1 cm/s: 75 kg · 9.81 ·
-/// 0.01 ≈ 7 W), not against the target. The contact model is not changed here.
-#[test]
-fn contacts_injected_energy_at_rest_and_in_the_lean() {
+/// Issue 13: contacts create at most 1e-6 J/s at rest. Two things make a resting contact's work
+/// zero (module doc of `engine::contact::constraints`): the push-out's dead band
+/// (`ConstraintConfig::push_out_gap`) makes its bias 0, so its work `−λᵀb` is 0, and the LCP is
+/// solved at every RKMK stage, so that this holds at each stage the ledger weighs. Measured:
+/// 7e-14 J/s resting, 1.1e-13 J/s in the lean (rounding). Without the dead band (`push_out_gap =
+/// rest_gap`, the former bias `(g − rest_gap)/Δt`) the resting hand creates 1.5e-5 J/s and fails
+/// (`contacts_created_energy_without_the_dead_band`); with the dead band but the former single
+/// LCP per step (stage 0's correction added to stages 1-3) it created 9.8e-4 J/s, and before both
+/// changes 4.2e-4 J/s resting, 9.0e-4 J/s in the lean.
+const CREATED_AT_REST_J_PER_S: f64 = 1e-6;
+
+fn resting_hand(push_out_gap: Option<f64>) -> (f64, f64, f64) {
     // A hand resting on the table: 3 cm into the top, held still from 2.5 s; measured over 5 s
     // after 1 s of settling (3.5-8.5 s).
-    let mut c = controller(false);
+    let mut c = controller_with(false, push_out_gap);
     let start: Vec<Isometry3<f64>> = (0..5).map(|i| c.point_pose(i)).collect();
-    let (cr, ab, net) = injected_rate(&mut c, 8500, 3.5, |t, tg| {
+    injected_rate(&mut c, 8500, 3.5, |t, tg| {
         let (p, v) = hand_path(&start[RIGHT_HAND].translation.vector, t, 0.03, 0.0);
         tg[RIGHT_HAND].pose =
             Isometry3::from_parts(Translation3::from(p), start[RIGHT_HAND].rotation);
         tg[RIGHT_HAND].twist = Vec6::new(v.x, v.y, v.z, 0.0, 0.0, 0.0);
-    });
-    println!(
-        "hand at rest on the table, 5 s: contacts created {cr:.3e} J/s, absorbed {ab:.3e} J/s, net \
-         injected {net:.3e} J/s (issue target <= 1e-6 J/s)"
-    );
-    assert!(cr.is_finite() && cr < 7.0 && ab.is_finite());
-    // The Fig. 9 lean as `engine::scenario::drilling::lean_on_table` sets it up (six points,
-    // the drilling scene, target 10 cm into the top), measured over its 2.5 s hold.
+    })
+}
+
+/// The Fig. 9 lean as `engine::scenario::drilling::lean_on_table` sets it up (six points, the
+/// drilling scene, target 10 cm into the top), measured over its 2.5 s hold.
+fn fig9_lean(push_out_gap: Option<f64>) -> (f64, f64, f64) {
     let model = default_manikin(1.75, 75.0).unwrap();
     let q0 = standing_configuration(&model, 1.75);
     let scene = DrillingScenario::default_drilling().unwrap().scene;
@@ -370,7 +384,11 @@ fn contacts_injected_energy_at_rest_and_in_the_lean() {
         .map(|b| b.pose.translation.z + b.half_extents.z)
         .unwrap();
     let mut cfg = StepConfig::default_for(&model);
-    cfg.constraints = Some(ConstraintConfig::with_scene(scene));
+    let mut constraints = ConstraintConfig::with_scene(scene);
+    if let Some(g) = push_out_gap {
+        constraints.push_out_gap = g;
+    }
+    cfg.constraints = Some(constraints);
     cfg.q0 = Some(q0);
     cfg.gravity = Some(Vector3::new(0.0, 0.0, -9.81));
     let rh = cfg
@@ -382,12 +400,39 @@ fn contacts_injected_energy_at_rest_and_in_the_lean() {
     // The lean's own path (engine::scenario::drilling::LeanPath), measured over its hold.
     let path = LeanPath::new(c.point_pose(rh), top_z);
     let steps = (path.duration_s() / 1e-3_f64).round() as usize;
-    let (cr, ab, net) = injected_rate(&mut c, steps, path.lift_s + path.press_s, |t, tg| {
+    injected_rate(&mut c, steps, path.lift_s + path.press_s, |t, tg| {
         tg[rh].pose = path.target(t)
-    });
+    })
+}
+
+#[test]
+fn contacts_create_no_energy_at_rest_and_in_the_lean() {
+    let (cr, ab, net) = resting_hand(None);
+    println!(
+        "hand at rest on the table, 5 s: contacts created {cr:.3e} J/s, absorbed {ab:.3e} J/s, net \
+         injected {net:.3e} J/s (target <= {CREATED_AT_REST_J_PER_S:e} J/s created)"
+    );
+    assert!(
+        cr <= CREATED_AT_REST_J_PER_S && ab.is_finite(),
+        "resting hand: contacts created {cr:.3e} J/s"
+    );
+    let (cr, ab, net) = fig9_lean(None);
     println!(
         "Fig. 9 lean, 2.5 s hold: contacts created {cr:.3e} J/s, absorbed {ab:.3e} J/s, net \
-         injected {net:.3e} J/s (issue target <= 1e-6 J/s)"
+         injected {net:.3e} J/s (target <= {CREATED_AT_REST_J_PER_S:e} J/s created)"
     );
-    assert!(cr.is_finite() && cr < 7.0 && ab.is_finite());
+    assert!(
+        cr <= CREATED_AT_REST_J_PER_S && ab.is_finite(),
+        "Fig. 9 lean: contacts created {cr:.3e} J/s"
+    );
+}
+
+/// The breakage the test above is built to catch: without the dead band (`push_out_gap =
+/// rest_gap`, the former bias) the resting hand creates energy above the target (1.5e-5 J/s).
+#[test]
+fn contacts_created_energy_without_the_dead_band() {
+    let rest = ConstraintConfig::default_workshop().rest_gap;
+    let (cr, _, _) = resting_hand(Some(rest));
+    println!("resting hand without the dead band: contacts created {cr:.3e} J/s");
+    assert!(cr > 5.0 * CREATED_AT_REST_J_PER_S, "created {cr:.3e} J/s");
 }

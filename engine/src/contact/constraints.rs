@@ -14,17 +14,41 @@
 //!   `ψ' = ω·(w (w a + a × v) + (v·a) v)/(w² + (v·a)²)`).
 //!
 //! With `A = (B_a + JᵀB_cJ)⁻¹` (applied through the eq. 10 Cholesky factor) the LCP is
-//! `w = (N A Nᵀ) λ + (N ν_free + b) >= 0, λ >= 0, λ·w = 0` and `ν = ν_free + A Nᵀ λ`, where the bias is
-//! `b = (g - rest_gap)/Δt`, bounded below by `-max_recovery_speed`. Two departures from the bare
-//! `g/Δt` of ARCHITECTURE.md, both documented in the configuration: contacts settle at `rest_gap`
-//! (0.5 mm) instead of 0, so that the narrow phase stays in GJK's separated case and the skins never
-//! touch; and an initial penetration is pushed out at a bounded speed, not in one step.
+//! `w = (N A Nᵀ) λ + (N ν_free + b) >= 0, λ >= 0, λ·w = 0` and `ν = ν_free + A Nᵀ λ`, with the bias
+//! `b(g)` of [`push_out_bias`]:
+//! - `g ≥ rest_gap`: `b = (g − rest_gap)/Δt`, the speculative contact: the skin may close the gap down
+//!   to `rest_gap` in this step and no further;
+//! - `push_out_gap ≤ g < rest_gap`: `b = 0`, the dead band: a contact inside it only stops the
+//!   approach (`n ν ≥ 0`);
+//! - `g < push_out_gap`: `b = (g − push_out_gap)/Δt`, bounded below by `−max_recovery_speed`: the
+//!   push-out.
 //!
-//! Integration: the LCP is solved once per step, at RKMK stage 0 (the start configuration), and the
-//! same correction `Δν = A Nᵀ λ` is added to the free velocity of every stage. The constraint rows
-//! therefore hold for the stage-0 velocity exactly, and for the RK average to first order in Δt (the
-//! stages' free velocities differ by O(Δt/τ) with τ = B/K ≥ 10 ms), which the rest gap absorbs.
-//! Solving at every stage would cost four LCPs for no measurable gain in penetration.
+//! Why a dead band (issue 13, "Contacts inject no energy at rest"). Complementarity gives
+//! `λ w = 0`, so the constraint force's work on the manikin is `λᵀ N ν = −λᵀ b`. Above the rest gap
+//! `b > 0` and the contact only absorbs (an inelastic impact). The former bias `(g − rest_gap)/Δt`
+//! was negative for every resting contact (the RK average leaves it a few µm below `rest_gap`), so a
+//! hand resting on the table was pushed up and created energy all the time (4.2e-4 J/s; Baumgarte
+//! stabilisation does the same). With the dead band, a contact anywhere in
+//! `[push_out_gap, rest_gap)` does no work at all (`b = 0`), and energy is created only while a
+//! contact is deeper than `push_out_gap`: at most `λ (push_out_gap − g)` per push-out, bounded by the
+//! depth of the excursion (a first contact faster than the speculative row can catch, a drift of the
+//! integrator, a target driven into the surface through a joint limit). This is the "linear slop"
+//! of Box2D and PhysX, chosen over a post-step position projection because the projection moves
+//! the configuration outside the ledger (it changes gravity's and the springs' potentials with no
+//! port doing the work). The skins still never touch while `push_out_gap > 0` (the narrow phase
+//! stays in GJK's separated case). Joint limits use the same bias on `gap + rest_gap`, so a limit
+//! is approached down to 0 and pushed back only beyond `rest_gap − push_out_gap` (0.25 mrad).
+//!
+//! Integration: the rows `N` and their biases are built once per step, at RKMK stage 0 (the
+//! start configuration: collision, Jacobians, gaps), and the LCP on them is solved at every stage
+//! with that stage's eq. 10 factor and free velocity, warm started from stage 0's multipliers
+//! ([`ConstraintStage::solve_stage`]; an unchanged active set costs no pivot). Each stage's
+//! velocity then satisfies the rows with complementarity, `λ_s·(N ν_s + b) = 0`, so the constraint
+//! force's work at every stage is `λ_sᵀ N ν_s = −λ_sᵀ b`: zero in the dead band, at every stage,
+//! which is what the energy ledger weighs. Adding stage 0's correction to every stage instead
+//! (the former scheme, one LCP per step) leaves `N ν_s ≠ −b` at stages 1-3 wherever the free
+//! velocity changes across the step (a body standing on its feet: `ν_free` is its fall under
+//! gravity), and a resting manikin created 1e-3 J/s that way.
 //!
 //! Fallback: only an LCP answer with [`LcpStatus::Solved`] is applied. Any other status (the pivot
 //! budget ran out, a ray, an inaccurate polish, non-finite data, too many rows) and a solved answer
@@ -60,8 +84,12 @@ pub struct ConstraintConfig {
     /// A limit row is added when the joint is closer than this to its limit (rad, or m for
     /// prismatic joints).
     pub limit_margin: f64,
-    /// The gap contacts settle at (m); 0 gives ARCHITECTURE.md's bare `g/Δt`.
+    /// The gap a contact may close to in one step (m): the speculative row's target.
     pub rest_gap: f64,
+    /// Contacts are pushed out only below this gap (m, `<= rest_gap`); between the two the bias is 0
+    /// and a resting contact does no work (module doc). `push_out_gap = rest_gap` gives the former
+    /// bias `(g − rest_gap)/Δt`; both 0 give ARCHITECTURE.md's bare `g/Δt`.
+    pub push_out_gap: f64,
     /// Fastest recovery from a penetration or a violated limit (m/s or rad/s).
     pub max_recovery_speed: f64,
     /// Pivot budget, tolerance and warm start of the LCP solve.
@@ -88,6 +116,7 @@ impl ConstraintConfig {
             joint_limits: true,
             limit_margin: 0.05,
             rest_gap: 5e-4,
+            push_out_gap: 2.5e-4,
             max_recovery_speed: 0.2,
             lcp: LcpSettings {
                 max_iterations: 200,
@@ -117,6 +146,26 @@ pub enum Feasibility {
     BlockedByJointLimit,
     /// Neither: the target is beyond reach (or other points pull the body away).
     OutOfReach,
+}
+
+/// The bias `b(g)` of a constraint row with gap `g` (module doc): `(g − rest_gap)/Δt` above the rest
+/// gap, 0 in the dead band `[push_out_gap, rest_gap)`, and `(g − push_out_gap)/Δt` below it, never
+/// below `−max_recovery_speed`. Continuous in `g`; `b < 0` (work done on the manikin, `−λb > 0`)
+/// only below `push_out_gap`.
+pub fn push_out_bias(
+    g: f64,
+    rest_gap: f64,
+    push_out_gap: f64,
+    max_recovery_speed: f64,
+    dt: f64,
+) -> f64 {
+    if g >= rest_gap {
+        (g - rest_gap) / dt
+    } else if g >= push_out_gap {
+        0.0
+    } else {
+        ((g - push_out_gap) / dt).max(-max_recovery_speed)
+    }
 }
 
 /// What the constraint stage did in one step.
@@ -151,6 +200,9 @@ pub struct ConstraintReport {
     pub fallback: bool,
     /// Steps with `fallback` since the stage was built.
     pub fallbacks: u64,
+    /// RKMK stages 1-3 whose own LCP was not solved, so that the stage-0 correction was used
+    /// instead ([`ConstraintStage::solve_stage`]), since the stage was built.
+    pub stage_fallbacks: u64,
 }
 
 impl Default for ConstraintReport {
@@ -170,6 +222,7 @@ impl Default for ConstraintReport {
             self_penetration_m: 0.0,
             fallback: false,
             fallbacks: 0,
+            stage_fallbacks: 0,
         }
     }
 }
@@ -201,6 +254,12 @@ pub struct ConstraintStage {
     /// Multipliers of the joint-limit rows of the last step, by (joint, kind): `5 * joints`.
     limit_lambda: Vec<f64>,
     jacs: Vec<PointJacobian>,
+    /// The rows' biases `b(g)` at the step's start (the LCP's `q` before `N ν_free` is added).
+    bias: Vec<f64>,
+    /// The stage-0 multipliers of the rows, the warm start of stages 1-3.
+    lambda0: Vec<f64>,
+    /// The correction of the current RKMK stage 1-3.
+    stage_dv: Vec<f64>,
     delta_nu: Vec<f64>,
     report: ConstraintReport,
 }
@@ -240,6 +299,9 @@ impl ConstraintStage {
             jacs: (0..model.links.len())
                 .map(|l| PointJacobian::for_link(model, l))
                 .collect(),
+            bias: vec![0.0; capacity],
+            lambda0: vec![0.0; capacity],
+            stage_dv: vec![0.0; nv],
             delta_nu: vec![0.0; nv],
             report: ConstraintReport::default(),
             config,
@@ -295,11 +357,12 @@ impl ConstraintStage {
             contacts: self.collision.contacts().len(),
             overflow: self.collision.overflow(),
             fallbacks: self.report.fallbacks,
+            stage_fallbacks: self.report.stage_fallbacks,
             ..Default::default()
         };
-        let rest = self.config.rest_gap;
+        let (rest, push_out) = (self.config.rest_gap, self.config.push_out_gap);
         let vmax = self.config.max_recovery_speed.abs();
-        let bias = |g: f64| ((g - rest) / dt).max(-vmax);
+        let bias = |g: f64| push_out_bias(g, rest, push_out, vmax, dt);
         // Contact rows.
         for k in 0..self.collision.contacts().len() {
             if self.kinds.len() >= self.capacity {
@@ -408,6 +471,7 @@ impl ConstraintStage {
             }
         }
         let m = self.kinds.len();
+        self.bias[..m].copy_from_slice(&self.q[..m]);
         rep.rows = m;
         rep.limit_rows = self
             .kinds
@@ -420,37 +484,7 @@ impl ConstraintStage {
             self.report = rep;
             return;
         }
-        // A Nᵀ with the eq. 10 factor, one column at a time: faer's multi-column triangular solve
-        // goes through gemm, whose thread-local scratch is allocated on first use in a thread.
-        for r in 0..m {
-            self.an[r * nv..(r + 1) * nv].copy_from_slice(&self.n[r * nv..(r + 1) * nv]);
-            solver.solve_factored(&mut self.an[r * nv..(r + 1) * nv]);
-        }
-        // M = N A Nᵀ (symmetrised), q = N ν_free + bias.
-        for r in 0..m {
-            let nr = &self.n[r * nv..(r + 1) * nv];
-            for c in r..m {
-                let ac = &self.an[c * nv..(c + 1) * nv];
-                let mut s = 0.0;
-                for i in 0..nv {
-                    s += nr[i] * ac[i];
-                }
-                self.m[r * m + c] = s;
-                self.m[c * m + r] = s;
-            }
-            let mut s = 0.0;
-            for i in 0..nv {
-                s += nr[i] * nu[i];
-            }
-            self.q[r] += s;
-        }
-        let report: LcpReport = self.lcp.solve(
-            &self.m[..m * m],
-            &self.q[..m],
-            &mut self.z[..m],
-            &mut self.w[..m],
-            &self.config.lcp,
-        );
+        let report = self.solve_lcp(solver, nu, m);
         rep.status = Some(report.status);
         rep.iterations = report.iterations;
         rep.complementarity = report.complementarity;
@@ -473,6 +507,7 @@ impl ConstraintStage {
                 }
             }
             self.set_lambda(r, l);
+            self.lambda0[r] = l;
         }
         if usable && self.delta_nu.iter().all(|x| x.is_finite()) {
             for (v, d) in nu.iter_mut().zip(&self.delta_nu) {
@@ -482,12 +517,91 @@ impl ConstraintStage {
             self.delta_nu.fill(0.0);
             for r in 0..m {
                 self.set_lambda(r, 0.0);
+                self.lambda0[r] = 0.0;
             }
             rep.active_rows = 0;
             rep.fallback = true;
             rep.fallbacks += 1;
         }
         self.report = rep;
+    }
+
+    /// `A Nᵀ` with the current eq. 10 factor, `M = N A Nᵀ` and `q = b + N ν_free` for the `m` rows
+    /// built at the step's start, and the LCP solved from the warm start in `z`.
+    fn solve_lcp(&mut self, solver: &mut Eq10Solver, nu: &[f64], m: usize) -> LcpReport {
+        let nv = self.nv;
+        // A Nᵀ with the eq. 10 factor, one column at a time: faer's multi-column triangular solve
+        // goes through gemm, whose thread-local scratch is allocated on first use in a thread.
+        for r in 0..m {
+            self.an[r * nv..(r + 1) * nv].copy_from_slice(&self.n[r * nv..(r + 1) * nv]);
+            solver.solve_factored(&mut self.an[r * nv..(r + 1) * nv]);
+        }
+        // M = N A Nᵀ (symmetrised), q = N ν_free + bias.
+        for r in 0..m {
+            let nr = &self.n[r * nv..(r + 1) * nv];
+            for c in r..m {
+                let ac = &self.an[c * nv..(c + 1) * nv];
+                let mut s = 0.0;
+                for i in 0..nv {
+                    s += nr[i] * ac[i];
+                }
+                self.m[r * m + c] = s;
+                self.m[c * m + r] = s;
+            }
+            let mut s = self.bias[r];
+            for i in 0..nv {
+                s += nr[i] * nu[i];
+            }
+            self.q[r] = s;
+        }
+        self.lcp.solve(
+            &self.m[..m * m],
+            &self.q[..m],
+            &mut self.z[..m],
+            &mut self.w[..m],
+            &self.config.lcp,
+        )
+    }
+
+    /// The constraint solve of RKMK stages 1-3 (module doc, "Integration"): the rows and biases of
+    /// the step's start, this stage's eq. 10 factor (in `solver`) and free velocity `nu`, warm
+    /// started from the stage-0 multipliers. Writes `ν = ν_free + A Nᵀ λ` into `nu`. When the stage's
+    /// LCP is not solved (or its correction is not finite), the stage-0 correction is added instead
+    /// and [`ConstraintReport::stage_fallbacks`] counts it. Allocation-free.
+    pub fn solve_stage(&mut self, solver: &mut Eq10Solver, nu: &mut [f64]) {
+        let m = self.kinds.len();
+        if m == 0 || self.report.fallback {
+            // No rows, or stage 0 applied no correction: nor do the other stages.
+            return;
+        }
+        let nv = self.nv;
+        self.z[..m].copy_from_slice(&self.lambda0[..m]);
+        let report = self.solve_lcp(solver, nu, m);
+        let mut ok = report.status == LcpStatus::Solved;
+        if ok {
+            // This stage's Δν = A Nᵀ λ.
+            self.stage_dv.fill(0.0);
+            for r in 0..m {
+                let l = self.z[r];
+                if l > 0.0 && l.is_finite() {
+                    let col = &self.an[r * nv..(r + 1) * nv];
+                    for (d, a) in self.stage_dv.iter_mut().zip(col) {
+                        *d += a * l;
+                    }
+                }
+            }
+            ok = self.stage_dv.iter().all(|x| x.is_finite());
+        }
+        if ok {
+            for (v, d) in nu.iter_mut().zip(&self.stage_dv) {
+                *v += d;
+            }
+        } else {
+            for (v, d) in nu.iter_mut().zip(&self.delta_nu) {
+                *v += d;
+            }
+            self.report.stage_fallbacks += 1;
+        }
     }
 
     fn set_lambda(&mut self, r: usize, l: f64) {

@@ -168,6 +168,13 @@ pub fn write(
             })).collect::<Vec<_>>(),
             "operator_energy_min_j": f.operator_energy_min_j,
             "guide_stored_energy_start_j": f.guide_stored_start_j,
+            "guide_injected": {
+                "created_j": f.guide_injected_created_j,
+                "absorbed_j": f.guide_injected_absorbed_j,
+                "ramp_created_j": f.guide_injected_ramp_created_j,
+                "delivered_j": f.guide_delivered_j,
+                "balance_residual_max_j": f.guide_balance_residual_max_j,
+            },
             "infeasible_intervals": r.infeasible.iter().map(|i| json!({
                 "point": i.point,
                 "reason": format!("{:?}", i.reason),

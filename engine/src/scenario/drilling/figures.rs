@@ -25,6 +25,18 @@ pub struct DrillingFigures {
     pub operator_energy_min_j: f64,
     /// Energy stored in the guides' operator couplings at the start, t = 0 (J).
     pub guide_stored_start_j: f64,
+    /// The guides' injected energy (module `guides`, "Energy"; `run`'s doc for the formula): the
+    /// sum over steps of its positive part (J, ≥ 0): energy the guided control points received
+    /// that no guide object delivered and the operator did not supply directly.
+    pub guide_injected_created_j: f64,
+    /// Same, the negative part (J, ≥ 0): delivered by an object and not received by the manikin.
+    pub guide_injected_absorbed_j: f64,
+    /// The part of `guide_injected_created_j` created during engage and release ramps (J).
+    pub guide_injected_ramp_created_j: f64,
+    /// What the guide objects delivered to the manikin's tools in all (J), for scale.
+    pub guide_delivered_j: f64,
+    /// Largest |residual| of a guide's own balance in one step (J; rounding).
+    pub guide_balance_residual_max_j: f64,
 }
 
 impl DrillingFigures {
@@ -60,6 +72,7 @@ impl DrillingFigures {
             port_energy_min_j: samples.iter().map(|s| s.port_energy_j).fold(0.0, f64::min),
             operator_energy_min_j,
             guide_stored_start_j,
+            ..DrillingFigures::default()
         }
     }
 }

@@ -8,7 +8,7 @@ use super::{DrillingFigures, DrillingScenario, GuideSpec, ToolRole};
 use crate::contact::constraints::{ConstraintConfig, Feasibility};
 use crate::control::Target;
 use crate::guides::{axis_angle_error, distance_to_axis, VirtualMechanism};
-use crate::ledger::EnergyLedger;
+use crate::ledger::{EnergyLedger, PointLedger};
 use crate::math::Vec6;
 use crate::model::{Model, Pose};
 use crate::step::{Controller, StepConfig, StepError};
@@ -217,6 +217,7 @@ pub fn run(
     let mut entry: Option<f64> = None;
     let mut last_tip: Option<(f64, f64)> = None;
     let mut ledger_worst = 0.0f64;
+    let mut guide_figures = GuideInjection::default();
     for k in 0..steps {
         let t = k as f64 * dt;
         let out = c.outputs();
@@ -247,6 +248,9 @@ pub fn run(
         }
         last_tip = Some((depth, off_axis));
         let l = &out.ledger;
+        if guided {
+            guide_figures.add_step(&guides, &l.points);
+        }
         let rel = l.residual.step.abs() / (l.largest_term_j + 1e-12);
         if rel.is_finite() {
             ledger_worst = ledger_worst.max(rel);
@@ -293,7 +297,7 @@ pub fn run(
             });
         }
         operator_energy_min =
-            operator_energy_min.min(guides.iter().map(|(_, g, _)| g.operator_energy_j).sum());
+            operator_energy_min.min(guides.iter().map(|(_, g, _)| g.energy_total.supplied).sum());
     }
     for (i, o) in open.iter().enumerate() {
         if let Some((r, t0)) = o {
@@ -308,6 +312,7 @@ pub fn run(
     let mut figures = DrillingFigures::from_samples(&samples, operator_energy_min, stored_at_start);
     figures.hole_position_error_m = entry.unwrap_or(f64::NAN);
     figures.port_energy_min_j = total_min;
+    guide_figures.write(&mut figures);
     Ok(DrillingRun {
         guided,
         samples,
@@ -318,6 +323,72 @@ pub fn run(
         ledger_points: c.point_names().to_vec(),
         ledger_max_step_residual_relative: ledger_worst,
     })
+}
+
+/// The guides' injected energy, step by step (module `guides`, "Energy"). For a guided control
+/// point `i` with guides `g` (engagements `t_g`), the manikin received `P_i` through the point's
+/// target (the ledger's `supplied`, RK-weighted). Of that, the share `Π_g (1 − t_g)` passes straight
+/// through the released guides from the operator, and the objects delivered `Σ_g delivered_g` (each
+/// feels the share `t_g` of the tool coupling). The rest,
+///
+/// `injected_i = P_i (1 − Π_g (1 − t_g)) − Σ_g delivered_g`,
+///
+/// is energy no element paid for: the blend of an engage or release ramp (the target is
+/// `blend(operator, object, t)`, the object feels `t` of the reaction), the one-step delay of the
+/// tool pose the objects use, and the point's RK stages against the objects' single step. Summed
+/// by sign, and during ramps separately. A composed chain's inner couplings count as supplied by the
+/// previous guide's output.
+#[derive(Default)]
+struct GuideInjection {
+    created: f64,
+    absorbed: f64,
+    ramp_created: f64,
+    delivered: f64,
+    residual_max: f64,
+}
+
+impl GuideInjection {
+    fn add_step(
+        &mut self,
+        guides: &[(usize, VirtualMechanism, GuideSpec)],
+        points: &[PointLedger],
+    ) {
+        for (i, p) in points.iter().enumerate() {
+            let mut pass = 1.0;
+            let mut delivered = 0.0;
+            let mut ramping = false;
+            let mut any = false;
+            for (_, g, _) in guides.iter().filter(|(j, _, _)| *j == i) {
+                any = true;
+                let t = g.engagement();
+                pass *= 1.0 - t;
+                delivered += g.energy.delivered;
+                ramping |= t > 0.0 && t < 1.0;
+                self.residual_max = self.residual_max.max(g.energy.residual().abs());
+            }
+            if !any {
+                continue;
+            }
+            self.delivered += delivered;
+            let injected = p.supplied.step * (1.0 - pass) - delivered;
+            if injected > 0.0 {
+                self.created += injected;
+                if ramping {
+                    self.ramp_created += injected;
+                }
+            } else {
+                self.absorbed -= injected;
+            }
+        }
+    }
+
+    fn write(&self, f: &mut DrillingFigures) {
+        f.guide_injected_created_j = self.created;
+        f.guide_injected_absorbed_j = self.absorbed;
+        f.guide_injected_ramp_created_j = self.ramp_created;
+        f.guide_delivered_j = self.delivered;
+        f.guide_balance_residual_max_j = self.residual_max;
+    }
 }
 
 #[cfg(test)]
