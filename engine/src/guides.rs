@@ -249,7 +249,8 @@ impl VirtualMechanism {
         // Ramp the engagement so that engaging or releasing never makes the commanded force jump.
         let goal = if self.engaged { 1.0 } else { 0.0 };
         let ramp = self.gains.ramp_per_s * dt;
-        self.engagement += (goal - self.engagement).clamp(-ramp, ramp);
+        let dt_engagement = (goal - self.engagement).clamp(-ramp, ramp);
+        self.engagement += dt_engagement;
         let (k_t, b_t) = (&(k_t * self.engagement), &(b_t * self.engagement));
         let x = self.pose();
         let g = self.gains;
@@ -341,6 +342,7 @@ impl VirtualMechanism {
                 weight: operator.weight,
             },
             self.engagement,
+            if dt > 0.0 { dt_engagement / dt } else { 0.0 },
         )
     }
 }
@@ -377,14 +379,19 @@ fn aim(
     so3_exp(&(c * (angle / s))) * r
 }
 
-/// `a` blended towards `b` by `t` in [0, 1]: positions and twists linearly, rotations by SLERP.
-pub fn blend(a: &Target, b: &Target, t: f64) -> Target {
-    if t <= 0.0 {
+/// `a` blended towards `b` by `t` in [0, 1]: positions and twists linearly, rotations by SLERP. The
+/// twist is the blended pose's rate: with `t` moving at `t_rate` (1/s) it includes
+/// `t_rate [x_b − x_a; log(R_b R_aᵀ)]` (the SLERP `exp(t log(R_b R_aᵀ)) R_a` turns at `ṫ log(R_b R_aᵀ)`
+/// in the world frame), so that a ramp that moves the target declares its velocity and the energy
+/// ledger sees the ramp's work on the manikin's spring as supplied at the point (issue 13).
+pub fn blend(a: &Target, b: &Target, t: f64, t_rate: f64) -> Target {
+    if t <= 0.0 && t_rate == 0.0 {
         return *a;
     }
-    if t >= 1.0 {
+    if t >= 1.0 && t_rate == 0.0 {
         return *b;
     }
+    let t = t.clamp(0.0, 1.0);
     let x = a
         .pose
         .translation
@@ -395,9 +402,15 @@ pub fn blend(a: &Target, b: &Target, t: f64) -> Target {
         .rotation
         .try_slerp(&b.pose.rotation, t, 1e-12)
         .unwrap_or(b.pose.rotation);
+    let ramp = pose_error(
+        &a.pose.translation.vector,
+        &a.pose.rotation,
+        &b.pose.translation.vector,
+        &b.pose.rotation,
+    ) * t_rate;
     Target {
         pose: Pose::from_parts(x.into(), r),
-        twist: a.twist * (1.0 - t) + b.twist * t,
+        twist: a.twist * (1.0 - t) + b.twist * t + ramp,
         weight: a.weight,
     }
 }

@@ -89,6 +89,14 @@ pub struct PointLedger {
     pub spring_stored: Energy,
     /// `∫ (ξ_t − V)ᵀ wB_c (ξ_t − V)`: energy dissipated by `B_c`.
     pub damper_dissipated: Energy,
+    /// The spring's potential `½ eᵀ wK e` at the start of the last step (J): the state function
+    /// that `spring_stored` (a power form, relative to the start) is audited against. For the
+    /// translation part `spring_stored.total = U − U_start` exactly in the limit of small steps;
+    /// the rotational part agrees to first order in the rotation error.
+    pub spring_potential_j: f64,
+    /// `spring_potential_j` at the first step (J): a point whose target starts away from it holds
+    /// this much at the start, and `spring_stored.total` may fall to `−spring_potential_start_j`.
+    pub spring_potential_start_j: f64,
 }
 
 /// An element that is not passive by construction: what it put into the system.
@@ -241,6 +249,8 @@ pub(crate) struct LedgerScratch {
     tau_g: Vec<f64>,
     sub_m: Vec<f64>,
     sub_mc: Vec<Vector3<f64>>,
+    /// Whether a first stage has been recorded (the springs' start potentials are set).
+    started: bool,
 }
 
 /// What one stage needs beyond the scratch.
@@ -259,6 +269,8 @@ pub(crate) struct Stage<'a> {
     pub gravity: Option<Vector3<f64>>,
     /// `Δt` times the stage's RK weight (1/6, 2/6, 2/6, 1/6).
     pub weight: f64,
+    /// RKMK stage 0 (the step's start configuration).
+    pub first_stage: bool,
 }
 
 impl LedgerScratch {
@@ -268,6 +280,7 @@ impl LedgerScratch {
             tau_g: vec![0.0; model.nv],
             sub_m: vec![0.0; model.links.len()],
             sub_mc: vec![Vector3::zeros(); model.links.len()],
+            started: false,
         }
     }
 
@@ -295,6 +308,12 @@ impl LedgerScratch {
             let d = tg.twist - v;
             let bd = b.component_mul(&d);
             let w = ke + bd;
+            if s.first_stage {
+                pl.spring_potential_j = 0.5 * ke.dot(&st.error);
+                if !self.started {
+                    pl.spring_potential_start_j = pl.spring_potential_j;
+                }
+            }
             pl.supplied.add(h * w.dot(&tg.twist));
             pl.spring_stored.add(h * ke.dot(&d));
             pl.damper_dissipated.add(h * d.dot(&bd));
@@ -326,6 +345,7 @@ impl LedgerScratch {
             let p: f64 = nu.iter().zip(t).map(|(a, b)| a * b).sum();
             ledger.rest_posture.add(h * p);
         }
+        self.started |= s.first_stage;
     }
 
     /// `Γ_g = Σ_links J_comᵀ m g` into `tau_g`, by the same function as `Eq10Solver`'s gravity

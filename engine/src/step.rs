@@ -493,6 +493,7 @@ impl Controller {
                     joint_damping: &solver.joint_damping,
                     gravity: solver.gravity,
                     weight: dt * [1.0, 2.0, 2.0, 1.0][stage] / 6.0,
+                    first_stage: stage == 0,
                 },
             );
         });

@@ -72,6 +72,52 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
             r.figures.port_energy_min_j
         );
     }
+    // Issue 13's ledger over both runs: it closes every step, each guide's own balance closes, and
+    // the energy the guides created (engage ramps, the objects' one-step-old tool pose) is shown.
+    for (name, r) in [("unguided", &free), ("guided", &guided)] {
+        for (p, l) in r.ledger_points.iter().zip(&r.ledger.points) {
+            println!(
+                "{name} {p}: supplied {:.4} J, spring stored {:.4} J (potential {:.4} J at the \
+                 start, {:.4} J now), damper {:.4} J",
+                l.supplied.total,
+                l.spring_stored.total,
+                l.spring_potential_start_j,
+                l.spring_potential_j,
+                l.damper_dissipated.total
+            );
+            // Power form against the state function: what the ledger says the spring stored is
+            // its potential's change, to the rotational part's first-order error (0.02 J of the
+            // lamp hand's 496 J). A target moved without its twist (a guide ramp that does not
+            // declare `ṫ Δx`) breaks this by the work it did unseen.
+            let change = l.spring_potential_j - l.spring_potential_start_j;
+            let tolerance = 0.05 + 1e-4 * l.spring_potential_start_j;
+            assert!(
+                (l.spring_stored.total - change).abs() < tolerance,
+                "{name} {p}: spring stored {} J, its potential changed by {change} J",
+                l.spring_stored.total
+            );
+        }
+        assert!(
+            r.ledger_max_step_residual_relative < 1e-9,
+            "{name}: ledger residual {:e} of the step's largest term",
+            r.ledger_max_step_residual_relative
+        );
+    }
+    println!(
+        "guides: delivered {:.4} J, injected created {:.4} J ({:.4} J in ramps), absorbed {:.4} J, \
+         balance residual {:e} J",
+        g.guide_delivered_j,
+        g.guide_injected_created_j,
+        g.guide_injected_ramp_created_j,
+        g.guide_injected_absorbed_j,
+        g.guide_balance_residual_max_j
+    );
+    assert!(g.guide_balance_residual_max_j < 1e-12);
+    assert!(
+        g.guide_delivered_j > 1.0,
+        "the guides delivered {} J",
+        g.guide_delivered_j
+    );
     assert!(
         g.hole_position_error_m <= 1e-3,
         "the bit entered the wall {} m off the hole",
