@@ -401,7 +401,7 @@ fn fig9_lean(push_out_gap: Option<f64>) -> (f64, f64, f64) {
     let path = LeanPath::new(c.point_pose(rh), top_z);
     let steps = (path.duration_s() / 1e-3_f64).round() as usize;
     injected_rate(&mut c, steps, path.lift_s + path.press_s, |t, tg| {
-        tg[rh].pose = path.target(t)
+        tg[rh] = path.target(t)
     })
 }
 

@@ -320,6 +320,8 @@ pub fn energy_ledger_json(
                     "supplied_j": p.supplied.total,
                     "spring_stored_j": p.spring_stored.total,
                     "damper_dissipated_j": p.damper_dissipated.total,
+                    "spring_potential_start_j": p.spring_potential_start_j,
+                    "spring_potential_j": p.spring_potential_j,
                 }),
             )
         })

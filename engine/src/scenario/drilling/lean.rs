@@ -8,6 +8,7 @@ use crate::contact::constraints::ConstraintConfig;
 use crate::contact::scene::Scene;
 use crate::control::Target;
 use crate::ledger::EnergyLedger;
+use crate::math::Vec6;
 use crate::model::{Model, Pose};
 use crate::step::{Controller, StepConfig, StepError};
 
@@ -79,21 +80,34 @@ impl LeanPath {
         self.lift_s + self.press_s + self.hold_s
     }
 
-    /// The hand's target pose at `t` (s).
-    pub fn target(&self, t: f64) -> Pose {
+    /// The hand's target at `t` (s): its pose and its twist, the pose's rate (so that the ledger
+    /// sees the path's work as supplied at the point, not as the spring's stretch; issue 13).
+    pub fn target(&self, t: f64) -> Target {
         let h0 = &self.start;
-        let p = if t < self.lift_s {
-            let (s, _) = smooth(t / self.lift_s);
+        let (p, v) = if t < self.lift_s {
+            let (s, ds) = smooth(t / self.lift_s);
+            let ds = ds / self.lift_s;
             // Up first, then forward: the path clears the table's near edge.
             let up = Vector3::new(h0.translation.x, h0.translation.y, self.above.z);
-            let (s1, _) = smooth(2.0 * s);
-            let (s2, _) = smooth(2.0 * s - 1.0);
-            h0.translation.vector * (1.0 - s1) + up * s1 + (self.above - up) * s2
+            let (s1, ds1) = smooth(2.0 * s);
+            let (s2, ds2) = smooth(2.0 * s - 1.0);
+            (
+                h0.translation.vector * (1.0 - s1) + up * s1 + (self.above - up) * s2,
+                (up - h0.translation.vector) * (2.0 * ds1 * ds)
+                    + (self.above - up) * (2.0 * ds2 * ds),
+            )
         } else {
-            let (s, _) = smooth((t - self.lift_s) / self.press_s);
-            self.above * (1.0 - s) + self.goal * s
+            let (s, ds) = smooth((t - self.lift_s) / self.press_s);
+            (
+                self.above * (1.0 - s) + self.goal * s,
+                (self.goal - self.above) * (ds / self.press_s),
+            )
         };
-        Pose::from_parts(p.into(), h0.rotation)
+        Target {
+            pose: Pose::from_parts(p.into(), h0.rotation),
+            twist: Vec6::new(v.x, v.y, v.z, 0.0, 0.0, 0.0),
+            ..Target::hold(*h0)
+        }
     }
 }
 
@@ -145,7 +159,7 @@ pub fn lean_on_table_run(model: &Model, q0: &[f64], scene: &Scene) -> Result<Lea
     let mut ledger_worst = 0.0f64;
     for k in 0..steps {
         let t = k as f64 * c.config().dt;
-        targets[rh].pose = path.target(t);
+        targets[rh] = path.target(t);
         let out = c.step(&targets);
         let rel = out.ledger.residual.step.abs() / (out.ledger.largest_term_j + 1e-12);
         if rel.is_finite() {
@@ -182,4 +196,38 @@ pub fn lean_on_table_run(model: &Model, q0: &[f64], scene: &Scene) -> Result<Lea
         ledger_points: c.point_names().to_vec(),
         ledger_max_step_residual_relative: ledger_worst,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::UnitQuaternion;
+
+    /// The path's twist is its pose's rate: central differences over the whole path.
+    #[test]
+    fn the_lean_path_twist_is_the_rate_of_its_pose() {
+        let start = Pose::from_parts(
+            Vector3::new(0.1, -0.2, 0.9).into(),
+            UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3),
+        );
+        let path = LeanPath::new(start, 0.75);
+        let h = 1e-6;
+        let mut k = 0;
+        let mut t = h;
+        while t < path.duration_s() - h {
+            let d = (path.target(t + h).pose.translation.vector
+                - path.target(t - h).pose.translation.vector)
+                / (2.0 * h);
+            let v = path.target(t).twist;
+            let err = (d - Vector3::new(v[0], v[1], v[2])).norm();
+            assert!(
+                err < 1e-6 * (1.0 + d.norm()),
+                "t {t}: rate {d:?}, twist {v:?}"
+            );
+            assert_eq!(v.fixed_rows::<3>(3).norm(), 0.0);
+            t += 0.0123;
+            k += 1;
+        }
+        assert!(k > 300);
+    }
 }
