@@ -13,8 +13,10 @@
 //! - **spring stored** `(wK e)·(ξ_t − V)`: the power into the spring. For translation `ė = ξ_t − V`
 //!   exactly, so this is `d/dt ½eᵀwKe`; for rotation `e = log(R_d Rᵀ)` and `ė = ξ_t − V` only to first
 //!   order in `|e|`, so the rotational part is the power form, not the derivative of a potential.
-//!   Weight ramps (`w` changing between steps) are not separated out: `½eᵀwKe` jumps with `w` and no
-//!   term here sees it;
+//!   A weight ramp (`w` changing between steps: mocap fades, a point switched on or off) makes the
+//!   potential `½eᵀwKe` jump by `½(w_k − w_{k−1})eᵀKe` at the step's start; that jump is **weight
+//!   ramp injected** (not passive: it is work no port did) and is added to spring stored as well,
+//!   so the spring's stored total follows its potential (kept as `spring_potential_j`);
 //! - **damper dissipated** `(ξ_t − V)ᵀ wB_c (ξ_t − V) ≥ 0`;
 //!
 //! so that `W·V = supplied − spring − damper` exactly. On the manikin's side, eq. 10 solves
@@ -32,7 +34,8 @@
 //!   floating root has no lower bound). `Γ_g` is evaluated at each stage by the function eq. 10's
 //!   solver uses (`control::add_gravity_torque`); its independent check is the test that gravity's
 //!   stored energy equals the potential's change;
-//! - **contacts injected** `ν·f_c` and **rest posture injected** `ν·Γ_int`: neither is passive by
+//! - **contacts injected** `ν·f_c` and **rest posture injected** `ν·Γ_int` (and the weight ramps
+//!   above): neither is passive by
 //!   construction (the contact push-out, `(g − push_out_gap)/Δt` below the dead band, does positive work; the
 //!   projected potential of eq. 12-14 is not the gradient of a potential in the projected space).
 //!   They are never netted against the rest, and each is also split, stage by stage, into its
@@ -97,6 +100,12 @@ pub struct PointLedger {
     /// `spring_potential_j` at the first step (J): a point whose target starts away from it holds
     /// this much at the start, and `spring_stored.total` may fall to `−spring_potential_start_j`.
     pub spring_potential_start_j: f64,
+    /// The weight ramp's work: `½ (w_k − w_{k−1}) eᵀKe` at each step's start, the jump of the
+    /// spring's potential when its weight changes (mocap fades, a point switched on or off).
+    /// Counted as injected and as spring stored (the potential did change), so it closes.
+    pub weight_ramp: Injected,
+    /// The weight of the last step (the ramp's `w_{k−1}`).
+    last_weight: f64,
 }
 
 /// An element that is not passive by construction: what it put into the system.
@@ -139,13 +148,15 @@ pub struct EnergyLedger {
     pub contacts: Injected,
     /// `∫ ν·Γ_int`: the projected rest posture of eq. 12-14.
     pub rest_posture: Injected,
+    /// `Σ_i weight_ramp`: the control points' weight ramps.
+    pub weight_ramps: Injected,
     /// `Σ_i supplied`.
     pub supplied: Energy,
     /// `Σ_i spring_stored + gravity_stored`.
     pub stored: Energy,
     /// `Σ_i damper_dissipated + joint_damping_dissipated`.
     pub dissipated: Energy,
-    /// `contacts.net + rest_posture.net`.
+    /// `contacts.net + rest_posture.net + weight_ramps.net`.
     pub injected: Energy,
     /// `supplied + injected − stored − dissipated` (rounding, unless `covers_priority` is false).
     pub residual: Energy,
@@ -172,6 +183,9 @@ impl EnergyLedger {
             p.supplied.step = 0.0;
             p.spring_stored.step = 0.0;
             p.damper_dissipated.step = 0.0;
+            p.weight_ramp.net.step = 0.0;
+            p.weight_ramp.created.step = 0.0;
+            p.weight_ramp.absorbed.step = 0.0;
         }
         for e in [
             &mut self.joint_damping_dissipated,
@@ -182,6 +196,9 @@ impl EnergyLedger {
             &mut self.rest_posture.net,
             &mut self.rest_posture.created,
             &mut self.rest_posture.absorbed,
+            &mut self.weight_ramps.net,
+            &mut self.weight_ramps.created,
+            &mut self.weight_ramps.absorbed,
         ] {
             e.step = 0.0;
         }
@@ -201,6 +218,7 @@ impl EnergyLedger {
                 e.commit(ok);
                 largest = largest.max(e.step.abs());
             }
+            p.weight_ramp.commit(ok);
             supplied += p.supplied.step;
             spring += p.spring_stored.step;
             damper += p.damper_dissipated.step;
@@ -209,6 +227,7 @@ impl EnergyLedger {
         self.gravity_stored.commit(ok);
         self.contacts.commit(ok);
         self.rest_posture.commit(ok);
+        self.weight_ramps.commit(ok);
         for e in [
             &self.joint_damping_dissipated,
             &self.gravity_stored,
@@ -218,13 +237,16 @@ impl EnergyLedger {
             &self.rest_posture.net,
             &self.rest_posture.created,
             &self.rest_posture.absorbed,
+            &self.weight_ramps.created,
+            &self.weight_ramps.absorbed,
         ] {
             largest = largest.max(e.step.abs());
         }
         self.supplied.step = supplied;
         self.stored.step = spring + self.gravity_stored.step;
         self.dissipated.step = damper + self.joint_damping_dissipated.step;
-        self.injected.step = self.contacts.net.step + self.rest_posture.net.step;
+        self.injected.step =
+            self.contacts.net.step + self.rest_posture.net.step + self.weight_ramps.net.step;
         self.residual.step =
             self.supplied.step + self.injected.step - self.stored.step - self.dissipated.step;
         for e in [
@@ -291,6 +313,7 @@ impl LedgerScratch {
         let nu = &s.nu[..n];
         // Ports (eq. 9) and, with constraints, the coupling part of ν·f_c = νᵀB_aΔν + Σ Vᵀ wB_c JΔν.
         let mut contact = 0.0;
+        let mut ledger_ramps = 0.0;
         for (((cp, tg), st), pl) in s
             .points
             .iter()
@@ -298,6 +321,23 @@ impl LedgerScratch {
             .zip(s.states)
             .zip(ledger.points.iter_mut())
         {
+            if s.first_stage {
+                // The spring's potential at the step's start, and the jump a weight change made.
+                let w = tg.weight.max(0.0);
+                let unit = 0.5 * st.error.dot(&cp.spec.stiffness.component_mul(&st.error));
+                if self.started {
+                    let jump = (w - pl.last_weight) * unit;
+                    if jump != 0.0 {
+                        pl.weight_ramp.add(jump);
+                        ledger_ramps += jump;
+                        pl.spring_stored.add(jump);
+                    }
+                } else {
+                    pl.spring_potential_start_j = w * unit;
+                }
+                pl.spring_potential_j = w * unit;
+                pl.last_weight = w;
+            }
             if tg.weight <= 0.0 {
                 continue;
             }
@@ -308,12 +348,6 @@ impl LedgerScratch {
             let d = tg.twist - v;
             let bd = b.component_mul(&d);
             let w = ke + bd;
-            if s.first_stage {
-                pl.spring_potential_j = 0.5 * ke.dot(&st.error);
-                if !self.started {
-                    pl.spring_potential_start_j = pl.spring_potential_j;
-                }
-            }
             pl.supplied.add(h * w.dot(&tg.twist));
             pl.spring_stored.add(h * ke.dot(&d));
             pl.damper_dissipated.add(h * d.dot(&bd));
@@ -344,6 +378,9 @@ impl LedgerScratch {
         if let Some(t) = s.internal {
             let p: f64 = nu.iter().zip(t).map(|(a, b)| a * b).sum();
             ledger.rest_posture.add(h * p);
+        }
+        if ledger_ramps != 0.0 {
+            ledger.weight_ramps.add(ledger_ramps);
         }
         self.started |= s.first_stage;
     }

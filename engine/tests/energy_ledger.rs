@@ -436,3 +436,73 @@ fn contacts_created_energy_without_the_dead_band() {
     println!("resting hand without the dead band: contacts created {cr:.3e} J/s");
     assert!(cr > 5.0 * CREATED_AT_REST_J_PER_S, "created {cr:.3e} J/s");
 }
+
+/// A weight ramp (mocap fade-out and fade-in) is work no port does: the spring's potential
+/// `½eᵀwKe` jumps by `½Δw eᵀKe` each step. The ledger books it as weight-ramp injected and as spring
+/// stored, so the identity closes every step and the hand's stored total is its potential's change.
+/// Dropping the jump from spring stored breaks the potential check (by the ramps' net 0.9 J);
+/// dropping it from injected breaks the identity at the first ramp step.
+#[test]
+fn weight_ramps_are_injected_and_the_spring_follows_its_potential() {
+    let model = default_manikin(1.75, 75.0).unwrap();
+    let mut config = StepConfig::default_for(&model);
+    config.control_points.truncate(5);
+    config.q0 = Some(standing_configuration(&model, 1.75));
+    let mut c = Controller::new(model, config).unwrap();
+    let np = c.point_names().len();
+    let mut targets: Vec<Target> = (0..np).map(|i| Target::hold(c.point_pose(i))).collect();
+    // The hand's target 5 cm forward of it (translation only: the potential is exact there).
+    let h = c.point_pose(RIGHT_HAND);
+    targets[RIGHT_HAND].pose = Isometry3::from_parts(
+        Translation3::from(h.translation.vector + Vector3::new(0.05, 0.0, 0.0)),
+        h.rotation,
+    );
+    let mut worst: f64 = 0.0;
+    for k in 0..2000 {
+        let t = k as f64 * 1e-3;
+        // Full weight to 0.3 s, down to 0 by 0.8 s, back up to 1 by 1.3 s. The target moves along
+        // with its twist meanwhile, so the spring stays stretched.
+        let w = if t < 0.3 {
+            1.0
+        } else if t < 0.8 {
+            1.0 - (t - 0.3) / 0.5
+        } else {
+            ((t - 0.8) / 0.5).min(1.0)
+        };
+        targets[RIGHT_HAND].weight = w;
+        targets[RIGHT_HAND].pose.translation.vector.y = h.translation.y + 0.05 * (2.0 * t).sin();
+        targets[RIGHT_HAND].twist = Vec6::new(0.0, 0.1 * (2.0 * t).cos(), 0.0, 0.0, 0.0, 0.0);
+        let out = c.step(&targets);
+        assert!(!out.nonfinite);
+        let l = &out.ledger;
+        let rel = relative(l.residual.step, l);
+        worst = worst.max(rel);
+        assert!(
+            rel <= 1e-9,
+            "step {k}: residual {:e} of {:e}",
+            l.residual.step,
+            l.largest_term_j
+        );
+    }
+    let l = &c.outputs().ledger;
+    let p = &l.points[RIGHT_HAND];
+    let change = p.spring_potential_j - p.spring_potential_start_j;
+    println!(
+        "weight ramps: injected {:.6} J (+{:.6} −{:.6}); hand spring stored {:.9} J, potential \
+         {:.9} → {:.9} J (change {:.9}); worst residual {worst:e}",
+        l.weight_ramps.net.total,
+        l.weight_ramps.created.total,
+        l.weight_ramps.absorbed.total,
+        p.spring_stored.total,
+        p.spring_potential_start_j,
+        p.spring_potential_j,
+        change
+    );
+    assert!(l.weight_ramps.created.total > 0.1 && l.weight_ramps.absorbed.total > 0.1);
+    assert_eq!(l.weight_ramps.net.total, p.weight_ramp.net.total);
+    assert!(
+        (p.spring_stored.total - change).abs() < 1e-6 * p.spring_potential_start_j.max(1.0),
+        "stored {} J, the potential changed by {change} J",
+        p.spring_stored.total
+    );
+}

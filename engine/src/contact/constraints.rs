@@ -148,6 +148,10 @@ pub enum Feasibility {
     OutOfReach,
 }
 
+/// A row whose stage-0 slack `w` is below this (m/s or rad/s) is solved again at RKMK stages 1-3
+/// even when its multiplier is 0 ([`ConstraintStage::solve_stage`]).
+pub const STAGE_ROW_SLACK: f64 = 1e-3;
+
 /// The bias `b(g)` of a constraint row with gap `g` (module doc): `(g − rest_gap)/Δt` above the rest
 /// gap, 0 in the dead band `[push_out_gap, rest_gap)`, and `(g − push_out_gap)/Δt` below it, never
 /// below `−max_recovery_speed`. Continuous in `g`; `b < 0` (work done on the manikin, `−λb > 0`)
@@ -260,6 +264,8 @@ pub struct ConstraintStage {
     lambda0: Vec<f64>,
     /// The correction of the current RKMK stage 1-3.
     stage_dv: Vec<f64>,
+    /// The rows RKMK stages 1-3 solve: active or nearly active at stage 0.
+    stage_rows: Vec<usize>,
     delta_nu: Vec<f64>,
     report: ConstraintReport,
 }
@@ -302,6 +308,7 @@ impl ConstraintStage {
             bias: vec![0.0; capacity],
             lambda0: vec![0.0; capacity],
             stage_dv: vec![0.0; nv],
+            stage_rows: Vec::with_capacity(capacity),
             delta_nu: vec![0.0; nv],
             report: ConstraintReport::default(),
             config,
@@ -479,12 +486,13 @@ impl ConstraintStage {
             .filter(|k| matches!(k, RowKind::Limit(..)))
             .count();
         self.delta_nu.fill(0.0);
+        self.stage_rows.clear();
         if m == 0 {
             self.limit_lambda.fill(0.0);
             self.report = rep;
             return;
         }
-        let report = self.solve_lcp(solver, nu, m);
+        let report = self.solve_lcp(solver, nu, m, true);
         rep.status = Some(report.status);
         rep.iterations = report.iterations;
         rep.complementarity = report.complementarity;
@@ -523,36 +531,47 @@ impl ConstraintStage {
             rep.fallback = true;
             rep.fallbacks += 1;
         }
+        // The rows stages 1-3 solve again (`solve_stage`).
+        for r in 0..m {
+            if self.lambda0[r] > 0.0 || self.w[r] < STAGE_ROW_SLACK {
+                self.stage_rows.push(r);
+            }
+        }
         self.report = rep;
     }
 
-    /// `A Nᵀ` with the current eq. 10 factor, `M = N A Nᵀ` and `q = b + N ν_free` for the `m` rows
-    /// built at the step's start, and the LCP solved from the warm start in `z`.
-    fn solve_lcp(&mut self, solver: &mut Eq10Solver, nu: &[f64], m: usize) -> LcpReport {
+    /// `A Nᵀ` with the current eq. 10 factor, `M = N A Nᵀ` and `q = b + N ν_free` for `m` of the
+    /// rows built at the step's start (all of them in order when `all`, else those listed in
+    /// `stage_rows`), and the LCP solved from the warm start in `z`. Entry `j` of `z`, `w`, `q` and
+    /// column `j` of `an` belong to the `j`-th row solved.
+    fn solve_lcp(&mut self, solver: &mut Eq10Solver, nu: &[f64], m: usize, all: bool) -> LcpReport {
         let nv = self.nv;
+        let row = |sel: &[usize], j: usize| if all { j } else { sel[j] };
         // A Nᵀ with the eq. 10 factor, one column at a time: faer's multi-column triangular solve
         // goes through gemm, whose thread-local scratch is allocated on first use in a thread.
-        for r in 0..m {
-            self.an[r * nv..(r + 1) * nv].copy_from_slice(&self.n[r * nv..(r + 1) * nv]);
-            solver.solve_factored(&mut self.an[r * nv..(r + 1) * nv]);
+        for j in 0..m {
+            let r = row(&self.stage_rows, j);
+            self.an[j * nv..(j + 1) * nv].copy_from_slice(&self.n[r * nv..(r + 1) * nv]);
+            solver.solve_factored(&mut self.an[j * nv..(j + 1) * nv]);
         }
         // M = N A Nᵀ (symmetrised), q = N ν_free + bias.
-        for r in 0..m {
+        for j in 0..m {
+            let r = row(&self.stage_rows, j);
             let nr = &self.n[r * nv..(r + 1) * nv];
-            for c in r..m {
+            for c in j..m {
                 let ac = &self.an[c * nv..(c + 1) * nv];
                 let mut s = 0.0;
                 for i in 0..nv {
                     s += nr[i] * ac[i];
                 }
-                self.m[r * m + c] = s;
-                self.m[c * m + r] = s;
+                self.m[j * m + c] = s;
+                self.m[c * m + j] = s;
             }
             let mut s = self.bias[r];
             for i in 0..nv {
                 s += nr[i] * nu[i];
             }
-            self.q[r] = s;
+            self.q[j] = s;
         }
         self.lcp.solve(
             &self.m[..m * m],
@@ -564,27 +583,36 @@ impl ConstraintStage {
     }
 
     /// The constraint solve of RKMK stages 1-3 (module doc, "Integration"): the rows and biases of
-    /// the step's start, this stage's eq. 10 factor (in `solver`) and free velocity `nu`, warm
+    /// the step's start that stage 0 left active or nearly so (`λ > 0`, or slack `w` below
+    /// [`STAGE_ROW_SLACK`]), this stage's eq. 10 factor (in `solver`) and free velocity `nu`, warm
     /// started from the stage-0 multipliers. Writes `ν = ν_free + A Nᵀ λ` into `nu`. When the stage's
     /// LCP is not solved (or its correction is not finite), the stage-0 correction is added instead
     /// and [`ConstraintReport::stage_fallbacks`] counts it. Allocation-free.
+    ///
+    /// Why only those rows: a row inactive at stage 0 carries no force, so it does no work at any
+    /// stage, and its slack keeps it satisfied to first order in Δt over the step (the former
+    /// scheme's accuracy for every row). Solving the few active rows instead of every row within
+    /// the gap margin keeps stages 1-3 cheap.
     pub fn solve_stage(&mut self, solver: &mut Eq10Solver, nu: &mut [f64]) {
-        let m = self.kinds.len();
+        let m = self.stage_rows.len();
         if m == 0 || self.report.fallback {
-            // No rows, or stage 0 applied no correction: nor do the other stages.
+            // No active rows (stage 0's correction is then 0), or stage 0 applied no correction:
+            // nor do the other stages.
             return;
         }
         let nv = self.nv;
-        self.z[..m].copy_from_slice(&self.lambda0[..m]);
-        let report = self.solve_lcp(solver, nu, m);
+        for j in 0..m {
+            self.z[j] = self.lambda0[self.stage_rows[j]];
+        }
+        let report = self.solve_lcp(solver, nu, m, false);
         let mut ok = report.status == LcpStatus::Solved;
         if ok {
             // This stage's Δν = A Nᵀ λ.
             self.stage_dv.fill(0.0);
-            for r in 0..m {
-                let l = self.z[r];
+            for j in 0..m {
+                let l = self.z[j];
                 if l > 0.0 && l.is_finite() {
-                    let col = &self.an[r * nv..(r + 1) * nv];
+                    let col = &self.an[j * nv..(j + 1) * nv];
                     for (d, a) in self.stage_dv.iter_mut().zip(col) {
                         *d += a * l;
                     }
