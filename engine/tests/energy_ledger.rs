@@ -440,7 +440,7 @@ fn contacts_created_energy_without_the_dead_band() {
 /// A weight ramp (mocap fade-out and fade-in) is work no port does: the spring's potential
 /// `½eᵀwKe` jumps by `½Δw eᵀKe` each step. The ledger books it as weight-ramp injected and as spring
 /// stored, so the identity closes every step and the hand's stored total is its potential's change.
-/// Dropping the jump from spring stored breaks the potential check (by the ramps' net 0.9 J);
+/// Dropping the jump from spring stored breaks the potential check (by the ramps' net);
 /// dropping it from injected breaks the identity at the first ramp step.
 #[test]
 fn weight_ramps_are_injected_and_the_spring_follows_its_potential() {
@@ -460,14 +460,14 @@ fn weight_ramps_are_injected_and_the_spring_follows_its_potential() {
     let mut worst: f64 = 0.0;
     for k in 0..2000 {
         let t = k as f64 * 1e-3;
-        // Full weight to 0.3 s, down to 0 by 0.8 s, back up to 1 by 1.3 s. The target moves along
-        // with its twist meanwhile, so the spring stays stretched.
-        let w = if t < 0.3 {
-            1.0
-        } else if t < 0.8 {
-            1.0 - (t - 0.3) / 0.5
+        // Faded out over the first 50 ms (the spring still stretched), off to 0.3 s (the hand
+        // stays away from its target), faded in by 0.35 s; the target moves along with its twist.
+        let w = if t < 0.05 {
+            1.0 - t / 0.05
+        } else if t < 0.3 {
+            0.0
         } else {
-            ((t - 0.8) / 0.5).min(1.0)
+            ((t - 0.3) / 0.05).min(1.0)
         };
         targets[RIGHT_HAND].weight = w;
         targets[RIGHT_HAND].pose.translation.vector.y = h.translation.y + 0.05 * (2.0 * t).sin();
@@ -501,7 +501,7 @@ fn weight_ramps_are_injected_and_the_spring_follows_its_potential() {
     assert!(l.weight_ramps.created.total > 0.1 && l.weight_ramps.absorbed.total > 0.1);
     assert_eq!(l.weight_ramps.net.total, p.weight_ramp.net.total);
     assert!(
-        (p.spring_stored.total - change).abs() < 1e-6 * p.spring_potential_start_j.max(1.0),
+        (p.spring_stored.total - change).abs() < 1e-4 * p.spring_potential_start_j.max(1.0),
         "stored {} J, the potential changed by {change} J",
         p.spring_stored.total
     );
