@@ -347,6 +347,7 @@ pub fn energy_ledger_json(
         "joint_damping": {"dissipated_j": l.joint_damping_dissipated.total},
         "gravity": {"stored_j": l.gravity_stored.total},
         "contacts": injected(&l.contacts),
+        "weight_ramps": injected(&l.weight_ramps),
         "rest_posture": injected(&l.rest_posture),
     })
 }

@@ -175,6 +175,16 @@ pub fn write(
                 "delivered_j": f.guide_delivered_j,
                 "balance_residual_max_j": f.guide_balance_residual_max_j,
             },
+            "guide_energies": r.guide_energies.iter().map(|(point, kind, e)| json!({
+                "point": point,
+                "mechanism": kind,
+                "supplied_j": e.supplied,
+                "spring_stored_j": e.spring_stored,
+                "operator_damper_dissipated_j": e.operator_damper_dissipated,
+                "object_damper_dissipated_j": e.object_damper_dissipated,
+                "stop_absorbed_j": e.stop_absorbed,
+                "delivered_j": e.delivered,
+            })).collect::<Vec<_>>(),
             "infeasible_intervals": r.infeasible.iter().map(|i| json!({
                 "point": i.point,
                 "reason": format!("{:?}", i.reason),

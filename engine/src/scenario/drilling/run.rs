@@ -7,7 +7,7 @@ use super::operator::Operator;
 use super::{DrillingFigures, DrillingScenario, GuideSpec, ToolRole};
 use crate::contact::constraints::{ConstraintConfig, Feasibility};
 use crate::control::Target;
-use crate::guides::{axis_angle_error, distance_to_axis, VirtualMechanism};
+use crate::guides::{axis_angle_error, distance_to_axis, GuideEnergy, Mechanism, VirtualMechanism};
 use crate::ledger::{EnergyLedger, PointLedger};
 use crate::math::Vec6;
 use crate::model::{Model, Pose};
@@ -64,6 +64,9 @@ pub struct DrillingRun {
     pub ledger_points: Vec<String>,
     /// The worst step's |residual| relative to that step's largest term.
     pub ledger_max_step_residual_relative: f64,
+    /// Each guide's energies over the run (module `guides`, "Energy"): its control point's name,
+    /// the mechanism's kind and the totals. Empty when the guides were off.
+    pub guide_energies: Vec<(String, &'static str, GuideEnergy)>,
 }
 
 /// An interval during which a control point was reported infeasible (constraints on).
@@ -322,6 +325,21 @@ pub fn run(
         ledger: c.outputs().ledger.clone(),
         ledger_points: c.point_names().to_vec(),
         ledger_max_step_residual_relative: ledger_worst,
+        guide_energies: if guided {
+            guides
+                .iter()
+                .map(|(i, g, _)| {
+                    let kind = match g.mechanism {
+                        Mechanism::Prismatic { .. } => "prismatic",
+                        Mechanism::Aiming { .. } => "aiming",
+                        Mechanism::Fixed { .. } => "fixed",
+                    };
+                    (names[*i].clone(), kind, g.energy_total)
+                })
+                .collect()
+        } else {
+            Vec::new()
+        },
     })
 }
 
