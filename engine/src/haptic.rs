@@ -189,6 +189,88 @@ impl Default for GuardConfig {
     }
 }
 
+/// The soft engage: how the coupling comes in at every attach, reattach and return from a
+/// zero-force fault.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EngageConfig {
+    /// Length of the ramp, s (0: none, the coupling comes in at once).
+    pub ramp_s: f64,
+}
+
+impl Default for EngageConfig {
+    fn default() -> Self {
+        EngageConfig { ramp_s: 0.5 }
+    }
+}
+
+/// The engage ramp `σ(τ) = 3τ² − 2τ³` of `τ = t / ramp` in [0, 1] (smoothstep: starts and ends
+/// with zero slope), with its time derivative `σ'` (1/s).
+pub fn engage_ramp(elapsed_s: f64, ramp_s: f64) -> (f64, f64) {
+    if !(ramp_s > 0.0) || !(elapsed_s < ramp_s) {
+        return (1.0, 0.0);
+    }
+    let tau = (elapsed_s / ramp_s).max(0.0);
+    (
+        tau * tau * (3.0 - 2.0 * tau),
+        6.0 * tau * (1.0 - tau) / ramp_s,
+    )
+}
+
+/// The soft engage of the coupling, shared by the command and the step so that the manikin and the
+/// operator feel the same spring. At the start of an engagement the hand may be far from the
+/// device (a driver attaching after another one moved the hand, or after a fault). The coupling's
+/// target then starts at the hand and slides to the device: `x_t = x_d + (1 − σ) o` and
+/// `R_t = exp((1 − σ) θ) R_d`, with the offsets `o = x_h − x_d` and `θ = log(R_h R_dᵀ)` frozen at
+/// the engage, and the target twist gets the slide's velocity `−σ' [o; θ]`; the force the
+/// operator feels is in addition scaled by `σ` (see [`HapticPort::command`]). At `σ = 1` (after
+/// [`EngageConfig::ramp_s`]) the coupling is eq. 9's.
+///
+/// **Energy.** No spring is stretched at the engage (the target is at the hand), so the ½ K |o|²
+/// an abrupt attach stores is never created. What the slide puts into the coupling is the work of
+/// a moving anchor: `∫ W · σ' [o; θ] dt ≤ max |W_f| |o| + max |W_τ| |θ|` (`σ` grows monotonically
+/// from 0 to 1 so `∫ σ' = 1`), at most `F_max |o| + τ_max |θ|` with the port's saturation. That
+/// work goes into the manikin (its hand is dragged to the device, through `B_a`), not to the
+/// operator: the operator's side of the port renders `σ W`, whose power the passivity observer
+/// measures like any other command. The energy ledger counts it as the port's supply.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EngageSlide {
+    /// When the engage began (the caller's clock), ns.
+    pub start_ns: u64,
+    /// `o = x_h − x_d` at the engage (world), m.
+    pub offset: Vector3<f64>,
+    /// `θ = log(R_h R_dᵀ)` at the engage (world), rad.
+    pub rotation: Vector3<f64>,
+}
+
+impl EngageSlide {
+    /// The slide of an engage at `now_ns` with the hand at `hand` and the device's target at
+    /// `target`.
+    pub fn begin(now_ns: u64, hand: &Isometry3<f64>, target: &Target) -> EngageSlide {
+        let d = target.pose.rotation.rotation_to(&hand.rotation);
+        EngageSlide {
+            start_ns: now_ns,
+            offset: hand.translation.vector - target.pose.translation.vector,
+            rotation: d.scaled_axis(),
+        }
+    }
+
+    /// `target` (the device's) as the coupling sees it at `now_ns`, ramp `ramp_s`.
+    pub fn shape(&self, target: &Target, now_ns: u64, ramp_s: f64) -> Target {
+        let elapsed = now_ns.saturating_sub(self.start_ns) as f64 * 1e-9;
+        let (sigma, rate) = engage_ramp(elapsed, ramp_s);
+        if sigma >= 1.0 {
+            return *target;
+        }
+        let left = 1.0 - sigma;
+        let mut t = *target;
+        t.pose.translation.vector += self.offset * left;
+        t.pose.rotation = UnitQuaternion::from_scaled_axis(self.rotation * left) * t.pose.rotation;
+        let (o, r) = (self.offset * rate, self.rotation * rate);
+        t.twist -= Vec6::new(o.x, o.y, o.z, r.x, r.y, r.z);
+        t
+    }
+}
+
 /// Everything the port is configured with.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PortConfig {
@@ -200,7 +282,11 @@ pub struct PortConfig {
     pub passivity: PassivityConfig,
     /// Guard on device states.
     pub guard: GuardConfig,
-    /// Period of the commands (the step's dt), s: the rate limit's time base.
+    /// Soft engage.
+    pub engage: EngageConfig,
+    /// Longest time base of the rate limit, s (the step's dt): a command may change by the rate
+    /// times the time since the previous command, at most this long (a slow device's commands
+    /// are limited as a 1 kHz one's, a fast device's by its own shorter interval).
     pub command_period_s: f64,
 }
 
@@ -211,6 +297,7 @@ impl Default for PortConfig {
             limits: CommandLimits::default(),
             passivity: PassivityConfig::default(),
             guard: GuardConfig::default(),
+            engage: EngageConfig::default(),
             command_period_s: 1e-3,
         }
     }
@@ -376,6 +463,32 @@ pub fn rate_limit(w: &mut Vec6, prev: &Vec6, max_df: f64, max_dt: f64) -> bool {
         }
     }
     limited
+}
+
+/// Eq. 9 at the manikin's current state, the port's local coupling model: `W = w K (x_d − x) +
+/// w B_c (v_d − v)` (world-aligned at the point, the error's rotation part `log(R_d Rᵀ)`, as the
+/// step's eq. 9), from the point's pose `pose` and twist `twist` now and its `target` (weight `w`).
+/// The port answers each device state with it before the step integrates (see the service's
+/// `tick`): between two steps the manikin's hand is where the last step left it, and only the
+/// device's side of the coupling moves.
+pub fn coupling_wrench(
+    stiffness: &Vec6,
+    damping: &Vec6,
+    target: &Target,
+    pose: &Isometry3<f64>,
+    twist: &Vec6,
+) -> Vec6 {
+    if target.weight <= 0.0 {
+        return Vec6::zeros();
+    }
+    let e = crate::math::pose_error(
+        &pose.translation.vector,
+        &pose.rotation,
+        &target.pose.translation.vector,
+        &target.pose.rotation,
+    );
+    (stiffness * target.weight).component_mul(&e)
+        + (damping * target.weight).component_mul(&(target.twist - twist))
 }
 
 /// The observer, per subspace: `E_lin(n) = Σ ΔT (−f(k))·v(k)` and `E_ang(n) = Σ ΔT (−τ(k))·ω(k)`,
@@ -576,6 +689,8 @@ pub struct PortStats {
     pub second_publisher: u64,
     /// States refused as physically implausible (speed, wrench or position out of bounds).
     pub implausible: u64,
+    /// Engage ramps begun (attach, reattach, return from a zero-force command).
+    pub engages: u64,
 }
 
 /// One command of the port: what to send and why.
@@ -613,6 +728,13 @@ pub struct HapticPort {
     last_wrench: Vec6,
     /// The coupling's wrench on the operator before shaping (device frame), of the last command.
     last_coupling: Vec6,
+    /// When the last command was made (the caller's clock), the rate limit's time base.
+    last_command_ns: Option<u64>,
+    /// Whether the last command rendered the coupling (not zeroed).
+    rendering: bool,
+    /// When the current engage ramp began (an attach, a reattach or a return from a zero-force
+    /// command), ns.
+    engage_ns: Option<u64>,
 }
 
 impl HapticPort {
@@ -629,6 +751,9 @@ impl HapticPort {
             alpha: [0.0; 2],
             last_wrench: Vec6::zeros(),
             last_coupling: Vec6::zeros(),
+            last_command_ns: None,
+            rendering: false,
+            engage_ns: None,
         }
     }
 
@@ -649,6 +774,39 @@ impl HapticPort {
         self.accepted
             .filter(|a| now_ns.saturating_sub(a.rx_ns) < self.config.guard.release_ns)
             .map(|a| a.target)
+    }
+
+    /// Whether a command at `now_ns` would render the coupling: a trusted, fresh device state.
+    pub fn renderable(&self, now_ns: u64) -> bool {
+        self.fault.is_none()
+            && self.accepted.is_some_and(|a| {
+                now_ns.saturating_sub(a.timestamp_ns) <= self.config.guard.stale_ns
+            })
+    }
+
+    /// Call before making the command at `now_ns`: begins an engage ramp when the coupling
+    /// renders again after a command that did not (the first, after a fault, a stale device, a
+    /// release or a failed step). Returns whether one began now; the caller then freezes its
+    /// [`EngageSlide`].
+    pub fn begin_engage(&mut self, now_ns: u64) -> bool {
+        if !self.rendering && self.renderable(now_ns) {
+            self.engage_ns = Some(now_ns);
+            self.stats.engages += 1;
+            true
+        } else {
+            false
+        }
+    }
+
+    /// The engage ramp's `(σ, σ')` at `now_ns` (`(1, 0)` outside a ramp).
+    pub fn engage_ramp(&self, now_ns: u64) -> (f64, f64) {
+        match self.engage_ns {
+            Some(t) => engage_ramp(
+                now_ns.saturating_sub(t) as f64 * 1e-9,
+                self.config.engage.ramp_s,
+            ),
+            None => (1.0, 0.0),
+        }
     }
 
     /// The fault of the last received state, if it was refused.
@@ -790,8 +948,18 @@ impl HapticPort {
     /// device state; otherwise minus the coupling wrench in the device frame, saturated,
     /// rate-limited, plus the passivity controller's damping, saturated again.
     pub fn command(&mut self, hand_wrench: Option<&Vec6>, now_ns: u64) -> PortCommand {
+        // The rate limit's time base: the time since the previous command, within
+        // [min_interval, command_period].
+        let since_ns = self
+            .last_command_ns
+            .map_or(u64::MAX, |t| now_ns.saturating_sub(t));
+        self.last_command_ns = Some(now_ns);
+        let rate_dt = (since_ns as f64 * 1e-9)
+            .min(self.config.command_period_s)
+            .max(self.config.guard.min_interval_ns as f64 * 1e-9);
         let zero = |port: &mut HapticPort, flags: u32| {
             port.last_wrench = Vec6::zeros();
+            port.rendering = false;
             PortCommand {
                 wrench: [0.0; 6],
                 flags,
@@ -819,16 +987,26 @@ impl HapticPort {
         let t = rt * -w.fixed_rows::<3>(3).into_owned();
         let mut out = Vec6::new(f.x, f.y, f.z, t.x, t.y, t.z);
         self.last_coupling = out;
+        // The soft engage: the operator's side comes in with σ (the manikin's side slides, see
+        // `EngageSlide`). A command that renders without `begin_engage` (a caller without the
+        // slide) starts its ramp here.
+        if !self.rendering {
+            if self.engage_ns.is_none_or(|t| t != now_ns) {
+                self.engage_ns = Some(now_ns);
+                self.stats.engages += 1;
+            }
+            self.rendering = true;
+        }
+        out *= self.engage_ramp(now_ns).0;
         let l = &self.config.limits;
         if saturate(&mut out, l.max_force_n, l.max_torque_nm) {
             flags |= command_flags::SATURATED;
         }
-        let dt = self.config.command_period_s;
         if rate_limit(
             &mut out,
             &self.last_wrench,
-            l.max_force_rate_n_per_s * dt,
-            l.max_torque_rate_nm_per_s * dt,
+            l.max_force_rate_n_per_s * rate_dt,
+            l.max_torque_rate_nm_per_s * rate_dt,
         ) {
             flags |= command_flags::RATE_LIMITED;
         }
@@ -874,6 +1052,14 @@ mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
     use shm_types::Pose;
+
+    /// The default port without the soft engage (these tests are about what comes after it).
+    fn no_ramp() -> PortConfig {
+        PortConfig {
+            engage: EngageConfig { ramp_s: 0.0 },
+            ..PortConfig::default()
+        }
+    }
 
     fn state(seq: u64, t_ns: u64, z: f64, vz: f64, fz: f64) -> DeviceState {
         DeviceState {
@@ -984,7 +1170,7 @@ mod tests {
         );
         let mut port = HapticPort::new(PortConfig {
             calibration: cal,
-            ..PortConfig::default()
+            ..no_ramp()
         });
         let mut s = state(1, 1000, 0.0, 0.0, 0.0);
         s.pose.position_m = [0.1, 0.0, 0.0];
@@ -1042,7 +1228,7 @@ mod tests {
 
     #[test]
     fn the_guard_zeroes_force_with_the_reason() {
-        let mut port = HapticPort::new(PortConfig::default());
+        let mut port = HapticPort::new(no_ramp());
         let w = Vec6::new(0.0, 0.0, -5.0, 0.0, 0.0, 0.0);
         let ms = 1_000_000;
         assert_eq!(
@@ -1111,7 +1297,7 @@ mod tests {
 
     #[test]
     fn commands_are_finite_and_within_limits_for_any_wrench() {
-        let mut port = HapticPort::new(PortConfig::default());
+        let mut port = HapticPort::new(no_ramp());
         port.accept(&state(1, 1000, 0.0, 0.5, -30.0), 1000).unwrap();
         for w in [
             Vec6::repeat(1e300),
@@ -1153,7 +1339,7 @@ mod tests {
 
     #[test]
     fn absurd_samples_are_refused_counted_and_leave_the_energy_bit_for_bit() {
-        let mut port = HapticPort::new(PortConfig::default());
+        let mut port = HapticPort::new(no_ramp());
         let ms = 1_000_000;
         let w = Vec6::new(0.0, 0.0, -5.0, 0.0, 0.0, 0.0);
         // An active episode of session 7: the device pushes 30 N along the operator's motion
@@ -1245,7 +1431,7 @@ mod tests {
 
     #[test]
     fn the_sample_interval_is_measured_bounded_and_the_same_in_e_and_alpha() {
-        let mut port = HapticPort::new(PortConfig::default());
+        let mut port = HapticPort::new(no_ramp());
         let ms = 1_000_000;
         let v2 = 0.01;
         let mut e = 0.0;

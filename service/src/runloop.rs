@@ -1,11 +1,25 @@
 //! The real-time loop around [`Controller::step`]: it owns the clock, the ports and the process's
 //! real-time settings; `step` stays a pure function of its inputs.
 //!
-//! Two clockings. `Timer`: absolute deadlines `t0 + k·T` on `CLOCK_MONOTONIC`, sleep to just before
-//! the deadline and spin the rest; a tick that ends after the next deadline counts the deadlines it
-//! missed as overruns and the schedule skips them (no catch-up burst). `Device`: each DeviceState
-//! triggers one step and its WrenchCommand; the wake-up is blocking on the driver's iceoryx2 event,
-//! busy-polling, or blocking with a spin window around the next expected sample.
+//! Two clockings. `Timer`: absolute deadlines `t0 + k·T` on `CLOCK_MONOTONIC` (`T = 1/--rate-hz`),
+//! sleep to just before the deadline and spin the rest; a tick that ends after the next deadline
+//! counts the deadlines it missed as overruns and the schedule skips them (no catch-up burst).
+//! `Device`: each DeviceState is answered at once; the wake-up is blocking on the driver's iceoryx2
+//! event, busy-polling, or blocking with a spin window around the next expected sample. A state
+//! earlier than half its declared period after the last answered one waits to its allowed time
+//! (`tick::RateGate`: counted; the newest state then is answered), so a flood never makes the
+//! loop spin.
+//!
+//! **The force before the step, any rate.** Each tick first publishes the command answering the
+//! newest device state, made from it and the manikin's current state (`Tick::command`, eq. 9 at
+//! the hand as the last step left it), and only then steps the manikin. The manikin keeps its own
+//! fixed 1 ms step (`tick::SimClock`) and steps as often as the driving clock demands: the timer's
+//! deadlines, or the device's timestamps. A 4 kHz device gets a command per state and the manikin
+//! steps every fourth; a 250 Hz one steps it four times per state. Chosen over a step of the real
+//! period because the step's stability (RKMK4 on eq. 10 with the coupling's stiffness, the
+//! contacts' LCP with its rest gap) and its energy ledger are made for a fixed `dt`, a replay is
+//! bit-for-bit only with a fixed `dt`, and the step's cost (18.5 µs free, 163 µs with 64 contacts)
+//! does not have to scale with the device's rate.
 //!
 //! Everything the tick needs is allocated before the first tick (histograms, targets, ports); the
 //! tick records counters and flags, never a log line. Diagnostics go out at 10 Hz. Dead nodes of
@@ -22,7 +36,7 @@ use shm_types::{clock_mode, wake_mode, Diagnostics, Percentiles};
 
 use crate::alloc_count::{count_allocations_on_this_thread, loop_allocations, port_allocations};
 use crate::endpoints::{self, Endpoints, OpenError};
-use crate::tick::{Tick, TooLarge};
+use crate::tick::{RateGate, Tick, TooLarge, MIN_DEVICE_PERIOD_NS};
 use engine::haptic::PortConfig;
 use engine::mocap_targets::MocapTiming;
 use engine::step::Controller;
@@ -144,6 +158,29 @@ pub struct RunSummary {
     pub realtime: RealtimeReport,
     /// Failures to send or receive (counted, not fatal).
     pub port_errors: u64,
+    /// The manikin's clock against the driving clock, and the commands.
+    pub clock: ClockSummary,
+}
+
+/// How the manikin's own 1 ms clock followed the clock driving the loop, and how the commands
+/// were made.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ClockSummary {
+    /// Commands published (one per device state answered, or per timer tick), safe-stop aside.
+    pub commands: u64,
+    /// Steps of the manikin.
+    pub steps: u64,
+    /// Steps owed but skipped (the loop fell behind; no catch-up burst).
+    pub skipped_steps: u64,
+    /// Times the manikin's clock re-anchored after the device was silent.
+    pub reanchors: u64,
+    /// Time of the driving clock the manikin did not live (skipped steps, gaps), ms.
+    pub lost_ms: f64,
+    /// Device states that came earlier than half their declared period after the last answered
+    /// one (device clock): each waited to its allowed time or was superseded.
+    pub rate_limited_states: u64,
+    /// From the wake-up to the command published, µs.
+    pub command_latency_us: Percentiles,
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -292,6 +329,10 @@ struct Loop<C: Clock> {
     config: RunConfig,
     step_hist: Histogram<u64>,
     late_hist: Histogram<u64>,
+    /// From the wake-up to the command published (the force before the step), ns.
+    command_hist: Histogram<u64>,
+    /// The device clock's rate limit.
+    gate: RateGate,
     session: u64,
     diagnostics_seq: u64,
     overruns: u64,
@@ -331,6 +372,8 @@ impl<C: Clock> Loop<C> {
             tick,
             step_hist: hist()?,
             late_hist: hist()?,
+            command_hist: hist()?,
+            gate: RateGate::default(),
             session,
             diagnostics_seq: 0,
             overruns: 0,
@@ -358,26 +401,34 @@ impl<C: Clock> Loop<C> {
         }
     }
 
-    /// One tick: the pure step (targets, step, command), then the command and the avatar state
-    /// published. `device_rejected` flags the command when this tick's device input was refused.
-    fn tick(&mut self, tick_start_ns: u64, device_rejected: bool) {
-        let mut command = self.tick.step(tick_start_ns, device_rejected);
+    /// One tick: the command answering the newest inputs, published before the manikin steps;
+    /// then the steps its own 1 ms clock owes at `t_ns` of the driving clock (the timer's
+    /// deadline, or the device's timestamp), at most `max_steps`, and the avatar state if it
+    /// stepped. `device_rejected` flags the command when this tick's device input was refused.
+    fn tick(&mut self, woke_ns: u64, t_ns: u64, max_steps: u32, device_rejected: bool) {
+        let mut command = self.tick.command(woke_ns, device_rejected);
         command.timestamp_ns = self.clock.now_ns();
         if self.ports.publish_command(&command).is_err() {
             self.port_errors += 1;
         }
-        let tick = &mut self.tick;
-        if self
-            .ports
-            .publish_avatar(|a| tick.fill_avatar(a, tick_start_ns))
-            .is_err()
-        {
-            self.port_errors += 1;
+        let published = self.clock.now_ns();
+        self.command_hist
+            .saturating_record(published.saturating_sub(woke_ns).max(1));
+        let steps = self.tick.advance(t_ns, woke_ns, max_steps);
+        if steps > 0 {
+            let tick = &mut self.tick;
+            if self
+                .ports
+                .publish_avatar(|a| tick.fill_avatar(a, woke_ns))
+                .is_err()
+            {
+                self.port_errors += 1;
+            }
+            self.window_ticks += u64::from(steps);
         }
-        self.window_ticks += 1;
         let end = self.clock.now_ns();
         self.step_hist
-            .saturating_record(end.saturating_sub(tick_start_ns).max(1));
+            .saturating_record(end.saturating_sub(woke_ns).max(1));
     }
 
     fn record_lateness(&mut self, lateness_ns: u64, period_ns: u64) {
@@ -475,6 +526,14 @@ impl<C: Clock> Loop<C> {
     fn run_timer(&mut self, end_ns: Option<u64>) {
         let period_ns = (1e9 / self.config.rate_hz).round() as u64;
         let spin_ns = self.config.spin_us * 1000;
+        // The steps one deadline may owe: one at 1 kHz (an overrun deadline is a skipped step),
+        // four at 250 Hz; faster than the step, two (a late tick catches up one slot).
+        let dt_ns = self.tick.clock().dt_ns();
+        let max_steps = if period_ns < dt_ns {
+            2
+        } else {
+            period_ns.div_ceil(dt_ns) as u32
+        };
         let mut deadline = self.clock.now_ns() + period_ns;
         while !self.should_stop(end_ns) {
             let woke = match self.config.wake {
@@ -492,7 +551,9 @@ impl<C: Clock> Loop<C> {
                 Err(_) => self.port_errors += 1,
             }
             self.take_mocap(woke);
-            self.tick(woke, rejected);
+            // The manikin's clock follows the deadlines (exact, so a 1 kHz timer steps once per
+            // tick and a deadline the loop overran is a skipped step, as it is an overrun).
+            self.tick(woke, deadline, max_steps, rejected);
             self.diagnostics_if_due(woke);
             // No catch-up: deadlines the tick overran are counted and skipped.
             let end = self.clock.now_ns();
@@ -508,6 +569,9 @@ impl<C: Clock> Loop<C> {
 
     fn run_device(&mut self, end_ns: Option<u64>) {
         let spin_ns = self.config.spin_us * 1000;
+        let stale_ns = self.config.haptic.guard.stale_ns.max(MIN_DEVICE_PERIOD_NS);
+        // A device silent for longer than its states may be old re-anchors the manikin's clock.
+        self.tick.set_clock_reanchor_ns(stale_ns);
         let idle = Duration::from_millis(50);
         let mut expected_ns: Option<u64> = None;
         while !self.should_stop(end_ns) {
@@ -537,17 +601,41 @@ impl<C: Clock> Loop<C> {
                     None => self.wait_event(idle),
                 },
             }
-            let woke = self.clock.now_ns();
+            let mut woke = self.clock.now_ns();
             match self.ports.take_device() {
-                Ok(Some(s)) => {
+                Ok(Some(mut s)) => {
                     let _ = self.ports.drain_device_events();
+                    // The rate limit: an early state (a flood, or a device faster than its
+                    // declared period) waits to its allowed time; the newest state then is
+                    // answered. Time of a state: its timestamp, or its arrival if later.
+                    let period = s.period_ns.clamp(MIN_DEVICE_PERIOD_NS, stale_ns);
+                    if let Err(wait) = self.gate.check(s.timestamp_ns.min(woke), period) {
+                        sleep_until_ns(woke + wait.min(period));
+                        let _ = self.ports.drain_device_events();
+                        match self.ports.take_device() {
+                            Ok(Some(newer)) => s = newer,
+                            Ok(None) => {}
+                            Err(_) => self.port_errors += 1,
+                        }
+                        woke = self.clock.now_ns();
+                    }
                     let accepted = self.tick.accept_device(&s, woke);
+                    let t = if accepted {
+                        s.timestamp_ns.min(woke)
+                    } else {
+                        woke
+                    };
+                    self.gate.pass(t);
                     if accepted {
                         self.record_lateness(woke.saturating_sub(s.timestamp_ns), s.period_ns);
                         expected_ns = Some(s.timestamp_ns + s.period_ns);
                     }
                     self.take_mocap(woke);
-                    self.tick(woke, !accepted);
+                    // One step per ms of the device's time, whatever its rate: a 4 kHz device
+                    // steps the manikin every fourth state, a 250 Hz one four times a state.
+                    let period = s.period_ns.clamp(MIN_DEVICE_PERIOD_NS, stale_ns);
+                    let max_steps = period.div_ceil(self.tick.clock().dt_ns()) as u32 + 1;
+                    self.tick(woke, t, max_steps, !accepted);
                 }
                 Ok(None) => {}
                 Err(_) => self.port_errors += 1,
@@ -669,10 +757,20 @@ impl Prepared {
         if let Some(k) = keeper {
             let _ = k.join();
         }
+        let clock = l.tick.clock();
         let summary = RunSummary {
             diagnostics: l.last_diagnostics,
             realtime: l.realtime.clone(),
             port_errors: l.port_errors,
+            clock: ClockSummary {
+                commands: l.tick.commands,
+                steps: l.tick.ticks,
+                skipped_steps: clock.skipped_steps,
+                reanchors: clock.reanchors,
+                lost_ms: clock.lost_ns as f64 * 1e-6,
+                rate_limited_states: l.gate.limited,
+                command_latency_us: percentiles(&l.command_hist),
+            },
         };
         drop(l);
         summary

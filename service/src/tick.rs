@@ -7,7 +7,8 @@
 //! The haptic port (`engine::haptic::HapticPort`) is the one owner of the last device sample: the
 //! hand's target, its freshness, and the session and seq a command echoes all come from it.
 
-use engine::haptic::{HapticPort, PortConfig};
+use engine::haptic::{coupling_wrench, EngageSlide, HapticPort, PortConfig};
+use engine::math::Vec6;
 use engine::mocap_targets::{MocapTargets, MocapTiming, Phase};
 use engine::step::{Controller, Feasibility, Target};
 use engine::wire::pose_to_wire;
@@ -49,6 +50,129 @@ pub fn point_state_flags(weight: f64, feasibility: Feasibility, held: bool) -> u
     }
 }
 
+const ZERO6: Vec6 = Vec6::new(0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+
+/// The manikin's own fixed clock: it steps every `dt` of the clock that drives it, whatever rate
+/// that clock is sampled at. Step `k` (from 0) of an anchoring covers `anchor + k·dt` rounded to
+/// the nearest slot (a sample jittering around a slot boundary does not alternate 0 and 2 steps),
+/// so at time `t` the steps owed are `round((t − anchor)/dt) + 1` less those already taken.
+/// At most `max_steps` are taken per call; the rest are skipped and counted (the loop fell
+/// behind: no catch-up burst). A gap longer than `reanchor_ns` (the driving device was silent)
+/// re-anchors the clock there (counted; the gap is lost time, not owed steps). Time going back
+/// owes nothing. Pure: time arrives as an argument.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SimClock {
+    dt_ns: u64,
+    reanchor_ns: u64,
+    anchor: Option<u64>,
+    /// Slots consumed since the anchor (steps taken plus skipped).
+    slots: u64,
+    last_t: u64,
+    /// Steps owed but not taken (more than `max_steps` owed at once).
+    pub skipped_steps: u64,
+    /// Times the clock re-anchored after a gap.
+    pub reanchors: u64,
+    /// Time of the driving clock not lived by the manikin (skipped steps and gaps), ns.
+    pub lost_ns: u64,
+}
+
+impl SimClock {
+    /// A clock of step `dt_ns` that re-anchors after a gap longer than `reanchor_ns`.
+    pub fn new(dt_ns: u64, reanchor_ns: u64) -> SimClock {
+        SimClock {
+            dt_ns: dt_ns.max(1),
+            reanchor_ns,
+            anchor: None,
+            slots: 0,
+            last_t: 0,
+            skipped_steps: 0,
+            reanchors: 0,
+            lost_ns: 0,
+        }
+    }
+
+    /// Sets the gap after which the clock re-anchors, ns.
+    pub fn set_reanchor_ns(&mut self, ns: u64) {
+        self.reanchor_ns = ns;
+    }
+
+    /// The step, ns.
+    pub fn dt_ns(&self) -> u64 {
+        self.dt_ns
+    }
+
+    /// Steps to take at time `t_ns`, at most `max_steps`.
+    pub fn due(&mut self, t_ns: u64, max_steps: u32) -> u32 {
+        let Some(anchor) = self.anchor else {
+            self.anchor = Some(t_ns);
+            self.slots = 1;
+            self.last_t = t_ns;
+            return u32::from(max_steps > 0);
+        };
+        if t_ns < self.last_t {
+            return 0;
+        }
+        let gap = t_ns - self.last_t;
+        self.last_t = t_ns;
+        if gap > self.reanchor_ns {
+            self.anchor = Some(t_ns);
+            self.slots = 1;
+            self.reanchors += 1;
+            self.lost_ns = self.lost_ns.saturating_add(gap.saturating_sub(self.dt_ns));
+            return u32::from(max_steps > 0);
+        }
+        let owed_total = (t_ns - anchor).saturating_add(self.dt_ns / 2) / self.dt_ns + 1;
+        let owed = owed_total.saturating_sub(self.slots);
+        let n = owed.min(u64::from(max_steps));
+        self.slots = self.slots.max(owed_total);
+        let skipped = owed - n;
+        self.skipped_steps += skipped;
+        self.lost_ns = self.lost_ns.saturating_add(skipped.saturating_mul(self.dt_ns));
+        n as u32
+    }
+}
+
+/// The device clock's rate limit: a state that comes less than half its declared period after the
+/// last answered one (on the clock `t`: the device's timestamp, or the arrival time when the
+/// timestamp is later) is early; the loop then sleeps to the allowed time and answers the newest
+/// state then, so a flood, or a device faster than its declared `period_ns`, is answered at most
+/// twice per declared period and never makes the loop spin. Declared periods are bounded to
+/// `[MIN_DEVICE_PERIOD_NS, max_period_ns]`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RateGate {
+    last: Option<u64>,
+    /// Early states (each delayed to its allowed time, or superseded by a newer one).
+    pub limited: u64,
+}
+
+/// The shortest device period the service answers at (20 kHz), ns.
+pub const MIN_DEVICE_PERIOD_NS: u64 = 50_000;
+
+impl RateGate {
+    /// `Ok` when a state at `t_ns` declaring `period_ns` may be answered now, else
+    /// `Err(wait_ns)`, how long after `t_ns` it may (counted as limited). Whatever its session:
+    /// there is one device publisher, and a new session after a release comes long after.
+    pub fn check(&mut self, t_ns: u64, period_ns: u64) -> Result<(), u64> {
+        match self.last {
+            Some(last) => {
+                let allowed = last.saturating_add(period_ns.max(MIN_DEVICE_PERIOD_NS) / 2);
+                if t_ns < allowed {
+                    self.limited += 1;
+                    Err(allowed - t_ns)
+                } else {
+                    Ok(())
+                }
+            }
+            None => Ok(()),
+        }
+    }
+
+    /// Records that the state at `t_ns` was answered.
+    pub fn pass(&mut self, t_ns: u64) {
+        self.last = Some(t_ns);
+    }
+}
+
 /// The state the tick carries from one step to the next: the controller, the inputs' trackers,
 /// the haptic port and the mocap targets, and the counters the service reports.
 pub struct Tick {
@@ -71,6 +195,12 @@ pub struct Tick {
     avatar_seq: u64,
     /// Steps taken.
     pub ticks: u64,
+    /// Commands made (one per device state answered, or per timer wake).
+    pub commands: u64,
+    /// The manikin's own fixed clock.
+    clock: SimClock,
+    /// The soft engage's slide of the hand's target (from the hand to the device).
+    slide: Option<EngageSlide>,
     /// Steps whose outputs were not finite (the step held its state).
     pub nonfinite_outputs: u64,
 }
@@ -119,6 +249,12 @@ impl Tick {
             command_seq: 0,
             avatar_seq: 0,
             ticks: 0,
+            commands: 0,
+            slide: None,
+            clock: SimClock::new(
+                (controller.config().dt * 1e9).round().max(1.0) as u64,
+                u64::MAX,
+            ),
             nonfinite_outputs: 0,
             controller,
         })
@@ -191,11 +327,101 @@ impl Tick {
         }
     }
 
-    /// One tick at `now_ns`: targets from the newest valid inputs, one step, and the command for
-    /// the device (its `timestamp_ns` is left 0: the shell stamps it when it publishes).
+    /// The command answering the newest device state at `now_ns`, computed before any step
+    /// integrates: eq. 9's coupling wrench from the device's target and the manikin's hand as it
+    /// is now (its pose at the current configuration, its twist of the last step), shaped by the
+    /// haptic port (minus the wrench, in the device frame, saturated, rate-limited, with the
+    /// passivity controller's damping; zero with the reason when the device state cannot be
+    /// trusted). `timestamp_ns` is left 0: the shell stamps it when it publishes.
     /// `device_rejected` flags the command when this tick's device input was refused.
-    pub fn step(&mut self, now_ns: u64, device_rejected: bool) -> WrenchCommand {
-        let hand_target = self.port.hand_target(now_ns);
+    ///
+    /// Between two steps only the device's side of the coupling moves: a device faster than the
+    /// manikin's 1 ms clock gets one command per state, each from its newest pose. The wrench the
+    /// next step applies to the hand differs only by `B_c (v_new − v_last)`, the change of the
+    /// hand's velocity over one step (the test `the_command_before_the_step_*` bounds it).
+    pub fn command(&mut self, now_ns: u64, device_rejected: bool) -> WrenchCommand {
+        let (device_seq, device_session) = self.device_ids();
+        let mocap_seq = self.mocap_seq();
+        let out = self.controller.outputs();
+        let step_index = out.step_index;
+        let (mut hand_pose, mut wrench, mut flags) =
+            (Pose::IDENTITY, [0.0; 6], command_flags::NO_DEVICE_INPUT);
+        let pc = match self.hand {
+            Some(h) => {
+                let pose = self.controller.point_pose(h);
+                hand_pose = pose_to_wire(&pose);
+                let spec = &self.controller.config().control_points[h];
+                // An attach, a reattach or a return from a zero-force command: the coupling's
+                // target starts at the hand and slides to the device (soft engage).
+                if self.port.begin_engage(now_ns) {
+                    self.slide = self
+                        .port
+                        .hand_target(now_ns)
+                        .map(|target| EngageSlide::begin(now_ns, &pose, &target));
+                }
+                let w = self.hand_target(now_ns).map_or(ZERO6, |target| {
+                    coupling_wrench(
+                        &spec.stiffness,
+                        &spec.coupling_damping,
+                        &target,
+                        &pose,
+                        &out.points[h].twist,
+                    )
+                });
+                let pc = self.port.command((!out.nonfinite).then_some(&w), now_ns);
+                (wrench, flags) = (pc.wrench, pc.flags);
+                pc
+            }
+            None => self.port.command(None, now_ns),
+        };
+        if device_rejected {
+            flags |= command_flags::INPUT_REJECTED;
+        }
+        self.command_seq += 1;
+        self.commands += 1;
+        WrenchCommand {
+            seq: self.command_seq,
+            timestamp_ns: 0,
+            session: self.session,
+            device_seq,
+            device_session,
+            mocap_seq,
+            step_index,
+            wrench,
+            hand_pose,
+            port_energy_j: pc.energy_j,
+            passivity_alpha: pc.alpha,
+            flags,
+            reserved: 0,
+        }
+    }
+
+    /// Steps the manikin as often as its own fixed clock (the step's `dt`) owes at time `t_ns`
+    /// of the clock that drives it (the timer's deadlines, or the device's timestamps), at most
+    /// `max_steps`; `now_ns` is the loop's clock (freshness of the inputs). Returns the steps
+    /// taken (0 when `t_ns` is still inside the step already taken).
+    pub fn advance(&mut self, t_ns: u64, now_ns: u64, max_steps: u32) -> u32 {
+        let n = self.clock.due(t_ns, max_steps);
+        for _ in 0..n {
+            self.step_once(now_ns);
+        }
+        n
+    }
+
+    /// The hand's target at `now_ns`: the device's, through the soft engage's slide.
+    fn hand_target(&self, now_ns: u64) -> Option<Target> {
+        let ramp_s = self.port.config().engage.ramp_s;
+        self.port
+            .hand_target(now_ns)
+            .map(|t| match &self.slide {
+                Some(slide) => slide.shape(&t, now_ns, ramp_s),
+                None => t,
+            })
+    }
+
+    /// One step of the manikin at `now_ns`: targets from the newest valid inputs.
+    fn step_once(&mut self, now_ns: u64) {
+        let hand_target = self.hand_target(now_ns);
         self.mocap.update(now_ns);
         for (i, t) in self.targets.iter_mut().enumerate() {
             *t = self
@@ -208,50 +434,21 @@ impl Tick {
                 }
             }
         }
-        let (device_seq, device_session) = self.device_ids();
-        let mocap_seq = self.mocap_seq();
         let out = self.controller.step(&self.targets);
         if out.nonfinite {
             self.nonfinite_outputs += 1;
         }
         self.ticks += 1;
+    }
 
-        // The haptic port: minus the coupling wrench on the manikin's hand in the device frame,
-        // saturated, rate-limited, with the passivity controller's damping; zero with the reason
-        // when the device state cannot be trusted.
-        let (mut hand_pose, mut wrench, mut flags) =
-            (Pose::IDENTITY, [0.0; 6], command_flags::NO_DEVICE_INPUT);
-        let pc = match self.hand {
-            Some(h) => {
-                let p = &out.points[h];
-                hand_pose = pose_to_wire(&p.pose);
-                let pc = self
-                    .port
-                    .command((!out.nonfinite).then_some(&p.wrench), now_ns);
-                (wrench, flags) = (pc.wrench, pc.flags);
-                pc
-            }
-            None => self.port.command(None, now_ns),
-        };
-        if device_rejected {
-            flags |= command_flags::INPUT_REJECTED;
-        }
-        self.command_seq += 1;
-        WrenchCommand {
-            seq: self.command_seq,
-            timestamp_ns: 0,
-            session: self.session,
-            device_seq,
-            device_session,
-            mocap_seq,
-            step_index: out.step_index,
-            wrench,
-            hand_pose,
-            port_energy_j: pc.energy_j,
-            passivity_alpha: pc.alpha,
-            flags,
-            reserved: 0,
-        }
+    /// Sets the gap after which the manikin's clock re-anchors (the device was silent), ns.
+    pub fn set_clock_reanchor_ns(&mut self, ns: u64) {
+        self.clock.set_reanchor_ns(ns);
+    }
+
+    /// The manikin's clock (steps owed, skipped, re-anchored).
+    pub fn clock(&self) -> &SimClock {
+        &self.clock
     }
 
     /// Writes the AvatarState of the last step, started at `tick_start_ns`, into `a` (in place:
@@ -315,6 +512,10 @@ mod tests {
     use engine::step::StepConfig;
 
     fn tick() -> Tick {
+        tick_with(PortConfig::default())
+    }
+
+    fn tick_with(port: PortConfig) -> Tick {
         let model = default_manikin(1.75, 75.0).unwrap();
         let mut config = StepConfig::default_for(&model);
         config.q0 = Some(standing_configuration(&model, 1.75));
@@ -323,7 +524,7 @@ mod tests {
             timeout_ns: 500_000_000,
             fade_ns: 300_000_000,
         };
-        Tick::new(c, PortConfig::default(), timing, 7).unwrap()
+        Tick::new(c, port, timing, 7).unwrap()
     }
 
     /// The device's `k`-th state, `min(k, 20)` mm forward of the right hand's start pose `start`
@@ -341,12 +542,26 @@ mod tests {
         }
     }
 
+    /// One 1 kHz tick as the loop does it: the command first, then the step it owes.
+    fn step(t: &mut Tick, now: u64, rejected: bool) -> WrenchCommand {
+        let c = t.command(now, rejected);
+        t.advance(now, now, 1);
+        c
+    }
+
     fn hand_start(t: &Tick) -> Pose {
         pose_to_wire(&t.controller().point_pose(t.hand().unwrap()))
     }
 
+    fn no_ramp() -> PortConfig {
+        PortConfig {
+            engage: engine::haptic::EngageConfig { ramp_s: 0.0 },
+            ..PortConfig::default()
+        }
+    }
+
     fn run(n: u64) -> (Vec<WrenchCommand>, Vec<u64>) {
-        let mut t = tick();
+        let mut t = tick_with(no_ramp());
         let mut commands = Vec::new();
         let mut bits = Vec::new();
         let mut a = AvatarState::default();
@@ -356,7 +571,7 @@ mod tests {
             let s = device_state(&start, k, now);
             let accepted = t.accept_device(&s, now);
             assert!(accepted, "state {k} refused: {:?}", t.port().fault());
-            commands.push(t.step(now, !accepted));
+            commands.push(step(&mut t, now, !accepted));
             t.fill_avatar(&mut a, now);
             bits.extend(a.points[..a.point_count as usize].iter().flat_map(|p| {
                 p.pose
@@ -376,7 +591,8 @@ mod tests {
         for (k, c) in commands.iter().enumerate() {
             assert_eq!(c.device_seq, k as u64 + 1);
             assert_eq!(c.device_session, 42);
-            assert_eq!(c.step_index, k as u64 + 1);
+            // Made before the step: it has the steps before it.
+            assert_eq!(c.step_index, k as u64);
             assert_eq!(
                 c.flags & command_flags::NO_DEVICE_INPUT,
                 0,
@@ -431,7 +647,7 @@ mod tests {
                 frame.source_time_ns = now;
                 t.accept_mocap(&frame, now);
             }
-            let _ = t.step(now, !accepted);
+            let _ = step(&mut t, now, !accepted);
             t.fill_avatar(&mut a, now);
         }
         let allocations = loop_allocations() - before;
@@ -450,11 +666,11 @@ mod tests {
         let now = 1_000_000_000;
         let s = device_state(&hand_start(&t), 0, now);
         assert!(t.accept_device(&s, now));
-        let c = t.step(now, false);
+        let c = step(&mut t, now, false);
         assert_eq!(c.flags & command_flags::DEVICE_STALE, 0);
         // 50 ms without a state: the force is zeroed (stale), and past the release time the
         // hand has no device target any more.
-        let c = t.step(now + 50_000_000, false);
+        let c = step(&mut t, now + 50_000_000, false);
         assert_ne!(c.flags & command_flags::DEVICE_STALE, 0);
         assert_eq!(c.wrench, [0.0; 6]);
         assert!(t.port().hand_target(now + 50_000_000).is_some());
@@ -467,13 +683,13 @@ mod tests {
         let now = 1_000_000_000;
         let start = hand_start(&t);
         assert!(t.accept_device(&device_state(&start, 0, now), now));
-        let _ = t.step(now, false);
+        let _ = step(&mut t, now, false);
         let e = t.port().observer.energy_j;
         let mut s = device_state(&start, 1, now + 1_000_000);
         s.twist[0] = 1e12;
         s.applied_wrench[0] = -1e12;
         assert!(!t.accept_device(&s, now + 1_000_000));
-        let c = t.step(now + 1_000_000, true);
+        let c = step(&mut t, now + 1_000_000, true);
         assert_eq!(c.wrench, [0.0; 6]);
         assert_ne!(c.flags & command_flags::DEVICE_IMPLAUSIBLE, 0);
         assert_eq!(c.port_energy_j.to_bits(), e.to_bits());
@@ -489,9 +705,166 @@ mod tests {
         let mut s = device_state(&hand_start(&t), 0, now);
         s.twist[0] = f64::NAN;
         assert!(!t.accept_device(&s, now));
-        let c = t.step(now, true);
+        let c = step(&mut t, now, true);
         assert_ne!(c.flags & command_flags::INPUT_REJECTED, 0);
         assert_eq!(c.wrench, [0.0; 6]);
         assert_eq!(t.rejected.total(), 1);
+    }
+
+    #[test]
+    fn the_manikin_clock_steps_once_per_ms_of_the_driving_clock_at_any_rate() {
+        let ms = 1_000_000u64;
+        // (rate, samples over 2 s, max steps per sample as the device loop sets them).
+        for (rate_hz, max) in [(250u64, 5u32), (1000, 2), (4000, 2), (10_000, 2)] {
+            let mut c = SimClock::new(ms, 20 * ms);
+            let period = 1_000_000_000 / rate_hz;
+            let n = 2 * rate_hz;
+            let mut steps = 0u64;
+            let mut most = 0;
+            for k in 0..n {
+                // ±10 % of a period of jitter on the device's timestamps.
+                let jitter = (k * 7919 % 21) as i64 - 10;
+                let t = 5_000 * ms + k * period;
+                let t = (t as i64 + jitter * period as i64 / 100) as u64;
+                let d = c.due(t, max);
+                most = most.max(d);
+                steps += u64::from(d);
+            }
+            let real = (n - 1) * period;
+            // One step per ms of the device's clock, to one step.
+            assert!(
+                (steps as i64 - (real / ms) as i64 - 1).abs() <= 1,
+                "{rate_hz} Hz: {steps} steps in {real} ns"
+            );
+            assert_eq!((c.skipped_steps, c.reanchors), (0, 0), "{rate_hz} Hz");
+            // Never a burst: at most what one period holds (and one more for jitter).
+            assert!(
+                u64::from(most) <= period.div_ceil(ms) + 1,
+                "{rate_hz} Hz: {most}"
+            );
+        }
+        // A 1 kHz device whose timestamps jitter by up to ±40 % steps exactly once per sample.
+        let mut c = SimClock::new(ms, 20 * ms);
+        for k in 0..1000u64 {
+            let jitter = if k % 2 == 0 { 400_000 } else { 0 };
+            let t = 7 * ms + k * ms + jitter - 200_000;
+            assert_eq!(c.due(t, 2), 1, "sample {k}");
+        }
+        // Behind: more owed than allowed is skipped, counted, never caught up in a burst.
+        let mut c = SimClock::new(ms, 20 * ms);
+        assert_eq!(c.due(0, 1), 1);
+        assert_eq!(c.due(10 * ms, 2), 2);
+        assert_eq!((c.skipped_steps, c.lost_ns), (8, 8 * ms));
+        assert_eq!(c.due(11 * ms, 2), 1);
+        // Time going back owes nothing; a silent device re-anchors the clock (lost, not owed).
+        assert_eq!(c.due(5 * ms, 2), 0);
+        assert_eq!(c.due(500 * ms, 2), 1);
+        assert_eq!(c.reanchors, 1);
+        assert_eq!(c.due(501 * ms, 2), 1);
+    }
+
+    #[test]
+    fn the_rate_gate_answers_at_most_twice_per_declared_period() {
+        let mut g = RateGate::default();
+        let period = 1_000_000;
+        // A flood: a state every 10 µs declaring 1 ms.
+        let mut answered = 0;
+        for k in 0..10_000u64 {
+            let t = k * 10_000;
+            if g.check(t, period).is_ok() {
+                g.pass(t);
+                answered += 1;
+            }
+        }
+        // 100 ms of flood: one answer per half period.
+        assert_eq!(answered, 200);
+        assert_eq!(g.limited, 10_000 - 200);
+        // The wait is to the allowed time.
+        let t = 100_000_000;
+        g.pass(t);
+        assert_eq!(g.check(t + 100_000, period), Err(400_000));
+        assert_eq!(g.check(t + 500_000, period), Ok(()));
+        // A period below 50 µs is taken as 50 µs.
+        g.pass(0);
+        assert_eq!(g.check(10_000, 0), Err(15_000));
+    }
+
+    /// A 4 kHz device: one command per state, each echoing it and made from its pose; the
+    /// manikin steps every fourth state, once per ms of the device's timestamps.
+    #[test]
+    fn a_4khz_device_gets_one_command_per_state_and_the_manikin_lives_in_real_time() {
+        let mut t = tick();
+        let start = hand_start(&t);
+        let period = 250_000u64;
+        let t0 = 1_000_000_000u64;
+        for k in 0..4000u64 {
+            let now = t0 + k * period;
+            let mut s = device_state(&start, k / 4, now);
+            s.seq = k + 1;
+            s.period_ns = period;
+            assert!(t.accept_device(&s, now));
+            let c = t.command(now, false);
+            assert_eq!(c.device_seq, k + 1);
+            assert!(c.wrench.iter().all(|x| x.is_finite()));
+            let steps = t.advance(now, now, 2);
+            assert!(steps <= 1, "state {k}: {steps} steps");
+        }
+        assert_eq!(t.commands, 4000);
+        // 4000 states over 0.99975 s of the device's clock: a step at 0 and at each slot
+        // boundary (0.5, 1.5, ... 999.5 ms), 1001.
+        assert_eq!(t.ticks, 1001);
+        assert_eq!(t.clock().skipped_steps, 0);
+    }
+
+    /// The command made before the step differs from the wrench the step then applies to the
+    /// hand by `B_c (v_new − v_last)` exactly: the same spring, the hand's velocity one step old.
+    #[test]
+    fn the_command_before_the_step_differs_from_the_steps_wrench_by_the_damper_on_one_steps_velocity_change(
+    ) {
+        // Without the soft engage, whose ramp scales the felt force only.
+        let mut t = tick_with(no_ramp());
+        let start = hand_start(&t);
+        let h = t.hand().unwrap();
+        let b = t.controller().config().control_points[h].coupling_damping;
+        let (mut worst, mut largest, mut worst_dv) = (0.0f64, 0.0f64, 0.0f64);
+        for k in 0..400u64 {
+            let now = 1_000_000_000 + k * 1_000_000;
+            // The operator reaches 5 cm in 0.3 s (smoothstep: peak 0.25 m/s, 5 m/s² at most),
+            // then holds.
+            let mut s = device_state(&start, 0, now);
+            s.seq = k + 1;
+            let tau = (k as f64 * 1e-3 / 0.3).min(1.0);
+            s.pose.position_m[0] += 0.05 * tau * tau * (3.0 - 2.0 * tau);
+            s.twist[0] = 0.05 * 6.0 * tau * (1.0 - tau) / 0.3;
+            assert!(t.accept_device(&s, now));
+            let v_last = t.controller().outputs().points[h].twist;
+            let c = t.command(now, false);
+            assert_eq!(c.flags & !command_flags::RATE_LIMITED, 0, "{k}: {:#x}", c.flags);
+            assert_eq!(t.advance(now, now, 1), 1);
+            let p = &t.controller().outputs().points[h];
+            if c.flags & command_flags::RATE_LIMITED != 0 {
+                continue;
+            }
+            // Felt: minus the coupling wrench (identity calibration).
+            let felt = Vec6::from_column_slice(&c.wrench);
+            let predicted = -(p.wrench + b.component_mul(&(p.twist - v_last)));
+            let miss = (felt - predicted).norm();
+            assert!(miss < 1e-9 * (1.0 + p.wrench.norm()), "{k}: {miss}");
+            let change = (felt + p.wrench).fixed_rows::<3>(0).norm();
+            worst = worst.max(change);
+            largest = largest.max(p.wrench.fixed_rows::<3>(0).norm());
+            let dv = (p.twist - v_last).fixed_rows::<3>(0).norm();
+            worst_dv = worst_dv.max(dv);
+        }
+        eprintln!(
+            "command before the step vs the step's wrench: largest difference {worst:.4} N \
+             (largest force {largest:.3} N; the hand's velocity changed by at most {worst_dv:.2e} \
+             m/s in a step)"
+        );
+        assert!(largest > 0.5, "{largest} N");
+        // The bound: B_c |Δv| of one step, `B_c a dt` for a hand accelerating at `a`: 80 N·s/m x
+        // 5 m/s² x 1 ms = 0.4 N here, a tenth of the transparency budget.
+        assert!(worst <= b[0] * worst_dv + 1e-9);
+        assert!(worst <= b[0] * 5.0 * 1e-3, "{worst} N against {largest} N");
     }
 }

@@ -1,4 +1,5 @@
-//! `manikin device-sim`: a simulated exoskeleton driver at its own 1 kHz clock, built on
+//! `manikin device-sim`: a simulated exoskeleton driver at its own clock (`--rate-hz`, 1 kHz by
+//! default, up to 20 kHz), built on
 //! `client::DeviceLink` and `client::exo_sim`. The operator's hand (mass, arm stiffness and
 //! damping) follows an intent trajectory (reach by `--reach` from the manikin's right hand, by
 //! default 15 cm down, then push there, optionally tracing circles; `--waypoint` adds an approach
@@ -44,7 +45,7 @@ pub struct Args {
     pub prefix: String,
     #[command(flatten)]
     pub manikin: ManikinArgs,
-    /// Device rate, Hz.
+    /// Device rate, Hz (the operator's simulation runs at it; the service answers each state).
     #[arg(long, value_name = "HZ", default_value_t = 1000.0)]
     pub rate_hz: f64,
     /// Stop after this many seconds (default: until SIGINT/SIGTERM).
@@ -112,6 +113,65 @@ pub struct Args {
     /// Print nothing but the summary.
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// The device timestamps of the states published lately, by seq (to put the commands' step
+/// index against the device's own clock).
+const STAMP_RING: usize = 1 << 14;
+
+/// How the service answered the states of this session: one command per state, each echoing the
+/// newest state, and the manikin's steps against the device's own timestamps.
+#[derive(Default)]
+struct Answers {
+    /// Fresh commands answering this session.
+    commands: u64,
+    /// ... whose echoed seq is the newest state published before they were taken.
+    echo_newest: u64,
+    /// ... whose echoed seq is older.
+    echo_older: u64,
+    /// Fresh commands echoing the same state as the previous fresh command.
+    repeated: u64,
+    last_echo: u64,
+    /// (step index, device timestamp of the echoed state) of the first and last commands.
+    first: Option<(u64, u64)>,
+    last: Option<(u64, u64)>,
+}
+
+impl Answers {
+    fn record(&mut self, c: &WrenchCommand, newest_seq: u64, stamps: &[(u64, u64)]) {
+        self.commands += 1;
+        if c.device_seq == newest_seq {
+            self.echo_newest += 1;
+        } else {
+            self.echo_older += 1;
+        }
+        if c.device_seq == self.last_echo {
+            self.repeated += 1;
+        }
+        self.last_echo = c.device_seq;
+        let (seq, ts) = stamps[c.device_seq as usize % STAMP_RING];
+        if seq == c.device_seq {
+            self.first.get_or_insert((c.step_index, ts));
+            self.last = Some((c.step_index, ts));
+        }
+    }
+
+    fn json(&self) -> serde_json::Value {
+        let (steps, device_s) = match (self.first, self.last) {
+            (Some(a), Some(b)) => (b.0 - a.0, b.1.saturating_sub(a.1) as f64 * 1e-9),
+            _ => (0, 0.0),
+        };
+        json!({
+            "commands": self.commands,
+            "echo_newest": self.echo_newest,
+            "echo_older": self.echo_older,
+            "repeated": self.repeated,
+            "steps": steps,
+            "device_time_s": device_s,
+            // With the service's 1 ms step.
+            "sim_over_device_time": if device_s > 0.0 { steps as f64 * 1e-3 / device_s } else { 0.0 },
+        })
+    }
 }
 
 /// What the operator felt and what the service said about the port, over the run.
@@ -290,6 +350,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         None => None,
     };
     let mut felt = Felt::default();
+    let mut answers = Answers::default();
+    let mut stamps = vec![(0u64, 0u64); STAMP_RING];
+    let mut newest_seq = 0u64;
     let mut orientation = start.rotation;
     let mut x_end = start.translation.vector;
     let mut rtt = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
@@ -328,6 +391,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         if cmd.source == CommandSource::Fresh {
             fresh += 1;
+            if let Some(c) = cmd
+                .command
+                .as_ref()
+                .filter(|c| c.device_session == link.session() && c.device_seq > 0)
+            {
+                answers.record(c, newest_seq, &stamps);
+            }
             if first_reply_ns.is_none()
                 && cmd
                     .command
@@ -382,6 +452,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         };
         match link.publish(&m, &cmd) {
             Ok(seq) => {
+                newest_seq = seq;
+                stamps[seq as usize % STAMP_RING] = (seq, now);
                 if a.wait_reply != WaitReply::None {
                     let budget = Duration::from_nanos(period_ns * 9 / 10);
                     match link.wait_reply(seq, budget, a.wait_reply == WaitReply::Poll) {
@@ -421,6 +493,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "dead_nodes_cleaned": link.dead_nodes_cleaned(),
         "wait_reply": format!("{:?}", a.wait_reply).to_lowercase(),
         "round_trip_us": pct_us(&rtt),
+        "answers": answers.json(),
         "replies_missed": replies_missed,
         "lateness_us": pct_us(&lateness),
         "operator": {

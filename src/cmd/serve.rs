@@ -20,7 +20,8 @@ use engine::file_error::{field_of_message, line_of_key, FileError};
 pub enum Clock {
     /// The service's own absolute deadlines at --rate-hz; newest inputs each tick.
     Timer,
-    /// Each DeviceState triggers one step and its WrenchCommand.
+    /// Each DeviceState is answered at once with a WrenchCommand, made before the manikin steps;
+    /// the manikin steps every 1 ms of the device's timestamps, whatever the device's rate.
     Device,
 }
 
@@ -49,7 +50,9 @@ pub struct Args {
     /// How the loop waits for its deadline or its input.
     #[arg(long, value_enum, default_value_t = Wake::Block)]
     pub wake: Wake,
-    /// Tick rate of the timer clock, Hz (the step's dt stays 1 ms).
+    /// Tick rate of the timer clock, Hz: each tick answers the newest device state with a
+    /// command; the manikin keeps its own 1 ms step and steps as often as real time demands
+    /// (every fourth tick at 4000 Hz, four times a tick at 250 Hz).
     #[arg(long, value_name = "HZ", default_value_t = 1000.0)]
     pub rate_hz: f64,
     /// Spin margin before a deadline (timer) or half spin window (device), µs.
@@ -473,6 +476,24 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(o) = json.as_object_mut() {
         o.insert("step".into(), step_json);
         o.insert("port_errors".into(), summary.port_errors.into());
+        let c = &summary.clock;
+        o.insert(
+            "clock_summary".into(),
+            serde_json::json!({
+                "commands": c.commands,
+                "steps": c.steps,
+                "skipped_steps": c.skipped_steps,
+                "reanchors": c.reanchors,
+                "lost_ms": c.lost_ms,
+                "rate_limited_states": c.rate_limited_states,
+                "command_latency_us": {
+                    "p50": c.command_latency_us.p50,
+                    "p99": c.command_latency_us.p99,
+                    "p999": c.command_latency_us.p999,
+                    "max": c.command_latency_us.max,
+                },
+            }),
+        );
         o.insert(
             "realtime_messages".into(),
             summary.realtime.messages.clone().into(),
