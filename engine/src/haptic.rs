@@ -195,11 +195,20 @@ impl Default for GuardConfig {
 pub struct EngageConfig {
     /// Length of the ramp, s (0: none, the coupling comes in at once).
     pub ramp_s: f64,
+    /// Largest coupling force until the hand has come to the device, N: the slide's target
+    /// never leads the hand by more than this over the hand's stiffness.
+    pub max_force_n: f64,
+    /// Largest coupling torque until the hand has turned to the device, N·m.
+    pub max_torque_nm: f64,
 }
 
 impl Default for EngageConfig {
     fn default() -> Self {
-        EngageConfig { ramp_s: 0.5 }
+        EngageConfig {
+            ramp_s: 0.5,
+            max_force_n: 3.0,
+            max_torque_nm: 0.3,
+        }
     }
 }
 
@@ -221,17 +230,22 @@ pub fn engage_ramp(elapsed_s: f64, ramp_s: f64) -> (f64, f64) {
 /// device (a driver attaching after another one moved the hand, or after a fault). The coupling's
 /// target then starts at the hand and slides to the device: `x_t = x_d + (1 − σ) o` and
 /// `R_t = exp((1 − σ) θ) R_d`, with the offsets `o = x_h − x_d` and `θ = log(R_h R_dᵀ)` frozen at
-/// the engage, and the target twist gets the slide's velocity `−σ' [o; θ]`; the force the
-/// operator feels is in addition scaled by `σ` (see [`HapticPort::command`]). At `σ = 1` (after
-/// [`EngageConfig::ramp_s`]) the coupling is eq. 9's.
+/// the engage. The slide is `λ [o; θ]` with `λ` going from 1 to 0 as `1 − σ` does, but never so
+/// fast that it stretches the spring beyond `F_e / K` (`τ_e / K_τ` for the rotation,
+/// [`EngageConfig::max_force_n`], [`EngageConfig::max_torque_nm`]): where the hand cannot follow
+/// (a straight arm pulled along itself drags the whole body) the slide waits for it. The
+/// operator's own motion is not capped: it stretches the spring as eq. 9 does. The target twist
+/// gets the slide's velocity `−σ' [o; θ]` while it keeps to its schedule. The engage ends when
+/// `λ = 0`; the force the operator feels is in addition scaled by `σ` (see
+/// [`HapticPort::command`]).
 ///
 /// **Energy.** No spring is stretched at the engage (the target is at the hand), so the ½ K |o|²
-/// an abrupt attach stores is never created. What the slide puts into the coupling is the work of
-/// a moving anchor: `∫ W · σ' [o; θ] dt ≤ max |W_f| |o| + max |W_τ| |θ|` (`σ` grows monotonically
-/// from 0 to 1 so `∫ σ' = 1`), at most `F_max |o| + τ_max |θ|` with the port's saturation. That
-/// work goes into the manikin (its hand is dragged to the device, through `B_a`), not to the
-/// operator: the operator's side of the port renders `σ W`, whose power the passivity observer
-/// measures like any other command. The energy ledger counts it as the port's supply.
+/// an abrupt attach stores is never created. The slide never stretches the spring beyond
+/// `F_e / K`: what it stores there is at most `F_e² / 2K` (2.3 mJ with the defaults), and what
+/// that can give the operator's arm (stiffness `k_op`) at most `F_e² / 2 k_op` (15 mJ for
+/// 300 N/m, below the observer's ε). What the slide puts into the manikin is the work of a moving
+/// anchor, at most `F_e |o| + τ_e |θ|` (0.6 J for 20 cm with the defaults), dissipated in `B_a`
+/// as the hand is dragged; the energy ledger counts it as the port's supply.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct EngageSlide {
     /// When the engage began (the caller's clock), ns.
@@ -240,6 +254,24 @@ pub struct EngageSlide {
     pub offset: Vector3<f64>,
     /// `θ = log(R_h R_dᵀ)` at the engage (world), rad.
     pub rotation: Vector3<f64>,
+    /// What is left of the translation's and the rotation's slides, each from 1 to 0.
+    pub left: [f64; 2],
+}
+
+/// The smallest `λ` in `[0, λ_prev]` with `|a + λ o| <= max(c, |a + λ_prev o|)` (the stretch of
+/// a slide `λ o` over the rest `a`, held within `c` or where it is).
+fn slide_floor(a: &Vector3<f64>, o: &Vector3<f64>, prev: f64, c: f64) -> f64 {
+    let oo = o.norm_squared();
+    if !(oo > 0.0) {
+        return 0.0;
+    }
+    let c = c.max((a + o * prev).norm());
+    let ao = a.dot(o);
+    let disc = ao * ao - oo * (a.norm_squared() - c * c);
+    if !(disc >= 0.0) {
+        return prev;
+    }
+    ((-ao - disc.sqrt()) / oo).clamp(0.0, prev)
 }
 
 impl EngageSlide {
@@ -251,23 +283,55 @@ impl EngageSlide {
             start_ns: now_ns,
             offset: hand.translation.vector - target.pose.translation.vector,
             rotation: d.scaled_axis(),
+            left: [1.0; 2],
         }
     }
 
-    /// `target` (the device's) as the coupling sees it at `now_ns`, ramp `ramp_s`.
-    pub fn shape(&self, target: &Target, now_ns: u64, ramp_s: f64) -> Target {
+    /// `target` (the device's) as the coupling sees it at `now_ns` with the hand at `hand`, for
+    /// a hand of stiffness `stiffness` (N/m, N·m/rad); advances the slide. Returns the target
+    /// and whether the engage is over.
+    pub fn shape(
+        &mut self,
+        target: &Target,
+        hand: &Isometry3<f64>,
+        now_ns: u64,
+        config: &EngageConfig,
+        stiffness: [f64; 2],
+    ) -> (Target, bool) {
         let elapsed = now_ns.saturating_sub(self.start_ns) as f64 * 1e-9;
-        let (sigma, rate) = engage_ramp(elapsed, ramp_s);
-        if sigma >= 1.0 {
-            return *target;
-        }
-        let left = 1.0 - sigma;
+        let (sigma, rate) = engage_ramp(elapsed, config.ramp_s);
+        let lead_max = |f: f64, k: f64| if k > 0.0 { (f / k).max(0.0) } else { f64::INFINITY };
+        let nominal = 1.0 - sigma;
+        // Translation: the rest of the spring without the slide is a = x_d − x_h.
+        let a = target.pose.translation.vector - hand.translation.vector;
+        let floor = slide_floor(
+            &a,
+            &self.offset,
+            self.left[0],
+            lead_max(config.max_force_n, stiffness[0]),
+        );
+        self.left[0] = nominal.max(floor).min(self.left[0]);
+        // Rotation, to first order: the rest is log(R_d R_hᵀ).
+        let ar = hand.rotation.rotation_to(&target.pose.rotation).scaled_axis();
+        let floor = slide_floor(
+            &ar,
+            &self.rotation,
+            self.left[1],
+            lead_max(config.max_torque_nm, stiffness[1]),
+        );
+        self.left[1] = nominal.max(floor).min(self.left[1]);
         let mut t = *target;
-        t.pose.translation.vector += self.offset * left;
-        t.pose.rotation = UnitQuaternion::from_scaled_axis(self.rotation * left) * t.pose.rotation;
-        let (o, r) = (self.offset * rate, self.rotation * rate);
+        t.pose.translation.vector += self.offset * self.left[0];
+        t.pose.rotation =
+            UnitQuaternion::from_scaled_axis(self.rotation * self.left[1]) * t.pose.rotation;
+        // The slide's velocity while it keeps to its schedule.
+        let on_time = |l: f64| if l <= nominal { rate } else { 0.0 };
+        let (o, r) = (
+            self.offset * on_time(self.left[0]),
+            self.rotation * on_time(self.left[1]),
+        );
         t.twist -= Vec6::new(o.x, o.y, o.z, r.x, r.y, r.z);
-        t
+        (t, self.left == [0.0; 2])
     }
 }
 

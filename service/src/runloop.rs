@@ -181,6 +181,8 @@ pub struct ClockSummary {
     pub rate_limited_states: u64,
     /// From the wake-up to the command published, µs.
     pub command_latency_us: Percentiles,
+    /// Soft engage ramps begun (attach, reattach, return from a zero-force command).
+    pub engages: u64,
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -770,6 +772,7 @@ impl Prepared {
                 lost_ms: clock.lost_ns as f64 * 1e-6,
                 rate_limited_states: l.gate.limited,
                 command_latency_us: percentiles(&l.command_hist),
+                engages: l.tick.port().stats.engages,
             },
         };
         drop(l);

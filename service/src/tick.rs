@@ -342,15 +342,13 @@ impl Tick {
     pub fn command(&mut self, now_ns: u64, device_rejected: bool) -> WrenchCommand {
         let (device_seq, device_session) = self.device_ids();
         let mocap_seq = self.mocap_seq();
-        let out = self.controller.outputs();
-        let step_index = out.step_index;
+        let step_index = self.controller.outputs().step_index;
         let (mut hand_pose, mut wrench, mut flags) =
             (Pose::IDENTITY, [0.0; 6], command_flags::NO_DEVICE_INPUT);
         let pc = match self.hand {
             Some(h) => {
                 let pose = self.controller.point_pose(h);
                 hand_pose = pose_to_wire(&pose);
-                let spec = &self.controller.config().control_points[h];
                 // An attach, a reattach or a return from a zero-force command: the coupling's
                 // target starts at the hand and slides to the device (soft engage).
                 if self.port.begin_engage(now_ns) {
@@ -359,7 +357,10 @@ impl Tick {
                         .hand_target(now_ns)
                         .map(|target| EngageSlide::begin(now_ns, &pose, &target));
                 }
-                let w = self.hand_target(now_ns).map_or(ZERO6, |target| {
+                let target = self.hand_target(now_ns);
+                let out = self.controller.outputs();
+                let spec = &self.controller.config().control_points[h];
+                let w = target.map_or(ZERO6, |target| {
                     coupling_wrench(
                         &spec.stiffness,
                         &spec.coupling_damping,
@@ -408,15 +409,25 @@ impl Tick {
         n
     }
 
-    /// The hand's target at `now_ns`: the device's, through the soft engage's slide.
-    fn hand_target(&self, now_ns: u64) -> Option<Target> {
-        let ramp_s = self.port.config().engage.ramp_s;
-        self.port
-            .hand_target(now_ns)
-            .map(|t| match &self.slide {
-                Some(slide) => slide.shape(&t, now_ns, ramp_s),
-                None => t,
-            })
+    /// The hand's target at `now_ns`: the device's, through the soft engage's slide (which ends
+    /// here once the hand has come to the device).
+    fn hand_target(&mut self, now_ns: u64) -> Option<Target> {
+        let target = self.port.hand_target(now_ns)?;
+        let (Some(slide), Some(h)) = (self.slide.as_mut(), self.hand) else {
+            return Some(target);
+        };
+        let spec = &self.controller.config().control_points[h];
+        let (shaped, over) = slide.shape(
+            &target,
+            &self.controller.point_pose(h),
+            now_ns,
+            &self.port.config().engage,
+            [spec.stiffness[0], spec.stiffness[3]],
+        );
+        if over {
+            self.slide = None;
+        }
+        Some(shaped)
     }
 
     /// One step of the manikin at `now_ns`: targets from the newest valid inputs.

@@ -134,6 +134,8 @@ struct Answers {
     last_echo: u64,
     /// (step index, device timestamp of the echoed state) of the first and last commands.
     first: Option<(u64, u64)>,
+    /// The manikin's hand in the first command answering this session (world), m.
+    first_hand_m: Option<[f64; 3]>,
     last: Option<(u64, u64)>,
 }
 
@@ -149,6 +151,7 @@ impl Answers {
             self.repeated += 1;
         }
         self.last_echo = c.device_seq;
+        self.first_hand_m.get_or_insert(c.hand_pose.position_m);
         let (seq, ts) = stamps[c.device_seq as usize % STAMP_RING];
         if seq == c.device_seq {
             self.first.get_or_insert((c.step_index, ts));
@@ -163,6 +166,7 @@ impl Answers {
         };
         json!({
             "commands": self.commands,
+            "first_hand_world_m": self.first_hand_m,
             "echo_newest": self.echo_newest,
             "echo_older": self.echo_older,
             "repeated": self.repeated,

@@ -90,6 +90,11 @@ pub struct Args {
     /// refused as implausible, m.
     #[arg(long, value_name = "M", default_value_t = 3.0)]
     pub device_workspace_m: f64,
+    /// The soft engage: the coupling's target slides from the hand to the device and the felt
+    /// force ramps in from zero over this long at every attach, reattach and return from a
+    /// zero-force fault, s (0: at once).
+    #[arg(long, value_name = "S", default_value_t = 0.5)]
+    pub engage_ramp_s: f64,
     /// Observe the port's energy but never add damping.
     #[arg(long)]
     pub no_passivity_control: bool,
@@ -407,6 +412,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             a.mocap_fade_ms
         )));
     }
+    if !(a.engage_ramp_s.is_finite() && (0.0..=60.0).contains(&a.engage_ramp_s)) {
+        return Err(bad_input(format!(
+            "--engage-ramp-s {}: must be a number of seconds in [0, 60]",
+            a.engage_ramp_s
+        )));
+    }
     let calibration = a.calibration.pose()?;
     let mut haptic = PortConfig {
         calibration,
@@ -415,6 +426,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     haptic.limits.max_force_n = a.max_force_n;
     haptic.limits.max_torque_nm = a.max_torque_nm;
     haptic.limits.max_force_rate_n_per_s = a.max_force_rate;
+    haptic.engage.ramp_s = a.engage_ramp_s;
     haptic.passivity.enabled = !a.no_passivity_control;
     haptic.passivity.max_damping_linear = a.max_device_damping;
     haptic.passivity.max_damping_angular = a.max_device_angular_damping;
@@ -486,6 +498,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 "reanchors": c.reanchors,
                 "lost_ms": c.lost_ms,
                 "rate_limited_states": c.rate_limited_states,
+                "engages": c.engages,
                 "command_latency_us": {
                     "p50": c.command_latency_us.p50,
                     "p99": c.command_latency_us.p99,
