@@ -90,6 +90,12 @@ pub struct Args {
     /// refused as implausible, m.
     #[arg(long, value_name = "M", default_value_t = 3.0)]
     pub device_workspace_m: f64,
+    /// The rate of the manikin's joint damping B_a (eq. 2), 1/s: each joint's damping is this
+    /// times the inertia (mass) it moves. What the operator feels in free air is B_a seen
+    /// through the arm, so a lower rate is a lighter hand; it is the same for every joint
+    /// (default 0.3, the engine's 10 felt as 70-150 N·s/m at the hand).
+    #[arg(long, value_name = "PER_S")]
+    pub joint_damping_rate: Option<f64>,
     /// The soft engage: the coupling's target slides from the hand to the device and the felt
     /// force ramps in from zero over this long at every attach, reattach and return from a
     /// zero-force fault, s (0: at once).
@@ -150,6 +156,11 @@ pub struct Args {
     pub scene: Option<std::path::PathBuf>,
 }
 
+/// B_a's rate in `serve` (1/s), for the haptic port's transparency: free-air felt force at
+/// 0.3 m/s along device-sim's reach and circle paths, 18-19 N with the engine's 10/s, 3.0-4.9 N
+/// with 1/s, 1.3-3.6 N with 0.3/s (README, "Transparency").
+pub const HAPTIC_JOINT_DAMPING_RATE: f64 = 0.3;
+
 /// The controller of a manikin at its initial configuration, with the default control points.
 pub fn controller(manikin: &ManikinArgs) -> anyhow::Result<Controller> {
     controller_in(manikin, None)
@@ -198,6 +209,8 @@ pub struct ServeConfig {
     pub joint_limits: Option<bool>,
     pub self_collision: Option<bool>,
     pub feasibility: Option<FeasibilitySettings>,
+    /// The rate of B_a, 1/s (`--joint-damping-rate`).
+    pub joint_damping_rate: Option<f64>,
 }
 
 impl ServeConfig {
@@ -260,6 +273,7 @@ impl ServeConfig {
 fn step_settings_json(c: &StepConfig) -> serde_json::Value {
     serde_json::json!({
         "gravity": c.gravity.is_some(),
+        "joint_damping_rate_per_s": c.joint_damping.rate_per_s,
         "control_points": c.control_points.iter().map(|p| serde_json::json!({
             "name": p.name,
             "link": p.link,
@@ -305,6 +319,9 @@ pub fn controller_with(
             })?;
         p.stiffness *= s.stiffness_scale;
         p.coupling_damping *= s.damping_scale;
+    }
+    if let Some(r) = file.joint_damping_rate {
+        config.joint_damping.rate_per_s = r;
     }
     match file.gravity {
         // The embedded manikin and the scenes are Z up.
@@ -376,6 +393,20 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let (file, origin) = match &a.config {
         Some(p) => (ServeConfig::from_file(p)?, p.display().to_string()),
         None => (ServeConfig::default(), String::new()),
+    };
+    if let Some(r) = a.joint_damping_rate {
+        if !(r.is_finite() && r > 0.0 && r <= 1000.0) {
+            return Err(bad_input(format!(
+                "--joint-damping-rate {r}: must be a rate in (0, 1000] 1/s"
+            )));
+        }
+    }
+    let file = ServeConfig {
+        joint_damping_rate: a
+            .joint_damping_rate
+            .or(file.joint_damping_rate)
+            .or(Some(HAPTIC_JOINT_DAMPING_RATE)),
+        ..file
     };
     let controller = controller_with(&a.manikin, scene, &file, &origin)?;
     let step_json = step_settings_json(controller.config());
