@@ -82,7 +82,8 @@ fn a_driver_attaching_20_cm_from_the_hand_is_not_yanked() {
     let _ = &first;
     let left = pos(&second["answers"]["first_hand_world_m"]);
     let start = [rows[0][1], rows[0][2], rows[0][3]];
-    let gap = ((left[0] - start[0]).powi(2) + (left[1] - start[1]).powi(2)
+    let gap = ((left[0] - start[0]).powi(2)
+        + (left[1] - start[1]).powi(2)
         + (left[2] - start[2]).powi(2))
     .sqrt();
     let felt = |r: &Vec<f64>| (r[5].powi(2) + r[6].powi(2) + r[7].powi(2)).sqrt();
@@ -120,8 +121,8 @@ fn a_driver_attaching_20_cm_from_the_hand_is_not_yanked() {
     assert!(serve_summary["clock_summary"]["engages"].as_u64().unwrap() >= 2);
     // The operator held still: the device ends near where it attached (the coupling brought
     // the hand to it, not the operator to the hand).
-    let moved = ((end[0] - start[0]).powi(2) + (end[1] - start[1]).powi(2)
-        + (end[2] - start[2]).powi(2))
-    .sqrt();
+    let moved =
+        ((end[0] - start[0]).powi(2) + (end[1] - start[1]).powi(2) + (end[2] - start[2]).powi(2))
+            .sqrt();
     assert!(moved < 0.05, "the operator was pulled {moved} m");
 }

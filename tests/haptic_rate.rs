@@ -121,7 +121,11 @@ fn a_flood_is_rate_limited_counted_and_does_not_fast_forward_the_manikin() {
     let mut diag = Reader::<Diagnostics>::diagnostics(&domain).unwrap();
     diagnostics_until(&mut diag, "the service running", BOUND, |_| true);
     let c = standing_controller();
-    let hand = c.point_names().iter().position(|n| n == "right_hand").unwrap();
+    let hand = c
+        .point_names()
+        .iter()
+        .position(|n| n == "right_hand")
+        .unwrap();
     let p = c.point_pose(hand);
     let (t, q) = (p.translation.vector, p.rotation.coords);
     let pose = Pose {

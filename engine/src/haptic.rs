@@ -215,7 +215,7 @@ impl Default for EngageConfig {
 /// The engage ramp `σ(τ) = 3τ² − 2τ³` of `τ = t / ramp` in [0, 1] (smoothstep: starts and ends
 /// with zero slope), with its time derivative `σ'` (1/s).
 pub fn engage_ramp(elapsed_s: f64, ramp_s: f64) -> (f64, f64) {
-    if !(ramp_s > 0.0) || !(elapsed_s < ramp_s) {
+    if ramp_s.is_nan() || ramp_s <= 0.0 || elapsed_s.is_nan() || elapsed_s >= ramp_s {
         return (1.0, 0.0);
     }
     let tau = (elapsed_s / ramp_s).max(0.0);
@@ -262,13 +262,13 @@ pub struct EngageSlide {
 /// a slide `λ o` over the rest `a`, held within `c` or where it is).
 fn slide_floor(a: &Vector3<f64>, o: &Vector3<f64>, prev: f64, c: f64) -> f64 {
     let oo = o.norm_squared();
-    if !(oo > 0.0) {
+    if oo.is_nan() || oo <= 0.0 {
         return 0.0;
     }
     let c = c.max((a + o * prev).norm());
     let ao = a.dot(o);
     let disc = ao * ao - oo * (a.norm_squared() - c * c);
-    if !(disc >= 0.0) {
+    if disc.is_nan() || disc < 0.0 {
         return prev;
     }
     ((-ao - disc.sqrt()) / oo).clamp(0.0, prev)
@@ -300,7 +300,13 @@ impl EngageSlide {
     ) -> (Target, bool) {
         let elapsed = now_ns.saturating_sub(self.start_ns) as f64 * 1e-9;
         let (sigma, rate) = engage_ramp(elapsed, config.ramp_s);
-        let lead_max = |f: f64, k: f64| if k > 0.0 { (f / k).max(0.0) } else { f64::INFINITY };
+        let lead_max = |f: f64, k: f64| {
+            if k > 0.0 {
+                (f / k).max(0.0)
+            } else {
+                f64::INFINITY
+            }
+        };
         let nominal = 1.0 - sigma;
         // Translation: the rest of the spring without the slide is a = x_d − x_h.
         let a = target.pose.translation.vector - hand.translation.vector;
@@ -312,7 +318,10 @@ impl EngageSlide {
         );
         self.left[0] = nominal.max(floor).min(self.left[0]);
         // Rotation, to first order: the rest is log(R_d R_hᵀ).
-        let ar = hand.rotation.rotation_to(&target.pose.rotation).scaled_axis();
+        let ar = hand
+            .rotation
+            .rotation_to(&target.pose.rotation)
+            .scaled_axis();
         let floor = slide_floor(
             &ar,
             &self.rotation,
@@ -1120,7 +1129,10 @@ mod tests {
     /// The default port without the soft engage (these tests are about what comes after it).
     fn no_ramp() -> PortConfig {
         PortConfig {
-            engage: EngageConfig { ramp_s: 0.0 },
+            engage: EngageConfig {
+                ramp_s: 0.0,
+                ..EngageConfig::default()
+            },
             ..PortConfig::default()
         }
     }
@@ -1525,5 +1537,48 @@ mod tests {
             );
             assert_eq!(ang, 0.0);
         }
+    }
+
+    /// The engage's slide: the target starts at the hand 20 cm away (no stretch), follows its
+    /// schedule while the hand follows, waits (stretch at most F_e / K) while the hand does not,
+    /// and ends at the device.
+    #[test]
+    fn the_engage_slide_starts_at_the_hand_and_never_stretches_the_spring_beyond_its_cap() {
+        let c = EngageConfig::default();
+        let k = [2000.0, 60.0];
+        let device = Target::hold(Isometry3::translation(0.0, 0.0, 1.0));
+        let mut hand = Isometry3::translation(0.2, 0.0, 1.0);
+        let ms = 1_000_000u64;
+        let mut slide = EngageSlide::begin(0, &hand, &device);
+        let (t, over) = slide.shape(&device, &hand, 0, &c, k);
+        assert!((t.pose.translation.vector - hand.translation.vector).norm() < 1e-15);
+        assert!(!over);
+        // A hand that cannot move: the target waits F_e / K = 1.5 mm ahead of it.
+        for n in 1..=1000u64 {
+            let (t, over) = slide.shape(&device, &hand, n * ms, &c, k);
+            let stretch = (t.pose.translation.vector - hand.translation.vector).norm();
+            assert!(stretch <= c.max_force_n / k[0] + 1e-12, "{n}: {stretch}");
+            assert!(!over);
+        }
+        // The hand comes (each ms to 1 mm behind the target): the slide ends at the device.
+        let mut end = None;
+        for n in 1001..=3000u64 {
+            let (t, over) = slide.shape(&device, &hand, n * ms, &c, k);
+            let lead = t.pose.translation.vector - hand.translation.vector;
+            let stretch = lead.norm();
+            assert!(stretch <= c.max_force_n / k[0] + 1e-12, "{n}: {stretch}");
+            hand.translation.vector += lead * (1.0 - 1e-3 / stretch.max(1e-3));
+            if over {
+                end = Some(n);
+                assert_eq!(t.pose, device.pose);
+                break;
+            }
+        }
+        assert!(end.is_some(), "the slide never ended");
+        // The ramp: smoothstep, 0 at the start, 1 after ramp_s; none with a zero ramp.
+        assert_eq!(engage_ramp(0.0, 0.5), (0.0, 0.0));
+        assert!((engage_ramp(0.1, 0.5).0 - 0.104).abs() < 1e-12);
+        assert_eq!(engage_ramp(0.5, 0.5), (1.0, 0.0));
+        assert_eq!(engage_ramp(0.0, 0.0), (1.0, 0.0));
     }
 }

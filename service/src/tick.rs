@@ -127,7 +127,9 @@ impl SimClock {
         self.slots = self.slots.max(owed_total);
         let skipped = owed - n;
         self.skipped_steps += skipped;
-        self.lost_ns = self.lost_ns.saturating_add(skipped.saturating_mul(self.dt_ns));
+        self.lost_ns = self
+            .lost_ns
+            .saturating_add(skipped.saturating_mul(self.dt_ns));
         n as u32
     }
 }
@@ -566,7 +568,10 @@ mod tests {
 
     fn no_ramp() -> PortConfig {
         PortConfig {
-            engage: engine::haptic::EngageConfig { ramp_s: 0.0 },
+            engage: engine::haptic::EngageConfig {
+                ramp_s: 0.0,
+                ..engine::haptic::EngageConfig::default()
+            },
             ..PortConfig::default()
         }
     }
@@ -850,7 +855,12 @@ mod tests {
             assert!(t.accept_device(&s, now));
             let v_last = t.controller().outputs().points[h].twist;
             let c = t.command(now, false);
-            assert_eq!(c.flags & !command_flags::RATE_LIMITED, 0, "{k}: {:#x}", c.flags);
+            assert_eq!(
+                c.flags & !command_flags::RATE_LIMITED,
+                0,
+                "{k}: {:#x}",
+                c.flags
+            );
             assert_eq!(t.advance(now, now, 1), 1);
             let p = &t.controller().outputs().points[h];
             if c.flags & command_flags::RATE_LIMITED != 0 {
