@@ -14,6 +14,7 @@
 mod drill;
 mod live;
 mod push;
+mod transparency;
 
 use std::path::{Path, PathBuf};
 
@@ -136,6 +137,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     hand_plot(samples, &out.join("hand_error.svg"))?;
     let port = port_plots(&out, &live.log)?;
     let push_section = push_report(&out, &push, &live.log)?;
+    // Free-air felt force against hand speed, in-process (the service's tick and exo_sim).
+    let transparency_section = transparency::write(&out, &embedded)?;
     let n = samples.len().max(1) as f64;
     let rms = (samples.iter().map(|s| s.1 * s.1).sum::<f64>() / n).sqrt();
     let max_err = samples.iter().map(|s| s.1).fold(0.0, f64::max);
@@ -159,8 +162,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "device": read_json(&out.join("device.json")),
         "port": port,
         "push": push_section,
+        "transparency": transparency_section,
         "exit_codes": { "serve": status(live.serve_status), "device-sim": status(live.device_status), "mocap": status(live.mocap_status) },
-        "files": ["report.json", "hand.csv", "hand_error.svg", "serve.json", "device.json", "device.csv", "port_energy.svg", "push.svg", "serve.log", "device-sim.log", "mocap.log"],
+        "files": ["report.json", "hand.csv", "hand_error.svg", "serve.json", "device.json", "device.csv", "port_energy.svg", "push.svg", "transparency.svg", "serve.log", "device-sim.log", "mocap.log"],
     });
     let mut report = report;
     // The paper's drilling figures (Fig. 7), from the same step run in-process, guides off and on.
