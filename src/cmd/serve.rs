@@ -20,7 +20,8 @@ use engine::file_error::{field_of_message, line_of_key, FileError};
 pub enum Clock {
     /// The service's own absolute deadlines at --rate-hz; newest inputs each tick.
     Timer,
-    /// Each DeviceState triggers one step and its WrenchCommand.
+    /// Each DeviceState is answered at once with a WrenchCommand, made before the manikin steps;
+    /// the manikin steps every 1 ms of the device's timestamps, whatever the device's rate.
     Device,
 }
 
@@ -49,7 +50,9 @@ pub struct Args {
     /// How the loop waits for its deadline or its input.
     #[arg(long, value_enum, default_value_t = Wake::Block)]
     pub wake: Wake,
-    /// Tick rate of the timer clock, Hz (the step's dt stays 1 ms).
+    /// Tick rate of the timer clock, Hz: each tick answers the newest device state with a
+    /// command; the manikin keeps its own 1 ms step and steps as often as real time demands
+    /// (every fourth tick at 4000 Hz, four times a tick at 250 Hz).
     #[arg(long, value_name = "HZ", default_value_t = 1000.0)]
     pub rate_hz: f64,
     /// Spin margin before a deadline (timer) or half spin window (device), µs.
@@ -87,6 +90,17 @@ pub struct Args {
     /// refused as implausible, m.
     #[arg(long, value_name = "M", default_value_t = 3.0)]
     pub device_workspace_m: f64,
+    /// The rate of the manikin's joint damping B_a (eq. 2), 1/s: each joint's damping is this
+    /// times the inertia (mass) it moves. What the operator feels in free air is B_a seen
+    /// through the arm, so a lower rate is a lighter hand; it is the same for every joint
+    /// (default 0.3, the engine's 10 felt as 70-150 N·s/m at the hand).
+    #[arg(long, value_name = "PER_S")]
+    pub joint_damping_rate: Option<f64>,
+    /// The soft engage: the coupling's target slides from the hand to the device and the felt
+    /// force ramps in from zero over this long at every attach, reattach and return from a
+    /// zero-force fault, s (0: at once).
+    #[arg(long, value_name = "S", default_value_t = 0.5)]
+    pub engage_ramp_s: f64,
     /// Observe the port's energy but never add damping.
     #[arg(long)]
     pub no_passivity_control: bool,
@@ -142,6 +156,11 @@ pub struct Args {
     pub scene: Option<std::path::PathBuf>,
 }
 
+/// B_a's rate in `serve` (1/s), for the haptic port's transparency: free-air felt force at
+/// 0.3 m/s along device-sim's reach and circle paths, 18-19 N with the engine's 10/s, 3.0-4.9 N
+/// with 1/s, 1.3-3.6 N with 0.3/s (README, "Transparency").
+pub const HAPTIC_JOINT_DAMPING_RATE: f64 = 0.3;
+
 /// The controller of a manikin at its initial configuration, with the default control points.
 pub fn controller(manikin: &ManikinArgs) -> anyhow::Result<Controller> {
     controller_in(manikin, None)
@@ -190,6 +209,8 @@ pub struct ServeConfig {
     pub joint_limits: Option<bool>,
     pub self_collision: Option<bool>,
     pub feasibility: Option<FeasibilitySettings>,
+    /// The rate of B_a, 1/s (`--joint-damping-rate`).
+    pub joint_damping_rate: Option<f64>,
 }
 
 impl ServeConfig {
@@ -252,6 +273,7 @@ impl ServeConfig {
 fn step_settings_json(c: &StepConfig) -> serde_json::Value {
     serde_json::json!({
         "gravity": c.gravity.is_some(),
+        "joint_damping_rate_per_s": c.joint_damping.rate_per_s,
         "control_points": c.control_points.iter().map(|p| serde_json::json!({
             "name": p.name,
             "link": p.link,
@@ -297,6 +319,9 @@ pub fn controller_with(
             })?;
         p.stiffness *= s.stiffness_scale;
         p.coupling_damping *= s.damping_scale;
+    }
+    if let Some(r) = file.joint_damping_rate {
+        config.joint_damping.rate_per_s = r;
     }
     match file.gravity {
         // The embedded manikin and the scenes are Z up.
@@ -369,6 +394,20 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         Some(p) => (ServeConfig::from_file(p)?, p.display().to_string()),
         None => (ServeConfig::default(), String::new()),
     };
+    if let Some(r) = a.joint_damping_rate {
+        if !(r.is_finite() && r > 0.0 && r <= 1000.0) {
+            return Err(bad_input(format!(
+                "--joint-damping-rate {r}: must be a rate in (0, 1000] 1/s"
+            )));
+        }
+    }
+    let file = ServeConfig {
+        joint_damping_rate: a
+            .joint_damping_rate
+            .or(file.joint_damping_rate)
+            .or(Some(HAPTIC_JOINT_DAMPING_RATE)),
+        ..file
+    };
     let controller = controller_with(&a.manikin, scene, &file, &origin)?;
     let step_json = step_settings_json(controller.config());
     let pos = |x: f64| x.is_finite() && x > 0.0;
@@ -404,6 +443,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             a.mocap_fade_ms
         )));
     }
+    if !(a.engage_ramp_s.is_finite() && (0.0..=60.0).contains(&a.engage_ramp_s)) {
+        return Err(bad_input(format!(
+            "--engage-ramp-s {}: must be a number of seconds in [0, 60]",
+            a.engage_ramp_s
+        )));
+    }
     let calibration = a.calibration.pose()?;
     let mut haptic = PortConfig {
         calibration,
@@ -412,6 +457,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     haptic.limits.max_force_n = a.max_force_n;
     haptic.limits.max_torque_nm = a.max_torque_nm;
     haptic.limits.max_force_rate_n_per_s = a.max_force_rate;
+    haptic.engage.ramp_s = a.engage_ramp_s;
     haptic.passivity.enabled = !a.no_passivity_control;
     haptic.passivity.max_damping_linear = a.max_device_damping;
     haptic.passivity.max_damping_angular = a.max_device_angular_damping;
@@ -473,6 +519,25 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(o) = json.as_object_mut() {
         o.insert("step".into(), step_json);
         o.insert("port_errors".into(), summary.port_errors.into());
+        let c = &summary.clock;
+        o.insert(
+            "clock_summary".into(),
+            serde_json::json!({
+                "commands": c.commands,
+                "steps": c.steps,
+                "skipped_steps": c.skipped_steps,
+                "reanchors": c.reanchors,
+                "lost_ms": c.lost_ms,
+                "rate_limited_states": c.rate_limited_states,
+                "engages": c.engages,
+                "command_latency_us": {
+                    "p50": c.command_latency_us.p50,
+                    "p99": c.command_latency_us.p99,
+                    "p999": c.command_latency_us.p999,
+                    "max": c.command_latency_us.max,
+                },
+            }),
+        );
         o.insert(
             "realtime_messages".into(),
             summary.realtime.messages.clone().into(),
