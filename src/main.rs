@@ -37,6 +37,8 @@ enum Command {
     Mocap(cmd::mocap::Args),
     /// Live status of a running service; `--once --json` prints one Diagnostics snapshot.
     Watch(cmd::watch::Args),
+    /// A live 3-D view of a running service in the browser (page and WebSocket).
+    View(cmd::view::Args),
     /// The main job: service, simulated exoskeleton and mocap as three processes, then a report.
     Demo(cmd::demo::Args),
     /// Offline, faster than real time: the control step over a motion file, then a JSON report.
@@ -54,6 +56,7 @@ fn main() {
         Command::DeviceSim(a) => cmd::device_sim::run(a),
         Command::Mocap(a) => cmd::mocap::run(a),
         Command::Watch(a) => cmd::watch::run(a),
+        Command::View(a) => cmd::view::run(a),
         Command::Demo(a) => cmd::demo::run(a),
         Command::Replay(a) => cmd::replay::run(a),
         Command::Bench(a) => cmd::bench::run(a),

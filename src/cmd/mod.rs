@@ -10,6 +10,7 @@ pub mod model;
 pub mod plot;
 pub mod replay;
 pub mod serve;
+pub mod view;
 pub mod watch;
 
 /// Marks an error as caused by bad input (file, argument, sample): exit status 2.

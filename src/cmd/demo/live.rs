@@ -134,6 +134,24 @@ pub(super) fn session(
     let stop_mocap = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     children.spawn("serve", &serve_args, &log_of("serve"), Stdio::null())?;
     let mut diag = wait_for_service(&domain, Duration::from_secs(10), &log_of("serve"))?;
+    if a.view {
+        // The viewer is its own process on latest-only readers: it costs the loop nothing.
+        let view_args = vec![
+            s("view"),
+            s("--prefix"),
+            p.clone(),
+            s("--contacts"),
+            s("--bind"),
+            a.view_bind.clone(),
+        ];
+        children.spawn("view", &view_args, &log_of("view"), Stdio::null())?;
+        eprintln!(
+            "demo: watch the manikin at http://{}/ (the live session lasts {} s; see {} if it does not open)",
+            a.view_bind,
+            a.duration,
+            log_of("view").display()
+        );
+    }
     let t0 = monotonic_ns();
     let mut avatar = Reader::<AvatarState>::avatar(&domain)?;
     let mut commands = Reader::<WrenchCommand>::wrench_command(&domain)?;
@@ -252,6 +270,7 @@ pub(super) fn session(
         let _ = f.join();
     }
     let mocap_status = children.stop("mocap", Duration::ZERO, GRACE);
+    let _ = children.stop("view", Duration::ZERO, GRACE);
     drop(children);
     // Every process of the instance has ended: leave nothing of it in /dev/shm or /tmp/iceoryx2
     // (iceoryx2 itself keeps the domain's management segment).

@@ -50,6 +50,13 @@ pub struct Args {
     /// embedded `default_drilling.toml`.
     #[arg(long, value_name = "FILE")]
     pub scenario: Option<PathBuf>,
+    /// Also start `manikin view` during the live session and print its address (open it in a
+    /// browser to watch the manikin).
+    #[arg(long)]
+    pub view: bool,
+    /// Address of the view's page with --view.
+    #[arg(long, value_name = "ADDR:PORT", default_value = "127.0.0.1:8080")]
+    pub view_bind: String,
 }
 
 /// `hand_error.svg`: the right hand's position error and the device's force over the live session,
