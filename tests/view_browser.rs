@@ -113,7 +113,8 @@ impl Drop for Driver {
 }
 
 /// A headless chromium session on `driver`. WebGL runs on SwiftShader, which Chromium enables only
-/// when asked (`--enable-unsafe-swiftshader`).
+/// when asked (`--enable-unsafe-swiftshader`); the page sees a software rasteriser and draws at half
+/// resolution without multisampling.
 async fn session(driver: &Driver, chromium: &Path) -> Client {
     let caps = json!({
         "browserName": "chrome",
@@ -123,9 +124,15 @@ async fn session(driver: &Driver, chromium: &Path) -> Client {
                 "--headless=new",
                 "--no-sandbox",
                 "--disable-dev-shm-usage",
-                "--use-angle=swiftshader",
+                // WebGL on SwiftShader in the renderer, software compositing: measured 42 frames
+                // a second on the 2-core VM, against 17 with SwiftShader in a GPU process.
+                "--disable-gpu",
                 "--enable-unsafe-swiftshader",
                 "--window-size=1024,768",
+                // An automated window is never in front: keep its frames and timers at full rate.
+                "--disable-background-timer-throttling",
+                "--disable-renderer-backgrounding",
+                "--disable-backgrounding-occluded-windows",
                 format!("--user-data-dir={}", driver.profile.display()),
             ],
         },
@@ -208,7 +215,7 @@ fn record_hands(inst: &Instance, stop: Arc<AtomicBool>) -> (Hands, std::thread::
                     m.pop_first();
                 }
             }
-            std::thread::sleep(Duration::from_micros(200));
+            std::thread::sleep(Duration::from_micros(400));
         }
     });
     (hands, t)
@@ -232,21 +239,29 @@ async fn check_page(c: &Client, url: &str, renderer: &str, hands: &Hands, diag: 
         js(c, "manikinView.error").await
     );
     assert_eq!(js(c, "manikinView.rightHandLink").await, json!(hand_link));
+    if renderer == "webgl" {
+        assert_eq!(js(c, "manikinView.softwareGL").await, json!(true), "SwiftShader");
+    }
 
     // Frames: at least FRAMES drawn, each from a new AvatarState, at the page's rate.
-    let before = js(c, "[manikinView.frames, manikinView.framesReceived, performance.now()]").await;
+    let before = js(c, "[manikinView.frames, manikinView.framesReceived, performance.now(), manikinView.animationFrames, manikinView.renderMs]").await;
     let ticks0 = diag.latest().unwrap().map(|d| d.ticks);
     let goal = before[0].as_u64().unwrap() + FRAMES;
-    page_until(c, "30 more frames drawn", &format!("manikinView.frames >= {goal}")).await;
-    let after = js(c, "[manikinView.frames, manikinView.framesReceived, performance.now()]").await;
+    // The page is left alone for 2 s (a WebDriver command in flight holds its main thread), then
+    // must have drawn 30 frames, or draw them within the bound (a slow moment of the machine).
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let after = js(c, "[manikinView.frames, manikinView.framesReceived, performance.now(), manikinView.animationFrames, manikinView.renderMs]").await;
     let ticks1 = diag.latest().unwrap().map(|d| d.ticks);
     let drawn = after[0].as_u64().unwrap() - before[0].as_u64().unwrap();
     let received = after[1].as_u64().unwrap() - before[1].as_u64().unwrap();
     let ms = after[2].as_f64().unwrap() - before[2].as_f64().unwrap();
+    let animation = after[3].as_u64().unwrap() - before[3].as_u64().unwrap();
     eprintln!(
-        "{renderer}: {drawn} frames drawn in {ms:.0} ms of the page's clock ({:.1} fps), {received} received",
-        drawn as f64 * 1e3 / ms
+        "{renderer}: {drawn} frames drawn in {ms:.0} ms of the page's clock ({:.1} fps), {received} received, {animation} animation frames, a render takes {:.1} ms",
+        drawn as f64 * 1e3 / ms,
+        after[4].as_f64().unwrap()
     );
+    page_until(c, "30 frames drawn", &format!("manikinView.frames >= {goal}")).await;
     // Never more than 60 Hz (a slow machine only sends fewer), never one message per tick.
     assert!(
         received as f64 <= 60.0 * ms * 1e-3 + 2.0,

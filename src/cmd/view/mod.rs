@@ -21,6 +21,7 @@ use axum::extract::State;
 use axum::http::header;
 use axum::response::IntoResponse;
 use axum::routing::get;
+use axum::serve::ListenerExt;
 use axum::Router;
 use client::Domain;
 use nalgebra::Isometry3;
@@ -169,6 +170,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             )
             .route("/ws", get(websocket))
             .with_state(app);
+        // A frame is one small message answered by the next request: without TCP_NODELAY,
+        // Nagle's algorithm and delayed ACKs hold each one back by up to 40 ms.
+        let listener = listener.tap_io(|tcp| {
+            let _ = tcp.set_nodelay(true);
+        });
         axum::serve(listener, router)
             .with_graceful_shutdown(termination())
             .await

@@ -10,6 +10,9 @@ const state = (window.manikinView = {
   frames: 0,               // frames drawn with a new state
   framesReceived: 0,
   animationFrames: 0,
+  renderMs: 0,
+  roundTripMs: 0,          // from asking for a frame to having it (moving average), ms
+  tickMs: 0,               // time a whole animation frame's work takes (moving average), ms             // time a render takes (moving average), ms
   fps: 0,
   seq: null,               // seq of the newest frame received
   drawnSeq: null,          // seq of the AvatarState drawn last
@@ -89,15 +92,32 @@ function qmul(a, b) {
 function compose(a, b) { return [...xf(a, b.slice(0, 3)), ...qmul(a.slice(3), b.slice(3))]; }
 
 // ---- the WebGL renderer (three.js) ----------------------------------------------------------
+function glRendererName() {
+  try {
+    const gl = document.createElement("canvas").getContext("webgl2");
+    const ext = gl && gl.getExtension("WEBGL_debug_renderer_info");
+    const name = gl ? gl.getParameter(ext ? ext.UNMASKED_RENDERER_WEBGL : gl.RENDERER) : "";
+    const lose = gl && gl.getExtension("WEBGL_lose_context");
+    if (lose) lose.loseContext();
+    return String(name);
+  } catch (e) {
+    return "";
+  }
+}
 function makeWebGL(init) {
   let renderer;
   try {
-    renderer = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: true });
+    // On a software rasteriser (SwiftShader: headless browsers, machines without a GPU) every
+    // pixel costs CPU: no multisampling there.
+    const software = /swiftshader|llvmpipe|software/i.test(glRendererName());
+    state.softwareGL = software;
+    renderer = new THREE.WebGLRenderer({ canvas, antialias: !software && params.get("aa") !== "0" });
   } catch (e) {
     state.error = "WebGL unavailable (" + (e.message || e) + "): Canvas2D fallback";
     return null;
   }
-  renderer.setPixelRatio(1);
+  // A software rasteriser draws half the pixels in each direction (the browser scales them up).
+  renderer.setPixelRatio(state.softwareGL ? 0.5 : Math.min(2, window.devicePixelRatio || 1));
   const scene = new THREE.Scene();
   scene.background = new THREE.Color(0x1d2126);
   const camera = new THREE.PerspectiveCamera(45, 1, 0.02, 60);
@@ -187,6 +207,7 @@ function makeWebGL(init) {
   const contactMat = [new THREE.MeshBasicMaterial({ color: 0xff2020 }), new THREE.MeshBasicMaterial({ color: 0xffa020 })];
   const contacts = [];
   const raycaster = new THREE.Raycaster();
+  let size = [0, 0];
   raycaster.params.Line.threshold = 0.015;
 
   return {
@@ -233,7 +254,12 @@ function makeWebGL(init) {
     },
     render() {
       const w = canvas.clientWidth, h = canvas.clientHeight;
-      if (canvas.width !== w || canvas.height !== h) { renderer.setSize(w, h, false); camera.aspect = w / Math.max(1, h); camera.updateProjectionMatrix(); }
+      if (size[0] !== w || size[1] !== h) {
+        size = [w, h];
+        renderer.setSize(w, h, false);
+        camera.aspect = w / Math.max(1, h);
+        camera.updateProjectionMatrix();
+      }
       camera.position.set(...eye());
       camera.lookAt(...orbit.target);
       renderer.render(scene, camera);
@@ -257,7 +283,8 @@ function makeCanvas2D(init) {
   let f = null, drawn = { links: [], points: [] };
   let basis = null, w = 1, h = 1;
   function camera() {
-    w = canvas.width = canvas.clientWidth; h = canvas.height = canvas.clientHeight;
+    w = canvas.clientWidth; h = canvas.clientHeight;
+    if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
     const e = eye(), t = orbit.target;
     const fwd = norm([t[0] - e[0], t[1] - e[1], t[2] - e[2]]);
     const right = norm(cross(fwd, [0, 0, 1]));
@@ -404,11 +431,11 @@ function hudText(f) {
 }
 
 // ---- the stream and the draw loop ------------------------------------------------------------
-let view = null, ws = null, pending = null, last = null, asked = false;
+let view = null, ws = null, pending = null, last = null, asked = false, askedAt = 0;
 const frameTimes = [];
 
 function ask() {
-  if (ws && ws.readyState === WebSocket.OPEN && !state.paused && !asked) { ws.send("next"); asked = true; }
+  if (ws && ws.readyState === WebSocket.OPEN && !state.paused && !asked) { ws.send("next"); asked = true; askedAt = performance.now(); }
 }
 
 function connect() {
@@ -431,6 +458,7 @@ function connect() {
       ask();
     } else if (m.type === "frame") {
       asked = false;
+      state.roundTripMs = 0.9 * state.roundTripMs + 0.1 * (performance.now() - askedAt);
       state.framesReceived++;
       state.seq = m.seq;
       state.problem = m.problem || null;
@@ -440,6 +468,7 @@ function connect() {
 }
 
 function tick(now) {
+  const tickStart = performance.now();
   state.animationFrames++;
   if (view) {
     let fresh = false;
@@ -459,7 +488,9 @@ function tick(now) {
       orbit.changed = true;
     }
     if (fresh || orbit.changed) {
+      const t0 = performance.now();
       view.render();
+      state.renderMs = 0.9 * state.renderMs + 0.1 * (performance.now() - t0);
       orbit.changed = false;
     }
     if (fresh) {
@@ -481,8 +512,11 @@ function tick(now) {
       tip.textContent = `${hovered.name}: ${hovered.infeasible ? "INFEASIBLE (" + hovered.infeasible + ")" : "feasible"}\nerror ${(1e3 * hovered.error_m).toFixed(1)} mm, ${((180 / Math.PI) * hovered.error_rad).toFixed(1)} deg${hovered.held ? "\nmocap target held" : ""}`;
     } else tip.style.display = "none";
   }
+  if (params.get("hud") !== "0") {
   hud.innerHTML = hudText(last);
   stripDraw();
+  }
+  state.tickMs = 0.9 * state.tickMs + 0.1 * (performance.now() - tickStart);
   requestAnimationFrame(tick);
 }
 
