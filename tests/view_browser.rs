@@ -108,6 +108,19 @@ impl Drop for Driver {
     fn drop(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
+        // A session a failed test did not close leaves its browser running: end the processes
+        // started with this test's own profile directory (no other process names it).
+        let mark = format!("--user-data-dir={}", self.profile.display());
+        for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+            let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+                continue;
+            };
+            let cmdline = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
+            if cmdline.split(|b| *b == 0).any(|a| a == mark.as_bytes()) {
+                // SAFETY: SIGKILL to a browser process this test started (found by its profile).
+                unsafe { libc::kill(pid, libc::SIGKILL) };
+            }
+        }
         let _ = std::fs::remove_dir_all(&self.profile);
     }
 }

@@ -28,6 +28,9 @@ use super::skin::pose7;
 /// the service runs on five times as much, for nothing a 60 Hz page can show).
 pub const POLL: Duration = Duration::from_millis(5);
 
+/// How often the reader thread looks while no page is connected.
+pub const IDLE_POLL: Duration = Duration::from_millis(50);
+
 /// A contact as drawn: the point on the skin, the normal towards the other body, the gap.
 #[derive(Debug, Clone, Copy)]
 pub struct ContactView {
@@ -118,7 +121,9 @@ pub fn read_loop(
     let mut last_contacts = Instant::now() - contact_period;
     let mut reported = false;
     while !shared.stop.load(Ordering::Relaxed) && !client::signal::termination_requested() {
-        std::thread::sleep(POLL);
+        // With no page to feed, look only now and then (the newest sample is all that is kept).
+        let idle = shared.pages.load(Ordering::Relaxed) == 0;
+        std::thread::sleep(if idle { IDLE_POLL } else { POLL });
         // A receive error (a corrupted segment of a crashed publisher) is shown, not fatal.
         let avatar = readers.avatar.latest().unwrap_or(None);
         let command = readers.command.latest().unwrap_or(None);

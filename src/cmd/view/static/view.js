@@ -41,7 +41,8 @@ const tip = document.getElementById("tip");
 const chart = document.getElementById("chart");
 
 // ---- the orbit camera, shared by both renderers -------------------------------------------
-const orbit = { target: [0.3, 0.0, 1.0], az: -0.75, el: 0.3, dist: 3.6, changed: true };
+// From the manikin's right, a little behind it: the table, the wall and the worn hand in view.
+const orbit = { target: [0.35, 0.0, 0.95], az: -1.95, el: 0.3, dist: 3.4, changed: true };
 function eye() {
   const c = Math.cos(orbit.el);
   return [
