@@ -200,10 +200,7 @@ fn right_hand() -> (usize, usize) {
         .iter()
         .position(|p| p.name == "right_hand")
         .unwrap();
-    (
-        model.link_index(&config.control_points[k].link).unwrap(),
-        k,
-    )
+    (model.link_index(&config.control_points[k].link).unwrap(), k)
 }
 
 /// The right hand (link origin, control point) of every AvatarState this thread catches, by seq.
@@ -215,8 +212,12 @@ fn record_hands(inst: &Instance, stop: Arc<AtomicBool>) -> (Hands, std::thread::
     let domain = inst.domain();
     let h = hands.clone();
     let t = std::thread::spawn(move || {
-        let mut r = Reader::<AvatarState>::attach(&domain, shm_types::topology::AVATAR_STATE, "view-test-hands")
-            .unwrap();
+        let mut r = Reader::<AvatarState>::attach(
+            &domain,
+            shm_types::topology::AVATAR_STATE,
+            "view-test-hands",
+        )
+        .unwrap();
         while !stop.load(Ordering::Relaxed) {
             if let Some(a) = r.latest().unwrap() {
                 let mut m = h.lock().unwrap();
@@ -236,7 +237,13 @@ fn record_hands(inst: &Instance, stop: Arc<AtomicBool>) -> (Hands, std::thread::
 
 /// The page's frame rate, the drawn right hand, a screenshot, and the keys; for `renderer`
 /// ("webgl": the default page, "canvas2d": the fallback forced by `?renderer=canvas2d`).
-async fn check_page(c: &Client, url: &str, renderer: &str, hands: &Hands, diag: &mut Reader<Diagnostics>) {
+async fn check_page(
+    c: &Client,
+    url: &str,
+    renderer: &str,
+    hands: &Hands,
+    diag: &mut Reader<Diagnostics>,
+) {
     let (hand_link, _) = right_hand();
     let page = if renderer == "webgl" {
         url.to_string()
@@ -244,7 +251,12 @@ async fn check_page(c: &Client, url: &str, renderer: &str, hands: &Hands, diag: 
         format!("{url}?renderer=canvas2d")
     };
     c.goto(&page).await.unwrap();
-    page_until(c, "the first frame drawn", "window.manikinView && manikinView.frames >= 1").await;
+    page_until(
+        c,
+        "the first frame drawn",
+        "window.manikinView && manikinView.frames >= 1",
+    )
+    .await;
     assert_eq!(
         js(c, "manikinView.renderer").await,
         json!(renderer),
@@ -253,7 +265,11 @@ async fn check_page(c: &Client, url: &str, renderer: &str, hands: &Hands, diag: 
     );
     assert_eq!(js(c, "manikinView.rightHandLink").await, json!(hand_link));
     if renderer == "webgl" {
-        assert_eq!(js(c, "manikinView.softwareGL").await, json!(true), "SwiftShader");
+        assert_eq!(
+            js(c, "manikinView.softwareGL").await,
+            json!(true),
+            "SwiftShader"
+        );
     }
 
     // Frames: at least FRAMES drawn, each from a new AvatarState, at the page's rate.
@@ -274,14 +290,23 @@ async fn check_page(c: &Client, url: &str, renderer: &str, hands: &Hands, diag: 
         drawn as f64 * 1e3 / ms,
         after[4].as_f64().unwrap()
     );
-    page_until(c, "30 frames drawn", &format!("manikinView.frames >= {goal}")).await;
+    page_until(
+        c,
+        "30 frames drawn",
+        &format!("manikinView.frames >= {goal}"),
+    )
+    .await;
     // Never more than 60 Hz (a slow machine only sends fewer), never one message per tick.
     assert!(
         received as f64 <= 60.0 * ms * 1e-3 + 2.0,
         "{received} frames in {ms} ms: above 60 Hz"
     );
     if let (Some(t0), Some(t1)) = (ticks0, ticks1) {
-        assert!(received < (t1 - t0) / 5, "{received} frames for {} ticks", t1 - t0);
+        assert!(
+            received < (t1 - t0) / 5,
+            "{received} frames for {} ticks",
+            t1 - t0
+        );
     }
 
     // The drawn right hand, read back from what the renderer drew, against the AvatarState of the
@@ -293,7 +318,10 @@ async fn check_page(c: &Client, url: &str, renderer: &str, hands: &Hands, diag: 
         if let Some((link, point)) = hands.lock().unwrap().get(&seq).copied() {
             break (seq, dist(v3(&s[1]), link), dist(v3(&s[2]), point), link[2]);
         }
-        assert!(std::time::Instant::now() < end, "no AvatarState of a drawn seq caught");
+        assert!(
+            std::time::Instant::now() < end,
+            "no AvatarState of a drawn seq caught"
+        );
         tokio::time::sleep(Duration::from_millis(7)).await;
     };
     eprintln!(
@@ -301,15 +329,28 @@ async fn check_page(c: &Client, url: &str, renderer: &str, hands: &Hands, diag: 
         link_err * 1e3,
         point_err * 1e3
     );
-    assert!(z > 0.5, "the hand's link at z = {z}: not the standing manikin's hand");
-    assert!(link_err <= HAND_TOLERANCE_M, "drawn hand link {link_err} m off");
-    assert!(point_err <= HAND_TOLERANCE_M, "drawn hand point {point_err} m off");
+    assert!(
+        z > 0.5,
+        "the hand's link at z = {z}: not the standing manikin's hand"
+    );
+    assert!(
+        link_err <= HAND_TOLERANCE_M,
+        "drawn hand link {link_err} m off"
+    );
+    assert!(
+        point_err <= HAND_TOLERANCE_M,
+        "drawn hand point {point_err} m off"
+    );
 
     let png = c.screenshot().await.unwrap();
     assert!(png.starts_with(b"\x89PNG"), "a PNG screenshot");
     let shot = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("view_browser_{renderer}.png"));
     std::fs::write(&shot, &png).unwrap();
-    eprintln!("{renderer}: screenshot {} ({} bytes)", shot.display(), png.len());
+    eprintln!(
+        "{renderer}: screenshot {} ({} bytes)",
+        shot.display(),
+        png.len()
+    );
 
     // Keys: p pauses (no new frame is drawn, but the one already asked for), p again resumes;
     // f follows the pelvis.
@@ -322,13 +363,19 @@ async fn check_page(c: &Client, url: &str, renderer: &str, hands: &Hands, diag: 
     let f1 = js(c, "manikinView.frames").await.as_u64().unwrap();
     assert!(f1 <= f0 + 1, "paused, yet {} frames were drawn", f1 - f0);
     body.send_keys("p").await.unwrap();
-    page_until(c, "drawing again after the pause", &format!("manikinView.frames > {}", f1 + 2)).await;
+    page_until(
+        c,
+        "drawing again after the pause",
+        &format!("manikinView.frames > {}", f1 + 2),
+    )
+    .await;
     body.send_keys("f").await.unwrap();
     page_until(c, "following the pelvis", "manikinView.follow === true").await;
 }
 
 #[test]
-fn the_page_draws_the_live_manikin_30_frames_and_the_right_hand_within_1_mm_in_webgl_and_canvas2d() {
+fn the_page_draws_the_live_manikin_30_frames_and_the_right_hand_within_1_mm_in_webgl_and_canvas2d()
+{
     let Some((chromium, chromedriver)) = browser() else {
         return;
     };
@@ -339,7 +386,9 @@ fn the_page_draws_the_live_manikin_30_frames_and_the_right_hand_within_1_mm_in_w
     let mut diag = Reader::<Diagnostics>::diagnostics(&domain).unwrap();
     diagnostics_until(&mut diag, "the service running", BOUND, |_| true);
     inst.spawn("device-sim", &["device-sim"]);
-    diagnostics_until(&mut diag, "the driver connected", BOUND, |d| d.device_connected == 1);
+    diagnostics_until(&mut diag, "the driver connected", BOUND, |d| {
+        d.device_connected == 1
+    });
     let port = free_port();
     let bind = format!("127.0.0.1:{port}");
     let view = inst.spawn("view", &["view", "--contacts", "--bind", &bind]);
@@ -349,7 +398,10 @@ fn the_page_draws_the_live_manikin_30_frames_and_the_right_hand_within_1_mm_in_w
 
     let tmp = Path::new(env!("CARGO_TARGET_TMPDIR")).to_path_buf();
     let driver = Driver::start(&chromedriver, &tmp);
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
     rt.block_on(async {
         let c = session(&driver, &chromium).await;
         let url = format!("http://{bind}/");
@@ -358,7 +410,10 @@ fn the_page_draws_the_live_manikin_30_frames_and_the_right_hand_within_1_mm_in_w
         // The vendored three.js is served with its licence.
         c.goto(&format!("{url}three/LICENSE")).await.unwrap();
         let text = js(&c, "document.body.innerText").await;
-        assert!(text.as_str().unwrap().contains("three.js authors"), "{text}");
+        assert!(
+            text.as_str().unwrap().contains("three.js authors"),
+            "{text}"
+        );
         c.close().await.unwrap();
     });
     drop(driver);
@@ -403,7 +458,9 @@ fn a_viewer_that_stops_reading_or_is_killed_mid_stream_leaves_the_service_at_its
     let mut states = Reader::<DeviceState>::device_state(&domain).unwrap();
     diagnostics_until(&mut diag, "the service running", BOUND, |_| true);
     inst.spawn("device-sim", &["device-sim"]);
-    diagnostics_until(&mut diag, "the driver connected", BOUND, |d| d.device_connected == 1);
+    diagnostics_until(&mut diag, "the driver connected", BOUND, |d| {
+        d.device_connected == 1
+    });
     let port = free_port();
     let bind = format!("127.0.0.1:{port}");
     let view = inst.spawn("view", &["view", "--bind", &bind]);
@@ -411,25 +468,48 @@ fn a_viewer_that_stops_reading_or_is_killed_mid_stream_leaves_the_service_at_its
 
     let tmp = Path::new(env!("CARGO_TARGET_TMPDIR")).to_path_buf();
     let driver = Driver::start(&chromedriver, &tmp);
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
     let c = rt.block_on(async {
         let c = session(&driver, &chromium).await;
         c.goto(&format!("http://{bind}/")).await.unwrap();
-        page_until(&c, "frames streaming", "window.manikinView && manikinView.frames >= 10").await;
+        page_until(
+            &c,
+            "frames streaming",
+            "window.manikinView && manikinView.frames >= 10",
+        )
+        .await;
         c
     });
     let streaming = pace(&mut diag, &mut states, "pace while the page streams", 2000);
     inst.signal(view, libc::SIGSTOP);
-    let stopped = pace(&mut diag, &mut states, "pace while the viewer stops reading", 2000);
+    let stopped = pace(
+        &mut diag,
+        &mut states,
+        "pace while the viewer stops reading",
+        2000,
+    );
     inst.signal(view, libc::SIGCONT);
     rt.block_on(async {
         let f = js(&c, "manikinView.frames").await.as_u64().unwrap();
-        page_until(&c, "frames again after SIGCONT", &format!("manikinView.frames > {f}")).await;
+        page_until(
+            &c,
+            "frames again after SIGCONT",
+            &format!("manikinView.frames > {f}"),
+        )
+        .await;
     });
     let cleaned_before = diag.latest().unwrap().map_or(0, |d| d.dead_nodes_cleaned);
     inst.signal(view, libc::SIGKILL);
     let _ = inst.finish(view, BOUND);
-    let killed = pace(&mut diag, &mut states, "pace after the viewer was killed", 2000);
+    let killed = pace(
+        &mut diag,
+        &mut states,
+        "pace after the viewer was killed",
+        2000,
+    );
     let d = diagnostics_until(&mut diag, "the dead viewer's nodes removed", BOUND, |d| {
         d.dead_nodes_cleaned >= cleaned_before + 5
     });
@@ -440,7 +520,11 @@ fn a_viewer_that_stops_reading_or_is_killed_mid_stream_leaves_the_service_at_its
         streaming.0, streaming.1, stopped.0, stopped.1, killed.0, killed.1, d.dead_nodes_cleaned
     );
     assert!(inst.running(serve), "the service must survive the viewer");
-    for (when, (ticks, samples)) in [("streaming", streaming), ("stopped", stopped), ("killed", killed)] {
+    for (when, (ticks, samples)) in [
+        ("streaming", streaming),
+        ("stopped", stopped),
+        ("killed", killed),
+    ] {
         let r = ticks as f64 / samples as f64;
         assert!(
             r >= 0.9,

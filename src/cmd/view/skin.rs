@@ -2,8 +2,8 @@
 //! collision capsules, spheres, boxes and cylinders in its link frame), its control points and
 //! the links they sit on, and the scene (floor, boxes, convex hulls, named targets).
 
-use engine::control::ControlPointSpec;
 use engine::contact::scene::Scene;
+use engine::control::ControlPointSpec;
 use engine::model::{Model, Pose, SkinShape};
 use nalgebra::Vector3;
 use serde_json::{json, Value};
@@ -34,7 +34,9 @@ fn shape_json(s: &SkinShape) -> Value {
             pose,
             radius,
             half_length,
-        } => json!({"kind": "cylinder", "pose": pose7(pose), "radius": radius, "half_length": half_length}),
+        } => {
+            json!({"kind": "cylinder", "pose": pose7(pose), "radius": radius, "half_length": half_length})
+        }
     }
 }
 
@@ -117,6 +119,9 @@ mod tests {
                 .link,
             model.links[link].name
         );
-        assert_eq!(j["scene"]["boxes"].as_array().unwrap().len(), scene.boxes.len());
+        assert_eq!(
+            j["scene"]["boxes"].as_array().unwrap().len(),
+            scene.boxes.len()
+        );
     }
 }

@@ -257,9 +257,10 @@ pub fn frame_json(l: &Latest, calibration: &Isometry3<f64>) -> Value {
         let f = calibration.rotation * Vector3::new(c.wrench[0], c.wrench[1], c.wrench[2]);
         json!({"at": c.hand_pose.position_m, "f": [f.x, f.y, f.z], "saturated": c.flags & shm_types::command_flags::SATURATED != 0})
     });
-    let port = l.command.as_ref().map(|c| {
-        json!({"seq": c.seq, "energy_j": c.port_energy_j, "alpha": c.passivity_alpha})
-    });
+    let port = l
+        .command
+        .as_ref()
+        .map(|c| json!({"seq": c.seq, "energy_j": c.port_energy_j, "alpha": c.passivity_alpha}));
     let contacts: Vec<Value> = l
         .contacts
         .iter()
