@@ -91,6 +91,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         ))
     })?;
     let domain = Domain::new(&a.prefix).map_err(|e| bad_input(e.to_string()))?;
+    // The address first: a port in use is refused before anything of the instance is opened.
+    let listener = std::net::TcpListener::bind(addr)
+        .with_context(|| format!("cannot serve on --bind {addr} (in use? try another port)"))?;
+    listener.set_nonblocking(true)?;
     let scene = match (&a.scene, a.contacts) {
         (Some(path), _) => Some(
             engine::contact::scene::Scene::from_file(path).map_err(|e| bad_input(e.to_string()))?,
@@ -142,9 +146,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .build()
         .context("starting the viewer's HTTP runtime")?;
     let served = runtime.block_on(async {
-        let listener = tokio::net::TcpListener::bind(addr)
-            .await
-            .with_context(|| format!("cannot serve on --bind {addr} (in use? try another port)"))?;
+        let listener = tokio::net::TcpListener::from_std(listener)?;
         let bound = listener.local_addr()?;
         if !a.quiet {
             eprintln!(
