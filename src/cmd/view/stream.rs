@@ -118,7 +118,10 @@ pub fn read_loop(
     });
     let links = model.links.len();
     let mut poses: Vec<Pose> = vec![Isometry3::identity(); links];
-    let mut last_contacts = Instant::now() - contact_period;
+    // Contacts are due at once (an `Instant` before the clock's origin does not exist: then now).
+    let mut last_contacts = Instant::now()
+        .checked_sub(contact_period)
+        .unwrap_or_else(Instant::now);
     let mut reported = false;
     while !shared.stop.load(Ordering::Relaxed) && !client::signal::termination_requested() {
         // With no page to feed, look only now and then (the newest sample is all that is kept).
