@@ -370,12 +370,7 @@ fn device_sim_pushes_the_hand_onto_the_table_the_felt_force_balances_and_the_por
     );
 
     // The driver's log: every period, in the device frame.
-    let text = std::fs::read_to_string(&log).unwrap();
-    let rows: Vec<Vec<f64>> = text
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').map(|x| x.parse::<f64>().unwrap()).collect())
-        .collect();
+    let rows = support::device_log_rows(&log);
     let _ = std::fs::remove_dir_all(&dir);
     let felt_world = |r: &[f64]| cal.rotation * Vector3::new(r[5], r[6], r[7]);
     let mean = |t0: f64, t1: f64, f: &dyn Fn(&[f64]) -> Vector3<f64>| {

@@ -65,14 +65,8 @@ fn a_driver_attaching_20_cm_from_the_hand_is_not_yanked() {
     assert!(status.success(), "serve failed: {err}");
     drop(diag);
     let serve_summary: serde_json::Value = serde_json::from_str(&serve_out).unwrap();
-    let text = std::fs::read_to_string(&log).unwrap();
+    let rows = support::device_log_rows(&log);
     let _ = std::fs::remove_dir_all(&dir);
-    // t_s, x, y, z, intent_z, felt fx, fy, fz, ...
-    let rows: Vec<Vec<f64>> = text
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').map(|x| x.parse::<f64>().unwrap()).collect())
-        .collect();
     let pos = |v: &serde_json::Value| -> [f64; 3] {
         let a = v.as_array().unwrap();
         [0, 1, 2].map(|i| a[i].as_f64().unwrap())

@@ -50,13 +50,8 @@ fn felt(args: &[&str], name: &str) -> (f64, f64, f64) {
     let (status, _, err) = inst.stop(serve);
     assert!(status.success(), "serve failed: {err}");
     drop(diag);
-    let text = std::fs::read_to_string(&log).unwrap();
+    let rows = support::device_log_rows(&log);
     let _ = std::fs::remove_dir_all(&dir);
-    let rows: Vec<Vec<f64>> = text
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').map(|x| x.parse::<f64>().unwrap()).collect())
-        .collect();
     let (mut f_max, mut v_max, mut e_min) = (0.0f64, 0.0f64, f64::INFINITY);
     for w in rows.windows(2) {
         let (a, b) = (&w[0], &w[1]);

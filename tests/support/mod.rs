@@ -223,3 +223,21 @@ pub fn standing_points(c: &engine::step::Controller) -> Vec<(u32, nalgebra::Isom
         .map(|(i, n)| (shm_types::point::id_of(n).unwrap(), c.point_pose(i)))
         .collect()
 }
+
+/// The rows of device-sim's `--log` CSV (`t_s, x, y, z, intent_z, felt fx, fy, fz, ...`), header
+/// skipped, every field as f64 (a field that does not parse fails the test, naming its line).
+pub fn device_log_rows(path: &std::path::Path) -> Vec<Vec<f64>> {
+    let text = std::fs::read_to_string(path).unwrap();
+    text.lines()
+        .enumerate()
+        .skip(1)
+        .map(|(n, l)| {
+            l.split(',')
+                .map(|x| {
+                    x.parse::<f64>()
+                        .unwrap_or_else(|e| panic!("{}:{}: {x:?}: {e}", path.display(), n + 1))
+                })
+                .collect()
+        })
+        .collect()
+}
