@@ -42,6 +42,18 @@ pub struct ManikinArgs {
 }
 
 impl ManikinArgs {
+    /// The embedded manikin at the flags' defaults (1.75 m, 75 kg), as the processes load it
+    /// when given no manikin flags.
+    pub fn embedded() -> ManikinArgs {
+        ManikinArgs {
+            urdf: None,
+            urdf_scale: 1.0,
+            floating: false,
+            stature: 1.75,
+            mass: 75.0,
+        }
+    }
+
     /// Loads the manikin; bad files and numbers are bad input (exit status 2).
     pub fn load(&self) -> anyhow::Result<Model> {
         match &self.urdf {

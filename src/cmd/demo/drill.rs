@@ -251,13 +251,7 @@ mod tests {
     fn the_report_has_every_key_of_the_drilling_experiment() {
         let dir = std::env::temp_dir().join(format!("manikin-drill-report-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let manikin = ManikinArgs {
-            urdf: None,
-            urdf_scale: 1.0,
-            floating: false,
-            stature: 1.75,
-            mass: 75.0,
-        };
+        let manikin = ManikinArgs::embedded();
         let r = write(
             &dir,
             &manikin,

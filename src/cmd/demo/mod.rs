@@ -129,13 +129,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .with_context(|| format!("creating the report folder {}", a.out.display()))?;
     let out = a.out.canonicalize().unwrap_or(a.out.clone());
     // The embedded manikin, as the three processes load it by default.
-    let embedded = super::common::ManikinArgs {
-        urdf: None,
-        urdf_scale: 1.0,
-        floating: false,
-        stature: 1.75,
-        mass: 75.0,
-    };
+    let embedded = super::common::ManikinArgs::embedded();
     let push = TablePush::plan(&embedded)?;
     client::signal::install_termination_handler();
     let live = live::session(&a, &out, domain, &push, &embedded)?;

@@ -169,13 +169,7 @@ mod tests {
     fn the_section_has_both_paths_and_both_rates_and_serves_rate_feels_light() {
         let dir = std::env::temp_dir().join(format!("manikin-transp-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let manikin = ManikinArgs {
-            urdf: None,
-            urdf_scale: 1.0,
-            floating: false,
-            stature: 1.75,
-            mass: 75.0,
-        };
+        let manikin = ManikinArgs::embedded();
         let s = write(&dir, &manikin).unwrap();
         assert!(dir.join("transparency.svg").exists());
         let _ = std::fs::remove_dir_all(&dir);
