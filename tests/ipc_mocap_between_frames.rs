@@ -14,7 +14,6 @@ use std::time::Duration;
 
 use client::mocap::to_wire_pose as wire;
 use client::{MocapSource, Reader};
-use engine::step::Target;
 use shm_types::{point, point_flags, AvatarState, Diagnostics, TrackedPoint};
 use support::{diagnostics_until, serial, standing_controller, standing_points, Instance, BOUND};
 
@@ -37,36 +36,6 @@ const FLOW_TO_GAP: u64 = 5;
 /// reads every ~0.2 ms; these only make sure a phase was seen at all).
 const MIN_PAIRS: usize = 20;
 const MIN_ARRIVALS: usize = 10;
-
-/// The change of the left hand's spring force in the one step after its target jumps by `d_m`
-/// sideways, the standing manikin held at its other points (as in the test) by the controller
-/// `manikin serve` runs, in-process: how a staircase of targets shows at a frame's arrival (the
-/// step's implicit coupling lets the hand follow within the step, so it is well below K·d).
-fn staircase_force_step(d_m: f64) -> f64 {
-    let mut c = standing_controller();
-    let names = c.point_names().to_vec();
-    let left = names.iter().position(|n| n == "left_hand").unwrap();
-    let mut targets: Vec<Target> = (0..names.len())
-        .map(|i| {
-            if names[i] == "right_hand" {
-                Target::off()
-            } else {
-                Target::hold(c.point_pose(i))
-            }
-        })
-        .collect();
-    let force = |c: &engine::step::Controller| {
-        let w = c.outputs().points[left].wrench;
-        nalgebra::Vector3::new(w[0], w[1], w[2])
-    };
-    for _ in 0..500 {
-        c.step(&targets);
-    }
-    let before = force(&c);
-    targets[left].pose.translation.vector.y += d_m;
-    c.step(&targets);
-    (force(&c) - before).norm()
-}
 
 /// One AvatarState as seen for the left hand.
 #[derive(Clone, Copy, Debug)]
@@ -239,7 +208,8 @@ fn targets_are_interpolated_between_30_hz_frames_then_held_and_faded_without_for
     // A target that stepped at every frame would move by up to v·T (0.19 m/s·33 ms) at each
     // frame's arrival; interpolated, by v·dt per step, 33 times less. The force step the
     // controller renders for the largest such jump, measured in-process; allow a quarter of it.
-    let staircase = staircase_force_step(SWAY_M * 2.0 * std::f64::consts::PI * SWAY_HZ * PERIOD_S);
+    let staircase =
+        support::staircase_force_step(SWAY_M * 2.0 * std::f64::consts::PI * SWAY_HZ * PERIOD_S);
     let limit = staircase / 4.0;
     // While the frames flow, after the fade in (300 ms of the service's clock).
     let t_active = log[first_active].timestamp_ns;

@@ -238,6 +238,9 @@ impl Playback {
     }
 }
 
+/// How far a live line's `t` may run ahead of its arrival, relative to the previous line, s.
+pub const MAX_LIVE_T_LEAD_S: f64 = 1.0;
+
 /// Live tracked poses, one JSON line at a time (schema in [`crate::live`]; `t` may be left out, then
 /// the arrival time is used). Keeps the counts of good and refused lines.
 #[derive(Debug, Clone)]
@@ -250,7 +253,8 @@ pub struct LiveInput {
     pub good_lines: u64,
     /// Lines refused (blank lines are neither good nor bad).
     pub bad_lines: u64,
-    last_t: Option<f64>,
+    /// The last good line's `t` and arrival time (s).
+    last_t: Option<(f64, f64)>,
 }
 
 impl LiveInput {
@@ -289,7 +293,7 @@ impl LiveInput {
             }
         };
         self.good_lines += 1;
-        self.last_t = Some(f.t);
+        self.last_t = Some((f.t, arrival_s));
         self.buffer.push(&f);
         out.clear();
         for i in 0..crate::motion::POINTS.len() {
@@ -327,13 +331,36 @@ impl LiveInput {
             obj.insert("t".into(), serde_json::json!(arrival_s));
         }
         let f = crate::live::parse_line(&v.to_string(), &self.source, line)?;
-        if let Some(last) = self.last_t {
+        if let Some((last, last_arrival)) = self.last_t {
             if f.t <= last {
                 return Err(err(format!(
                     "`t` {} is not after the previous line's {}",
                     f.t, last
                 )));
             }
+            // A sender's clock runs with ours: `t` may not run ahead of the time between the two
+            // arrivals by more than MAX_LIVE_T_LEAD_S (one absurd `t` would otherwise make every
+            // later line's `t` "not after the previous one").
+            let lead = (f.t - last) - (arrival_s - last_arrival);
+            if lead > MAX_LIVE_T_LEAD_S {
+                return Err(err(format!(
+                    "`t` {} is {lead:.3} s ahead of the previous line's {last} plus the time \
+                     between their arrivals (at most {MAX_LIVE_T_LEAD_S} s)",
+                    f.t
+                )));
+            }
+        }
+        if let Some(p) = f
+            .points
+            .iter()
+            .flatten()
+            .find(|p| p.translation.vector.norm() > shm_types::validate::MAX_TARGET_DISTANCE_M)
+        {
+            return Err(err(format!(
+                "a position {:?} m is farther than {} m from the origin",
+                p.translation.vector.as_slice(),
+                shm_types::validate::MAX_TARGET_DISTANCE_M
+            )));
         }
         if f.points.iter().all(|p| p.is_none()) {
             return Err(err("`points` is empty".into()));

@@ -477,14 +477,15 @@ pub fn format_calibration(t: &Isometry3<f64>) -> String {
 pub enum DeviceFault {
     /// A value is NaN or infinite, or the pose is not a unit quaternion.
     NonFinite,
-    /// Too old on arrival, or no state for too long.
+    /// Too old on arrival (or stamped as far in the future), or no state for too long.
     Stale,
     /// The end effector moved more than the configured distance in one period.
     Teleport,
     /// A second driver publishes while the first is alive.
     SecondPublisher,
     /// Finite but physically implausible: a speed, an applied wrench or a position beyond the
-    /// bounds of [`GuardConfig`].
+    /// bounds of [`GuardConfig`], or a declared period outside
+    /// `[GuardConfig::min_interval_ns, GuardConfig::stale_ns]`.
     Implausible,
 }
 
@@ -901,7 +902,9 @@ impl HapticPort {
             return Err(DeviceFault::Implausible);
         }
         let g = &self.config.guard;
-        if now_ns.saturating_sub(s.timestamp_ns) > g.stale_ns {
+        // Too old, or from the future by as much (one monotonic clock on one machine: a state
+        // stamped ahead of the service's clock is not of now either).
+        if now_ns.abs_diff(s.timestamp_ns) > g.stale_ns {
             return Err(DeviceFault::Stale);
         }
         if let Some(a) = &self.accepted {
@@ -928,7 +931,10 @@ impl HapticPort {
         let l = &self.config.limits;
         let norm = |x: &[f64]| Vector3::from_column_slice(x).norm();
         let within = |x: f64, max: f64| x <= max;
-        within(norm(&s.pose.position_m), g.workspace_radius_m)
+        // A declared period shorter than the shortest interval the port measures, or longer
+        // than a state may be old, is no device's.
+        (g.min_interval_ns..=g.stale_ns.max(g.min_interval_ns)).contains(&s.period_ns)
+            && within(norm(&s.pose.position_m), g.workspace_radius_m)
             && within(norm(&s.twist[..3]), g.max_speed_m_per_s)
             && within(norm(&s.twist[3..]), g.max_angular_speed_rad_per_s)
             && within(

@@ -629,8 +629,8 @@ impl<C: Clock> Loop<C> {
                     };
                     self.gate.pass(t);
                     if accepted {
-                        self.record_lateness(woke.saturating_sub(s.timestamp_ns), s.period_ns);
-                        expected_ns = Some(s.timestamp_ns + s.period_ns);
+                        self.record_lateness(woke.saturating_sub(s.timestamp_ns), period);
+                        expected_ns = Some(s.timestamp_ns.saturating_add(period));
                     }
                     self.take_mocap(woke);
                     // One step per ms of the device's time, whatever its rate: a 4 kHz device

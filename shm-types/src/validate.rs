@@ -8,6 +8,14 @@ use crate::{DeviceState, MocapFrame, Pose, WrenchCommand, MAX_TRACKED_POINTS};
 /// How far a quaternion's norm may be from 1 (mocap sources quantise; the reader renormalises).
 pub const UNIT_QUATERNION_TOLERANCE: f64 = 1e-3;
 
+/// Farthest a mocap target may be from the world's origin, m: a capture volume is tens of metres,
+/// so a target farther away is a broken source, not a pose (its spring force would be absurd).
+pub const MAX_TARGET_DISTANCE_M: f64 = 100.0;
+/// Fastest a mocap target may move, m/s (a thrown ball is 40 m/s; a hand rarely exceeds 10).
+pub const MAX_TARGET_SPEED_M_PER_S: f64 = 50.0;
+/// Fastest a mocap target may turn, rad/s.
+pub const MAX_TARGET_ANGULAR_SPEED_RAD_PER_S: f64 = 100.0;
+
 /// Why a sample was rejected.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Rejection {
@@ -88,7 +96,8 @@ pub fn count_within(count: u32, capacity: usize) -> Result<(), Rejection> {
 /// A mocap frame's content (not its sequence number: see [`SequenceTracker`]).
 pub fn mocap_frame(f: &MocapFrame) -> Result<(), Rejection> {
     count_within(f.count, MAX_TRACKED_POINTS)?;
-    for p in &f.points[..f.count as usize] {
+    let points = &f.points[..f.count as usize];
+    for (i, p) in points.iter().enumerate() {
         if crate::point::name_of(p.point).is_none() {
             return Err(Rejection::UnknownPoint);
         }
@@ -96,6 +105,19 @@ pub fn mocap_frame(f: &MocapFrame) -> Result<(), Rejection> {
         finite(&p.twist)?;
         finite(&[p.weight])?;
         if !(0.0..=1.0).contains(&p.weight) {
+            return Err(Rejection::OutOfRange);
+        }
+        // Finite but absurd: beyond any capture volume, or faster than a body moves.
+        let sq = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>();
+        if sq(&p.pose.position_m) > MAX_TARGET_DISTANCE_M * MAX_TARGET_DISTANCE_M
+            || sq(&p.twist[..3]) > MAX_TARGET_SPEED_M_PER_S * MAX_TARGET_SPEED_M_PER_S
+            || sq(&p.twist[3..])
+                > MAX_TARGET_ANGULAR_SPEED_RAD_PER_S * MAX_TARGET_ANGULAR_SPEED_RAD_PER_S
+        {
+            return Err(Rejection::OutOfRange);
+        }
+        // A point twice in one frame has no one target.
+        if points[..i].iter().any(|q| q.point == p.point) {
             return Err(Rejection::OutOfRange);
         }
     }
@@ -235,6 +257,30 @@ mod tests {
     fn weights_out_of_range_are_rejected() {
         let mut f = frame();
         f.points[0].weight = 1.5;
+        assert_eq!(mocap_frame(&f), Err(Rejection::OutOfRange));
+    }
+
+    #[test]
+    fn absurd_targets_and_duplicate_points_are_rejected() {
+        for (i, x) in [(0, 100.1), (1, -1e6), (2, 1e300)] {
+            let mut f = frame();
+            f.points[0].pose.position_m[i] = x;
+            assert_eq!(mocap_frame(&f), Err(Rejection::OutOfRange), "{x}");
+        }
+        let mut f = frame();
+        f.points[0].pose.position_m = [99.0, 0.0, 0.0];
+        assert_eq!(mocap_frame(&f), Ok(()));
+        let mut f = frame();
+        f.points[1].twist[2] = 50.1;
+        assert_eq!(mocap_frame(&f), Err(Rejection::OutOfRange));
+        let mut f = frame();
+        f.points[1].twist[5] = -100.1;
+        assert_eq!(mocap_frame(&f), Err(Rejection::OutOfRange));
+        let mut f = frame();
+        f.points[1].twist = [49.0, 0.0, 0.0, 0.0, 99.0, 0.0];
+        assert_eq!(mocap_frame(&f), Ok(()));
+        let mut f = frame();
+        f.points[1].point = f.points[0].point;
         assert_eq!(mocap_frame(&f), Err(Rejection::OutOfRange));
     }
 

@@ -400,6 +400,128 @@ fn run_file(a: &Args, file: &std::path::Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The longest live line accepted, bytes (a frame of all six points is about 600).
+const MAX_LIVE_LINE: usize = 64 * 1024;
+/// Lines read from stdin and not yet taken.
+const LIVE_QUEUE: usize = 1024;
+/// Refused lines reported one by one; after that one summary line per second.
+const REFUSALS_IN_FULL: u64 = 20;
+
+/// A line's text for the parser: invalid UTF-8 and overlong lines become a text the parser
+/// refuses with a reason (it starts with NUL, which JSON never does).
+fn live_line_text(bytes: &[u8], max: usize) -> std::borrow::Cow<'_, str> {
+    if bytes.len() > max {
+        return format!(
+            "\u{0}a line of {} bytes, longer than the {max} accepted",
+            bytes.len()
+        )
+        .into();
+    }
+    match std::str::from_utf8(bytes) {
+        Ok(t) => t.into(),
+        Err(e) => format!("\u{0}not UTF-8 ({e})").into(),
+    }
+}
+
+/// Lines of a reader, each at most `max` bytes kept: a longer line is read to its end and
+/// replaced by a refusal text (see [`live_line_text`]), so no line grows memory without bound.
+struct BoundedLines<R: BufRead> {
+    reader: R,
+    max: usize,
+    line: Vec<u8>,
+}
+
+impl<R: BufRead> BoundedLines<R> {
+    fn new(reader: R, max: usize) -> Self {
+        BoundedLines {
+            reader,
+            max,
+            line: Vec::with_capacity(max + 1),
+        }
+    }
+
+    /// The next line (without its newline); `None` at the end of the input or on a read error.
+    fn next_line(&mut self) -> Option<String> {
+        self.line.clear();
+        let mut total = 0usize;
+        let mut any = false;
+        loop {
+            let buf = match self.reader.fill_buf() {
+                Ok(b) => b,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                Err(_) => return None,
+            };
+            if buf.is_empty() {
+                // End of input: a last line without its newline still counts.
+                return any.then(|| live_line_text_owned(&self.line, total, self.max));
+            }
+            any = true;
+            let (chunk, done) = match buf.iter().position(|&b| b == b'\n') {
+                Some(i) => (&buf[..i], Some(i + 1)),
+                None => (buf, None),
+            };
+            total += chunk.len();
+            let room = (self.max + 1).saturating_sub(self.line.len());
+            self.line.extend_from_slice(&chunk[..chunk.len().min(room)]);
+            let used = done.unwrap_or(buf.len());
+            self.reader.consume(used);
+            if done.is_some() {
+                return Some(live_line_text_owned(&self.line, total, self.max));
+            }
+        }
+    }
+}
+
+fn live_line_text_owned(kept: &[u8], total: usize, max: usize) -> String {
+    if total > max {
+        format!("\u{0}a line of {total} bytes, longer than the {max} accepted")
+    } else {
+        live_line_text(kept, max).into_owned()
+    }
+}
+
+/// Reports refused live lines on stderr: the first [`REFUSALS_IN_FULL`] each with its reason,
+/// then one line per second with the count and the last reason (a flood of bad lines cannot
+/// flood stderr, nor block the bridge on a full pipe).
+#[derive(Default)]
+struct Refusals {
+    count: u64,
+    unreported: u64,
+    last: String,
+    next_summary_ns: u64,
+}
+
+impl Refusals {
+    fn report(&mut self, reason: &str, now_ns: u64) {
+        self.count += 1;
+        if self.count <= REFUSALS_IN_FULL {
+            eprintln!("manikin mocap: refused: {reason}");
+            if self.count == REFUSALS_IN_FULL {
+                eprintln!("manikin mocap: further refusals are summed up once per second");
+            }
+            self.next_summary_ns = now_ns + 1_000_000_000;
+            return;
+        }
+        self.unreported += 1;
+        self.last.clear();
+        self.last.push_str(reason);
+        if now_ns >= self.next_summary_ns {
+            self.flush(now_ns);
+        }
+    }
+
+    fn flush(&mut self, now_ns: u64) {
+        if self.unreported > 0 {
+            eprintln!(
+                "manikin mocap: refused {} more lines (last: {})",
+                self.unreported, self.last
+            );
+            self.unreported = 0;
+        }
+        self.next_summary_ns = now_ns + 1_000_000_000;
+    }
+}
+
 /// Where live lines come from.
 enum LiveSource {
     Stdin(std::sync::mpsc::Receiver<(usize, String)>),
@@ -408,12 +530,16 @@ enum LiveSource {
 
 fn run_live(a: &Args, spec: &str) -> anyhow::Result<()> {
     let (mut input, name) = if spec == "stdin" {
-        let (tx, rx) = std::sync::mpsc::channel();
+        // Bounded: a writer faster than the bridge blocks on the pipe (nothing is dropped, no
+        // memory grows), and a line longer than MAX_LIVE_LINE is refused without being kept.
+        let (tx, rx) = std::sync::mpsc::sync_channel(LIVE_QUEUE);
         std::thread::spawn(move || {
             let stdin = std::io::stdin();
-            for (n, line) in stdin.lock().lines().enumerate() {
-                let text = line.unwrap_or_else(|e| format!("\u{0}unreadable: {e}"));
-                if tx.send((n + 1, text)).is_err() {
+            let mut lines = BoundedLines::new(stdin.lock(), MAX_LIVE_LINE);
+            let mut n = 0usize;
+            while let Some(line) = lines.next_line() {
+                n += 1;
+                if tx.send((n, line)).is_err() {
                     break;
                 }
             }
@@ -452,7 +578,13 @@ fn run_live(a: &Args, spec: &str) -> anyhow::Result<()> {
     let mut udp_line = 0usize;
     let mut buf = vec![0u8; 65_536];
     let mut next_cleanup = t0 + 1_000_000_000;
+    let mut refusals = Refusals::default();
     let mut take = |n: usize, text: &str, source: &mut MocapSource| -> anyhow::Result<()> {
+        if let Some(reason) = text.strip_prefix('\u{0}') {
+            live.bad_lines += 1;
+            refusals.report(&format!("{name}:{n}: {reason}"), monotonic_ns());
+            return Ok(());
+        }
         let arrival = (monotonic_ns() - t0) as f64 * 1e-9;
         match live.line(text, n, arrival, &mut points) {
             Ok(Some(t)) => {
@@ -461,7 +593,7 @@ fn run_live(a: &Args, spec: &str) -> anyhow::Result<()> {
                 published += 1;
             }
             Ok(None) => {}
-            Err(e) => eprintln!("manikin mocap: refused: {e}"),
+            Err(e) => refusals.report(&e.to_string(), monotonic_ns()),
         }
         Ok(())
     };
@@ -474,10 +606,9 @@ fn run_live(a: &Args, spec: &str) -> anyhow::Result<()> {
             },
             LiveSource::Udp(sock) => match sock.recv_from(&mut buf) {
                 Ok((len, _)) => {
-                    let text = String::from_utf8_lossy(&buf[..len]).into_owned();
-                    for l in text.lines() {
+                    for l in buf[..len].split(|&b| b == b'\n') {
                         udp_line += 1;
-                        take(udp_line, l, &mut source)?;
+                        take(udp_line, &live_line_text(l, MAX_LIVE_LINE), &mut source)?;
                     }
                 }
                 Err(e)
@@ -494,6 +625,7 @@ fn run_live(a: &Args, spec: &str) -> anyhow::Result<()> {
             source.cleanup_dead_nodes();
         }
     }
+    refusals.flush(monotonic_ns());
     eprintln!(
         "manikin mocap: {name}: {} good lines, {} refused, {published} frames published",
         live.good_lines, live.bad_lines

@@ -96,6 +96,25 @@ impl Instance {
         procs.len() - 1
     }
 
+    /// As [`Instance::spawn`], with stdin piped: returns the index and the child's stdin.
+    pub fn spawn_with_stdin(&self, name: &str, args: &[&str]) -> (usize, std::process::ChildStdin) {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_manikin"))
+            .args(args)
+            .args(["--prefix", &self.prefix])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let stdin = child.stdin.take().unwrap();
+        let mut procs = self.procs.lock().unwrap();
+        procs.push(Proc {
+            child,
+            name: name.to_string(),
+        });
+        (procs.len() - 1, stdin)
+    }
+
     pub fn pid(&self, i: usize) -> u32 {
         self.procs.lock().unwrap()[i].child.id()
     }
@@ -222,6 +241,36 @@ pub fn standing_points(c: &engine::step::Controller) -> Vec<(u32, nalgebra::Isom
         .enumerate()
         .map(|(i, n)| (shm_types::point::id_of(n).unwrap(), c.point_pose(i)))
         .collect()
+}
+
+/// The change of the left hand's spring force in the one step after its target jumps by `d_m`
+/// sideways, the standing manikin held at its other points (as in the test) by the controller
+/// `manikin serve` runs, in-process: how a staircase of targets shows at a frame's arrival (the
+/// step's implicit coupling lets the hand follow within the step, so it is well below K·d).
+pub fn staircase_force_step(d_m: f64) -> f64 {
+    let mut c = standing_controller();
+    let names = c.point_names().to_vec();
+    let left = names.iter().position(|n| n == "left_hand").unwrap();
+    let mut targets: Vec<engine::step::Target> = (0..names.len())
+        .map(|i| {
+            if names[i] == "right_hand" {
+                engine::step::Target::off()
+            } else {
+                engine::step::Target::hold(c.point_pose(i))
+            }
+        })
+        .collect();
+    let force = |c: &engine::step::Controller| {
+        let w = c.outputs().points[left].wrench;
+        nalgebra::Vector3::new(w[0], w[1], w[2])
+    };
+    for _ in 0..500 {
+        c.step(&targets);
+    }
+    let before = force(&c);
+    targets[left].pose.translation.vector.y += d_m;
+    c.step(&targets);
+    (force(&c) - before).norm()
 }
 
 /// The rows of device-sim's `--log` CSV (`t_s, x, y, z, intent_z, felt fx, fy, fz, ...`), header

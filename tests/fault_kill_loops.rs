@@ -1,0 +1,228 @@
+//! Fault campaign, kill loops (issue 16), with real processes: `serve`, a `device-sim` driver, a
+//! looping `mocap` clip, a `watch` and a `view`, and 20 rounds of SIGKILL at random moments of one
+//! of them (the service every fourth round), each victim restarted.
+//!
+//! Checked all along by this test, reading every DeviceState and WrenchCommand it can:
+//! - every command is finite and within the device's limits;
+//! - the driver's watchdog: a state whose command is 3 periods old or older renders zero force;
+//! - after each kill of the service, the running driver and bridge are taken by the restarted
+//!   service without being restarted themselves (a command of the new service's session reaches
+//!   the driver, which renders it; the new service reports the mocap connected), and the force
+//!   ramps in: at most 5 N during the first 100 ms of the new session's commands.
+//!
+//! At the end, once the last process of the domain has stopped, nothing of it is left in
+//! /dev/shm or /tmp/iceoryx2, iceoryx2's per-domain management segment included.
+
+#![allow(clippy::unwrap_used)] // tests: a panic is a failure report
+
+mod support;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use client::Reader;
+use shm_types::{device_flags, DeviceState, Diagnostics, WrenchCommand};
+use support::{diagnostics_until, serial, wait_for, Instance, BOUND};
+
+const ROUNDS: usize = 20;
+const MAX_FORCE_N: f64 = 40.0;
+const MAX_TORQUE_NM: f64 = 4.0;
+const ENGAGE_WINDOW_NS: u64 = 100_000_000;
+const ENGAGE_MAX_N: f64 = 5.0;
+
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+}
+
+/// What the checker saw, and per service session the largest force in its first 100 ms.
+#[derive(Default, Debug)]
+struct Checked {
+    commands: u64,
+    states: u64,
+    wrong: u64,
+    first_wrong: Option<String>,
+    /// (service session, first command's timestamp, largest |f| within the engage window).
+    sessions: Vec<(u64, u64, f64)>,
+}
+
+fn norm3(w: &[f64]) -> f64 {
+    (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt()
+}
+
+fn checker(
+    domain: client::Domain,
+    stop: Arc<AtomicBool>,
+    seen: Arc<Mutex<Checked>>,
+) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        let mut commands = Reader::<WrenchCommand>::wrench_command(&domain).unwrap();
+        let mut states = Reader::<DeviceState>::device_state(&domain).unwrap();
+        let (mut last_c, mut last_s) = ((0u64, 0u64), (0u64, 0u64));
+        while !stop.load(Ordering::Relaxed) {
+            if let Some(c) = commands.latest().unwrap() {
+                if (c.session, c.seq) != last_c {
+                    last_c = (c.session, c.seq);
+                    let mut s = seen.lock().unwrap();
+                    s.commands += 1;
+                    let (f, t) = (norm3(&c.wrench[..3]), norm3(&c.wrench[3..]));
+                    if !c.wrench.iter().all(|x| x.is_finite())
+                        || f > MAX_FORCE_N * (1.0 + 1e-12)
+                        || t > MAX_TORQUE_NM * (1.0 + 1e-12)
+                    {
+                        s.wrong += 1;
+                        s.first_wrong.get_or_insert(format!("command {c:?}"));
+                    }
+                    match s.sessions.last_mut() {
+                        Some(l) if l.0 == c.session => {
+                            if c.timestamp_ns < l.1 + ENGAGE_WINDOW_NS {
+                                l.2 = l.2.max(f);
+                            }
+                        }
+                        _ => s.sessions.push((c.session, c.timestamp_ns, f)),
+                    }
+                }
+            }
+            if let Some(st) = states.latest().unwrap() {
+                if (st.session, st.seq) != last_s {
+                    last_s = (st.session, st.seq);
+                    let mut s = seen.lock().unwrap();
+                    s.states += 1;
+                    // The watchdog: a command 3 periods old or older is never rendered.
+                    let stale =
+                        st.command_age_ns != u64::MAX && st.command_age_ns >= 3 * st.period_ns;
+                    let rendered = st.applied_wrench.iter().any(|x| *x != 0.0);
+                    if stale && rendered {
+                        s.wrong += 1;
+                        s.first_wrong.get_or_insert(format!(
+                            "state {} renders {:?} with a command {} ns old (period {} ns, flags {:#x})",
+                            st.seq, st.applied_wrench, st.command_age_ns, st.period_ns, st.flags
+                        ));
+                    }
+                }
+            }
+            std::thread::sleep(Duration::from_micros(100));
+        }
+    })
+}
+
+#[test]
+fn twenty_rounds_of_sigkill_leave_no_wrong_command_and_nothing_behind() {
+    let _g = serial();
+    let inst = Instance::new("kill_loops", Duration::from_secs(300));
+    let clip = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/mocapbank.bvh");
+    let serve_args = ["serve", "--cleanup-interval-ms", "200"];
+    let mut serve = inst.spawn("serve", &serve_args);
+    let domain = inst.domain();
+    let mut diag = Reader::<Diagnostics>::diagnostics(&domain).unwrap();
+    diagnostics_until(&mut diag, "the service running", BOUND, |_| true);
+    let roles: [(&str, Vec<&str>); 4] = [
+        (
+            "device-sim",
+            vec!["device-sim", "--cleanup-interval-ms", "200"],
+        ),
+        ("mocap", vec!["mocap", clip, "--repeat"]),
+        ("watch", vec!["watch", "--interval-ms", "1000"]),
+        ("view", vec!["view", "--bind", "127.0.0.1:0"]),
+    ];
+    let mut procs: Vec<usize> = roles.iter().map(|(n, a)| inst.spawn(n, a)).collect();
+    diagnostics_until(&mut diag, "driver and bridge connected", BOUND, |d| {
+        d.device_connected == 1 && d.mocap_connected == 1
+    });
+    let seen = Arc::new(Mutex::new(Checked::default()));
+    let stop = Arc::new(AtomicBool::new(false));
+    let check = checker(inst.domain(), stop.clone(), seen.clone());
+    let mut rng = Rng(0x5eed_0004);
+    let mut service_kills = 0;
+    for round in 0..ROUNDS {
+        std::thread::sleep(Duration::from_millis(200 + rng.next() % 800));
+        if round % 4 == 3 {
+            // The service: killed and restarted under the running driver and bridge.
+            service_kills += 1;
+            inst.signal(serve, libc::SIGKILL);
+            let _ = inst.finish(serve, BOUND);
+            std::thread::sleep(Duration::from_millis(rng.next() % 300));
+            serve = inst.spawn("serve", &serve_args);
+            let d = diagnostics_until(&mut diag, "the restarted service", BOUND, |d| {
+                d.device_connected == 1 && d.mocap_connected == 1
+            });
+            let session = d.session;
+            // The driver renders a command of the new session: it was not restarted.
+            let mut commands = Reader::<WrenchCommand>::wrench_command(&domain).unwrap();
+            let c = wait_for("a command of the restarted service", BOUND, || {
+                commands
+                    .latest()
+                    .unwrap()
+                    .filter(|c| c.session == session && c.device_seq > 0)
+            });
+            let mut states = Reader::<DeviceState>::device_state(&domain).unwrap();
+            wait_for(
+                "the driver rendering the restarted service's commands",
+                BOUND,
+                || {
+                    states.latest().unwrap().filter(|s| {
+                        s.command_seq >= c.seq && s.flags & device_flags::WATCHDOG_ZERO_FORCE == 0
+                    })
+                },
+            );
+        } else {
+            let k = (rng.next() % roles.len() as u64) as usize;
+            inst.signal(procs[k], libc::SIGKILL);
+            let _ = inst.finish(procs[k], BOUND);
+            procs[k] = inst.spawn(roles[k].0, &roles[k].1);
+            if k < 2 {
+                diagnostics_until(&mut diag, "the restarted input connected", BOUND, |d| {
+                    d.device_connected == 1 && d.mocap_connected == 1
+                });
+            }
+        }
+    }
+    // A last window for the newest session's engage.
+    std::thread::sleep(Duration::from_millis(300));
+    stop.store(true, Ordering::Relaxed);
+    check.join().unwrap();
+    drop(diag);
+    for p in procs.iter().chain([&serve]) {
+        let _ = inst.stop(*p);
+    }
+    let seen = seen.lock().unwrap();
+    let engage_max = seen
+        .sessions
+        .iter()
+        .skip(1)
+        .map(|s| s.2)
+        .fold(0.0, f64::max);
+    println!(
+        "fault campaign kill_loops: faults tried {ROUNDS} SIGKILLs ({service_kills} of the \
+         service), outputs checked {} ({} commands, {} device states), wrong outputs {}; {} \
+         service sessions, largest force in the first 100 ms of a restarted one {engage_max:.2} N",
+        seen.commands + seen.states,
+        seen.commands,
+        seen.states,
+        seen.wrong,
+        seen.sessions.len()
+    );
+    assert_eq!(seen.wrong, 0, "first wrong output: {:?}", seen.first_wrong);
+    assert_eq!(
+        seen.sessions.len(),
+        service_kills + 1,
+        "{:?}",
+        seen.sessions
+    );
+    assert!(
+        engage_max <= ENGAGE_MAX_N,
+        "a restarted service yanked the driver: {engage_max} N in its first 100 ms"
+    );
+    assert!(seen.commands > 1000 && seen.states > 1000);
+    // Everything of the domain is gone, the management segment included.
+    let left = client::domain::instance_files(&inst.prefix);
+    assert!(left.is_empty(), "left behind: {left:?}");
+}
