@@ -26,7 +26,7 @@ use std::time::{Duration, Instant};
 /// Mutations per file in-process.
 const MUTATIONS: u64 = 10_000;
 /// Cases per file run as processes: truncations at every 1/16 and this many mutations.
-const PROCESS_MUTATIONS: u64 = 12;
+const PROCESS_MUTATIONS: u64 = 48;
 /// A load may ask the allocator for at most this many bytes per input byte, plus `ALLOC_BASE`.
 const ALLOC_PER_BYTE: u64 = 400;
 const ALLOC_BASE: u64 = 64 << 20;
@@ -415,10 +415,19 @@ fn mutated_files_given_to_the_commands_exit_0_or_2_naming_the_file() {
         }
         let mut rng = Rng(0x5eed_2000 + n as u64);
         let len = k.base.len();
-        let cases: Vec<Vec<u8>> = (0..16)
+        let cases: Vec<Vec<u8>> = (1..=16)
             .map(|i| k.base[..len * i / 16].to_vec())
             .chain((0..PROCESS_MUTATIONS).map(|_| mutate(&k.base, &mut rng)))
             .collect();
+        // The whole file (the last truncation) is a good one: it must load.
+        let whole = dir.join(format!("whole.{}", k.ext));
+        std::fs::write(&whole, &k.base).unwrap();
+        assert_eq!(
+            run_bounded(k.command, &whole, &prefix),
+            Ok(0),
+            "{}: the unmutated file is refused",
+            k.name
+        );
         let (mut codes, mut wrong) = ([0u64; 2], 0u64);
         for (i, bytes) in cases.iter().enumerate() {
             let path = dir.join(format!("case{i}.{}", k.ext));

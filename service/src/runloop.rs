@@ -697,6 +697,15 @@ pub struct Prepared {
 /// Checks the configuration, opens the ports (refusing a second instance), sizes every buffer and
 /// prepares the process for real time. Nothing runs yet.
 pub fn prepare(controller: Controller, config: RunConfig) -> Result<Prepared, RunError> {
+    check_config(&config)?;
+    let ports = Endpoints::open(&config.prefix)?;
+    let mut inner = Loop::new(MonotonicClock, controller, ports, config)?;
+    inner.realtime = prepare_realtime(&inner.config);
+    Ok(Prepared { inner })
+}
+
+/// The checks [`prepare`] makes of the configuration before it opens anything.
+pub fn check_config(config: &RunConfig) -> Result<(), RunError> {
     if !(config.rate_hz.is_finite() && config.rate_hz > 0.0 && config.rate_hz <= 20_000.0) {
         return Err(RunError::Config(format!(
             "--rate-hz {} is out of range: give a rate in (0, 20000] Hz",
@@ -710,10 +719,7 @@ pub fn prepare(controller: Controller, config: RunConfig) -> Result<Prepared, Ru
             "the device limits must be finite and non-negative".to_string(),
         ));
     }
-    let ports = Endpoints::open(&config.prefix)?;
-    let mut inner = Loop::new(MonotonicClock, controller, ports, config)?;
-    inner.realtime = prepare_realtime(&inner.config);
-    Ok(Prepared { inner })
+    Ok(())
 }
 
 impl Prepared {

@@ -121,7 +121,8 @@ pub struct Args {
     pub mocap_fade_ms: f64,
     #[command(flatten)]
     pub calibration: CalibrationArgs,
-    /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
+    /// Stop after this many seconds (default: run until SIGINT/SIGTERM); 0: check the model,
+    /// scene and configuration files and the settings, then exit without attaching.
     #[arg(long, value_name = "S")]
     pub duration: Option<f64>,
     /// Do not try mlockall.
@@ -376,9 +377,9 @@ pub fn haptic_json(d: &shm_types::Diagnostics) -> serde_json::Value {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(d) = a.duration {
-        if !(d.is_finite() && d > 0.0) {
+        if !(d.is_finite() && d >= 0.0) {
             return Err(bad_input(format!(
-                "--duration {d} must be a positive number of seconds"
+                "--duration {d} must be a non-negative number of seconds"
             )));
         }
     }
@@ -500,6 +501,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         mocap_timeout: Duration::from_secs_f64(a.mocap_timeout_ms * 1e-3),
         mocap_fade: Duration::from_secs_f64(a.mocap_fade_ms * 1e-3),
     };
+    if a.duration == Some(0.0) {
+        // Everything is loaded and checked; nothing is attached.
+        runloop::check_config(&config).map_err(|e| match e {
+            runloop::RunError::Config(m) => bad_input(m),
+            other => anyhow::Error::new(other),
+        })?;
+        if !a.quiet {
+            eprintln!("manikin serve: --duration 0: the model, files and settings are valid");
+        }
+        return Ok(());
+    }
     shm_types::ipc::signal::install_termination_handler();
     let prepared = runloop::prepare(controller, config).map_err(|e| match e {
         runloop::RunError::Config(m) => bad_input(m),
