@@ -41,7 +41,10 @@ enum Command {
     View(cmd::view::Args),
     /// The main job: service, simulated exoskeleton and mocap as three processes, then a report.
     Demo(cmd::demo::Args),
-    /// Offline, faster than real time: the control step over a motion file, then a JSON report.
+    /// Record every sample of an instance's five services into an MCAP file.
+    Record(cmd::record::Args),
+    /// Offline, faster than real time: the control step over a motion file, then a JSON report;
+    /// `--mcap FILE` replays a recording tick by tick and checks it bit for bit.
     Replay(cmd::replay::Args),
     /// Latency and jitter benchmarks next to the machine's floor; writes DIR/bench.json and bench.md.
     Bench(cmd::bench::Args),
@@ -58,6 +61,7 @@ fn main() {
         Command::Watch(a) => cmd::watch::run(a),
         Command::View(a) => cmd::view::run(a),
         Command::Demo(a) => cmd::demo::run(a),
+        Command::Record(a) => cmd::record::run(a),
         Command::Replay(a) => cmd::replay::run(a),
         Command::Bench(a) => cmd::bench::run(a),
     };

@@ -178,6 +178,22 @@ fn demo_pushes_the_hand_onto_the_table_and_reports_the_balance_the_clearance_and
     }
     assert_eq!(r["exit_codes"]["serve"], 0, "{}", r["exit_codes"]);
     assert_eq!(r["exit_codes"]["device-sim"], 0, "{}", r["exit_codes"]);
+    // The live session's recording replays bit for bit (device clock, contacts).
+    let replay = std::process::Command::new(env!("CARGO_BIN_EXE_manikin"))
+        .args(["replay", "--mcap"])
+        .arg(dir.join("session.mcap"))
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&replay.stdout);
+    assert_eq!(
+        replay.status.code(),
+        Some(0),
+        "{text}\n{}",
+        String::from_utf8_lossy(&replay.stderr)
+    );
+    let rep: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(rep["verdict"], "identical", "{rep:#}");
+    assert!(rep["avatars_compared"].as_u64().unwrap() > 1000, "{rep:#}");
     let left = inst.leftover_files();
     assert!(left.is_empty(), "left behind: {left:?}");
     // The demo owns its instance: not even iceoryx2's management segment stays.

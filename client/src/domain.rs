@@ -150,11 +150,25 @@ impl Domain {
         node: &Node<ipc::Service>,
         leaf: &str,
     ) -> Result<Subscriber<ipc::Service, T, ()>, AttachError> {
+        self.subscriber_with_buffer(node, leaf, topology::SUBSCRIBER_BUFFER_SIZE)
+    }
+
+    /// A subscriber on the sample service `leaf` that buffers up to `buffer` samples (at most
+    /// [`topology::SUBSCRIBER_MAX_BUFFER_SIZE`]; the recorder's is
+    /// [`topology::RECORDER_BUFFER_SIZE`]). When full, the oldest sample is dropped (safe
+    /// overflow: the publisher never waits), so a reader that must lose nothing drains it in time
+    /// and checks the seqs.
+    pub fn subscriber_with_buffer<T: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        node: &Node<ipc::Service>,
+        leaf: &str,
+        buffer: usize,
+    ) -> Result<Subscriber<ipc::Service, T, ()>, AttachError> {
         let (full, name) = self.service_name(leaf)?;
         let service = open_pubsub::<T>(node, &full, &name)?;
         service
             .subscriber_builder()
-            .buffer_size(topology::SUBSCRIBER_BUFFER_SIZE)
+            .buffer_size(buffer)
             .create()
             .map_err(|e| AttachError::Port {
                 port: "subscriber",

@@ -409,6 +409,8 @@ impl<C: Clock> Loop<C> {
     /// stepped. `device_rejected` flags the command when this tick's device input was refused.
     fn tick(&mut self, woke_ns: u64, t_ns: u64, max_steps: u32, device_rejected: bool) {
         let mut command = self.tick.command(woke_ns, device_rejected);
+        // The copperlist's clock half (`TickInputs`): what `advance` gets below.
+        (command.inputs.clock_ns, command.inputs.max_steps) = (t_ns, max_steps);
         command.timestamp_ns = self.clock.now_ns();
         if self.ports.publish_command(&command).is_err() {
             self.port_errors += 1;

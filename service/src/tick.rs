@@ -14,8 +14,8 @@ use engine::step::{Controller, Feasibility, Target};
 use engine::wire::pose_to_wire;
 use shm_types::validate::{self, SequenceTracker};
 use shm_types::{
-    command_flags, point, point_flags, AvatarState, DeviceState, MocapFrame, Pose, RejectCounts,
-    WrenchCommand, MAX_CONTROL_POINTS, MAX_LINKS,
+    command_flags, point, point_flags, tick_input_flags, AvatarState, DeviceState, MocapFrame, Pose,
+    RejectCounts, TickInputs, WrenchCommand, MAX_CONTROL_POINTS, MAX_LINKS,
 };
 
 /// The manikin is larger than the wire types hold.
@@ -205,6 +205,8 @@ pub struct Tick {
     slide: Option<EngageSlide>,
     /// Steps whose outputs were not finite (the step held its state).
     pub nonfinite_outputs: u64,
+    /// The samples handed in since the last command (its copperlist; see [`TickInputs`]).
+    consumed: TickInputs,
 }
 
 impl Tick {
@@ -258,6 +260,7 @@ impl Tick {
                 u64::MAX,
             ),
             nonfinite_outputs: 0,
+            consumed: TickInputs::default(),
             controller,
         })
     }
@@ -297,6 +300,9 @@ impl Tick {
     /// Validates a device state arriving at `now_ns` and hands it to the haptic port; returns
     /// whether it was accepted.
     pub fn accept_device(&mut self, s: &DeviceState, now_ns: u64) -> bool {
+        self.consumed.device_session = s.session;
+        self.consumed.device_seq = s.seq;
+        self.consumed.flags |= tick_input_flags::DEVICE;
         match validate::device_state(s).and_then(|()| self.device_seq.check(s.session, s.seq)) {
             Ok(()) => {
                 self.device_seq.commit(s.session, s.seq);
@@ -320,6 +326,9 @@ impl Tick {
 
     /// Validates a mocap frame arriving at `now_ns` and keeps it for the targets.
     pub fn accept_mocap(&mut self, f: &MocapFrame, now_ns: u64) {
+        self.consumed.mocap_session = f.session;
+        self.consumed.mocap_seq = f.seq;
+        self.consumed.flags |= tick_input_flags::MOCAP;
         match validate::mocap_frame(f).and_then(|()| self.mocap_seq.check(f.session, f.seq)) {
             Ok(()) => {
                 self.mocap_seq.commit(f.session, f.seq);
@@ -334,7 +343,9 @@ impl Tick {
     /// is now (its pose at the current configuration, its twist of the last step), shaped by the
     /// haptic port (minus the wrench, in the device frame, saturated, rate-limited, with the
     /// passivity controller's damping; zero with the reason when the device state cannot be
-    /// trusted). `timestamp_ns` is left 0: the shell stamps it when it publishes.
+    /// trusted). `timestamp_ns` is left 0: the shell stamps it when it publishes. `inputs` names
+    /// the samples handed in since the last command, at `now_ns`; the shell adds the driving
+    /// clock's time and the step limit it then hands to [`Tick::advance`].
     /// `device_rejected` flags the command when this tick's device input was refused.
     ///
     /// Between two steps only the device's side of the coupling moves: a device faster than the
@@ -382,6 +393,10 @@ impl Tick {
         }
         self.command_seq += 1;
         self.commands += 1;
+        let inputs = TickInputs {
+            now_ns,
+            ..core::mem::take(&mut self.consumed)
+        };
         WrenchCommand {
             seq: self.command_seq,
             timestamp_ns: 0,
@@ -396,6 +411,7 @@ impl Tick {
             passivity_alpha: pc.alpha,
             flags,
             reserved: 0,
+            inputs,
         }
     }
 

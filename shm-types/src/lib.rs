@@ -278,6 +278,42 @@ pub mod command_flags {
     pub const DEVICE_IMPLAUSIBLE: u32 = 2048;
 }
 
+/// Flags of [`TickInputs::flags`].
+pub mod tick_input_flags {
+    /// A DeviceState was handed to the tick (`device_session`, `device_seq` name it).
+    pub const DEVICE: u32 = 1;
+    /// A MocapFrame was handed to the tick (`mocap_session`, `mocap_seq` name it).
+    pub const MOCAP: u32 = 2;
+}
+
+/// What one tick of the service consumed, the copper-rs "copperlist": with the service's initial
+/// state and the samples named here, the tick is a pure function, so a recording replays it bit
+/// for bit (`manikin replay --mcap`). The samples are named by session and seq, whether the tick
+/// accepted them or not (a refused state still changes the tick's counters and flags).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[cfg_attr(feature = "ipc", derive(ZeroCopySend), type_name("manikin.TickInputs.v1"))]
+pub struct TickInputs {
+    /// The tick's `now` (`CLOCK_MONOTONIC` ns, read once at the wake-up): the time the inputs
+    /// were accepted at, the command made at and the steps taken at.
+    pub now_ns: u64,
+    /// The time of the clock driving the manikin's own 1 ms clock (`SimClock`): the timer's
+    /// deadline, or the device state's timestamp (its arrival when later or refused), ns.
+    pub clock_ns: u64,
+    /// `session` of the DeviceState handed to the tick (see `flags`).
+    pub device_session: u64,
+    /// `seq` of that DeviceState.
+    pub device_seq: u64,
+    /// `session` of the MocapFrame handed to the tick (see `flags`).
+    pub mocap_session: u64,
+    /// `seq` of that MocapFrame.
+    pub mocap_seq: u64,
+    /// The most steps the manikin's clock could take in this tick.
+    pub max_steps: u32,
+    /// [`tick_input_flags`]: which of the samples were handed in.
+    pub flags: u32,
+}
+
 /// The wrench the service asks the exoskeleton to render: minus the coupling wrench of the manikin's
 /// hand (the haptic port) in the device frame, saturated to the device's limits, rate-limited, plus
 /// the passivity controller's damping.
@@ -286,7 +322,7 @@ pub mod command_flags {
 #[cfg_attr(
     feature = "ipc",
     derive(ZeroCopySend),
-    type_name("manikin.WrenchCommand.v2")
+    type_name("manikin.WrenchCommand.v3")
 )]
 pub struct WrenchCommand {
     /// Sequence number, +1 per command of this session.
@@ -317,6 +353,8 @@ pub struct WrenchCommand {
     pub flags: u32,
     /// Reserved, zero.
     pub reserved: u32,
+    /// What the tick that made this command consumed (zero for the safe-stop command).
+    pub inputs: TickInputs,
 }
 
 impl WrenchCommand {
@@ -336,6 +374,16 @@ impl WrenchCommand {
             passivity_alpha: 0.0,
             flags,
             reserved: 0,
+            inputs: TickInputs {
+                now_ns: 0,
+                clock_ns: 0,
+                device_session: 0,
+                device_seq: 0,
+                mocap_session: 0,
+                mocap_seq: 0,
+                max_steps: 0,
+                flags: 0,
+            },
         }
     }
 }
@@ -664,8 +712,9 @@ mod tests {
         );
         assert_eq!(
             (size_of::<WrenchCommand>(), align_of::<WrenchCommand>()),
-            (184, 8)
+            (240, 8)
         );
+        assert_eq!((size_of::<TickInputs>(), align_of::<TickInputs>()), (56, 8));
         assert_eq!(
             (size_of::<PointState>(), align_of::<PointState>()),
             (192, 8)
@@ -703,13 +752,13 @@ mod tests {
             [
                 "manikin.MocapFrame.v1",
                 "manikin.DeviceState.v1",
-                "manikin.WrenchCommand.v2",
+                "manikin.WrenchCommand.v3",
                 "manikin.AvatarState.v1",
                 "manikin.Diagnostics.v2",
             ]
         );
         for n in names {
-            assert!(n.ends_with(".v1") || n.ends_with(".v2"), "{n}");
+            assert!(n.rsplit('.').next().is_some_and(|v| v.starts_with('v')), "{n}");
         }
     }
 

@@ -27,9 +27,19 @@ pub const MAX_PUBLISHERS: usize = 1;
 pub const MAX_SUBSCRIBERS: usize = 16;
 /// Nodes per service (live ones plus dead ones not yet cleaned).
 pub const MAX_NODES: usize = 32;
-/// Every reader keeps only the newest sample (`subscriber_max_buffer_size(1)` with safe overflow),
-/// so no reader can slow a writer.
+/// A latest-only reader (the service, watchers, viewers, tests) keeps only the newest sample
+/// (`buffer_size(1)` with safe overflow), so no reader can slow a writer.
 pub const SUBSCRIBER_BUFFER_SIZE: usize = 1;
+/// The largest buffer a subscriber may ask for (`subscriber_max_buffer_size`): the recorder's
+/// [`RECORDER_BUFFER_SIZE`]. iceoryx2 sizes every publisher's data segment for
+/// `MAX_SUBSCRIBERS × (this + SUBSCRIBER_MAX_BORROWED_SAMPLES)` samples (AvatarState: 16 × 1026 ×
+/// 5184 B = 85 MB of shared memory, mapped lazily), and refuses a subscriber asking for more.
+pub const SUBSCRIBER_MAX_BUFFER_SIZE: usize = 1024;
+/// The recorder's buffer per service: it loses nothing as long as it drains each service at
+/// least once per this many samples (1.02 s at 1 kHz). Overflow still drops the oldest sample
+/// (safe overflow: a stalled recorder never blocks the service); the recorder counts such losses
+/// from the seq gaps.
+pub const RECORDER_BUFFER_SIZE: usize = SUBSCRIBER_MAX_BUFFER_SIZE;
 /// No history: a late reader waits for the next sample.
 pub const HISTORY_SIZE: usize = 0;
 /// Samples a subscriber may hold at once.

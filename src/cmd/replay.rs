@@ -36,6 +36,12 @@ const DEFAULT_MOTION: &str = include_str!("../../tests/data/deepmimic/humanoid3d
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
+    /// Replay an MCAP recording of `manikin record` instead: its inputs through the service's
+    /// tick, every recorded WrenchCommand and AvatarState compared bit for bit (exit 0: identical;
+    /// 1: the first tick and field that differ; 2: a bad file, or one that cannot be replayed).
+    /// Only --report applies.
+    #[arg(long, value_name = "FILE.mcap")]
+    pub mcap: Option<PathBuf>,
     #[command(flatten)]
     pub manikin: ManikinArgs,
     /// Motion file: BVH (`.bvh`) or a DeepMimic clip (JSON). Default: the embedded walk clip.
@@ -283,6 +289,9 @@ struct PointStats {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    if let Some(path) = &a.mcap {
+        return super::replay_mcap::run(path, a.report.as_deref());
+    }
     let (rcfg, feas_cfg, fc) = read_config(&a)?;
     let units_s = a
         .units

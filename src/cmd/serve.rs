@@ -374,7 +374,20 @@ pub fn haptic_json(d: &shm_types::Diagnostics) -> serde_json::Value {
     })
 }
 
-pub fn run(a: Args) -> anyhow::Result<()> {
+/// What `serve` runs, built from its arguments: the controller at its initial state, the loop's
+/// settings and the device calibration. `manikin replay --mcap` builds the same from a
+/// recording's serve arguments, so its ticks start where the service's did.
+pub struct Configured {
+    /// The controller at its initial state.
+    pub controller: Controller,
+    /// The loop's settings (prefix, clocking, haptic port, mocap timing).
+    pub config: RunConfig,
+    /// The device frame's pose in the world (`--calibration`).
+    pub calibration: Isometry3<f64>,
+}
+
+/// Checks `serve`'s arguments and builds what it runs (bad values are bad input, exit 2).
+pub fn configure(a: &Args) -> anyhow::Result<Configured> {
     if let Some(d) = a.duration {
         if !(d.is_finite() && d > 0.0) {
             return Err(bad_input(format!(
@@ -409,7 +422,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         ..file
     };
     let controller = controller_with(&a.manikin, scene, &file, &origin)?;
-    let step_json = step_settings_json(controller.config());
     let pos = |x: f64| x.is_finite() && x > 0.0;
     if !(pos(a.max_force_rate)
         && pos(a.max_device_damping)
@@ -500,6 +512,20 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         mocap_timeout: Duration::from_secs_f64(a.mocap_timeout_ms * 1e-3),
         mocap_fade: Duration::from_secs_f64(a.mocap_fade_ms * 1e-3),
     };
+    Ok(Configured {
+        controller,
+        config,
+        calibration,
+    })
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let Configured {
+        controller,
+        config,
+        calibration,
+    } = configure(&a)?;
+    let step_json = step_settings_json(controller.config());
     shm_types::ipc::signal::install_termination_handler();
     let prepared = runloop::prepare(controller, config).map_err(|e| match e {
         runloop::RunError::Config(m) => bad_input(m),

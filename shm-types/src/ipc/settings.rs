@@ -83,7 +83,7 @@ pub fn open_or_create_pubsub<T: Debug + ZeroCopySend + Copy + 'static>(
         .publish_subscribe::<T>()
         .enable_safe_overflow(true)
         .history_size(topology::HISTORY_SIZE)
-        .subscriber_max_buffer_size(topology::SUBSCRIBER_BUFFER_SIZE)
+        .subscriber_max_buffer_size(topology::SUBSCRIBER_MAX_BUFFER_SIZE)
         .subscriber_max_borrowed_samples(topology::SUBSCRIBER_MAX_BORROWED_SAMPLES)
         .max_publishers(topology::MAX_PUBLISHERS)
         .max_subscribers(topology::MAX_SUBSCRIBERS)

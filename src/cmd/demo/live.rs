@@ -61,6 +61,22 @@ fn feed_mocap(
     }
 }
 
+/// Waits until `manikin record` has subscribed to every service (its file then has its header
+/// and channels on disk).
+fn wait_for_recorder(file: &Path, log: &Path) -> anyhow::Result<()> {
+    let end = monotonic_ns() + 10_000_000_000;
+    while monotonic_ns() < end {
+        if std::fs::metadata(file).is_ok_and(|m| m.len() > 0) {
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    anyhow::bail!(
+        "the recorder did not start within 10 s; see {}",
+        log.display()
+    )
+}
+
 /// Rate of the demo's mocap script, Hz.
 const MOCAP_HZ: f64 = 100.0;
 
@@ -132,6 +148,21 @@ pub(super) fn session(
     let mut children = Children::new(Duration::from_millis(300));
     let log_of = |name: &str| out.join(format!("{name}.log"));
     let stop_mocap = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    // The recorder first, so that session.mcap holds the service from its first tick and
+    // `manikin replay --mcap` reproduces it bit for bit. It is told the arguments that shape the
+    // tick (the summary's path is not one).
+    let session_mcap = out.join("session.mcap");
+    let record_args = vec![
+        s("record"),
+        s("--prefix"),
+        p.clone(),
+        s("--out"),
+        session_mcap.display().to_string(),
+        s("--serve-args"),
+        format!("--clock {} --wake {} --contacts", a.clock, a.wake),
+    ];
+    children.spawn("record", &record_args, &log_of("record"), Stdio::null())?;
+    wait_for_recorder(&session_mcap, &log_of("record"))?;
     children.spawn("serve", &serve_args, &log_of("serve"), Stdio::null())?;
     let mut diag = wait_for_service(&domain, Duration::from_secs(10), &log_of("serve"))?;
     if a.view {
@@ -271,6 +302,8 @@ pub(super) fn session(
     }
     let mocap_status = children.stop("mocap", Duration::ZERO, GRACE);
     let _ = children.stop("view", Duration::ZERO, GRACE);
+    // The recorder last: it has the service's safe-stop command.
+    let _ = children.stop("record", Duration::ZERO, GRACE);
     drop(children);
     // Every process of the instance has ended: leave nothing of it in /dev/shm or /tmp/iceoryx2
     // (iceoryx2 itself keeps the domain's management segment).

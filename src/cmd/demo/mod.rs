@@ -165,7 +165,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "push": push_section,
         "transparency": transparency_section,
         "exit_codes": { "serve": status(live.serve_status), "device-sim": status(live.device_status), "mocap": status(live.mocap_status) },
-        "files": ["report.json", "hand.csv", "hand_error.svg", "serve.json", "device.json", "device.csv", "port_energy.svg", "push.svg", "transparency.svg", "serve.log", "device-sim.log", "mocap.log"],
+        "files": ["report.json", "hand.csv", "hand_error.svg", "serve.json", "device.json", "device.csv", "port_energy.svg", "push.svg", "transparency.svg", "serve.log", "device-sim.log", "mocap.log", "session.mcap", "record.log"],
     });
     let mut report = report;
     // The paper's drilling figures (Fig. 7), from the same step run in-process, guides off and on.
