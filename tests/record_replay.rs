@@ -134,7 +134,10 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
     }
     for (topic, type_name) in RAW {
         let (enc, schema, _) = &topics[topic];
-        assert_eq!((enc.as_str(), schema.as_str()), ("manikin-repr-c", type_name));
+        assert_eq!(
+            (enc.as_str(), schema.as_str()),
+            ("manikin-repr-c", type_name)
+        );
         let view = topic.replace("/raw", "");
         let (enc, schema, schema_enc) = &topics[&view];
         assert_eq!(
@@ -224,7 +227,11 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
         std::fs::write(&truncated, &bytes[..cut]).unwrap();
         refused(
             &truncated,
-            if cut < 8 { "not an MCAP file" } else { "truncated" },
+            if cut < 8 {
+                "not an MCAP file"
+            } else {
+                "truncated"
+            },
         );
     }
     let corrupt = dir.join("corrupt.mcap");

@@ -14,8 +14,8 @@ use engine::step::{Controller, Feasibility, Target};
 use engine::wire::pose_to_wire;
 use shm_types::validate::{self, SequenceTracker};
 use shm_types::{
-    command_flags, point, point_flags, tick_input_flags, AvatarState, DeviceState, MocapFrame, Pose,
-    RejectCounts, TickInputs, WrenchCommand, MAX_CONTROL_POINTS, MAX_LINKS,
+    command_flags, point, point_flags, tick_input_flags, AvatarState, DeviceState, MocapFrame,
+    Pose, RejectCounts, TickInputs, WrenchCommand, MAX_CONTROL_POINTS, MAX_LINKS,
 };
 
 /// The manikin is larger than the wire types hold.

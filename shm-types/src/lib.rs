@@ -292,7 +292,11 @@ pub mod tick_input_flags {
 /// accepted them or not (a refused state still changes the tick's counters and flags).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-#[cfg_attr(feature = "ipc", derive(ZeroCopySend), type_name("manikin.TickInputs.v1"))]
+#[cfg_attr(
+    feature = "ipc",
+    derive(ZeroCopySend),
+    type_name("manikin.TickInputs.v1")
+)]
 pub struct TickInputs {
     /// The tick's `now` (`CLOCK_MONOTONIC` ns, read once at the wake-up): the time the inputs
     /// were accepted at, the command made at and the steps taken at.
@@ -758,7 +762,10 @@ mod tests {
             ]
         );
         for n in names {
-            assert!(n.rsplit('.').next().is_some_and(|v| v.starts_with('v')), "{n}");
+            assert!(
+                n.rsplit('.').next().is_some_and(|v| v.starts_with('v')),
+                "{n}"
+            );
         }
     }
 

@@ -46,7 +46,12 @@ pub struct Args {
     /// spaces), e.g. "--clock device --scene s.toml". Stored in the file, with the URDF, scene and
     /// config files they name, so that `replay --mcap` starts from the service's initial state.
     /// Default: serve's defaults.
-    #[arg(long, value_name = "ARGS", allow_hyphen_values = true, default_value = "")]
+    #[arg(
+        long,
+        value_name = "ARGS",
+        allow_hyphen_values = true,
+        default_value = ""
+    )]
     pub serve_args: String,
     /// Print nothing but the summary.
     #[arg(long)]

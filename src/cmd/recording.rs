@@ -20,8 +20,8 @@ use std::path::Path;
 
 use serde_json::{json, Value};
 use shm_types::{
-    topology, AvatarState, DeviceState, Diagnostics, MocapFrame, Pose, TrackedPoint,
-    WrenchCommand, MAX_LINKS, MAX_TRACKED_POINTS,
+    topology, AvatarState, DeviceState, Diagnostics, MocapFrame, Pose, TrackedPoint, WrenchCommand,
+    MAX_LINKS, MAX_TRACKED_POINTS,
 };
 
 use super::bad_input;
@@ -313,7 +313,12 @@ pub fn view_schema(s: Service) -> Value {
                 point_count: shm_types::point::NAMES.len() as u32,
                 ..AvatarState::default()
             };
-            for (i, p) in a.points.iter_mut().take(shm_types::point::NAMES.len()).enumerate() {
+            for (i, p) in a
+                .points
+                .iter_mut()
+                .take(shm_types::point::NAMES.len())
+                .enumerate()
+            {
                 p.point = i as u32;
             }
             avatar_json(&a)
@@ -434,7 +439,7 @@ impl Recording {
             &self.bytes,
             mcap::read::Options::ValidateChunkCrcs.into(),
         )
-            .map_err(|e| refuse(&self.path, format_args!("not a readable MCAP file: {e}")))?;
+        .map_err(|e| refuse(&self.path, format_args!("not a readable MCAP file: {e}")))?;
         let mut out = Vec::new();
         for (i, m) in stream.enumerate() {
             let m = m.map_err(|e| {
@@ -498,14 +503,26 @@ mod tests {
         use iceoryx2::prelude::ZeroCopySend;
         // SAFETY: `type_name` only returns the derive's literal.
         unsafe {
-            assert_eq!(MocapFrame::TYPE_NAME, <MocapFrame as ZeroCopySend>::type_name());
-            assert_eq!(DeviceState::TYPE_NAME, <DeviceState as ZeroCopySend>::type_name());
+            assert_eq!(
+                MocapFrame::TYPE_NAME,
+                <MocapFrame as ZeroCopySend>::type_name()
+            );
+            assert_eq!(
+                DeviceState::TYPE_NAME,
+                <DeviceState as ZeroCopySend>::type_name()
+            );
             assert_eq!(
                 WrenchCommand::TYPE_NAME,
                 <WrenchCommand as ZeroCopySend>::type_name()
             );
-            assert_eq!(AvatarState::TYPE_NAME, <AvatarState as ZeroCopySend>::type_name());
-            assert_eq!(Diagnostics::TYPE_NAME, <Diagnostics as ZeroCopySend>::type_name());
+            assert_eq!(
+                AvatarState::TYPE_NAME,
+                <AvatarState as ZeroCopySend>::type_name()
+            );
+            assert_eq!(
+                Diagnostics::TYPE_NAME,
+                <Diagnostics as ZeroCopySend>::type_name()
+            );
         }
     }
 
@@ -519,7 +536,10 @@ mod tests {
         a.links[2].position_m[1] = -0.0;
         a.points[0].energy_j = f64::from_bits(0x7ff8_0000_0000_0123);
         let bytes = to_raw(&a).to_vec();
-        assert_eq!(bytes.len(), core::mem::offset_of!(AvatarState, links) + 3 * 56);
+        assert_eq!(
+            bytes.len(),
+            core::mem::offset_of!(AvatarState, links) + 3 * 56
+        );
         let b: AvatarState = from_raw(&bytes).unwrap();
         assert_eq!(to_raw(&b), &bytes[..]);
         assert_eq!(b.links[2].position_m[1].to_bits(), (-0.0f64).to_bits());

@@ -192,7 +192,11 @@ fn first_difference(
 
 /// The recorded serve arguments, with the attached files written to `dir` and named instead of
 /// the paths the service read (so the replay does not depend on files that may have changed).
-fn serve_args(rec: &Recording, dir: &Path, notes: &mut Vec<String>) -> anyhow::Result<super::serve::Args> {
+fn serve_args(
+    rec: &Recording,
+    dir: &Path,
+    notes: &mut Vec<String>,
+) -> anyhow::Result<super::serve::Args> {
     let meta = rec.metadata(recording::METADATA_NAME)?.ok_or_else(|| {
         bad_input(format!(
             "{}: no {:?} metadata: not a recording of `manikin record`",
@@ -323,7 +327,12 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
         timeout_ns: configured.config.mocap_timeout.as_nanos() as u64,
         fade_ns: configured.config.mocap_fade.as_nanos() as u64,
     };
-    let mut tick = Tick::new(configured.controller, configured.config.haptic, timing, session)?;
+    let mut tick = Tick::new(
+        configured.controller,
+        configured.config.haptic,
+        timing,
+        session,
+    )?;
     if configured.config.clock == service::runloop::ClockMode::Device {
         tick.set_clock_reanchor_ns(
             configured
@@ -382,9 +391,13 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
         };
         report.ticks += 1;
         report.commands_compared += 1;
-        if let Some(d) =
-            first_difference("WrenchCommand", c.seq, c.seq, command_fields(c), command_fields(&made))
-        {
+        if let Some(d) = first_difference(
+            "WrenchCommand",
+            c.seq,
+            c.seq,
+            command_fields(c),
+            command_fields(&made),
+        ) {
             report.first_difference = Some(d);
             break;
         }
@@ -419,7 +432,10 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
         }
     }
     report.replay_s = started.elapsed().as_secs_f64();
-    if let (Some(a), Some(b)) = (commands.first(), commands.iter().rev().find(|c| c.inputs.now_ns > 0)) {
+    if let (Some(a), Some(b)) = (
+        commands.first(),
+        commands.iter().rev().find(|c| c.inputs.now_ns > 0),
+    ) {
         report.recorded_s = b.inputs.now_ns.saturating_sub(a.inputs.now_ns) as f64 * 1e-9;
     }
     report.verdict = if report.first_difference.is_some() {
