@@ -346,8 +346,7 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
     let started = std::time::Instant::now();
     let mut next_avatar = 0usize;
     let mut avatar = Box::<AvatarState>::default();
-    let mut expected_seq = 1u64;
-    for c in &commands {
+    for (expected_seq, c) in (1u64..).zip(commands.iter()) {
         if c.seq != expected_seq {
             report.reason = Some(format!(
                 "the recorder lost commands {expected_seq}..{} of session {session}: their ticks' \
@@ -357,7 +356,6 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
             ));
             break;
         }
-        expected_seq += 1;
         let made = if c.flags & command_flags::SAFE_STOP != 0 {
             tick.safe_stop()
         } else {
