@@ -86,7 +86,7 @@ fn quick_bench_writes_its_report() {
         assert_eq!(number(&report, &format!("step.{i}.contacts")), *c as f64);
     }
     let floors = report["ipc"]["floor"].as_array().unwrap();
-    assert_eq!(floors.len(), 3);
+    assert_eq!(floors.len(), 4);
     for f in floors {
         for k in ["p50", "p99", "p999", "max"] {
             number(f, &format!("round_trip_us.{k}"));
@@ -94,7 +94,7 @@ fn quick_bench_writes_its_report() {
     }
     let trips = report["ipc"]["round_trip"].as_array().unwrap();
     let wakes: Vec<&str> = trips.iter().map(|t| t["wake"].as_str().unwrap()).collect();
-    assert_eq!(wakes, ["block", "poll", "spin-window"]);
+    assert_eq!(wakes, ["block", "poll", "spin-window", "hybrid"]);
     for t in trips {
         for k in ["p50", "p99", "p999", "max"] {
             number(t, &format!("round_trip_us.{k}"));
@@ -102,7 +102,9 @@ fn quick_bench_writes_its_report() {
         number(t, "service_cpu_share");
         number(t, "service_cpu_share_outside_steps");
         number(t, "ratio_p50_vs_poll_floor");
-        number(t, "ratio_minus_tick_vs_poll_floor");
+        number(t, "minus_raw_p50_us");
+        number(t, "ratio_p99_vs_raw_p99");
+        number(t, "raw_round_trip_us.p50");
     }
     for part in ["bare", "service"] {
         let runs = report["jitter"][part].as_array().unwrap();
@@ -123,13 +125,21 @@ fn quick_bench_writes_its_report() {
     assert!(report["scaling"]["dof"].as_array().unwrap().len() >= 5);
     number(&report, "memory.service_rss_max_growth_kb");
     number(&report, "memory.service_loop_allocations_total");
+    let zw = report["zwidth"]["rows"].as_array().unwrap();
+    let delays: Vec<f64> = zw.iter().map(|r| number(r, "delay_ms")).collect();
+    assert_eq!(delays, [0.0, 1.0, 2.0, 5.0]);
+    for r in zw {
+        number(r, "free_air_damping_n_s_per_m");
+        number(r, "controller_off.stiffness_n_per_m");
+        number(r, "controller_on.stiffness_n_per_m");
+    }
     for g in report["goals"].as_array().unwrap() {
         number(g, "measured");
         assert!(g["met"].is_boolean());
     }
     let md = std::fs::read_to_string(dir.join("bench.md")).unwrap();
     assert!(
-        md.contains("| contacts |") && md.contains("**Goals**"),
+        md.contains("| contacts |") && md.contains("**Goals**") && md.contains("**Z-width**"),
         "{md}"
     );
 

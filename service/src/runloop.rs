@@ -5,7 +5,8 @@
 //! sleep to just before the deadline and spin the rest; a tick that ends after the next deadline
 //! counts the deadlines it missed as overruns and the schedule skips them (no catch-up burst).
 //! `Device`: each DeviceState is answered at once; the wake-up is blocking on the driver's iceoryx2
-//! event, busy-polling, or blocking with a spin window around the next expected sample. A state
+//! event, busy-polling, blocking with a spin window around the next expected sample, or the
+//! hybrid (sleep on the clock to just before the expected sample, then busy-poll). A state
 //! earlier than half its declared period after the last answered one waits to its allowed time
 //! (`tick::RateGate`: counted; the newest state then is answered), so a flood never makes the
 //! loop spin.
@@ -65,6 +66,12 @@ pub enum WakeStrategy {
     /// Device: block until `spin_us` before the next expected sample, busy-poll until `spin_us`
     /// after it, then block again. Timer: as `Block`.
     SpinWindow,
+    /// Device: sleep on the clock (not on the event) until `spin_us` before the next expected
+    /// sample (the last one's timestamp plus its declared `period_ns`), then busy-poll until it
+    /// comes, at most half a period past the expected time, then block on the event. The sample
+    /// is taken by a poll, as in `Poll`, while the CPU is spent only from shortly before it is
+    /// due. Timer: as `Block`.
+    Hybrid,
 }
 
 /// Settings of a run.
@@ -470,6 +477,7 @@ impl<C: Clock> Loop<C> {
                 WakeStrategy::Block => wake_mode::BLOCK,
                 WakeStrategy::Poll => wake_mode::POLL,
                 WakeStrategy::SpinWindow => wake_mode::SPIN_WINDOW,
+                WakeStrategy::Hybrid => wake_mode::HYBRID,
             },
             rate_hz: self.config.rate_hz,
             tick_rate_hz,
@@ -540,7 +548,7 @@ impl<C: Clock> Loop<C> {
         while !self.should_stop(end_ns) {
             let woke = match self.config.wake {
                 WakeStrategy::Poll => spin_until_ns(deadline),
-                WakeStrategy::Block | WakeStrategy::SpinWindow => {
+                WakeStrategy::Block | WakeStrategy::SpinWindow | WakeStrategy::Hybrid => {
                     sleep_until_ns(deadline.saturating_sub(spin_ns));
                     spin_until_ns(deadline)
                 }
@@ -575,7 +583,8 @@ impl<C: Clock> Loop<C> {
         // A device silent for longer than its states may be old re-anchors the manikin's clock.
         self.tick.set_clock_reanchor_ns(stale_ns);
         let idle = Duration::from_millis(50);
-        let mut expected_ns: Option<u64> = None;
+        // The next state's expected time and the device's period, ns.
+        let mut expected_ns: Option<(u64, u64)> = None;
         while !self.should_stop(end_ns) {
             match self.config.wake {
                 WakeStrategy::Block => self.wait_event(idle),
@@ -586,7 +595,7 @@ impl<C: Clock> Loop<C> {
                     }
                 }
                 WakeStrategy::SpinWindow => match expected_ns {
-                    Some(expected) => {
+                    Some((expected, _)) => {
                         let now = self.clock.now_ns();
                         let open = expected.saturating_sub(spin_ns);
                         if now < open && !self.ports.device_pending() {
@@ -594,6 +603,23 @@ impl<C: Clock> Loop<C> {
                         }
                         let close = expected + spin_ns;
                         while !self.ports.device_pending() && self.clock.now_ns() < close {
+                            core::hint::spin_loop();
+                        }
+                        if !self.ports.device_pending() {
+                            self.wait_event(idle);
+                        }
+                    }
+                    None => self.wait_event(idle),
+                },
+                WakeStrategy::Hybrid => match expected_ns {
+                    Some((expected, period)) => {
+                        let now = self.clock.now_ns();
+                        let open = expected.saturating_sub(spin_ns);
+                        if now < open && !self.ports.device_pending() {
+                            sleep_until_ns(open.min(now + idle.as_nanos() as u64));
+                        }
+                        let give_up = expected + period / 2;
+                        while !self.ports.device_pending() && self.clock.now_ns() < give_up {
                             core::hint::spin_loop();
                         }
                         if !self.ports.device_pending() {
@@ -630,7 +656,8 @@ impl<C: Clock> Loop<C> {
                     self.gate.pass(t);
                     if accepted {
                         self.record_lateness(woke.saturating_sub(s.timestamp_ns), s.period_ns);
-                        expected_ns = Some(s.timestamp_ns + s.period_ns);
+                        let period = s.period_ns.clamp(MIN_DEVICE_PERIOD_NS, stale_ns);
+                        expected_ns = Some((s.timestamp_ns + period, period));
                     }
                     self.take_mocap(woke);
                     // One step per ms of the device's time, whatever its rate: a 4 kHz device

@@ -544,6 +544,8 @@ pub mod wake_mode {
     pub const POLL: u32 = 1;
     /// Block, then busy-poll in a window around the expected arrival.
     pub const SPIN_WINDOW: u32 = 2;
+    /// Sleep on the clock to just before the expected arrival, then busy-poll.
+    pub const HYBRID: u32 = 3;
 }
 
 /// Health of the running service, published at 10 Hz.

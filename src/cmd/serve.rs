@@ -34,6 +34,9 @@ pub enum Wake {
     Poll,
     /// Device: block, then busy-poll ±--spin-us around the next expected sample.
     SpinWindow,
+    /// Device: sleep to --spin-us before the next expected sample (the device's declared
+    /// period after the last), then busy-poll until it comes (at most half a period late).
+    Hybrid,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -487,6 +490,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             Wake::Block => WakeStrategy::Block,
             Wake::Poll => WakeStrategy::Poll,
             Wake::SpinWindow => WakeStrategy::SpinWindow,
+            Wake::Hybrid => WakeStrategy::Hybrid,
         },
         rate_hz: a.rate_hz,
         spin_us: a.spin_us,

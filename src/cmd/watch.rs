@@ -39,7 +39,7 @@ pub fn diagnostics_json(d: &Diagnostics) -> Value {
         "seq": d.seq,
         "timestamp_ns": d.timestamp_ns,
         "clock": if d.clock == clock_mode::DEVICE { "device" } else { "timer" },
-        "wake": match d.wake { wake_mode::POLL => "poll", wake_mode::SPIN_WINDOW => "spin-window", _ => "block" },
+        "wake": match d.wake { wake_mode::POLL => "poll", wake_mode::SPIN_WINDOW => "spin-window", wake_mode::HYBRID => "hybrid", _ => "block" },
         "rate_hz": d.rate_hz,
         "tick_rate_hz": d.tick_rate_hz,
         "ticks": d.ticks,

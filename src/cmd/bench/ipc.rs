@@ -119,7 +119,7 @@ pub(super) fn role_pong(prefix: &str, mode: PongMode) -> anyhow::Result<()> {
     let notifier = d.notifier(&node, PONG)?;
     let mut last_rx = monotonic_ns();
     loop {
-        if mode == PongMode::Event {
+        if mode.pong_blocks() {
             listener
                 .timed_wait(|_| {}, Duration::from_millis(100))
                 .map_err(|e| anyhow!("wait: {e:?}"))?;
@@ -240,9 +240,14 @@ pub(super) fn ping_pong_chunk(
 /// The raw ping-pong in every mode. The modes take turns in chunks of a second (a fresh pong
 /// process each), so that a burst of load from other processes falls on every mode alike.
 pub(super) fn ping_pong(root: &str, out: &Path, secs: f64) -> anyhow::Result<Vec<Floor>> {
-    let modes = [PongMode::Poll, PongMode::PollNotify, PongMode::Event];
-    let mut hists = [hist()?, hist()?, hist()?];
-    let mut missed = [0u64; 3];
+    let modes = [
+        PongMode::Poll,
+        PongMode::PollNotify,
+        PongMode::Event,
+        PongMode::EventPong,
+    ];
+    let mut hists = [hist()?, hist()?, hist()?, hist()?];
+    let mut missed = [0u64; 4];
     let chunk = secs.min(1.0);
     let rounds = (secs / chunk).ceil() as usize;
     for _ in 0..rounds {
@@ -270,16 +275,35 @@ pub(super) fn ping_pong(root: &str, out: &Path, secs: f64) -> anyhow::Result<Vec
     Ok(floors)
 }
 
+/// The raw ping-pong whose wake-ups match `serve --wake wake` answering `device-sim --wait-reply
+/// poll` (the device busy-polls for the reply and notifies after each state): `block` waits on the
+/// event like `event-pong`'s pong; `poll` busy-polls like `poll-notify`'s; `spin-window` and
+/// `hybrid` take the sample by busy-polling when it comes in their window, as `poll-notify`.
+pub(super) fn raw_mode_of(wake: &str) -> PongMode {
+    match wake {
+        "block" => PongMode::EventPong,
+        _ => PongMode::PollNotify,
+    }
+}
+
 /// The device → service → device round trip with `--wake wake` for `secs`, against the raw
-/// floors' p50 (µs); the service's memory over the run goes to `runs`.
+/// floors of the same run (`floors`: the round trip minus the raw one of the same wake-up, and the
+/// p99s' ratio); the service's memory over the run goes to `runs`.
 pub(super) fn round_trip(
     root: &str,
     out: &Path,
     wake: &'static str,
     secs: f64,
-    (poll_floor, event_floor): (f64, f64),
+    floors: &[Floor],
     runs: &mut Vec<MemoryRun>,
 ) -> anyhow::Result<RoundTrip> {
+    let raw_mode = raw_mode_of(wake).name();
+    let raw = floors
+        .iter()
+        .find(|f| f.mode == raw_mode)
+        .map(|f| f.round_trip_us)
+        .unwrap_or_default();
+    let poll_floor = floors.first().map_or(0.0, |f| f.round_trip_us.p50);
     let inst = Instance::new(root, &format!("r{}", wake.replace('-', "")));
     let serve_json = out.join(format!("rt-{wake}-serve.json"));
     let device_json = out.join(format!("rt-{wake}-device.json"));
@@ -350,7 +374,7 @@ pub(super) fn round_trip(
         port_allocations: serve.port_allocations_since_start,
     });
     let p50 = device.round_trip_us.map_or(0.0, |p| p.p50);
-    let minus = (p50 - tick_p50).max(0.0);
+    let p99 = device.round_trip_us.map_or(0.0, |p| p.p99);
     Ok(RoundTrip {
         wake,
         round_trip_us: device.round_trip_us,
@@ -362,9 +386,10 @@ pub(super) fn round_trip(
         service_allocations_since_start: serve.allocations_since_start,
         service_port_allocations_since_start: serve.port_allocations_since_start,
         service_ticks: serve.ticks,
-        minus_tick_p50_us: minus,
+        raw_mode,
+        raw_round_trip_us: raw,
+        minus_raw_p50_us: p50 - raw.p50,
+        ratio_p99_vs_raw_p99: ratio(p99, raw.p99),
         ratio_p50_vs_poll_floor: ratio(p50, poll_floor),
-        ratio_p50_vs_event_floor: ratio(p50, event_floor),
-        ratio_minus_tick_vs_poll_floor: ratio(minus, poll_floor),
     })
 }

@@ -9,7 +9,9 @@
 //! 3. lateness of the 1 kHz loop: a bare sleep-then-spin loop doing nothing, then the service in
 //!    `--clock timer` with device-sim, mocap and a 60 Hz viewer attached, unpinned and pinned;
 //! 4. step cost against degrees of freedom and contacts, with the fitted exponent;
-//! 5. allocations after start-up and the service's resident memory over each run.
+//! 5. allocations after start-up and the service's resident memory over each run;
+//! 6. the haptic port's Z-width: free-air felt damping and the stiffest passive wall with 0, 1, 2
+//!    and 5 ms of device delay, passivity controller off and on (in-process, deterministic).
 //!
 //! Writes `DIR/bench.json` and `DIR/bench.md`. The processes are this same binary; hidden `--role`
 //! values are the helpers (the pong side of the ping-pong, and N steps for callgrind). Every run uses
@@ -20,6 +22,7 @@ mod jitter;
 mod report;
 mod step;
 mod system;
+mod zwidth;
 
 use std::io::Write as _;
 use std::path::PathBuf;
@@ -34,7 +37,7 @@ use super::common::Children;
 use ipc::{ping_pong, role_pong, round_trip};
 use jitter::{bare_loop, service_jitter};
 use report::{
-    machine_summary, markdown, p50_or_zero, ContactRow, DofRow, Goal, Ipc, Jitter, Memory,
+    machine_summary, markdown, ContactRow, DofRow, Goal, Ipc, Jitter, Memory,
     Percentiles, Report, Scaling,
 };
 use step::{
@@ -59,8 +62,11 @@ pub enum PongMode {
     Poll,
     /// Busy-poll, but notify an event after each sample (as DeviceLink and the service do).
     PollNotify,
-    /// Block on an iceoryx2 event.
+    /// Both sides block on an iceoryx2 event.
     Event,
+    /// The pong side blocks on the event, the ping side busy-polls (as `serve --wake block`
+    /// answering `device-sim --wait-reply poll`).
+    EventPong,
 }
 
 impl PongMode {
@@ -69,7 +75,13 @@ impl PongMode {
             PongMode::Poll => "poll",
             PongMode::PollNotify => "poll-notify",
             PongMode::Event => "event",
+            PongMode::EventPong => "event-pong",
         }
+    }
+
+    /// Whether the pong side blocks on the event.
+    fn pong_blocks(self) -> bool {
+        matches!(self, PongMode::Event | PongMode::EventPong)
     }
 }
 
@@ -242,7 +254,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut step_p50_16 = 0.0;
     for contacts in [0usize, 16, 64] {
         progress(&format!(
-            "1/5 step cost, {contacts} contacts, {} steps",
+            "1/6 step cost, {contacts} contacts, {} steps",
             plan.step_samples
         ));
         let (mut c, margin) = default_controller(contacts)?;
@@ -254,7 +266,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let count = valgrind && (!plan.quick || contacts == 0);
         if count {
             progress(&format!(
-                "1/5 callgrind, {contacts} contacts, {} steps",
+                "1/6 callgrind, {contacts} contacts, {} steps",
                 plan.callgrind_steps
             ));
             row.instructions_per_step =
@@ -271,20 +283,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
 
     // 2. IPC floor and round trips.
     progress(&format!(
-        "2/5 raw iceoryx2 ping-pong, poll / poll-notify / event in turns, {:.0} s each",
+        "2/6 raw iceoryx2 ping-pong, poll / poll-notify / event in turns, {:.0} s each",
         plan.floor_s
     ));
     let floors = ping_pong(&a.prefix, &work, plan.floor_s)?;
-    let floor_poll = floors[0].round_trip_us.p50;
-    let floor_event = floors[2].round_trip_us.p50;
     let mut memory_runs = Vec::new();
     let mut trips = Vec::new();
-    for wake in ["block", "poll", "spin-window"] {
+    for wake in ["block", "poll", "spin-window", "hybrid"] {
         if client::signal::termination_requested() {
             anyhow::bail!("interrupted");
         }
         progress(&format!(
-            "2/5 device round trip, --wake {wake}, {:.0} s",
+            "2/6 device round trip, --wake {wake}, {:.0} s",
             plan.round_trip_s
         ));
         trips.push(round_trip(
@@ -292,7 +302,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             &work,
             wake,
             plan.round_trip_s,
-            (floor_poll, floor_event),
+            &floors,
             &mut memory_runs,
         )?);
     }
@@ -306,13 +316,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         let tag = if pinned { "pinned" } else { "unpinned" };
         progress(&format!(
-            "3/5 bare 1 kHz loop, {tag}, {:.0} s",
+            "3/6 bare 1 kHz loop, {tag}, {:.0} s",
             plan.jitter_s
         ));
         let cpu = (pinned && cpu_count() >= 2).then_some(1);
         let b = bare_loop(plan.jitter_s, cpu)?;
         progress(&format!(
-            "3/5 service --clock timer with device-sim, mocap and a 60 Hz viewer, {tag}, {:.0} s",
+            "3/6 service --clock timer with device-sim, mocap and a 60 Hz viewer, {tag}, {:.0} s",
             plan.jitter_s
         ));
         let v = service_jitter(
@@ -334,7 +344,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let mut c = synthetic_controller(branches, depth)?;
         let dof = c.model().nv;
         progress(&format!(
-            "4/5 scaling, {dof} dof, {} steps",
+            "4/6 scaling, {dof} dof, {} steps",
             plan.scaling_samples
         ));
         let st = time_steps(&mut c, plan.scaling_samples)?;
@@ -348,7 +358,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     for contacts in [8usize, 32] {
         progress(&format!(
-            "4/5 scaling, {contacts} contacts, {} steps",
+            "4/6 scaling, {contacts} contacts, {} steps",
             plan.scaling_samples.max(1000)
         ));
         let (mut c, margin) = default_controller(contacts)?;
@@ -394,6 +404,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         note: "loop allocations: the service's loop thread after start-up, outside iceoryx2 calls; iceoryx2 allocations are counted apart. RSS sampled from /proc/PID/statm.",
     };
 
+    // 6. Z-width.
+    progress("6/6 Z-width: free air and the stiffest passive wall, 0/1/2/5 ms, controller off/on");
+    let zwidth = zwidth::zwidth(
+        &crate::cmd::common::ManikinArgs::embedded(),
+        if plan.quick { 5 } else { 8 },
+    )?;
+
     // Goals.
     let mut goals = vec![Goal::new(
         "step p50 with 16 contacts".into(),
@@ -405,19 +422,31 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     for t in &trips {
         goals.push(Goal::new(
             format!(
-                "round trip − tick, --wake {}, vs raw busy-poll floor",
-                t.wake
+                "round trip − raw {} round trip, p50, --wake {}",
+                t.raw_mode, t.wake
             ),
-            t.ratio_minus_tick_vs_poll_floor,
-            2.0,
-            "×",
+            t.minus_raw_p50_us,
+            5.0,
+            "µs",
             format!(
-                "p50 {:.1} µs − tick {:.1} µs against the floor's {:.2} µs",
+                "p50 {:.1} µs against the raw {:.1} µs (same run)",
                 t.p50(),
-                p50_or_zero(t.service_tick_us),
-                floor_poll
+                t.raw_round_trip_us.p50
             ),
         ));
+        if t.wake == "block" {
+            goals.push(Goal::new(
+                format!("round trip p99 vs raw {} p99, --wake block", t.raw_mode),
+                t.ratio_p99_vs_raw_p99,
+                2.0,
+                "×",
+                format!(
+                    "p99 {:.1} µs against the raw {:.1} µs",
+                    t.round_trip_us.map_or(0.0, |p| p.p99),
+                    t.raw_round_trip_us.p99
+                ),
+            ));
+        }
         goals.push(Goal::new(
             format!("service CPU outside its steps, --wake {}", t.wake),
             t.service_cpu_share_outside_steps,
@@ -468,6 +497,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         },
         scaling,
         memory,
+        zwidth,
         goals,
         valgrind,
     };

@@ -10,6 +10,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use super::system::cpu_count;
+use super::zwidth::{StiffestWall, ZWidth};
 
 /// `bench.json`.
 #[derive(Serialize, Debug)]
@@ -23,6 +24,8 @@ pub(super) struct Report {
     pub jitter: Jitter,
     pub scaling: Scaling,
     pub memory: Memory,
+    /// The haptic port's Z-width (in-process, deterministic).
+    pub zwidth: ZWidth,
     pub goals: Vec<Goal>,
     pub valgrind: bool,
 }
@@ -125,10 +128,15 @@ pub(super) struct RoundTrip {
     pub service_allocations_since_start: Option<u64>,
     pub service_port_allocations_since_start: Option<u64>,
     pub service_ticks: Option<u64>,
-    pub minus_tick_p50_us: f64,
+    /// The raw ping-pong of the same wake-up (see `ipc::raw_mode_of`), measured in the same run.
+    pub raw_mode: &'static str,
+    pub raw_round_trip_us: Percentiles,
+    /// Round trip p50 minus the raw one's, µs: what the service adds (its command, the port's
+    /// shaping, the publish) to the bare exchange.
+    pub minus_raw_p50_us: f64,
+    /// Round trip p99 over the raw one's.
+    pub ratio_p99_vs_raw_p99: f64,
     pub ratio_p50_vs_poll_floor: f64,
-    pub ratio_p50_vs_event_floor: f64,
-    pub ratio_minus_tick_vs_poll_floor: f64,
 }
 
 impl RoundTrip {
@@ -410,11 +418,12 @@ pub(super) fn markdown(r: &Report) -> String {
         let h = t.round_trip_us;
         let _ = writeln!(
             m,
-            "| device→service→device, --wake {} (tick p50 {} µs; minus tick {} = {}× floor) | {} | {} | {} | {} | {} | {:.0}% ({:.0}%) |",
+            "| device→service→device, --wake {} (tick p50 {} µs; p50 − raw {} = {} µs, p99 {}× raw) | {} | {} | {} | {} | {} | {:.0}% ({:.0}%) |",
             t.wake,
             f2(t.service_tick_us.map(|p| p.p50)),
-            f2(t.minus_tick_p50_us),
-            f2(t.ratio_minus_tick_vs_poll_floor),
+            t.raw_mode,
+            f2(t.minus_raw_p50_us),
+            f2(t.ratio_p99_vs_raw_p99),
             f2(h.map(|h| h.p50)),
             f2(h.map(|h| h.p99)),
             f2(h.map(|h| h.p999)),
@@ -511,6 +520,7 @@ pub(super) fn markdown(r: &Report) -> String {
             count(x.port_allocations),
         );
     }
+    zwidth_markdown(&mut m, &r.zwidth);
     let _ = writeln!(m, "\n**Goals**\n");
     let _ = writeln!(m, "| goal | measured | limit | met |");
     let _ = writeln!(m, "|---|---:|---:|:---:|");
@@ -531,4 +541,45 @@ pub(super) fn markdown(r: &Report) -> String {
         );
     }
     m
+}
+
+/// A stiffest wall's cell: K_c, and why the next stiffer one failed.
+fn wall_cell(w: &StiffestWall) -> String {
+    match &w.above {
+        None => format!("≥ {:.0}", w.stiffness_n_per_m),
+        Some(_) if w.stiffness_n_per_m <= 0.0 => format!("none ({})", w.above_fails_by),
+        Some(a) => format!(
+            "{:.0} ({} at {:.0})",
+            w.stiffness_n_per_m, w.above_fails_by, a.stiffness_n_per_m
+        ),
+    }
+}
+
+/// The Z-width table.
+fn zwidth_markdown(m: &mut String, z: &ZWidth) {
+    let _ = writeln!(
+        m,
+        "\n**Z-width** of the haptic port (in-process: the service's tick, {}; wall: K_c at the hand, B_c {:.0} N·s/m; default K_c {:.0} N/m)\n",
+        z.operator, z.coupling_damping_n_s_per_m, z.default_stiffness_n_per_m
+    );
+    let _ = writeln!(
+        m,
+        "| device delay | free-air felt damping N·s/m (max force N) | stiffest wall, controller off, N/m (fails by, at N/m) | controller on, N/m | on / off | min E at K_max off / on, J |"
+    );
+    let _ = writeln!(m, "|---:|---:|---:|---:|---:|---:|");
+    for r in &z.rows {
+        let _ = writeln!(
+            m,
+            "| {} ms | {} ({}) | {} | {} | {} | {:.4} / {:.4} |",
+            r.delay_ms,
+            f2(r.free_air_damping_n_s_per_m),
+            f2(r.free_air_max_force_n),
+            wall_cell(&r.controller_off),
+            wall_cell(&r.controller_on),
+            f2(r.ratio_on_vs_off),
+            r.controller_off.at.min_energy_j,
+            r.controller_on.at.min_energy_j,
+        );
+    }
+    let _ = writeln!(m, "\nCriterion: {}. {}", z.criterion, z.literature);
 }

@@ -112,9 +112,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             a.clock
         )));
     }
-    if !["block", "poll", "spin-window"].contains(&a.wake.as_str()) {
+    if !["block", "poll", "spin-window", "hybrid"].contains(&a.wake.as_str()) {
         return Err(bad_input(format!(
-            "--wake {:?}: expected block, poll or spin-window",
+            "--wake {:?}: expected block, poll, spin-window or hybrid",
             a.wake
         )));
     }
