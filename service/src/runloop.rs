@@ -66,9 +66,10 @@ pub enum WakeStrategy {
     /// Device: block until `spin_us` before the next expected sample, busy-poll until `spin_us`
     /// after it, then block again. Timer: as `Block`.
     SpinWindow,
-    /// Device: sleep on the clock (not on the event) until `spin_us` before the next expected
-    /// sample (the last one's timestamp plus its declared `period_ns`), then busy-poll until it
-    /// comes, at most half a period past the expected time, then block on the event. The sample
+    /// Device: sleep on the clock (not on the event; timer slack 1 ns) until `spin_us` plus the
+    /// sleeps' average overshoot before the next expected sample (the last one's timestamp plus
+    /// its declared `period_ns`), then busy-poll until it comes, at most half a period past the
+    /// expected time, then block on the event. The sample
     /// is taken by a poll, as in `Poll`, while the CPU is spent only from shortly before it is
     /// due. Timer: as `Block`.
     Hybrid,
@@ -585,6 +586,14 @@ impl<C: Clock> Loop<C> {
         let idle = Duration::from_millis(50);
         // The next state's expected time and the device's period, ns.
         let mut expected_ns: Option<(u64, u64)> = None;
+        // The hybrid's estimate of how late a sleep on the clock wakes, ns.
+        let mut oversleep_ns = 0u64;
+        if self.config.wake == WakeStrategy::Hybrid {
+            // The hybrid sleeps on the clock: the kernel's default 50 µs timer slack would make
+            // each sleep that much later (the loop thread only).
+            // SAFETY: PR_SET_TIMERSLACK takes an integer argument and touches no memory.
+            unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
+        }
         while !self.should_stop(end_ns) {
             match self.config.wake {
                 WakeStrategy::Block => self.wait_event(idle),
@@ -614,9 +623,15 @@ impl<C: Clock> Loop<C> {
                 WakeStrategy::Hybrid => match expected_ns {
                     Some((expected, period)) => {
                         let now = self.clock.now_ns();
-                        let open = expected.saturating_sub(spin_ns);
+                        // Wake `spin_us` plus the sleep's usual overshoot before the sample.
+                        let lead = (spin_ns + oversleep_ns).min(period / 2);
+                        let open = expected.saturating_sub(lead);
                         if now < open && !self.ports.device_pending() {
-                            sleep_until_ns(open.min(now + idle.as_nanos() as u64));
+                            let until = open.min(now + idle.as_nanos() as u64);
+                            sleep_until_ns(until);
+                            let late = self.clock.now_ns().saturating_sub(until);
+                            // An average over about 16 sleeps (ns).
+                            oversleep_ns = oversleep_ns - oversleep_ns / 16 + late / 16;
                         }
                         let give_up = expected + period / 2;
                         while !self.ports.device_pending() && self.clock.now_ns() < give_up {

@@ -37,8 +37,8 @@ use super::common::Children;
 use ipc::{ping_pong, role_pong, round_trip};
 use jitter::{bare_loop, service_jitter};
 use report::{
-    machine_summary, markdown, ContactRow, DofRow, Goal, Ipc, Jitter, Memory,
-    Percentiles, Report, Scaling,
+    machine_summary, markdown, ContactRow, DofRow, Goal, Ipc, Jitter, Memory, Percentiles, Report,
+    Scaling,
 };
 use step::{
     default_controller, have_valgrind, instructions_per_step, loglog_slope, role_steps, step_cost,

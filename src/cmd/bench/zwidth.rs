@@ -144,13 +144,14 @@ pub(super) struct ZWidth {
 }
 
 /// The literature the table is read against, as the README states it.
-const LITERATURE: &str = "Colgate and Brown (1994) define the Z-width as the dynamic range of impedances \
+const LITERATURE: &str =
+    "Colgate and Brown (1994) define the Z-width as the dynamic range of impedances \
 a display renders passively, with the sampled wall's condition b > KT/2 + |B| (b the device's \
 physical damping, T the sample period, K and B the virtual wall's); Hannaford and Ryu (2002) show \
 the time-domain passivity observer and controller stabilising walls that are active without it. \
 Their exact experimental figures were not found through this project's search tool and are not \
-quoted; the comparison is with the form of their results (the passive stiffness falls with delay, \
-the controller raises it).";
+quoted; the comparison is with the form of their results: the passive stiffness falls as delay \
+grows, and the observer and controller extend the walls rendered.";
 
 /// The run's manikin and port, with the hand's coupling at `k` N/m and a wall in the scene
 /// (`wall`), or none.
@@ -455,8 +456,18 @@ mod tests {
         // The default coupling renders its wall without delay, and the run is a real push.
         assert!(k(&off0) >= K_HAND, "{off0:?}");
         assert!(off0.at.force_mean_n > PUSHING_N, "{off0:?}");
-        assert!(k(&off5) < k(&off0), "5 ms: {} N/m, 0 ms: {} N/m", k(&off5), k(&off0));
-        assert!(k(&off5) < k(&off2), "5 ms: {} N/m, 2 ms: {} N/m", k(&off5), k(&off2));
+        assert!(
+            k(&off5) < k(&off0),
+            "5 ms: {} N/m, 0 ms: {} N/m",
+            k(&off5),
+            k(&off0)
+        );
+        assert!(
+            k(&off5) < k(&off2),
+            "5 ms: {} N/m, 2 ms: {} N/m",
+            k(&off5),
+            k(&off2)
+        );
         assert!(
             k(&on2) > k(&off2),
             "2 ms: controller on {} N/m <= off {} N/m",
@@ -475,4 +486,3 @@ mod tests {
         assert!(f < 5.0, "{f} N");
     }
 }
-
