@@ -69,9 +69,8 @@ pub enum WakeStrategy {
     /// Device: sleep on the clock (not on the event; timer slack 1 ns) until `spin_us` plus the
     /// sleeps' average overshoot before the next expected sample (the last one's timestamp plus
     /// its declared `period_ns`), then busy-poll until it comes, at most half a period past the
-    /// expected time, then block on the event. The sample
-    /// is taken by a poll, as in `Poll`, while the CPU is spent only from shortly before it is
-    /// due. Timer: as `Block`.
+    /// expected time, then block on the event. The sample is taken by a poll, as in `Poll`,
+    /// while the CPU is spent only from shortly before it is due. Timer: as `Block`.
     Hybrid,
 }
 
