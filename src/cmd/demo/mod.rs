@@ -41,7 +41,7 @@ pub struct Args {
     /// Clocking of the service: timer or device.
     #[arg(long, value_name = "MODE", default_value = "timer")]
     pub clock: String,
-    /// Wake-up strategy of the service: block, poll or spin-window.
+    /// Wake-up strategy of the service: block, poll, spin-window or hybrid.
     #[arg(long, value_name = "MODE", default_value = "block")]
     pub wake: String,
     /// No live status line.
