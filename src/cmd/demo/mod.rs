@@ -41,7 +41,7 @@ pub struct Args {
     /// Clocking of the service: timer or device.
     #[arg(long, value_name = "MODE", default_value = "timer")]
     pub clock: String,
-    /// Wake-up strategy of the service: block, poll or spin-window.
+    /// Wake-up strategy of the service: block, poll, spin-window or hybrid.
     #[arg(long, value_name = "MODE", default_value = "block")]
     pub wake: String,
     /// No live status line.
@@ -112,9 +112,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             a.clock
         )));
     }
-    if !["block", "poll", "spin-window"].contains(&a.wake.as_str()) {
+    if !["block", "poll", "spin-window", "hybrid"].contains(&a.wake.as_str()) {
         return Err(bad_input(format!(
-            "--wake {:?}: expected block, poll or spin-window",
+            "--wake {:?}: expected block, poll, spin-window or hybrid",
             a.wake
         )));
     }
