@@ -52,6 +52,17 @@ enum Command {
 
 fn main() {
     let cli = Cli::parse();
+    // The instance a process attached to: the last process of a domain to end removes what
+    // iceoryx2 leaves of it (client::domain::release_if_last).
+    let attached = match &cli.command {
+        Command::Serve(a) => Some(a.prefix.clone()),
+        Command::DeviceSim(a) => Some(a.prefix.clone()),
+        Command::Mocap(a) => Some(a.prefix.clone()),
+        Command::Watch(a) => Some(a.prefix.clone()),
+        Command::View(a) => Some(a.prefix.clone()),
+        Command::Record(a) => Some(a.prefix.clone()),
+        _ => None,
+    };
     let result = match cli.command {
         Command::Fk(a) => cmd::fk::run(a),
         Command::Model(a) => cmd::model::run(a),
@@ -65,6 +76,11 @@ fn main() {
         Command::Replay(a) => cmd::replay::run(a),
         Command::Bench(a) => cmd::bench::run(a),
     };
+    if let Some(prefix) = attached {
+        if shm_types::topology::check_prefix(&prefix).is_ok() {
+            client::domain::release_if_last(&prefix);
+        }
+    }
     if let Err(e) = result {
         eprintln!("manikin: error: {e:#}");
         std::process::exit(cmd::exit_code(&e));

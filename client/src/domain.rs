@@ -303,6 +303,36 @@ pub fn remove_instance_files(prefix: &str) {
     }
 }
 
+/// Whether a node of instance `prefix` is alive (or cannot be told dead: another user's, or one
+/// iceoryx2 finds inconsistent). `None` when the nodes cannot be listed.
+pub fn any_node_alive(prefix: &str) -> Option<bool> {
+    let d = Domain::new(prefix).ok()?;
+    let mut alive = false;
+    Node::<ipc::Service>::list(d.config(), |state| match state {
+        iceoryx2::node::NodeState::Dead(_) => CallbackProgression::Continue,
+        _ => {
+            alive = true;
+            CallbackProgression::Stop
+        }
+    })
+    .ok()?;
+    Some(alive)
+}
+
+/// Called by every manikin process as it ends, after its nodes are gone: when no node of the
+/// instance is alive any more, removes what iceoryx2 leaves of the domain (dead nodes' resources
+/// and the per-domain management segment `PREFIX_*.global_mgmt`, which iceoryx2 keeps on
+/// purpose), so the last process of a domain leaves nothing in /dev/shm or /tmp/iceoryx2.
+/// Returns whether it did. A process starting in the same instant may find the segment gone and
+/// make a new one, as the first process of a domain does.
+pub fn release_if_last(prefix: &str) -> bool {
+    if any_node_alive(prefix) != Some(false) {
+        return false;
+    }
+    remove_instance_files(prefix);
+    true
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
