@@ -15,6 +15,8 @@
 
 #![allow(clippy::unwrap_used)] // tests: a panic is a failure report
 
+mod support;
+
 #[allow(dead_code)] // not every counter is read here
 #[path = "support/alloc.rs"]
 mod alloc;
@@ -33,21 +35,6 @@ const ALLOC_BASE: u64 = 64 << 20;
 /// A process run's limits.
 const PROCESS_TIMEOUT: Duration = Duration::from_secs(10);
 const ADDRESS_SPACE_BYTES: u64 = 2 << 30;
-
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n.max(1) as u64) as usize
-    }
-}
 
 /// Tokens a mutation may insert or put in place of a number.
 const TOKENS: &[&str] = &[
@@ -109,7 +96,7 @@ const TOKENS: &[&str] = &[
     "{\"a\": {\"b\": [1, 2]}}",
 ];
 
-fn mutate(base: &[u8], rng: &mut Rng) -> Vec<u8> {
+fn mutate(base: &[u8], rng: &mut support::Rng) -> Vec<u8> {
     let mut b = base.to_vec();
     for _ in 0..1 + rng.below(3) {
         let n = b.len();
@@ -320,7 +307,7 @@ fn ten_thousand_mutations_of_each_file_load_or_are_refused_naming_the_file() {
             continue;
         }
         let file = format!("mutated.{}", k.ext);
-        let mut rng = Rng(0x5eed_1000 + n as u64);
+        let mut rng = support::Rng(0x5eed_1000 + n as u64);
         let (mut tried, mut wrong) = (0u64, 0u64);
         let t0 = Instant::now();
         let len = k.base.len();
@@ -413,7 +400,7 @@ fn mutated_files_given_to_the_commands_exit_0_or_2_naming_the_file() {
         if k.command.is_empty() {
             continue;
         }
-        let mut rng = Rng(0x5eed_2000 + n as u64);
+        let mut rng = support::Rng(0x5eed_2000 + n as u64);
         let len = k.base.len();
         let cases: Vec<Vec<u8>> = (1..=16)
             .map(|i| k.base[..len * i / 16].to_vec())

@@ -36,18 +36,6 @@ const ENGAGE_WINDOW_NS: u64 = 100_000_000;
 const ENGAGE_MAX_N: f64 = 10.0;
 const FIRST_COMMAND_MAX_N: f64 = 0.5;
 
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-}
-
 /// What the checker saw, and per service session the largest force in its first 100 ms.
 #[derive(Default, Debug)]
 struct Checked {
@@ -153,7 +141,7 @@ fn twenty_rounds_of_sigkill_leave_no_wrong_command_and_nothing_behind() {
     let seen = Arc::new(Mutex::new(Checked::default()));
     let stop = Arc::new(AtomicBool::new(false));
     let check = checker(inst.domain(), stop.clone(), seen.clone());
-    let mut rng = Rng(0x5eed_0004);
+    let mut rng = support::Rng(0x5eed_0004);
     let mut service_kills = 0;
     for round in 0..ROUNDS {
         std::thread::sleep(Duration::from_millis(200 + rng.next() % 800));
@@ -182,14 +170,18 @@ fn twenty_rounds_of_sigkill_leave_no_wrong_command_and_nothing_behind() {
             });
             // ... and the driver, which was not restarted, renders one: its states report a
             // command seq of the new session (they restart from 1) without the watchdog flag.
-            wait_for("the driver rendering the restarted service's commands", BOUND, || {
-                let s = seen.lock().unwrap();
-                s.last_state.filter(|st| {
-                    st.command_seq > 0
-                        && st.command_seq < killed_at_command_seq
-                        && st.flags & device_flags::WATCHDOG_ZERO_FORCE == 0
-                })
-            });
+            wait_for(
+                "the driver rendering the restarted service's commands",
+                BOUND,
+                || {
+                    let s = seen.lock().unwrap();
+                    s.last_state.filter(|st| {
+                        st.command_seq > 0
+                            && st.command_seq < killed_at_command_seq
+                            && st.flags & device_flags::WATCHDOG_ZERO_FORCE == 0
+                    })
+                },
+            );
         } else {
             let k = (rng.next() % roles.len() as u64) as usize;
             inst.signal(procs[k], libc::SIGKILL);

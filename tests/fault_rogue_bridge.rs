@@ -40,21 +40,6 @@ const ROGUE_PER_GOOD: u64 = 4;
 /// Skipped after the first good frame: the targets' fade in (serve's 300 ms) and a margin.
 const FADE_IN_NS: u64 = 400_000_000;
 
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n as u64) as usize
-    }
-}
-
 const FAULTS: &[&str] = &[
     "count capacity+1",
     "count u32::MAX",
@@ -89,7 +74,7 @@ const FAULTS: &[&str] = &[
     "random bytes",
 ];
 
-fn corrupt(k: usize, good: &MocapFrame, rng: &mut Rng) -> MocapFrame {
+fn corrupt(k: usize, good: &MocapFrame, rng: &mut support::Rng) -> MocapFrame {
     let mut f = *good;
     let n = good.count as usize;
     let p = rng.below(n);
@@ -138,7 +123,11 @@ fn corrupt(k: usize, good: &MocapFrame, rng: &mut Rng) -> MocapFrame {
             words.iter_mut().for_each(|w| *w = rng.next());
             // SAFETY: MocapFrame is #[repr(C)] of u64, u32 and f64 fields only (size a multiple
             // of 8, no padding), for which every bit pattern is a valid value.
-            f = unsafe { core::mem::transmute::<_, MocapFrame>(words) };
+            f = unsafe {
+                core::mem::transmute::<[u64; core::mem::size_of::<MocapFrame>() / 8], MocapFrame>(
+                    words,
+                )
+            };
         }
         other => unreachable!("fault {other:?} has no corruption"),
     }
@@ -256,7 +245,7 @@ fn a_rogue_bridge_never_makes_a_target_jump_or_a_pose_non_finite() {
     });
 
     let src = MocapSource::attach(&domain).unwrap();
-    let mut rng = Rng(0x5eed_0003);
+    let mut rng = support::Rng(0x5eed_0003);
     let mut good = MocapFrame {
         session: src.session(),
         count: standing.len() as u32,
@@ -278,29 +267,30 @@ fn a_rogue_bridge_never_makes_a_target_jump_or_a_pose_non_finite() {
         good_sent += 1;
         client::clock::sleep_until_ns(good.timestamp_ns + GOOD_PERIOD_NS);
     }
-    let mut paced = |kinds: &mut dyn FnMut(&mut Rng) -> usize, frames: u64, src: &MocapSource| {
-        let mut sent = 0;
-        while sent < frames {
-            next_good(&mut good, src);
-            good_sent += 1;
-            let due = good.timestamp_ns + GOOD_PERIOD_NS;
-            for _ in 0..ROGUE_PER_GOOD {
-                let mut g = good;
-                g.seq += 1;
-                g.timestamp_ns = monotonic_ns();
-                g.source_time_ns = g.timestamp_ns - t0;
-                src.publish_raw(&corrupt(kinds(&mut rng), &g, &mut rng))
-                    .unwrap();
-                // A rogue frame the service accepted would advance its sequence check: the good
-                // frames' seq stays ahead of every rogue one.
-                good.seq += 1;
-                sent += 1;
-                std::thread::sleep(Duration::from_nanos(GOOD_PERIOD_NS / (ROGUE_PER_GOOD + 1)));
+    let mut paced =
+        |kinds: &mut dyn FnMut(&mut support::Rng) -> usize, frames: u64, src: &MocapSource| {
+            let mut sent = 0;
+            while sent < frames {
+                next_good(&mut good, src);
+                good_sent += 1;
+                let due = good.timestamp_ns + GOOD_PERIOD_NS;
+                for _ in 0..ROGUE_PER_GOOD {
+                    let mut g = good;
+                    g.seq += 1;
+                    g.timestamp_ns = monotonic_ns();
+                    g.source_time_ns = g.timestamp_ns - t0;
+                    src.publish_raw(&corrupt(kinds(&mut rng), &g, &mut rng))
+                        .unwrap();
+                    // A rogue frame the service accepted would advance its sequence check: the good
+                    // frames' seq stays ahead of every rogue one.
+                    good.seq += 1;
+                    sent += 1;
+                    std::thread::sleep(Duration::from_nanos(GOOD_PERIOD_NS / (ROGUE_PER_GOOD + 1)));
+                }
+                client::clock::sleep_until_ns(due);
             }
-            client::clock::sleep_until_ns(due);
-        }
-        sent
-    };
+            sent
+        };
     for k in 0..FAULTS.len() {
         let sent = paced(&mut |_| k, PER_FAULT, &src);
         faults_tried += sent;
@@ -363,6 +353,9 @@ fn a_rogue_bridge_never_makes_a_target_jump_or_a_pose_non_finite() {
     assert!(after.rejected_inputs > before.rejected_inputs);
 }
 
+/// A bad line's bytes at a time `t`.
+type BadLine<'a> = Box<dyn Fn(f64) -> Vec<u8> + 'a>;
+
 /// Live JSON lines on `manikin mocap --live stdin`: well-formed lines holding the manikin
 /// standing, with lines of 1 MB, invalid UTF-8, half lines, absurd values and a burst of 10^5
 /// lines as fast as the pipe takes them in between. The bridge refuses each bad line (counted,
@@ -422,7 +415,7 @@ fn live_json_lines_of_garbage_are_refused_and_counted_and_the_targets_never_jump
     let now = || t0.elapsed().as_secs_f64();
     let (mut good, mut bad) = (0u64, 0u64);
     // The bad lines: each one line (ends in one newline), refused by the bridge.
-    let bad_lines: Vec<(&str, Box<dyn Fn(f64) -> Vec<u8> + '_>)> = vec![
+    let bad_lines: Vec<(&str, BadLine<'_>)> = vec![
         (
             "a line of 1 MB",
             Box::new(|_| [vec![b'x'; 1 << 20], vec![b'\n']].concat()),

@@ -31,8 +31,8 @@ use std::time::Duration;
 
 use client::clock::monotonic_ns;
 use client::{DeviceLink, DeviceLinkConfig, Reader};
-use shm_types::{AvatarState, DeviceState, Diagnostics, Pose, WrenchCommand};
-use support::{diagnostics_until, serial, standing_controller, Instance, BOUND};
+use shm_types::{AvatarState, DeviceState, Diagnostics, WrenchCommand};
+use support::{diagnostics_until, serial, Instance, BOUND};
 
 /// The device's limits `serve` runs with by default (`--max-force-n`, `--max-torque-nm`).
 const MAX_FORCE_N: f64 = 40.0;
@@ -46,22 +46,6 @@ const ENGAGE_WINDOW_S: f64 = 0.1;
 const ENGAGE_MAX_N: f64 = 5.0;
 /// Port energy floor, J (as in tests/haptic_engage.rs).
 const EPS_J: f64 = 0.03;
-
-/// splitmix64: a seeded generator, so a failing campaign replays.
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n as u64) as usize
-    }
-}
 
 /// The faults, by name; [`corrupt`] applies one to a well-formed state.
 const FAULTS: &[&str] = &[
@@ -96,7 +80,7 @@ const FAULTS: &[&str] = &[
 ];
 
 /// `good` with fault `k` applied (`i`: the sample's index within its run).
-fn corrupt(k: usize, i: u64, good: &DeviceState, rng: &mut Rng) -> DeviceState {
+fn corrupt(k: usize, i: u64, good: &DeviceState, rng: &mut support::Rng) -> DeviceState {
     let mut s = *good;
     let c = rng.below(3);
     match FAULTS[k] {
@@ -136,7 +120,11 @@ fn corrupt(k: usize, i: u64, good: &DeviceState, rng: &mut Rng) -> DeviceState {
             words.iter_mut().for_each(|w| *w = rng.next());
             // SAFETY: DeviceState is #[repr(C)] of u64, f64 and u32 fields only (size a multiple
             // of 8, no padding), for which every bit pattern is a valid value.
-            s = unsafe { core::mem::transmute::<_, DeviceState>(words) };
+            s = unsafe {
+                core::mem::transmute::<[u64; core::mem::size_of::<DeviceState>() / 8], DeviceState>(
+                    words,
+                )
+            };
         }
         other => unreachable!("fault {other:?} has no corruption"),
     }
@@ -221,22 +209,6 @@ fn checker(domain: client::Domain, stop: Arc<AtomicBool>) -> std::thread::JoinHa
     })
 }
 
-/// The standing right hand's pose (device frame = world: `serve` runs without calibration).
-fn standing_hand() -> Pose {
-    let c = standing_controller();
-    let hand = c
-        .point_names()
-        .iter()
-        .position(|n| n == "right_hand")
-        .unwrap();
-    let p = c.point_pose(hand);
-    let (t, q) = (p.translation.vector, p.rotation.coords);
-    Pose {
-        position_m: [t.x, t.y, t.z],
-        rotation_xyzw: [q[0], q[1], q[2], q[3]],
-    }
-}
-
 /// Figures of one campaign.
 struct Campaign {
     faults_tried: u64,
@@ -250,10 +222,10 @@ fn rogue_driver(inst: &Instance, diag: &mut Reader<Diagnostics>, seed: u64) -> C
     let domain = inst.domain();
     let mut link = DeviceLink::attach(&domain, DeviceLinkConfig::default()).unwrap();
     let diag_before = diagnostics_until(diag, "diagnostics before the campaign", BOUND, |_| true);
-    let mut rng = Rng(seed);
+    let mut rng = support::Rng(seed);
     let mut good = DeviceState {
         session: link.session(),
-        pose: standing_hand(),
+        pose: support::standing_hand(),
         ..DeviceState::default()
     };
     let (mut faults_tried, mut states_sent) = (0u64, 0u64);

@@ -22,8 +22,8 @@ use std::time::Duration;
 
 use client::clock::monotonic_ns;
 use client::{CommandSource, DeviceLink, DeviceLinkConfig, Measurement, Reader};
-use shm_types::{Diagnostics, Pose};
-use support::{diagnostics_until, serial, standing_controller, Instance, BOUND};
+use shm_types::Diagnostics;
+use support::{diagnostics_until, serial, Instance, BOUND};
 
 /// The 4 kHz device's run, s of its own clock.
 const DEVICE_S: f64 = 3.0;
@@ -120,18 +120,7 @@ fn a_flood_is_rate_limited_counted_and_does_not_fast_forward_the_manikin() {
     let domain = inst.domain();
     let mut diag = Reader::<Diagnostics>::diagnostics(&domain).unwrap();
     diagnostics_until(&mut diag, "the service running", BOUND, |_| true);
-    let c = standing_controller();
-    let hand = c
-        .point_names()
-        .iter()
-        .position(|n| n == "right_hand")
-        .unwrap();
-    let p = c.point_pose(hand);
-    let (t, q) = (p.translation.vector, p.rotation.coords);
-    let pose = Pose {
-        position_m: [t.x, t.y, t.z],
-        rotation_xyzw: [q[0], q[1], q[2], q[3]],
-    };
+    let pose = support::standing_hand();
     let mut link = DeviceLink::attach(
         &domain,
         DeviceLinkConfig {

@@ -13,8 +13,9 @@ pub const UNIT_QUATERNION_TOLERANCE: f64 = 1e-3;
 pub const MAX_TARGET_DISTANCE_M: f64 = 100.0;
 /// Fastest a mocap target may move, m/s (a thrown ball is 40 m/s; a hand rarely exceeds 10).
 pub const MAX_TARGET_SPEED_M_PER_S: f64 = 50.0;
-/// Fastest a mocap target may turn, rad/s.
-pub const MAX_TARGET_ANGULAR_SPEED_RAD_PER_S: f64 = 100.0;
+/// Fastest a mocap target may turn, rad/s (a wrist turns at tens; a bridge's finite difference
+/// over a marker flip of a quarter turn in one 10 ms frame gives 157).
+pub const MAX_TARGET_ANGULAR_SPEED_RAD_PER_S: f64 = 1000.0;
 
 /// Why a sample was rejected.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -274,10 +275,10 @@ mod tests {
         f.points[1].twist[2] = 50.1;
         assert_eq!(mocap_frame(&f), Err(Rejection::OutOfRange));
         let mut f = frame();
-        f.points[1].twist[5] = -100.1;
+        f.points[1].twist[5] = -1000.1;
         assert_eq!(mocap_frame(&f), Err(Rejection::OutOfRange));
         let mut f = frame();
-        f.points[1].twist = [49.0, 0.0, 0.0, 0.0, 99.0, 0.0];
+        f.points[1].twist = [49.0, 0.0, 0.0, 0.0, 999.0, 0.0];
         assert_eq!(mocap_frame(&f), Ok(()));
         let mut f = frame();
         f.points[1].point = f.points[0].point;

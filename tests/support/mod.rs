@@ -290,3 +290,38 @@ pub fn device_log_rows(path: &std::path::Path) -> Vec<Vec<f64>> {
         })
         .collect()
 }
+
+/// splitmix64: the fault campaign's seeded generator, so a failing campaign replays.
+pub struct Rng(pub u64);
+
+impl Rng {
+    pub fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// A number in `0..n` (`0` when `n` is 0).
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next() % n.max(1) as u64) as usize
+    }
+}
+
+/// The standing right hand's pose on the wire (device frame = world: `serve` runs without
+/// calibration, and device-sim starts its operator there).
+pub fn standing_hand() -> shm_types::Pose {
+    let c = standing_controller();
+    let hand = c
+        .point_names()
+        .iter()
+        .position(|n| n == "right_hand")
+        .unwrap();
+    let p = c.point_pose(hand);
+    let (t, q) = (p.translation.vector, p.rotation.coords);
+    shm_types::Pose {
+        position_m: [t.x, t.y, t.z],
+        rotation_xyzw: [q[0], q[1], q[2], q[3]],
+    }
+}
