@@ -422,17 +422,32 @@ fn run_campaign(test: &str, serve_args: &[&str], seed: u64) {
             "{steps} steps in {span_ms} ms of the campaign: the manikin ran ahead"
         );
     } else {
-        // Timer clock: the rate holds within ±5 % over the campaign, on the service's clock.
+        // Timer clock: every 1 ms deadline of the campaign is a tick or a counted overrun (no
+        // burst, no silent loss), whatever the machine gives the loop ...
+        let deadlines = (a.timestamp_ns - b.timestamp_ns) / 1_000_000;
+        let accounted = (a.ticks - b.ticks) + (a.overruns - b.overruns);
+        let slack = (a.lateness_us.max / 1000.0).ceil() as u64 + 2;
         assert!(
-            (950.0..=1050.0).contains(&tick_rate),
-            "tick rate {tick_rate} Hz during the campaign"
+            accounted.abs_diff(deadlines) <= slack,
+            "{accounted} ticks and overruns for {deadlines} deadlines"
         );
+        // ... and with SCHED_FIFO (serve --fifo, as root in CI) the flood cannot take the core
+        // from it: the rate holds within ±5 % on the service's clock. Without it the rate is the
+        // machine's, reported above, not asserted (a 2-core VM under a flood stalls the loop).
+        if a.realtime_scheduling == 1 {
+            assert!(
+                (950.0..=1050.0).contains(&tick_rate),
+                "tick rate {tick_rate} Hz during the campaign with SCHED_FIFO"
+            );
+        } else {
+            println!("serve ran without SCHED_FIFO: the ±5 % rate is not asserted");
+        }
     }
 }
 
 #[test]
 fn a_rogue_driver_gets_no_wrong_command_in_timer_mode() {
-    run_campaign("rogue_timer", &["serve"], 0x5eed_0001);
+    run_campaign("rogue_timer", &["serve", "--fifo", "80"], 0x5eed_0001);
 }
 
 #[test]
