@@ -345,12 +345,8 @@ fn run_campaign(test: &str, serve_args: &[&str], seed: u64) {
     let (b, a) = (&c.diag_before, &c.diag_after);
     let span_s = (a.timestamp_ns - b.timestamp_ns) as f64 * 1e-9;
     let tick_rate = (a.ticks - b.ticks) as f64 / span_s;
-    let felt = |r: &Vec<f64>| (r[5].powi(2) + r[6].powi(2) + r[7].powi(2)).sqrt();
-    let early = rows
-        .iter()
-        .filter(|r| r[0] <= ENGAGE_WINDOW_S)
-        .map(felt)
-        .fold(0.0, f64::max);
+    let felt = |r: &Vec<f64>| support::felt_n(r);
+    let early = support::peak_felt_within(&rows, ENGAGE_WINDOW_S);
     println!(
         "fault campaign {test}: faults tried {} ({} states in {:.1} s), outputs checked {} \
          ({} commands, {} avatar states), wrong outputs {}; tick rate {tick_rate:.1} Hz over \

@@ -80,12 +80,8 @@ fn a_driver_attaching_20_cm_from_the_hand_is_not_yanked() {
         + (left[1] - start[1]).powi(2)
         + (left[2] - start[2]).powi(2))
     .sqrt();
-    let felt = |r: &Vec<f64>| (r[5].powi(2) + r[6].powi(2) + r[7].powi(2)).sqrt();
-    let early = rows
-        .iter()
-        .filter(|r| r[0] <= ENGAGE_WINDOW_S)
-        .map(felt)
-        .fold(0.0, f64::max);
+    let felt = |r: &Vec<f64>| support::felt_n(r);
+    let early = support::peak_felt_within(&rows, ENGAGE_WINDOW_S);
     let peak = rows.iter().map(felt).fold(0.0, f64::max);
     let end = pos(&second["operator"]["final_position_m"]);
     eprintln!(

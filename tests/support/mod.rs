@@ -325,3 +325,16 @@ pub fn standing_hand() -> shm_types::Pose {
         rotation_xyzw: [q[0], q[1], q[2], q[3]],
     }
 }
+
+/// The force the operator felt in a row of device-sim's log (`felt fx, fy, fz`: columns 5-7), N.
+pub fn felt_n(row: &[f64]) -> f64 {
+    (row[5].powi(2) + row[6].powi(2) + row[7].powi(2)).sqrt()
+}
+
+/// The largest felt force of the log's rows up to `window_s` after its start, N.
+pub fn peak_felt_within(rows: &[Vec<f64>], window_s: f64) -> f64 {
+    rows.iter()
+        .filter(|r| r[0] <= window_s)
+        .map(|r| felt_n(r))
+        .fold(0.0, f64::max)
+}
