@@ -133,6 +133,18 @@ fn quick_bench_writes_its_report() {
         number(r, "controller_off.stiffness_n_per_m");
         number(r, "controller_on.stiffness_n_per_m");
     }
+    let overload = report["overload"].as_array().unwrap();
+    assert_eq!(overload.len(), 2, "overload: default scheduler and --fifo");
+    for (r, fifo) in overload.iter().zip([false, true]) {
+        assert_eq!(r["fifo_asked"], Value::Bool(fifo));
+        assert!(number(r, "busy_processes") >= 2.0);
+        // The loop's books balance under load: its summary was written and counts ticks.
+        assert!(number(r, "ticks") > 0.0, "overload run {fifo}: no ticks");
+        number(r, "tick_rate_hz");
+        number(r, "late_ticks");
+        number(r, "overruns");
+        number(r, "device_watchdog_trips");
+    }
     for g in report["goals"].as_array().unwrap() {
         number(g, "measured");
         assert!(g["met"].is_boolean());

@@ -244,7 +244,7 @@ fn after_the_last_process_ends_no_service_and_no_segment_of_the_domain_is_left()
         }
         assert_eq!(
             snapshot["allocations_since_start"], 0,
-            "the loop allocated outside iceoryx2"
+            "the loop thread reached the system allocator (iceoryx2 included)"
         );
         let (status, _, err) = inst.stop(serve);
         assert!(status.success(), "{err}");

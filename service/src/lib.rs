@@ -3,6 +3,7 @@
 //! iceoryx2 and the clock on the service side; the step reads no clock and allocates nothing.
 
 pub mod alloc_count;
+pub mod alloc_pool;
 pub mod endpoints;
 pub mod runloop;
 pub mod tick;

@@ -35,7 +35,8 @@ use std::sync::Arc;
 use hdrhistogram::Histogram;
 use shm_types::{clock_mode, wake_mode, Diagnostics, Percentiles};
 
-use crate::alloc_count::{count_allocations_on_this_thread, loop_allocations, port_allocations};
+use crate::alloc_count::{count_allocations_on_this_thread, system_calls, use_pool_on_this_thread};
+use crate::alloc_pool::POOL;
 use crate::endpoints::{self, Endpoints, OpenError};
 use crate::tick::{RateGate, Tick, TooLarge, MIN_DEVICE_PERIOD_NS};
 use engine::haptic::PortConfig;
@@ -101,6 +102,9 @@ pub struct RunConfig {
     pub cleanup_interval: Duration,
     /// Whether [`CountingAllocator`] is the global allocator.
     pub count_allocations: bool,
+    /// Serve the loop thread's allocations from the fixed pool ([`crate::alloc_pool`]; needs
+    /// [`CountingAllocator`]). Off only to measure the loop without it.
+    pub alloc_pool: bool,
     /// Mocap older than this counts as disconnected: its targets hold and fade out.
     pub mocap_timeout: Duration,
     /// How long the mocap targets take to fade out after the timeout, or in at the first frame
@@ -123,6 +127,7 @@ impl Default for RunConfig {
             fifo_priority: None,
             cleanup_interval: Duration::from_secs(1),
             count_allocations: false,
+            alloc_pool: true,
             mocap_timeout: Duration::from_millis(500),
             mocap_fade: Duration::from_millis(300),
         }
@@ -353,7 +358,10 @@ struct Loop<C: Clock> {
     window_cpu_ns: u64,
     next_diagnostics_ns: u64,
     allocations_at_start: u64,
-    port_allocations_at_start: u64,
+    pool_served_at_start: u64,
+    pool_exhausted_at_start: u64,
+    /// Whether the loop thread's allocations come from the pool.
+    pooled: bool,
     last_diagnostics: Diagnostics,
     realtime: RealtimeReport,
 }
@@ -394,7 +402,9 @@ impl<C: Clock> Loop<C> {
             window_cpu_ns: cpu_time_ns(),
             next_diagnostics_ns: now + DIAGNOSTICS_PERIOD_NS,
             allocations_at_start: 0,
-            port_allocations_at_start: 0,
+            pool_served_at_start: 0,
+            pool_exhausted_at_start: 0,
+            pooled: false,
             last_diagnostics: Diagnostics::default(),
             realtime: RealtimeReport::default(),
             ports,
@@ -466,6 +476,7 @@ impl<C: Clock> Loop<C> {
         self.window_cpu_ns = cpu;
         self.diagnostics_seq += 1;
         let (t, port) = (&self.tick, self.tick.port());
+        let pool = POOL.stats();
         let d = Diagnostics {
             seq: self.diagnostics_seq,
             timestamp_ns: now,
@@ -492,15 +503,17 @@ impl<C: Clock> Loop<C> {
             rejected: t.rejected,
             nonfinite_outputs: t.nonfinite_outputs,
             allocations_since_start: if self.config.count_allocations {
-                loop_allocations().saturating_sub(self.allocations_at_start)
+                system_calls().saturating_sub(self.allocations_at_start)
             } else {
                 u64::MAX
             },
-            port_allocations_since_start: if self.config.count_allocations {
-                port_allocations().saturating_sub(self.port_allocations_at_start)
+            pool_allocations_since_start: if self.config.count_allocations && self.pooled {
+                pool.served.saturating_sub(self.pool_served_at_start)
             } else {
                 u64::MAX
             },
+            pool_exhausted: pool.exhausted.saturating_sub(self.pool_exhausted_at_start),
+            pool_high_water_bytes: pool.high_water_bytes as u64,
             dead_nodes_cleaned: self.dead_nodes.load(Ordering::Relaxed),
             device_seq: t.device_ids().0,
             mocap_seq: t.mocap_seq(),
@@ -796,15 +809,22 @@ impl Prepared {
         let now = l.clock.now_ns();
         l.window_start_ns = now;
         l.next_diagnostics_ns = now + DIAGNOSTICS_PERIOD_NS;
+        // From the first tick on, the loop thread's allocations come from the pool (set up and
+        // prefaulted here, before the clock starts) and every call to the system allocator is
+        // counted, iceoryx2's included.
+        l.pooled = l.config.alloc_pool && use_pool_on_this_thread(true);
         count_allocations_on_this_thread(true);
-        l.allocations_at_start = loop_allocations();
-        l.port_allocations_at_start = port_allocations();
+        let pool = POOL.stats();
+        l.pool_served_at_start = pool.served;
+        l.pool_exhausted_at_start = pool.exhausted;
+        l.allocations_at_start = system_calls();
         match l.config.clock {
             ClockMode::Timer => l.run_timer(end_ns),
             ClockMode::Device => l.run_device(end_ns),
         }
         l.safe_stop();
         count_allocations_on_this_thread(false);
+        use_pool_on_this_thread(false);
         stop.store(true, Ordering::Relaxed);
         if let Some(k) = keeper {
             let _ = k.join();

@@ -656,7 +656,7 @@ mod tests {
 
     #[test]
     fn the_tick_allocates_nothing() {
-        use crate::alloc_count::{count_allocations_on_this_thread, loop_allocations};
+        use crate::alloc_count::{count_allocations_on_this_thread, system_calls};
         let mut t = tick();
         let start = hand_start(&t);
         let mut a = Box::new(AvatarState::default());
@@ -669,7 +669,7 @@ mod tests {
         frame.points[0].pose = pose_to_wire(&t.controller().point_pose(1));
         frame.points[0].weight = 1.0;
         count_allocations_on_this_thread(true);
-        let before = loop_allocations();
+        let before = system_calls();
         for k in 0..1000u64 {
             let now = 1_000_000_000 + k * 1_000_000;
             let accepted = t.accept_device(&device_state(&start, k, now), now);
@@ -682,7 +682,7 @@ mod tests {
             let _ = step(&mut t, now, !accepted);
             t.fill_avatar(&mut a, now);
         }
-        let allocations = loop_allocations() - before;
+        let allocations = system_calls() - before;
         count_allocations_on_this_thread(false);
         assert_eq!(t.ticks, 1000);
         assert_eq!(t.rejected.total(), 0, "every frame and state was accepted");

@@ -606,7 +606,7 @@ pub mod wake_mode {
 #[cfg_attr(
     feature = "ipc",
     derive(ZeroCopySend),
-    type_name("manikin.Diagnostics.v2")
+    type_name("manikin.Diagnostics.v3")
 )]
 pub struct Diagnostics {
     /// Sequence number, +1 per sample of this session.
@@ -641,12 +641,18 @@ pub struct Diagnostics {
     pub rejected: RejectCounts,
     /// Steps whose outputs were not finite.
     pub nonfinite_outputs: u64,
-    /// Heap allocations on the loop thread since the first tick, outside iceoryx2 calls
-    /// (u64::MAX: not counted).
+    /// Calls on the loop thread that reached the system allocator since the first tick:
+    /// allocations, reallocations and frees, whoever made them, iceoryx2 included (goal 0;
+    /// u64::MAX: not counted).
     pub allocations_since_start: u64,
-    /// Heap allocations inside iceoryx2 calls on the loop thread since the first tick (iceoryx2
-    /// 0.10 allocates a small block per loaned sample; u64::MAX: not counted).
-    pub port_allocations_since_start: u64,
+    /// Allocations the loop thread's pool served since the first tick (iceoryx2 0.10 allocates a
+    /// small block per loaned and per received sample; u64::MAX: not counted).
+    pub pool_allocations_since_start: u64,
+    /// Requests the loop thread's pool could not serve since the first tick (they went to the
+    /// system allocator and are in `allocations_since_start`; `manikin watch` warns).
+    pub pool_exhausted: u64,
+    /// Most bytes of the pool's blocks in use at once since the process started.
+    pub pool_high_water_bytes: u64,
     /// Dead nodes of crashed processes removed since start.
     pub dead_nodes_cleaned: u64,
     /// `seq` of the last valid DeviceState.
@@ -735,7 +741,7 @@ mod tests {
         );
         assert_eq!(
             (size_of::<Diagnostics>(), align_of::<Diagnostics>()),
-            (352, 8)
+            (368, 8)
         );
     }
 
@@ -760,7 +766,7 @@ mod tests {
                 "manikin.DeviceState.v1",
                 "manikin.WrenchCommand.v3",
                 "manikin.AvatarState.v1",
-                "manikin.Diagnostics.v2",
+                "manikin.Diagnostics.v3",
             ]
         );
         for n in names {

@@ -53,6 +53,9 @@ pub struct Args {
         default_value = ""
     )]
     pub serve_args: String,
+    /// Also write the JSON summary (samples and samples lost per channel) to this file.
+    #[arg(long, value_name = "FILE")]
+    pub summary: Option<PathBuf>,
     /// Print nothing but the summary.
     #[arg(long)]
     pub quiet: bool,
@@ -422,6 +425,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 .join(", ")
         );
     }
-    println!("{}", serde_json::to_string_pretty(&summary)?);
+    let text = serde_json::to_string_pretty(&summary)?;
+    if let Some(path) = &a.summary {
+        std::fs::write(path, &text)
+            .with_context(|| format!("writing the summary {}", path.display()))?;
+    }
+    println!("{text}");
     Ok(())
 }

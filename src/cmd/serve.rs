@@ -131,6 +131,11 @@ pub struct Args {
     /// Do not try mlockall.
     #[arg(long)]
     pub no_mlock: bool,
+    /// Serve the loop thread's allocations (iceoryx2's per-sample blocks) from the system
+    /// allocator instead of the loop's fixed pool: only to measure the difference
+    /// (`manikin bench` does).
+    #[arg(long)]
+    pub no_alloc_pool: bool,
     /// Pin the loop thread to this CPU.
     #[arg(long, value_name = "N")]
     pub cpu: Option<usize>,
@@ -514,6 +519,7 @@ pub fn configure(a: &Args) -> anyhow::Result<Configured> {
         fifo_priority: a.fifo,
         cleanup_interval: Duration::from_millis(a.cleanup_interval_ms.max(10)),
         count_allocations: true,
+        alloc_pool: !a.no_alloc_pool,
         mocap_timeout: Duration::from_secs_f64(a.mocap_timeout_ms * 1e-3),
         mocap_fade: Duration::from_secs_f64(a.mocap_fade_ms * 1e-3),
     };

@@ -63,7 +63,9 @@ pub fn diagnostics_json(d: &Diagnostics) -> Value {
         "mocap_seq": d.mocap_seq,
         "port_energy_j": d.port_energy_j,
         "allocations_since_start": if d.allocations_since_start == u64::MAX { Value::Null } else { d.allocations_since_start.into() },
-        "port_allocations_since_start": if d.port_allocations_since_start == u64::MAX { Value::Null } else { d.port_allocations_since_start.into() },
+        "pool_allocations_since_start": if d.pool_allocations_since_start == u64::MAX { Value::Null } else { d.pool_allocations_since_start.into() },
+        "pool_exhausted": d.pool_exhausted,
+        "pool_high_water_bytes": d.pool_high_water_bytes,
         "dead_nodes_cleaned": d.dead_nodes_cleaned,
         "cpu_share": d.cpu_share,
         "memory_locked": d.memory_locked != 0,
@@ -100,8 +102,14 @@ pub fn warnings(d: &Diagnostics) -> Vec<String> {
     }
     if d.allocations_since_start != 0 && d.allocations_since_start != u64::MAX {
         w.push(format!(
-            "{} allocations in the loop",
+            "{} calls to the system allocator in the loop",
             d.allocations_since_start
+        ));
+    }
+    if d.pool_exhausted > 0 {
+        w.push(format!(
+            "the loop's allocation pool was exhausted {} times (those went to the system allocator)",
+            d.pool_exhausted
         ));
     }
     w

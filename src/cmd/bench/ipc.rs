@@ -367,12 +367,12 @@ pub(super) fn round_trip(
     let tick_p50 = p50_or_zero(serve.step_time_us);
     let ticks_per_s = 1000.0;
     let outside = (cpu_share - ticks_per_s * tick_p50 * 1e-6).max(0.0);
-    runs.push(MemoryRun {
-        run: format!("round trip, --wake {wake}"),
-        service_rss: track.summary(),
-        allocations: serve.allocations_since_start,
-        port_allocations: serve.port_allocations_since_start,
-    });
+    runs.push(MemoryRun::of(
+        format!("round trip, --wake {wake}"),
+        track.summary(),
+        &serve,
+        true,
+    ));
     let p50 = device.round_trip_us.map_or(0.0, |p| p.p50);
     let p99 = device.round_trip_us.map_or(0.0, |p| p.p99);
     Ok(RoundTrip {
@@ -384,7 +384,7 @@ pub(super) fn round_trip(
         service_cpu_share: cpu_share,
         service_cpu_share_outside_steps: outside,
         service_allocations_since_start: serve.allocations_since_start,
-        service_port_allocations_since_start: serve.port_allocations_since_start,
+        service_pool_allocations_since_start: serve.pool_allocations_since_start,
         service_ticks: serve.ticks,
         raw_mode,
         raw_round_trip_us: raw,

@@ -74,18 +74,22 @@ pub(super) fn service_jitter(
     root: &str,
     out: &Path,
     pinned: bool,
+    pool: bool,
     secs: f64,
     bare: &BareLoop,
     runs: &mut Vec<MemoryRun>,
 ) -> anyhow::Result<ServiceJitter> {
     let tag = if pinned { "pinned" } else { "unpinned" };
-    let inst = Instance::new(root, &format!("j{}", &tag[..1]));
-    let serve_json = out.join(format!("jitter-{tag}-serve.json"));
+    let inst = Instance::new(root, &format!("j{}{}", &tag[..1], u8::from(pool)));
+    let serve_json = out.join(format!("jitter-{tag}-{}-serve.json", u8::from(pool)));
     let mut children = Children::new(DROP_GRACE);
     let two = cpu_count() >= 2;
     let mut extra = vec![s("--clock"), s("timer")];
     if pinned && two {
         extra.extend([s("--cpu"), s("1")]);
+    }
+    if !pool {
+        extra.push(s("--no-alloc-pool"));
     }
     // The driver and the bridge first (processes attach in any order), so that their start-up is
     // not inside the service's lateness histogram.
@@ -160,12 +164,12 @@ pub(super) fn service_jitter(
     children.stop("mocap", Duration::ZERO, SIGINT_GRACE);
     drop(children);
     let serve: ServeSummary = read_summary(&serve_json);
-    runs.push(MemoryRun {
-        run: format!("timer loop, {tag}"),
-        service_rss: track.summary(),
-        allocations: serve.allocations_since_start,
-        port_allocations: serve.port_allocations_since_start,
-    });
+    runs.push(MemoryRun::of(
+        format!("timer loop, {tag}{}", if pool { "" } else { ", no pool" }),
+        track.summary(),
+        &serve,
+        pool,
+    ));
     // Each percentile against the bare loop's (0 when the service wrote no summary).
     let vs_bare = |q: fn(&ServicePercentiles) -> f64, b: f64| {
         ratio(serve.lateness_us.as_ref().map_or(0.0, q), b)
@@ -182,7 +186,7 @@ pub(super) fn service_jitter(
         service_tick_us: serve.step_time_us,
         viewer_frames: frames,
         service_allocations_since_start: serve.allocations_since_start,
-        service_port_allocations_since_start: serve.port_allocations_since_start,
+        service_pool_allocations_since_start: serve.pool_allocations_since_start,
         ratio_p50_vs_bare: vs_bare(|p| p.p50, b.p50),
         ratio_p99_vs_bare: vs_bare(|p| p.p99, b.p99),
         ratio_p999_vs_bare: vs_bare(|p| p.p999, b.p999),

@@ -11,7 +11,12 @@
 //! 4. step cost against degrees of freedom and contacts, with the fitted exponent;
 //! 5. allocations after start-up and the service's resident memory over each run;
 //! 6. the haptic port's Z-width: free-air felt damping and the stiffest passive wall with 0, 1, 2
-//!    and 5 ms of device delay, passivity controller off and on (in-process, deterministic).
+//!    and 5 ms of device delay, passivity controller off and on (in-process, deterministic);
+//! 7. overload: the service and a driver beside two busy processes per core, under the default
+//!    scheduler and with `--fifo 80` (rate, late ticks, overruns, the driver's watchdog trips).
+//!
+//! `--soak SECONDS` runs only the soak instead (`soak`): every process of a session for SECONDS,
+//! watched from outside.
 //!
 //! Writes `DIR/bench.json` and `DIR/bench.md`. The processes are this same binary; hidden `--role`
 //! values are the helpers (the pong side of the ping-pong, and N steps for callgrind). Every run uses
@@ -19,7 +24,9 @@
 
 mod ipc;
 mod jitter;
+mod overload;
 mod report;
+mod soak;
 mod step;
 mod system;
 mod zwidth;
@@ -99,6 +106,11 @@ pub struct Args {
     /// Seconds of ticks per jitter run (default: 60, or 2 with --quick).
     #[arg(long, value_name = "S")]
     pub jitter_s: Option<f64>,
+    /// Run only the soak instead: serve, device-sim, looping mocap, watch, view and record for
+    /// this many seconds; writes `soak.json` and `soak.md` (RSS of every process, allocations, late
+    /// ticks, samples lost, the extremes of E).
+    #[arg(long, value_name = "SECONDS")]
+    pub soak: Option<f64>,
     /// Skip the callgrind instruction counts even when valgrind is installed.
     #[arg(long)]
     pub no_callgrind: bool,
@@ -122,6 +134,7 @@ struct Plan {
     floor_s: f64,
     round_trip_s: f64,
     jitter_s: f64,
+    overload_s: f64,
 }
 
 const SPIN_US: u64 = 50;
@@ -209,6 +222,19 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             )));
         }
     }
+    if let Some(secs) = a.soak {
+        if !(secs.is_finite() && secs > 0.0 && secs <= 86_400.0) {
+            return Err(bad_input(format!(
+                "--soak {secs} must be a number of seconds in (0, 86400]"
+            )));
+        }
+        std::fs::create_dir_all(&a.out)
+            .with_context(|| format!("creating the report folder {}", a.out.display()))?;
+        let out = a.out.canonicalize().unwrap_or(a.out.clone());
+        client::signal::install_termination_handler();
+        let command = format!("manikin bench --soak {secs} --out {}", a.out.display());
+        return soak::run_soak(&a.prefix, &out, secs, command);
+    }
     let plan = if a.quick {
         Plan {
             quick: true,
@@ -218,6 +244,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             floor_s: 1.0,
             round_trip_s: 1.5,
             jitter_s: a.jitter_s.unwrap_or(2.0),
+            overload_s: 2.0,
         }
     } else {
         Plan {
@@ -228,6 +255,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             floor_s: 10.0,
             round_trip_s: 15.0,
             jitter_s: a.jitter_s.unwrap_or(60.0),
+            overload_s: 20.0,
         }
     };
     std::fs::create_dir_all(&a.out)
@@ -254,7 +282,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut step_p50_16 = 0.0;
     for contacts in [0usize, 16, 64] {
         progress(&format!(
-            "1/6 step cost, {contacts} contacts, {} steps",
+            "1/7 step cost, {contacts} contacts, {} steps",
             plan.step_samples
         ));
         let (mut c, margin) = default_controller(contacts)?;
@@ -266,7 +294,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let count = valgrind && (!plan.quick || contacts == 0);
         if count {
             progress(&format!(
-                "1/6 callgrind, {contacts} contacts, {} steps",
+                "1/7 callgrind, {contacts} contacts, {} steps",
                 plan.callgrind_steps
             ));
             row.instructions_per_step =
@@ -283,7 +311,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
 
     // 2. IPC floor and round trips.
     progress(&format!(
-        "2/6 raw iceoryx2 ping-pong, poll / poll-notify / event in turns, {:.0} s each",
+        "2/7 raw iceoryx2 ping-pong, poll / poll-notify / event in turns, {:.0} s each",
         plan.floor_s
     ));
     let floors = ping_pong(&a.prefix, &work, plan.floor_s)?;
@@ -294,7 +322,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             anyhow::bail!("interrupted");
         }
         progress(&format!(
-            "2/6 device round trip, --wake {wake}, {:.0} s",
+            "2/7 device round trip, --wake {wake}, {:.0} s",
             plan.round_trip_s
         ));
         trips.push(round_trip(
@@ -316,23 +344,42 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         let tag = if pinned { "pinned" } else { "unpinned" };
         progress(&format!(
-            "3/6 bare 1 kHz loop, {tag}, {:.0} s",
+            "3/7 bare 1 kHz loop, {tag}, {:.0} s",
             plan.jitter_s
         ));
         let cpu = (pinned && cpu_count() >= 2).then_some(1);
         let b = bare_loop(plan.jitter_s, cpu)?;
         progress(&format!(
-            "3/6 service --clock timer with device-sim, mocap and a 60 Hz viewer, {tag}, {:.0} s",
+            "3/7 service --clock timer with device-sim, mocap and a 60 Hz viewer, {tag}, {:.0} s",
             plan.jitter_s
         ));
         let v = service_jitter(
             &a.prefix,
             &work,
             pinned,
+            true,
             plan.jitter_s,
             &b,
             &mut memory_runs,
         )?;
+        if !pinned {
+            // The same run without the loop's allocation pool: issue 20's "before", whose
+            // iceoryx2 blocks come from the system allocator (its tick percentiles and calls go
+            // to the memory table; its lateness is not one of the jitter rows).
+            progress(&format!(
+                "3/7 the same, unpinned, serve --no-alloc-pool, {:.0} s",
+                plan.jitter_s
+            ));
+            service_jitter(
+                &a.prefix,
+                &work,
+                false,
+                false,
+                plan.jitter_s,
+                &b,
+                &mut memory_runs,
+            )?;
+        }
         bare.push(b);
         services.push(v);
     }
@@ -344,7 +391,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let mut c = synthetic_controller(branches, depth)?;
         let dof = c.model().nv;
         progress(&format!(
-            "4/6 scaling, {dof} dof, {} steps",
+            "4/7 scaling, {dof} dof, {} steps",
             plan.scaling_samples
         ));
         let st = time_steps(&mut c, plan.scaling_samples)?;
@@ -358,7 +405,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     for contacts in [8usize, 32] {
         progress(&format!(
-            "4/6 scaling, {contacts} contacts, {} steps",
+            "4/7 scaling, {contacts} contacts, {} steps",
             plan.scaling_samples.max(1000)
         ));
         let (mut c, margin) = default_controller(contacts)?;
@@ -393,6 +440,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .fold(0.0, f64::max);
     let loop_allocs: f64 = memory_runs
         .iter()
+        .filter(|r| r.pool)
         .map(|r| r.allocations.unwrap_or(0) as f64)
         .sum();
     let step_allocs: f64 = steps.iter().map(|s| s.allocations as f64).sum();
@@ -401,15 +449,24 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         service_rss_max_growth_kb: max_growth,
         service_loop_allocations_total: loop_allocs,
         step_allocations_total: step_allocs,
-        note: "loop allocations: the service's loop thread after start-up, outside iceoryx2 calls; iceoryx2 allocations are counted apart. RSS sampled from /proc/PID/statm.",
+        note: "loop allocations: calls of the service's loop thread to the system allocator after start-up (allocations, reallocations, frees; iceoryx2's included), summed over the runs with the pool; pool allocations: those its fixed pool served instead. RSS sampled from /proc/PID/statm.",
     };
 
     // 6. Z-width.
-    progress("6/6 Z-width: free air and the stiffest passive wall, 0/1/2/5 ms, controller off/on");
+    progress("6/7 Z-width: free air and the stiffest passive wall, 0/1/2/5 ms, controller off/on");
     let zwidth = zwidth::zwidth(
         &crate::cmd::common::ManikinArgs::embedded(),
         if plan.quick { 5 } else { 8 },
     )?;
+
+    // 7. Overload.
+    let mut overload_runs = Vec::new();
+    for fifo in [false, true] {
+        if client::signal::termination_requested() {
+            anyhow::bail!("interrupted");
+        }
+        overload_runs.push(overload::overload(&a.prefix, &work, plan.overload_s, fifo)?);
+    }
 
     // Goals.
     let mut goals = vec![Goal::new(
@@ -471,8 +528,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             ),
         ));
     }
+    for r in overload_runs.iter().filter(|r| r.fifo_granted) {
+        goals.push(Goal::new(
+            "tick rate error under overload, SCHED_FIFO".into(),
+            r.rate_error_pct.map_or(100.0, f64::abs),
+            1.0,
+            "%",
+            format!(
+                "{} busy processes, {:.1} Hz",
+                r.busy_processes,
+                r.tick_rate_hz.unwrap_or(0.0)
+            ),
+        ));
+    }
     goals.push(Goal::new(
-        "allocations in the service loop after start-up".into(),
+        "calls to the system allocator from the service loop after start-up".into(),
         loop_allocs,
         0.0,
         "",
@@ -498,6 +568,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         scaling,
         memory,
         zwidth,
+        overload: overload_runs,
         goals,
         valgrind,
     };

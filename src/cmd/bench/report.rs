@@ -9,6 +9,7 @@ use hdrhistogram::Histogram;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+use super::overload::OverloadRun;
 use super::system::cpu_count;
 use super::zwidth::{StiffestWall, ZWidth};
 
@@ -26,6 +27,8 @@ pub(super) struct Report {
     pub memory: Memory,
     /// The haptic port's Z-width (in-process, deterministic).
     pub zwidth: ZWidth,
+    /// The service under two busy processes per core, default scheduler and `--fifo`.
+    pub overload: Vec<OverloadRun>,
     pub goals: Vec<Goal>,
     pub valgrind: bool,
 }
@@ -126,7 +129,7 @@ pub(super) struct RoundTrip {
     pub service_cpu_share: f64,
     pub service_cpu_share_outside_steps: f64,
     pub service_allocations_since_start: Option<u64>,
-    pub service_port_allocations_since_start: Option<u64>,
+    pub service_pool_allocations_since_start: Option<u64>,
     pub service_ticks: Option<u64>,
     /// The raw ping-pong of the same wake-up (see `ipc::raw_mode_of`), measured in the same run.
     pub raw_mode: &'static str,
@@ -179,7 +182,7 @@ pub(super) struct ServiceJitter {
     pub service_tick_us: Option<ServicePercentiles>,
     pub viewer_frames: u64,
     pub service_allocations_since_start: Option<u64>,
-    pub service_port_allocations_since_start: Option<u64>,
+    pub service_pool_allocations_since_start: Option<u64>,
     pub realtime_messages: Option<Vec<String>>,
     pub ratio_p50_vs_bare: f64,
     pub ratio_p99_vs_bare: f64,
@@ -229,10 +232,33 @@ pub(super) struct Memory {
 pub(super) struct MemoryRun {
     pub run: String,
     pub service_rss: Rss,
-    /// The service's loop thread after start-up, outside iceoryx2 calls.
+    /// Whether the loop's allocations came from its pool (`serve --no-alloc-pool`: not).
+    pub pool: bool,
+    /// Calls of the service's loop thread to the system allocator after start-up, iceoryx2's
+    /// included (goal 0).
     pub allocations: Option<u64>,
-    /// Inside iceoryx2 calls.
-    pub port_allocations: Option<u64>,
+    /// Allocations the loop's pool served (iceoryx2's per-sample blocks).
+    pub pool_allocations: Option<u64>,
+    pub pool_exhausted: Option<u64>,
+    pub pool_high_water_bytes: Option<u64>,
+    /// The service's tick (wake-up to the end of its work), µs.
+    pub tick_us: Option<ServicePercentiles>,
+}
+
+impl MemoryRun {
+    /// One run's row from the service's summary.
+    pub fn of(run: String, service_rss: Rss, serve: &ServeSummary, pool: bool) -> MemoryRun {
+        MemoryRun {
+            run,
+            pool,
+            service_rss,
+            allocations: serve.allocations_since_start,
+            pool_allocations: serve.pool_allocations_since_start,
+            pool_exhausted: serve.pool_exhausted,
+            pool_high_water_bytes: serve.pool_high_water_bytes,
+            tick_us: serve.step_time_us,
+        }
+    }
 }
 
 /// Resident memory of one process over a run, kB.
@@ -287,7 +313,9 @@ pub(super) struct ServeSummary {
     pub step_time_us: Option<ServicePercentiles>,
     pub lateness_us: Option<ServicePercentiles>,
     pub allocations_since_start: Option<u64>,
-    pub port_allocations_since_start: Option<u64>,
+    pub pool_allocations_since_start: Option<u64>,
+    pub pool_exhausted: Option<u64>,
+    pub pool_high_water_bytes: Option<u64>,
     pub realtime_messages: Option<Vec<String>>,
 }
 
@@ -504,23 +532,32 @@ pub(super) fn markdown(r: &Report) -> String {
     let _ = writeln!(m, "\n**Memory and allocations**\n");
     let _ = writeln!(
         m,
-        "| run | service RSS first → last (max) kB | loop allocations | iceoryx2 allocations |"
+        "| run | pool | service RSS first → last (max) kB | loop's calls to the system allocator | pool allocations (high water, B) | pool exhausted | tick p99 / p99.9 µs |"
     );
-    let _ = writeln!(m, "|---|---:|---:|---:|");
+    let _ = writeln!(m, "|---|:---:|---:|---:|---:|---:|---:|");
     for x in &r.memory.runs {
         let rs = &x.service_rss;
         let _ = writeln!(
             m,
-            "| {} | {} → {} ({}) | {} | {} |",
+            "| {} | {} | {} → {} ({}) | {} | {} ({}) | {} | {} |",
             x.run,
+            if x.pool { "on" } else { "off" },
             rs.first_kb,
             rs.last_kb,
             rs.max_kb,
             count(x.allocations),
-            count(x.port_allocations),
+            count(x.pool_allocations),
+            count(x.pool_high_water_bytes),
+            count(x.pool_exhausted),
+            x.tick_us.map_or("?".to_string(), |t| format!(
+                "{} / {}",
+                f2(t.p99),
+                f2(t.p999)
+            )),
         );
     }
     zwidth_markdown(&mut m, &r.zwidth);
+    overload_markdown(&mut m, &r.overload);
     let _ = writeln!(m, "\n**Goals**\n");
     let _ = writeln!(m, "| goal | measured | limit | met |");
     let _ = writeln!(m, "|---|---:|---:|:---:|");
@@ -552,6 +589,37 @@ fn wall_cell(w: &StiffestWall) -> String {
             "{:.0} ({} at {:.0})",
             w.stiffness_n_per_m, w.above_fails_by, a.stiffness_n_per_m
         ),
+    }
+}
+
+/// The overload table.
+fn overload_markdown(m: &mut String, runs: &[OverloadRun]) {
+    let _ = writeln!(
+        m,
+        "\n**Overload**: `serve --clock timer` and `device-sim` beside two busy processes per core\n"
+    );
+    let _ = writeln!(m, "| scheduler | s | ticks | rate Hz (error) | late ticks | overruns | lateness p99 / max µs | driver watchdog trips |");
+    let _ = writeln!(m, "|---|---:|---:|---:|---:|---:|---:|---:|");
+    let count = |v: Option<u64>| v.map_or("?".to_string(), |v| v.to_string());
+    for r in runs {
+        let sched = match (r.fifo_asked, r.fifo_granted) {
+            (false, _) => "default (CFS)",
+            (true, true) => "SCHED_FIFO 80",
+            (true, false) => "--fifo asked, not granted",
+        };
+        let _ = writeln!(
+            m,
+            "| {sched} | {:.0} | {} | {:.1} ({:+.2} %) | {} | {} | {:.0} / {:.0} | {} |",
+            r.seconds,
+            count(r.ticks),
+            r.tick_rate_hz.unwrap_or(0.0),
+            r.rate_error_pct.unwrap_or(0.0),
+            count(r.late_ticks),
+            count(r.overruns),
+            r.lateness_us.map_or(0.0, |p| p.p99),
+            r.lateness_us.map_or(0.0, |p| p.max),
+            count(r.device_watchdog_trips),
+        );
     }
 }
 

@@ -113,7 +113,7 @@ pub(super) fn time_steps(c: &mut Controller, n: usize) -> anyhow::Result<StepSta
         allocations: 0,
     };
     service::alloc_count::count_allocations_on_this_thread(true);
-    let a0 = service::alloc_count::loop_allocations();
+    let a0 = service::alloc_count::system_calls();
     for _ in 0..n {
         let t = monotonic_ns();
         d.step(c);
@@ -127,7 +127,7 @@ pub(super) fn time_steps(c: &mut Controller, n: usize) -> anyhow::Result<StepSta
         s.rows_sum += r.rows as u64;
         s.samples += 1;
     }
-    s.allocations = service::alloc_count::loop_allocations().saturating_sub(a0);
+    s.allocations = service::alloc_count::system_calls().saturating_sub(a0);
     service::alloc_count::count_allocations_on_this_thread(false);
     Ok(s)
 }
