@@ -23,11 +23,9 @@ use std::time::Duration;
 
 use client::Reader;
 use shm_types::{device_flags, DeviceState, Diagnostics, WrenchCommand};
-use support::{diagnostics_until, serial, wait_for, Instance, BOUND};
+use support::{command_wrong, diagnostics_until, serial, wait_for, Instance, BOUND};
 
 const ROUNDS: usize = 20;
-const MAX_FORCE_N: f64 = 40.0;
-const MAX_TORQUE_NM: f64 = 4.0;
 const ENGAGE_WINDOW_NS: u64 = 100_000_000;
 /// The force a restarted service may command in its first 100 ms: the ramp's σ(0.1 s) of the
 /// spring and damper, here with the mocap clip pulling the restarted manikin from its standing
@@ -69,13 +67,10 @@ fn checker(
                     last_c = (c.session, c.seq);
                     let mut s = seen.lock().unwrap();
                     s.commands += 1;
-                    let (f, t) = (norm3(&c.wrench[..3]), norm3(&c.wrench[3..]));
-                    if !c.wrench.iter().all(|x| x.is_finite())
-                        || f > MAX_FORCE_N * (1.0 + 1e-12)
-                        || t > MAX_TORQUE_NM * (1.0 + 1e-12)
-                    {
+                    let f = norm3(&c.wrench[..3]);
+                    if let Some(w) = command_wrong(&c) {
                         s.wrong += 1;
-                        s.first_wrong.get_or_insert(format!("command {c:?}"));
+                        s.first_wrong.get_or_insert(w);
                     }
                     match s.sessions.last_mut() {
                         Some(l) if l.0 == c.session => {

@@ -20,9 +20,8 @@ use std::time::Duration;
 
 use client::Reader;
 use shm_types::{DeviceState, Diagnostics, WrenchCommand};
-use support::{diagnostics_until, serial, Instance, BOUND};
+use support::{command_wrong, diagnostics_until, serial, Instance, BOUND};
 
-const MAX_FORCE_N: f64 = 40.0;
 /// How long the loaded run lasts, s.
 const LOADED_S: f64 = 4.0;
 
@@ -73,10 +72,9 @@ fn checker(domain: client::Domain, stop: Arc<AtomicBool>) -> std::thread::JoinHa
             if let Some(c) = commands.latest().unwrap().filter(|c| c.seq != last_c) {
                 last_c = c.seq;
                 seen.commands += 1;
-                let f = (c.wrench[0].powi(2) + c.wrench[1].powi(2) + c.wrench[2].powi(2)).sqrt();
-                if !c.wrench.iter().all(|x| x.is_finite()) || f > MAX_FORCE_N * (1.0 + 1e-12) {
+                if let Some(w) = command_wrong(&c) {
                     seen.wrong += 1;
-                    seen.first_wrong.get_or_insert(format!("{c:?}"));
+                    seen.first_wrong.get_or_insert(w);
                 }
             }
             if let Some(s) = states.latest().unwrap().filter(|s| s.seq != last_s) {

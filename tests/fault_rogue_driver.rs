@@ -32,11 +32,8 @@ use std::time::Duration;
 use client::clock::monotonic_ns;
 use client::{DeviceLink, DeviceLinkConfig, Reader};
 use shm_types::{AvatarState, DeviceState, Diagnostics, WrenchCommand};
-use support::{diagnostics_until, serial, Instance, BOUND};
+use support::{command_wrong, diagnostics_until, serial, Instance, BOUND};
 
-/// The device's limits `serve` runs with by default (`--max-force-n`, `--max-torque-nm`).
-const MAX_FORCE_N: f64 = 40.0;
-const MAX_TORQUE_NM: f64 = 4.0;
 /// States of each fault alone, of the mixed phase, and of the flood.
 const PER_FAULT: u64 = 150;
 const MIXED: u64 = 4_000;
@@ -139,26 +136,6 @@ struct Checked {
     avatars: u64,
     wrong_avatars: u64,
     first_wrong: Option<String>,
-}
-
-fn command_wrong(c: &WrenchCommand) -> Option<String> {
-    let w = c.wrench;
-    let f = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
-    let t = (w[3] * w[3] + w[4] * w[4] + w[5] * w[5]).sqrt();
-    let finite = w.iter().all(|x| x.is_finite())
-        && c.port_energy_j.is_finite()
-        && c.passivity_alpha.is_finite()
-        && c.hand_pose.position_m.iter().all(|x| x.is_finite())
-        && c.hand_pose.rotation_xyzw.iter().all(|x| x.is_finite());
-    // The limits with a relative margin of rounding (the saturation scales the vector to the norm).
-    if !finite || f > MAX_FORCE_N * (1.0 + 1e-12) || t > MAX_TORQUE_NM * (1.0 + 1e-12) {
-        Some(format!(
-            "command seq {} (device seq {}): wrench {w:?} (|f| {f} N, |τ| {t} N·m), E {} J, α {}",
-            c.seq, c.device_seq, c.port_energy_j, c.passivity_alpha
-        ))
-    } else {
-        None
-    }
 }
 
 fn avatar_wrong(a: &AvatarState) -> Option<String> {

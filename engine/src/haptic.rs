@@ -233,7 +233,12 @@ pub fn engage_ramp(elapsed_s: f64, ramp_s: f64) -> (f64, f64) {
 /// the engage. The slide is `λ [o; θ]` with `λ` going from 1 to 0 as `1 − σ` does, but never so
 /// fast that it stretches the spring beyond `F_e / K` (`τ_e / K_τ` for the rotation,
 /// [`EngageConfig::max_force_n`], [`EngageConfig::max_torque_nm`]): where the hand cannot follow
-/// (a straight arm pulled along itself drags the whole body) the slide waits for it. The
+/// (a straight arm pulled along itself drags the whole body) the slide waits for it. Nor does it
+/// move faster than `F_e / B_c` (`τ_e / B_τ`): the coupling's damper pulls the hand along at the
+/// slide's speed, so a slide of 34 cm on the 0.5 s schedule (1 m/s at its peak) would ask
+/// 80 N·s/m × 1 m/s of the operator; capped, the damper's share stays within `F_e` whatever the
+/// hand does between standing and following, and a large offset simply takes longer (at 3.75 cm/s
+/// with the defaults; offsets up to about 1.2 cm keep the schedule). The
 /// operator's own motion is not capped: it stretches the spring as eq. 9 does. The target twist
 /// gets the slide's velocity `−σ' [o; θ]` while it keeps to its schedule. The engage ends when
 /// `λ = 0`; the force the operator feels is in addition scaled by `σ` (see
@@ -256,6 +261,8 @@ pub struct EngageSlide {
     pub rotation: Vector3<f64>,
     /// What is left of the translation's and the rotation's slides, each from 1 to 0.
     pub left: [f64; 2],
+    /// When the slide last advanced (the caller's clock), ns.
+    pub last_ns: u64,
 }
 
 /// The smallest `λ` in `[0, λ_prev]` with `|a + λ o| <= max(c, |a + λ_prev o|)` (the stretch of
@@ -284,12 +291,13 @@ impl EngageSlide {
             offset: hand.translation.vector - target.pose.translation.vector,
             rotation: d.scaled_axis(),
             left: [1.0; 2],
+            last_ns: now_ns,
         }
     }
 
     /// `target` (the device's) as the coupling sees it at `now_ns` with the hand at `hand`, for
-    /// a hand of stiffness `stiffness` (N/m, N·m/rad); advances the slide. Returns the target
-    /// and whether the engage is over.
+    /// a hand coupled with stiffness `stiffness` (N/m, N·m/rad) and damping `damping` (N·s/m,
+    /// N·m·s/rad); advances the slide. Returns the target and whether the engage is over.
     pub fn shape(
         &mut self,
         target: &Target,
@@ -297,9 +305,40 @@ impl EngageSlide {
         now_ns: u64,
         config: &EngageConfig,
         stiffness: [f64; 2],
+        damping: [f64; 2],
     ) -> (Target, bool) {
         let elapsed = now_ns.saturating_sub(self.start_ns) as f64 * 1e-9;
+        let dt = now_ns.saturating_sub(self.last_ns) as f64 * 1e-9;
+        self.last_ns = self.last_ns.max(now_ns);
         let (sigma, rate) = engage_ramp(elapsed, config.ramp_s);
+        // The slide's fastest pace, in λ per second: |o| λ' ≤ F_e / B_c.
+        let pace_max = |f: f64, b: f64, o: f64| {
+            if b > 0.0 && o > 0.0 {
+                (f / b).max(0.0) / o
+            } else {
+                f64::INFINITY
+            }
+        };
+        let paces = [
+            pace_max(config.max_force_n, damping[0], self.offset.norm()),
+            pace_max(config.max_torque_nm, damping[1], self.rotation.norm()),
+        ];
+        // λ from its schedule, its floor (the stretch cap) and its pace cap; and the pace at
+        // which it moves (for the target's twist): the schedule's σ' or the cap, 0 while waiting.
+        let advance = |prev: f64, nominal: f64, floor: f64, pace_max: f64| -> (f64, f64) {
+            let paced = prev - pace_max * dt;
+            let l = nominal.max(floor).max(paced).min(prev);
+            let pace = if l >= prev {
+                0.0
+            } else if l <= nominal {
+                rate.min(pace_max)
+            } else if l <= paced && floor < paced {
+                pace_max
+            } else {
+                0.0
+            };
+            (l, pace)
+        };
         let lead_max = |f: f64, k: f64| {
             if k > 0.0 {
                 (f / k).max(0.0)
@@ -316,7 +355,8 @@ impl EngageSlide {
             self.left[0],
             lead_max(config.max_force_n, stiffness[0]),
         );
-        self.left[0] = nominal.max(floor).min(self.left[0]);
+        let (l0, pace0) = advance(self.left[0], nominal, floor, paces[0]);
+        self.left[0] = l0;
         // Rotation, to first order: the rest is log(R_d R_hᵀ).
         let ar = hand
             .rotation
@@ -328,17 +368,14 @@ impl EngageSlide {
             self.left[1],
             lead_max(config.max_torque_nm, stiffness[1]),
         );
-        self.left[1] = nominal.max(floor).min(self.left[1]);
+        let (l1, pace1) = advance(self.left[1], nominal, floor, paces[1]);
+        self.left[1] = l1;
         let mut t = *target;
         t.pose.translation.vector += self.offset * self.left[0];
         t.pose.rotation =
             UnitQuaternion::from_scaled_axis(self.rotation * self.left[1]) * t.pose.rotation;
-        // The slide's velocity while it keeps to its schedule.
-        let on_time = |l: f64| if l <= nominal { rate } else { 0.0 };
-        let (o, r) = (
-            self.offset * on_time(self.left[0]),
-            self.rotation * on_time(self.left[1]),
-        );
+        // The slide's velocity while it moves (on its schedule or at its pace cap).
+        let (o, r) = (self.offset * pace0, self.rotation * pace1);
         t.twist -= Vec6::new(o.x, o.y, o.z, r.x, r.y, r.z);
         (t, self.left == [0.0; 2])
     }
@@ -1547,32 +1584,47 @@ mod tests {
 
     /// The engage's slide: the target starts at the hand 20 cm away (no stretch), follows its
     /// schedule while the hand follows, waits (stretch at most F_e / K) while the hand does not,
-    /// and ends at the device.
+    /// never moves faster than F_e / B_c (the damper's pull), and ends at the device.
     #[test]
     fn the_engage_slide_starts_at_the_hand_and_never_stretches_the_spring_beyond_its_cap() {
         let c = EngageConfig::default();
         let k = [2000.0, 60.0];
+        let b = [80.0, 2.0];
         let device = Target::hold(Isometry3::translation(0.0, 0.0, 1.0));
         let mut hand = Isometry3::translation(0.2, 0.0, 1.0);
         let ms = 1_000_000u64;
         let mut slide = EngageSlide::begin(0, &hand, &device);
-        let (t, over) = slide.shape(&device, &hand, 0, &c, k);
+        let (t, over) = slide.shape(&device, &hand, 0, &c, k, b);
         assert!((t.pose.translation.vector - hand.translation.vector).norm() < 1e-15);
         assert!(!over);
         // A hand that cannot move: the target waits F_e / K = 1.5 mm ahead of it.
         for n in 1..=1000u64 {
-            let (t, over) = slide.shape(&device, &hand, n * ms, &c, k);
+            let (t, over) = slide.shape(&device, &hand, n * ms, &c, k, b);
             let stretch = (t.pose.translation.vector - hand.translation.vector).norm();
             assert!(stretch <= c.max_force_n / k[0] + 1e-12, "{n}: {stretch}");
             assert!(!over);
         }
-        // The hand comes (each ms to 1 mm behind the target): the slide ends at the device.
+        // The hand comes (each ms to 1 mm behind the target): the slide ends at the device, at
+        // the damper's pace (20 cm at F_e / B_c = 3.75 cm/s: 5.3 s), the target's feed-forward
+        // twist being its own pace.
         let mut end = None;
-        for n in 1001..=3000u64 {
-            let (t, over) = slide.shape(&device, &hand, n * ms, &c, k);
+        let mut last = slide.shape(&device, &hand, 1000 * ms, &c, k, b).0;
+        for n in 1001..=8000u64 {
+            let (t, over) = slide.shape(&device, &hand, n * ms, &c, k, b);
             let lead = t.pose.translation.vector - hand.translation.vector;
             let stretch = lead.norm();
             assert!(stretch <= c.max_force_n / k[0] + 1e-12, "{n}: {stretch}");
+            let speed = (t.pose.translation.vector - last.pose.translation.vector).norm() / 1e-3;
+            assert!(
+                speed <= c.max_force_n / b[0] * (1.0 + 1e-9),
+                "{n}: {speed} m/s"
+            );
+            let fed = t.twist.fixed_rows::<3>(0).norm();
+            assert!(
+                fed <= c.max_force_n / b[0] * (1.0 + 1e-9),
+                "{n}: twist {fed} m/s"
+            );
+            last = t;
             hand.translation.vector += lead * (1.0 - 1e-3 / stretch.max(1e-3));
             if over {
                 end = Some(n);
@@ -1580,7 +1632,11 @@ mod tests {
                 break;
             }
         }
-        assert!(end.is_some(), "the slide never ended");
+        let end = end.expect("the slide never ended");
+        assert!(
+            end > 5000,
+            "the slide ended at {end} ms, faster than its pace cap"
+        );
         // The ramp: smoothstep, 0 at the start, 1 after ramp_s; none with a zero ramp.
         assert_eq!(engage_ramp(0.0, 0.5), (0.0, 0.0));
         assert!((engage_ramp(0.1, 0.5).0 - 0.104).abs() < 1e-12);

@@ -441,6 +441,7 @@ impl Tick {
             now_ns,
             &self.port.config().engage,
             [spec.stiffness[0], spec.stiffness[3]],
+            [spec.coupling_damping[0], spec.coupling_damping[3]],
         );
         if over {
             self.slide = None;

@@ -338,3 +338,30 @@ pub fn peak_felt_within(rows: &[Vec<f64>], window_s: f64) -> f64 {
         .map(|r| felt_n(r))
         .fold(0.0, f64::max)
 }
+
+/// The device limits `serve` runs with by default (`--max-force-n`, `--max-torque-nm`).
+pub const MAX_FORCE_N: f64 = 40.0;
+/// See [`MAX_FORCE_N`].
+pub const MAX_TORQUE_NM: f64 = 4.0;
+
+/// What is wrong with a command sent to a person's arm, if anything: a non-finite wrench, energy,
+/// α or hand pose, or a force or torque beyond the device's limits (with a relative margin of
+/// rounding: the saturation scales the vector to the norm). One check for every campaign.
+pub fn command_wrong(c: &shm_types::WrenchCommand) -> Option<String> {
+    let w = c.wrench;
+    let f = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
+    let t = (w[3] * w[3] + w[4] * w[4] + w[5] * w[5]).sqrt();
+    let finite = w.iter().all(|x| x.is_finite())
+        && c.port_energy_j.is_finite()
+        && c.passivity_alpha.is_finite()
+        && c.hand_pose.position_m.iter().all(|x| x.is_finite())
+        && c.hand_pose.rotation_xyzw.iter().all(|x| x.is_finite());
+    if !finite || f > MAX_FORCE_N * (1.0 + 1e-12) || t > MAX_TORQUE_NM * (1.0 + 1e-12) {
+        Some(format!(
+            "command seq {} (device seq {}): wrench {w:?} (|f| {f} N, |τ| {t} N·m), E {} J, α {}",
+            c.seq, c.device_seq, c.port_energy_j, c.passivity_alpha
+        ))
+    } else {
+        None
+    }
+}

@@ -1,7 +1,8 @@
 //! The service under overload: two busy processes per core beside `serve --clock timer` and a
 //! `device-sim` driver, once under the default scheduler and once with `--fifo 80` (SCHED_FIFO,
-//! when the process may have it). The figures of issue 16's overload campaign: the tick rate and
-//! its error against 1 kHz, late ticks and overruns (skipped deadlines, never run as a burst), the
+//! when the process may have it). The figures of issue 16's overload campaign: the tick rate on the
+//! loop's own clock (ticks over deadlines, a deadline being a tick or a counted overrun) and its
+//! error against 1 kHz, late ticks and overruns (skipped deadlines, never run as a burst), the
 //! lateness percentiles, and the driver's watchdog trips (a command 3 periods old renders zero).
 
 use std::path::Path;
@@ -28,9 +29,13 @@ pub(super) struct OverloadRun {
     pub busy_processes: usize,
     pub seconds: f64,
     pub ticks: Option<u64>,
+    /// The rate over the whole run on the loop's own clock: ticks per deadline (ticks + counted
+    /// overruns) times the nominal 1 kHz.
     pub tick_rate_hz: Option<f64>,
     /// (rate − 1000) / 1000, %.
     pub rate_error_pct: Option<f64>,
+    /// The service's rate over its last Diagnostics window (100 ms), Hz.
+    pub last_window_rate_hz: Option<f64>,
     pub late_ticks: Option<u64>,
     pub overruns: Option<u64>,
     pub lateness_us: Option<ServicePercentiles>,
@@ -127,14 +132,19 @@ pub(super) fn overload(
         .and_then(|v| v.get("realtime_scheduling").and_then(|x| x.as_bool()))
         .unwrap_or(false);
     let trips: DriverTrips = read_summary(&device_json);
+    let rate = match (serve.ticks, serve.overruns) {
+        (Some(t), Some(o)) if t + o > 0 => Some(1000.0 * t as f64 / (t + o) as f64),
+        _ => None,
+    };
     Ok(OverloadRun {
         fifo_asked: fifo,
         fifo_granted: granted,
         busy_processes: busy,
         seconds: secs,
         ticks: serve.ticks,
-        tick_rate_hz: serve.tick_rate_hz,
-        rate_error_pct: serve.tick_rate_hz.map(|r| (r - 1000.0) / 10.0),
+        tick_rate_hz: rate,
+        rate_error_pct: rate.map(|r| (r - 1000.0) / 10.0),
+        last_window_rate_hz: serve.tick_rate_hz,
         late_ticks: serve.late_ticks,
         overruns: serve.overruns,
         lateness_us: serve.lateness_us,

@@ -598,7 +598,7 @@ fn overload_markdown(m: &mut String, runs: &[OverloadRun]) {
         m,
         "\n**Overload**: `serve --clock timer` and `device-sim` beside two busy processes per core\n"
     );
-    let _ = writeln!(m, "| scheduler | s | ticks | rate Hz (error) | late ticks | overruns | lateness p99 / max µs | driver watchdog trips |");
+    let _ = writeln!(m, "| scheduler | s | ticks | rate Hz, ticks / deadlines (error) | late ticks | overruns | lateness p99 / max µs | driver watchdog trips |");
     let _ = writeln!(m, "|---|---:|---:|---:|---:|---:|---:|---:|");
     let count = |v: Option<u64>| v.map_or("?".to_string(), |v| v.to_string());
     for r in runs {
