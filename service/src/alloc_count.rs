@@ -194,6 +194,7 @@ mod tests {
             struct Aligned([u8; 8]);
             let a = Box::new(Aligned([1; 8]));
             assert_eq!((&*a as *const Aligned as usize) % 256, 0);
+            assert_eq!(a.0, [1; 8]);
             assert!(POOL.contains(v.as_ptr() as *mut u8));
             let boxed: Box<[u8; 64]> = Box::new([7; 64]);
             let calls = system_calls() - calls0;

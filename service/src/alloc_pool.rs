@@ -101,9 +101,8 @@ impl Pool {
         let need = layout.size().max(layout.align()).max(1);
         let first = CLASS_SIZES.iter().position(|&s| s >= need);
         if let Some(first) = first {
-            for c in first..CLASS_SIZES.len() {
+            for (c, &size) in CLASS_SIZES.iter().enumerate().skip(first) {
                 if let Some(i) = self.claim(c) {
-                    let size = CLASS_SIZES[c];
                     let now = self.in_use_bytes.fetch_add(size, Ordering::Relaxed) + size;
                     self.high_water_bytes.fetch_max(now, Ordering::Relaxed);
                     self.served.fetch_add(1, Ordering::Relaxed);
