@@ -4,8 +4,9 @@
 
 #![allow(clippy::unwrap_used)]
 
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+mod support;
+
+use std::time::Duration;
 
 use serde_json::Value;
 
@@ -46,25 +47,10 @@ fn quick_bench_writes_its_report() {
     let dir = std::env::temp_dir().join(format!("manikin-bench-quick-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let prefix = format!("bq{}", std::process::id());
-    let mut child = Command::new(env!("CARGO_BIN_EXE_manikin"))
-        .args(["bench", "--quick", "--prefix", &prefix, "--out"])
-        .arg(&dir)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let end = Instant::now() + Duration::from_secs(300);
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if Instant::now() > end {
-            let _ = child.kill();
-            panic!("manikin bench --quick did not finish within 300 s");
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    let args = ["bench", "--quick", "--prefix", &prefix, "--out"].map(String::from);
+    let mut args = args.to_vec();
+    args.push(dir.display().to_string());
+    let status = support::run_to_end(&args, Duration::from_secs(300));
     assert!(status.success(), "manikin bench --quick failed: {status}");
 
     let report: Value =

@@ -7,8 +7,9 @@
 
 #![allow(clippy::unwrap_used)]
 
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+mod support;
+
+use std::time::Duration;
 
 use serde_json::Value;
 
@@ -23,26 +24,16 @@ fn a_soak_of_every_process_keeps_its_books() {
     let dir = std::env::temp_dir().join(format!("manikin-bench-soak-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let prefix = format!("bs{}", std::process::id());
-    let mut child = Command::new(env!("CARGO_BIN_EXE_manikin"))
-        .args(["bench", "--soak", &SOAK_S.to_string(), "--prefix", &prefix])
-        .arg("--out")
-        .arg(&dir)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let end = Instant::now() + Duration::from_secs_f64(SOAK_S + 120.0);
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if Instant::now() > end {
-            let _ = child.kill();
-            panic!("manikin bench --soak {SOAK_S} did not finish");
-        }
-        std::thread::sleep(Duration::from_millis(200));
-    };
+    let args = [
+        "bench".to_string(),
+        "--soak".into(),
+        SOAK_S.to_string(),
+        "--prefix".into(),
+        prefix,
+        "--out".into(),
+        dir.display().to_string(),
+    ];
+    let status = support::run_to_end(&args, Duration::from_secs_f64(SOAK_S + 120.0));
     assert!(status.success(), "manikin bench --soak failed: {status}");
     let s: Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("soak.json")).unwrap()).unwrap();

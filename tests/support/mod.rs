@@ -365,3 +365,28 @@ pub fn command_wrong(c: &shm_types::WrenchCommand) -> Option<String> {
         None
     }
 }
+
+/// Runs `manikin ARGS` to its end (stdin closed, stdout discarded, stderr shown) and returns its
+/// status; kills it and fails the test when it runs past `limit` (a hang, never a slow machine:
+/// give a generous limit).
+pub fn run_to_end(args: &[String], limit: Duration) -> ExitStatus {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_manikin"))
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let end = Instant::now() + limit;
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if Instant::now() > end {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("manikin {} did not finish within {limit:?}", args.join(" "));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
