@@ -36,6 +36,15 @@ pub enum AttachError {
         /// iceoryx2's error and a hint.
         detail: String,
     },
+    /// The one publisher slot of a sample service is taken: another driver, bridge or service of
+    /// the same instance is alive.
+    #[error("cannot create a publisher on service {service:?}: ExceedsMaxSupportedPublishers: another process already publishes on it (each service has one publisher: is a second driver, bridge or service of prefix {prefix:?} running?)")]
+    PublisherTaken {
+        /// The full service name.
+        service: String,
+        /// The instance's prefix.
+        prefix: String,
+    },
     /// A port could not be created on an open service.
     #[error("cannot create a {port} on service {service:?}: {detail}")]
     Port {
@@ -132,14 +141,17 @@ impl Domain {
             .publisher_builder()
             .max_loaned_samples(1)
             .create()
-            .map_err(|e| AttachError::Port {
-                port: "publisher",
-                service: full.clone(),
-                detail: match e {
-                    iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers => {
-                        format!("{e:?}: another process already publishes on it (each service has one publisher: is a second driver, bridge or service of prefix {:?} running?)", self.prefix)
+            .map_err(|e| match e {
+                iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers => {
+                    AttachError::PublisherTaken {
+                        service: full.clone(),
+                        prefix: self.prefix.clone(),
                     }
-                    _ => format!("{e:?}"),
+                }
+                _ => AttachError::Port {
+                    port: "publisher",
+                    service: full.clone(),
+                    detail: format!("{e:?}"),
                 },
             })
     }
