@@ -106,6 +106,15 @@ fn quick_bench_writes_its_report() {
         number(t, "ratio_p99_vs_raw_p99");
         number(t, "raw_round_trip_us.p50");
     }
+    // The C driver's round trip (the C ABI) next to device-sim's: it was answered.
+    let c = &report["ipc"]["c_driver"];
+    assert_eq!(c["wake"], "block");
+    for k in ["p50", "p99", "p999", "max"] {
+        number(c, &format!("round_trip_us.{k}"));
+    }
+    assert!(number(c, "round_trip_us.count") > 0.0, "{c}");
+    number(c, "device_sim_round_trip_us.p50");
+    number(c, "ratio_p50_vs_device_sim");
     for part in ["bare", "service"] {
         let runs = report["jitter"][part].as_array().unwrap();
         assert_eq!(runs.len(), 2, "jitter.{part}");

@@ -5,7 +5,8 @@
 //!    iterations, and instructions per step from callgrind when `valgrind` is installed;
 //! 2. the raw iceoryx2 ping-pong floor between two processes (DeviceState/WrenchCommand payloads,
 //!    busy-polling and waking on an event), then the device → service → device round trip in
-//!    `--clock device` for each wake-up strategy, with the service's CPU share;
+//!    `--clock device` for each wake-up strategy, with the service's CPU share, and the same
+//!    round trip through the C ABI (`manikin_capi`, what a C driver links) with `--wake block`;
 //! 3. lateness of the 1 kHz loop: a bare sleep-then-spin loop doing nothing, then the service in
 //!    `--clock timer` with device-sim, mocap and a 60 Hz viewer attached, unpinned and pinned;
 //! 4. step cost against degrees of freedom and contacts, with the fitted exponent;
@@ -17,6 +18,7 @@
 //! values are the helpers (the pong side of the ping-pong, and N steps for callgrind). Every run uses
 //! its own instance prefix, and its files are removed at the end.
 
+mod capi;
 mod ipc;
 mod jitter;
 mod report;
@@ -307,6 +309,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         )?);
     }
 
+    progress(&format!(
+        "2/6 C driver round trip (the C ABI), --wake block, {:.0} s",
+        plan.round_trip_s
+    ));
+    let c_driver = capi::c_driver_round_trip(&a.prefix, &work, "block", plan.round_trip_s, &trips)?;
+
     // 3. Jitter.
     let mut bare = Vec::new();
     let mut services = Vec::new();
@@ -488,6 +496,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         ipc: Ipc {
             floor: floors,
             round_trip: trips,
+            c_driver,
         },
         jitter: Jitter {
             bare,

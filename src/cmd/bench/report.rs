@@ -104,6 +104,20 @@ pub(super) struct StepCost {
 pub(super) struct Ipc {
     pub floor: Vec<Floor>,
     pub round_trip: Vec<RoundTrip>,
+    /// The same round trip through the C ABI (`bench/capi.rs`).
+    pub c_driver: CDriverRoundTrip,
+}
+
+/// device → service → device through the C ABI (`manikin_capi`), next to device-sim's.
+#[derive(Serialize, Debug)]
+pub(super) struct CDriverRoundTrip {
+    pub wake: &'static str,
+    pub round_trip_us: Percentiles,
+    pub replies_missed: u64,
+    pub periods: u64,
+    /// device-sim's round trip with the same `--wake`, this run.
+    pub device_sim_round_trip_us: Option<Percentiles>,
+    pub ratio_p50_vs_device_sim: f64,
 }
 
 /// The raw iceoryx2 ping-pong in one mode.
@@ -347,6 +361,15 @@ fn f1(x: impl Into<Option<f64>>) -> String {
         .map_or("-".to_string(), |x| format!("{x:.1}"))
 }
 
+/// `a / b`, 0 when `b` is not positive.
+fn ratio_of(a: f64, b: f64) -> f64 {
+    if b > 0.0 {
+        a / b
+    } else {
+        0.0
+    }
+}
+
 /// A number with two decimals, `-` when there is none (or it is not finite).
 fn f2(x: impl Into<Option<f64>>) -> String {
     x.into()
@@ -433,6 +456,22 @@ pub(super) fn markdown(r: &Report) -> String {
             t.service_cpu_share_outside_steps * 100.0,
         );
     }
+    let c = &r.ipc.c_driver;
+    let h = &c.round_trip_us;
+    let _ = writeln!(
+        m,
+        "| C driver (the C ABI, libmanikin_capi)→service→C driver, --wake {} (device-sim's p50 {} µs: {}×; {} of {} replies missed) | {} | {} | {} | {} | {} | - |",
+        c.wake,
+        f2(c.device_sim_round_trip_us.map(|p| p.p50)),
+        f2(c.ratio_p50_vs_device_sim),
+        c.replies_missed,
+        c.periods,
+        f2(h.p50),
+        f2(h.p99),
+        f2(h.p999),
+        f1(h.max),
+        f2(ratio_of(h.p50, r.ipc.floor.first().map_or(0.0, |f| f.round_trip_us.p50))),
+    );
     let _ = writeln!(
         m,
         "\n**Jitter** of the 1 kHz loop (lateness against the deadline; µs)\n"
