@@ -177,7 +177,14 @@ fn a_c_driver_is_answered_falls_to_zero_force_when_serve_dies_and_a_second_is_re
     let exe = scratch.0.join("driver");
     compile(
         Command::new("cc")
-            .args(["-std=c11", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"])
+            .args([
+                "-std=c11",
+                "-Wall",
+                "-Wextra",
+                "-Werror",
+                "-pedantic",
+                "-O2",
+            ])
             .arg("-I")
             .arg(repo().join("capi/include"))
             .arg(repo().join("examples/c/driver.c"))
@@ -233,7 +240,10 @@ fn a_c_driver_is_answered_falls_to_zero_force_when_serve_dies_and_a_second_is_re
 
     // Commands answer the driver's own states, echoing seqs it published, in order: once the
     // first answer came, every fresh command is one.
-    let first = rows.iter().position(|r| r.source == FRESH && r.own).unwrap();
+    let first = rows
+        .iter()
+        .position(|r| r.source == FRESH && r.own)
+        .unwrap();
     let mut last_echo = 0;
     let mut own = 0;
     for w in rows[first - 1..].windows(2) {
@@ -241,7 +251,10 @@ fn a_c_driver_is_answered_falls_to_zero_force_when_serve_dies_and_a_second_is_re
         if r.source != FRESH {
             continue;
         }
-        assert!(r.own, "a fresh command does not answer the driver's session: {r:?}");
+        assert!(
+            r.own,
+            "a fresh command does not answer the driver's session: {r:?}"
+        );
         own += 1;
         assert!(
             r.device_seq <= before.seq && r.device_seq >= last_echo,
@@ -283,7 +296,10 @@ fn a_c_driver_is_answered_falls_to_zero_force_when_serve_dies_and_a_second_is_re
     }
     assert!(zeroed, "no zero force after the kill");
     // (A service hiccup before the kill may have tripped it too: the rows above show this trip.)
-    assert!(summary["watchdog_trips"].as_u64().unwrap() >= 1, "{summary}");
+    assert!(
+        summary["watchdog_trips"].as_u64().unwrap() >= 1,
+        "{summary}"
+    );
     assert_eq!(summary["rejected"], 0, "{summary}");
 }
 
@@ -295,7 +311,14 @@ fn the_cpp_wrapper_compiles_without_exceptions_and_links_the_shared_library() {
     let exe = scratch.0.join("wrapper_check");
     compile(
         Command::new("g++")
-            .args(["-std=c++17", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fno-exceptions"])
+            .args([
+                "-std=c++17",
+                "-Wall",
+                "-Wextra",
+                "-Werror",
+                "-pedantic",
+                "-fno-exceptions",
+            ])
             .arg("-I")
             .arg(repo().join("capi/include"))
             .arg(repo().join("examples/c/wrapper_check.cpp"))
@@ -315,7 +338,10 @@ fn the_cpp_wrapper_compiles_without_exceptions_and_links_the_shared_library() {
         "wrapper_check: {text}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(text.contains("second: MANIKIN_STATUS_ERR_DEVICE_TAKEN"), "{text}");
+    assert!(
+        text.contains("second: MANIKIN_STATUS_ERR_DEVICE_TAKEN"),
+        "{text}"
+    );
     // The RAII link detached: the last process of the instance removed its files.
     assert_eq!(inst.leftover_files(), Vec::<String>::new());
 }

@@ -358,10 +358,7 @@ pub unsafe extern "C" fn manikin_attach(
                     AttachError::PublisherTaken { .. } => ManikinStatus::ErrDeviceTaken,
                     _ => ManikinStatus::ErrAttach,
                 };
-                fail(
-                    status,
-                    &format!("manikin_attach: --prefix {prefix}: {e}"),
-                )
+                fail(status, &format!("manikin_attach: --prefix {prefix}: {e}"))
             }
         }
     })
@@ -424,10 +421,7 @@ pub unsafe extern "C" fn manikin_publish(
         }
         // SAFETY: a readable state (the contract).
         let s = unsafe { *state };
-        let check = DeviceState {
-            period_ns: 1,
-            ..s
-        };
+        let check = DeviceState { period_ns: 1, ..s };
         if validate::device_state(&check).is_err() {
             return ManikinStatus::ErrInvalid;
         }
@@ -656,7 +650,10 @@ pub unsafe extern "C" fn manikin_stats(
 /// # Safety
 /// `link` is a live link.
 #[no_mangle]
-pub unsafe extern "C" fn manikin_housekeeping(link: *mut ManikinLink, now_ns: u64) -> ManikinStatus {
+pub unsafe extern "C" fn manikin_housekeeping(
+    link: *mut ManikinLink,
+    now_ns: u64,
+) -> ManikinStatus {
     guard(|| {
         // SAFETY: NULL or a live link (the contract).
         let l = match unsafe { owned(link) } {
@@ -680,17 +677,44 @@ mod tests {
         let pairs = [
             (MANIKIN_COMMAND_SAFE_STOP, command_flags::SAFE_STOP),
             (MANIKIN_COMMAND_SATURATED, command_flags::SATURATED),
-            (MANIKIN_COMMAND_NONFINITE_ZEROED, command_flags::NONFINITE_ZEROED),
-            (MANIKIN_COMMAND_INPUT_REJECTED, command_flags::INPUT_REJECTED),
-            (MANIKIN_COMMAND_NO_DEVICE_INPUT, command_flags::NO_DEVICE_INPUT),
+            (
+                MANIKIN_COMMAND_NONFINITE_ZEROED,
+                command_flags::NONFINITE_ZEROED,
+            ),
+            (
+                MANIKIN_COMMAND_INPUT_REJECTED,
+                command_flags::INPUT_REJECTED,
+            ),
+            (
+                MANIKIN_COMMAND_NO_DEVICE_INPUT,
+                command_flags::NO_DEVICE_INPUT,
+            ),
             (MANIKIN_COMMAND_RATE_LIMITED, command_flags::RATE_LIMITED),
-            (MANIKIN_COMMAND_PASSIVITY_ACTIVE, command_flags::PASSIVITY_ACTIVE),
+            (
+                MANIKIN_COMMAND_PASSIVITY_ACTIVE,
+                command_flags::PASSIVITY_ACTIVE,
+            ),
             (MANIKIN_COMMAND_DEVICE_STALE, command_flags::DEVICE_STALE),
-            (MANIKIN_COMMAND_DEVICE_TELEPORT, command_flags::DEVICE_TELEPORT),
-            (MANIKIN_COMMAND_SECOND_PUBLISHER, command_flags::SECOND_PUBLISHER),
-            (MANIKIN_COMMAND_DEVICE_NONFINITE, command_flags::DEVICE_NONFINITE),
-            (MANIKIN_COMMAND_DEVICE_IMPLAUSIBLE, command_flags::DEVICE_IMPLAUSIBLE),
-            (MANIKIN_DEVICE_WATCHDOG_ZERO_FORCE, device_flags::WATCHDOG_ZERO_FORCE),
+            (
+                MANIKIN_COMMAND_DEVICE_TELEPORT,
+                command_flags::DEVICE_TELEPORT,
+            ),
+            (
+                MANIKIN_COMMAND_SECOND_PUBLISHER,
+                command_flags::SECOND_PUBLISHER,
+            ),
+            (
+                MANIKIN_COMMAND_DEVICE_NONFINITE,
+                command_flags::DEVICE_NONFINITE,
+            ),
+            (
+                MANIKIN_COMMAND_DEVICE_IMPLAUSIBLE,
+                command_flags::DEVICE_IMPLAUSIBLE,
+            ),
+            (
+                MANIKIN_DEVICE_WATCHDOG_ZERO_FORCE,
+                device_flags::WATCHDOG_ZERO_FORCE,
+            ),
             (MANIKIN_DEVICE_SAFE_STOP, device_flags::SAFE_STOP),
         ];
         for (i, (c, wire)) in pairs.iter().enumerate() {
@@ -706,7 +730,10 @@ mod tests {
             (ManikinStatus::Timeout, "MANIKIN_STATUS_TIMEOUT"),
             (ManikinStatus::ErrNull, "MANIKIN_STATUS_ERR_NULL"),
             (ManikinStatus::ErrPrefix, "MANIKIN_STATUS_ERR_PREFIX"),
-            (ManikinStatus::ErrDeviceTaken, "MANIKIN_STATUS_ERR_DEVICE_TAKEN"),
+            (
+                ManikinStatus::ErrDeviceTaken,
+                "MANIKIN_STATUS_ERR_DEVICE_TAKEN",
+            ),
             (ManikinStatus::ErrAttach, "MANIKIN_STATUS_ERR_ATTACH"),
             (ManikinStatus::ErrIo, "MANIKIN_STATUS_ERR_IO"),
             (ManikinStatus::ErrInvalid, "MANIKIN_STATUS_ERR_INVALID"),
@@ -732,11 +759,23 @@ mod tests {
         // SAFETY: valid pointers and lengths throughout.
         unsafe {
             assert_eq!(
-                manikin_attach(core::ptr::null(), core::ptr::null(), &mut link, err.as_mut_ptr(), err.len()),
+                manikin_attach(
+                    core::ptr::null(),
+                    core::ptr::null(),
+                    &mut link,
+                    err.as_mut_ptr(),
+                    err.len()
+                ),
                 ManikinStatus::ErrNull
             );
             assert_eq!(
-                manikin_attach(c"a/b".as_ptr(), core::ptr::null(), &mut link, err.as_mut_ptr(), err.len()),
+                manikin_attach(
+                    c"a/b".as_ptr(),
+                    core::ptr::null(),
+                    &mut link,
+                    err.as_mut_ptr(),
+                    err.len()
+                ),
                 ManikinStatus::ErrPrefix
             );
             assert!(link.is_null());
@@ -744,7 +783,13 @@ mod tests {
             assert!(text.contains("a/b"), "{text}");
             // A buffer too short for the sentence gets its start, NUL-terminated.
             let mut short = [1 as c_char; 8];
-            manikin_attach(c"a/b".as_ptr(), core::ptr::null(), &mut link, short.as_mut_ptr(), short.len());
+            manikin_attach(
+                c"a/b".as_ptr(),
+                core::ptr::null(),
+                &mut link,
+                short.as_mut_ptr(),
+                short.len(),
+            );
             assert_eq!(CStr::from_ptr(short.as_ptr()).to_bytes().len(), 7);
             let zero = ManikinConfig {
                 period_ns: 0,
@@ -761,11 +806,14 @@ mod tests {
             );
             assert_eq!(c.assume_init().wrench, [0.0; 6]);
             assert_eq!(
-                manikin_publish(core::ptr::null_mut(), core::ptr::null(), core::ptr::null_mut()),
+                manikin_publish(
+                    core::ptr::null_mut(),
+                    core::ptr::null(),
+                    core::ptr::null_mut()
+                ),
                 ManikinStatus::ErrNull
             );
             manikin_detach(core::ptr::null_mut());
         }
     }
-
 }

@@ -45,7 +45,12 @@ fn stand_in_service(prefix: String, stop: Arc<AtomicBool>, ready: Arc<AtomicBool
                 hand_pose: Pose::IDENTITY,
                 ..WrenchCommand::zero(0)
             };
-            commands.loan_uninit().unwrap().write_payload(c).send().unwrap();
+            commands
+                .loan_uninit()
+                .unwrap()
+                .write_payload(c)
+                .send()
+                .unwrap();
             notify.notify().unwrap();
         }
     }
@@ -83,12 +88,21 @@ fn a_period_allocates_nothing_after_attach_and_the_link_stays_on_its_thread() {
     // SAFETY (all calls): valid pointers; the link is used on this thread until detached.
     unsafe {
         assert_eq!(
-            manikin_attach(c_prefix.as_ptr(), &config, &mut link, core::ptr::null_mut(), 0),
+            manikin_attach(
+                c_prefix.as_ptr(),
+                &config,
+                &mut link,
+                core::ptr::null_mut(),
+                0
+            ),
             ManikinStatus::Ok
         );
         let mut period = |k: u64| {
             let mut seq = 0;
-            assert_eq!(manikin_take_command(link, 0, command.as_mut_ptr()), ManikinStatus::Ok);
+            assert_eq!(
+                manikin_take_command(link, 0, command.as_mut_ptr()),
+                ManikinStatus::Ok
+            );
             assert_eq!(manikin_publish(link, &state, &mut seq), ManikinStatus::Ok);
             assert_eq!(seq, k);
             let mut wait = 0;
@@ -111,13 +125,23 @@ fn a_period_allocates_nothing_after_attach_and_the_link_stays_on_its_thread() {
         let bare = {
             let d = client::Domain::new(&prefix).unwrap();
             let node = d.node("bare-loans").unwrap();
-            let p = d.publisher::<DeviceState>(&node, "test/bare-loans").unwrap();
+            let p = d
+                .publisher::<DeviceState>(&node, "test/bare-loans")
+                .unwrap();
             for _ in 0..100 {
-                p.loan_uninit().unwrap().write_payload(state).send().unwrap();
+                p.loan_uninit()
+                    .unwrap()
+                    .write_payload(state)
+                    .send()
+                    .unwrap();
             }
             let before = alloc::allocations();
             for _ in 0..1000 {
-                p.loan_uninit().unwrap().write_payload(state).send().unwrap();
+                p.loan_uninit()
+                    .unwrap()
+                    .write_payload(state)
+                    .send()
+                    .unwrap();
             }
             alloc::allocations() - before
         };
@@ -127,7 +151,10 @@ fn a_period_allocates_nothing_after_attach_and_the_link_stays_on_its_thread() {
         );
 
         // The answer to the last state is taken, fresh, echoing it.
-        assert_eq!(manikin_take_command(link, 0, command.as_mut_ptr()), ManikinStatus::Ok);
+        assert_eq!(
+            manikin_take_command(link, 0, command.as_mut_ptr()),
+            ManikinStatus::Ok
+        );
         let c = command.assume_init();
         assert_eq!(c.source, ManikinCommandSource::Fresh);
         assert_eq!((c.has_command, c.wrench[2]), (1, 1.5));
@@ -142,17 +169,26 @@ fn a_period_allocates_nothing_after_attach_and_the_link_stays_on_its_thread() {
         let (take, detach) = std::thread::spawn(move || {
             let l = raw as *mut ManikinLink;
             let mut c = core::mem::MaybeUninit::<ManikinCommand>::uninit();
-            (manikin_take_command(l, 0, c.as_mut_ptr()), manikin_detach(l))
+            (
+                manikin_take_command(l, 0, c.as_mut_ptr()),
+                manikin_detach(l),
+            )
         })
         .join()
         .unwrap();
-        assert_eq!((take, detach), (ManikinStatus::ErrThread, ManikinStatus::ErrThread));
+        assert_eq!(
+            (take, detach),
+            (ManikinStatus::ErrThread, ManikinStatus::ErrThread)
+        );
         assert_eq!(manikin_stats(link, &mut stats), ManikinStatus::Ok);
 
         // A state that is not finite never leaves.
         let mut bad = state;
         bad.twist[0] = f64::NAN;
-        assert_eq!(manikin_publish(link, &bad, core::ptr::null_mut()), ManikinStatus::ErrInvalid);
+        assert_eq!(
+            manikin_publish(link, &bad, core::ptr::null_mut()),
+            ManikinStatus::ErrInvalid
+        );
         assert_eq!(manikin_stats(link, &mut stats), ManikinStatus::Ok);
         assert_eq!(stats.last_seq, 1100);
 
