@@ -56,10 +56,21 @@ fn stand_in_service(prefix: String, stop: Arc<AtomicBool>, ready: Arc<AtomicBool
     }
 }
 
+/// Removes the instance's files on drop, so a failing test leaves nothing in /dev/shm or
+/// /tmp/iceoryx2 either.
+struct Files(String);
+
+impl Drop for Files {
+    fn drop(&mut self) {
+        client::domain::remove_instance_files(&self.0);
+    }
+}
+
 #[test]
 fn a_period_allocates_nothing_after_attach_and_the_link_stays_on_its_thread() {
     let prefix = format!("capi{}_link", std::process::id());
     client::domain::remove_instance_files(&prefix);
+    let _files = Files(prefix.clone());
     let (stop, ready) = (
         Arc::new(AtomicBool::new(false)),
         Arc::new(AtomicBool::new(false)),
