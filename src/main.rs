@@ -41,6 +41,9 @@ enum Command {
     View(cmd::view::Args),
     /// The main job: service, simulated exoskeleton and mocap as three processes, then a report.
     Demo(cmd::demo::Args),
+    /// Carry MocapFrame, AvatarState and Diagnostics to and from other hosts over zenoh (never the
+    /// device services).
+    Bridge(cmd::bridge::Args),
     /// Record every sample of an instance's five services into an MCAP file.
     Record(cmd::record::Args),
     /// Offline, faster than real time: the control step over a motion file, then a JSON report;
@@ -61,6 +64,7 @@ fn main() {
         Command::Watch(a) => Some(a.prefix.clone()),
         Command::View(a) => Some(a.prefix.clone()),
         Command::Record(a) => Some(a.prefix.clone()),
+        Command::Bridge(a) => Some(a.prefix.clone()),
         _ => None,
     };
     let result = match cli.command {
@@ -73,6 +77,7 @@ fn main() {
         Command::View(a) => cmd::view::run(a),
         Command::Demo(a) => cmd::demo::run(a),
         Command::Record(a) => cmd::record::run(a),
+        Command::Bridge(a) => cmd::bridge::run(a),
         Command::Replay(a) => cmd::replay::run(a),
         Command::Bench(a) => cmd::bench::run(a),
     };

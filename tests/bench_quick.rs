@@ -133,13 +133,32 @@ fn quick_bench_writes_its_report() {
         number(r, "controller_off.stiffness_n_per_m");
         number(r, "controller_on.stiffness_n_per_m");
     }
+    // A MocapFrame through two zenoh bridges, beside the local path: frames crossed, and each
+    // path has its percentiles.
+    let br = &report["bridge"];
+    assert!(number(br, "frames_received") > 0.0, "{br}");
+    assert!(
+        number(br, "frames_received") <= number(br, "frames_sent"),
+        "{br}"
+    );
+    for path in ["local_us", "bridged_us"] {
+        assert!(number(br, &format!("{path}.count")) > 0.0, "{br}");
+        for k in ["p50", "p99", "max"] {
+            number(br, &format!("{path}.{k}"));
+        }
+    }
+    number(br, "added_p50_us");
+    number(br, "added_p99_us");
     for g in report["goals"].as_array().unwrap() {
         number(g, "measured");
         assert!(g["met"].is_boolean());
     }
     let md = std::fs::read_to_string(dir.join("bench.md")).unwrap();
     assert!(
-        md.contains("| contacts |") && md.contains("**Goals**") && md.contains("**Z-width**"),
+        md.contains("| contacts |")
+            && md.contains("**Goals**")
+            && md.contains("**Z-width**")
+            && md.contains("**Mocap across hosts**"),
         "{md}"
     );
 

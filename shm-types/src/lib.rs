@@ -21,6 +21,7 @@
 
 #![cfg_attr(not(feature = "ipc"), no_std)]
 
+pub mod bytes;
 #[cfg(feature = "ipc")]
 pub mod ipc;
 pub mod topology;

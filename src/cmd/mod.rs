@@ -1,6 +1,7 @@
 //! The subcommands of `manikin`, one module each.
 
 pub mod bench;
+pub mod bridge;
 pub mod common;
 pub mod demo;
 pub mod device_sim;

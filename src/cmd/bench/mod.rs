@@ -11,12 +11,15 @@
 //! 4. step cost against degrees of freedom and contacts, with the fitted exponent;
 //! 5. allocations after start-up and the service's resident memory over each run;
 //! 6. the haptic port's Z-width: free-air felt damping and the stiffest passive wall with 0, 1, 2
-//!    and 5 ms of device delay, passivity controller off and on (in-process, deterministic).
+//!    and 5 ms of device delay, passivity controller off and on (in-process, deterministic);
+//! 7. the latency a MocapFrame gains through two `manikin bridge --zenoh` (another host's mocap
+//!    room, on loopback), beside the local path, on the same frames.
 //!
 //! Writes `DIR/bench.json` and `DIR/bench.md`. The processes are this same binary; hidden `--role`
 //! values are the helpers (the pong side of the ping-pong, and N steps for callgrind). Every run uses
 //! its own instance prefix, and its files are removed at the end.
 
+mod bridge;
 mod ipc;
 mod jitter;
 mod report;
@@ -122,6 +125,7 @@ struct Plan {
     floor_s: f64,
     round_trip_s: f64,
     jitter_s: f64,
+    bridge_s: f64,
 }
 
 const SPIN_US: u64 = 50;
@@ -218,6 +222,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             floor_s: 1.0,
             round_trip_s: 1.5,
             jitter_s: a.jitter_s.unwrap_or(2.0),
+            bridge_s: 1.0,
         }
     } else {
         Plan {
@@ -228,6 +233,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             floor_s: 10.0,
             round_trip_s: 15.0,
             jitter_s: a.jitter_s.unwrap_or(60.0),
+            bridge_s: 10.0,
         }
     };
     std::fs::create_dir_all(&a.out)
@@ -254,7 +260,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut step_p50_16 = 0.0;
     for contacts in [0usize, 16, 64] {
         progress(&format!(
-            "1/6 step cost, {contacts} contacts, {} steps",
+            "1/7 step cost, {contacts} contacts, {} steps",
             plan.step_samples
         ));
         let (mut c, margin) = default_controller(contacts)?;
@@ -266,7 +272,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let count = valgrind && (!plan.quick || contacts == 0);
         if count {
             progress(&format!(
-                "1/6 callgrind, {contacts} contacts, {} steps",
+                "1/7 callgrind, {contacts} contacts, {} steps",
                 plan.callgrind_steps
             ));
             row.instructions_per_step =
@@ -283,7 +289,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
 
     // 2. IPC floor and round trips.
     progress(&format!(
-        "2/6 raw iceoryx2 ping-pong, poll / poll-notify / event in turns, {:.0} s each",
+        "2/7 raw iceoryx2 ping-pong, poll / poll-notify / event in turns, {:.0} s each",
         plan.floor_s
     ));
     let floors = ping_pong(&a.prefix, &work, plan.floor_s)?;
@@ -294,7 +300,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             anyhow::bail!("interrupted");
         }
         progress(&format!(
-            "2/6 device round trip, --wake {wake}, {:.0} s",
+            "2/7 device round trip, --wake {wake}, {:.0} s",
             plan.round_trip_s
         ));
         trips.push(round_trip(
@@ -316,13 +322,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         let tag = if pinned { "pinned" } else { "unpinned" };
         progress(&format!(
-            "3/6 bare 1 kHz loop, {tag}, {:.0} s",
+            "3/7 bare 1 kHz loop, {tag}, {:.0} s",
             plan.jitter_s
         ));
         let cpu = (pinned && cpu_count() >= 2).then_some(1);
         let b = bare_loop(plan.jitter_s, cpu)?;
         progress(&format!(
-            "3/6 service --clock timer with device-sim, mocap and a 60 Hz viewer, {tag}, {:.0} s",
+            "3/7 service --clock timer with device-sim, mocap and a 60 Hz viewer, {tag}, {:.0} s",
             plan.jitter_s
         ));
         let v = service_jitter(
@@ -344,7 +350,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let mut c = synthetic_controller(branches, depth)?;
         let dof = c.model().nv;
         progress(&format!(
-            "4/6 scaling, {dof} dof, {} steps",
+            "4/7 scaling, {dof} dof, {} steps",
             plan.scaling_samples
         ));
         let st = time_steps(&mut c, plan.scaling_samples)?;
@@ -358,7 +364,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     for contacts in [8usize, 32] {
         progress(&format!(
-            "4/6 scaling, {contacts} contacts, {} steps",
+            "4/7 scaling, {contacts} contacts, {} steps",
             plan.scaling_samples.max(1000)
         ));
         let (mut c, margin) = default_controller(contacts)?;
@@ -405,11 +411,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
 
     // 6. Z-width.
-    progress("6/6 Z-width: free air and the stiffest passive wall, 0/1/2/5 ms, controller off/on");
+    progress("6/7 Z-width: free air and the stiffest passive wall, 0/1/2/5 ms, controller off/on");
     let zwidth = zwidth::zwidth(
         &crate::cmd::common::ManikinArgs::embedded(),
         if plan.quick { 5 } else { 8 },
     )?;
+
+    // 7. Mocap across hosts.
+    if client::signal::termination_requested() {
+        anyhow::bail!("interrupted");
+    }
+    progress(&format!(
+        "7/7 MocapFrame through two zenoh bridges beside the local path, {:.0} s",
+        plan.bridge_s
+    ));
+    let bridge = bridge::bridge_latency(&a.prefix, &work, plan.bridge_s)?;
 
     // Goals.
     let mut goals = vec![Goal::new(
@@ -472,6 +488,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         ));
     }
     goals.push(Goal::new(
+        "MocapFrame latency added by two zenoh bridges, p99".into(),
+        bridge.added_p99_us,
+        2000.0,
+        "µs",
+        format!(
+            "bridged p99 {:.0} µs against the local {:.1} µs; a quarter of a 120 Hz frame period",
+            bridge.bridged_us.p99, bridge.local_us.p99
+        ),
+    ));
+    goals.push(Goal::new(
         "allocations in the service loop after start-up".into(),
         loop_allocs,
         0.0,
@@ -498,6 +524,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         scaling,
         memory,
         zwidth,
+        bridge,
         goals,
         valgrind,
     };

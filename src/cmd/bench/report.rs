@@ -9,6 +9,7 @@ use hdrhistogram::Histogram;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+use super::bridge::BridgeLatency;
 use super::system::cpu_count;
 use super::zwidth::{StiffestWall, ZWidth};
 
@@ -26,6 +27,8 @@ pub(super) struct Report {
     pub memory: Memory,
     /// The haptic port's Z-width (in-process, deterministic).
     pub zwidth: ZWidth,
+    /// A MocapFrame through two zenoh bridges, beside the local path.
+    pub bridge: BridgeLatency,
     pub goals: Vec<Goal>,
     pub valgrind: bool,
 }
@@ -521,6 +524,33 @@ pub(super) fn markdown(r: &Report) -> String {
         );
     }
     zwidth_markdown(&mut m, &r.zwidth);
+    let z = &r.bridge;
+    let _ = writeln!(
+        m,
+        "\n**Mocap across hosts** (MocapFrame at {:.0} Hz; publish → subscriber, µs; {} of {} frames crossed)\n",
+        z.rate_hz, z.frames_received, z.frames_sent
+    );
+    let _ = writeln!(m, "| path | p50 | p99 | p99.9 | max |");
+    let _ = writeln!(m, "|---|---:|---:|---:|---:|");
+    for (name, h) in [
+        ("local (iceoryx2, same domain)", &z.local_us),
+        ("through two zenoh bridges (TCP on loopback)", &z.bridged_us),
+    ] {
+        let _ = writeln!(
+            m,
+            "| {name} | {} | {} | {} | {} |",
+            f2(h.p50),
+            f2(h.p99),
+            f2(h.p999),
+            f1(h.max)
+        );
+    }
+    let _ = writeln!(
+        m,
+        "\nAdded by the bridges: p50 {} µs, p99 {} µs.",
+        f1(z.added_p50_us),
+        f1(z.added_p99_us)
+    );
     let _ = writeln!(m, "\n**Goals**\n");
     let _ = writeln!(m, "| goal | measured | limit | met |");
     let _ = writeln!(m, "|---|---:|---:|:---:|");

@@ -1,0 +1,380 @@
+//! `manikin bridge --zenoh` between two iceoryx2 domains on this machine, as between two hosts:
+//! domain A is the mocap room (`manikin mocap`, a reader, a bridge with `--remote-service`),
+//! domain B the service's host (`manikin serve`, a bridge listening on 127.0.0.1 at a free port).
+//! Explicit endpoints, scouting off (the bridge's default), no multicast.
+//!
+//! - a clip played into A drives B's service, and its AvatarState errors are those of the same
+//!   clip played by a local bridge; every frame the mocap source published reaches B's service;
+//! - B's AvatarState reaches a reader in A at the decimated rate (counted over the samples' own
+//!   timestamps), with B's Diagnostics;
+//! - killing either bridge makes B's points hold, then fade, as when a local bridge stops; a
+//!   restarted bridge resumes them, the other one reconnecting by itself;
+//! - the device services are refused.
+
+#![allow(clippy::unwrap_used)] // tests: a panic is a failure report
+
+mod support;
+
+use std::collections::BTreeMap;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use client::Reader;
+use shm_types::{point, point_flags, AvatarState, Diagnostics};
+use support::{serial, wait_for, Instance, BOUND};
+
+/// The AvatarState rate the service's bridge sends to A, Hz.
+const AVATAR_HZ: f64 = 50.0;
+/// The clip and the mocap rate.
+const CLIP: &str = "tests/data/mocapbank.bvh";
+const MOCAP_HZ: u64 = 120;
+/// Seconds of the clip played (lead-in 1 s, then the motion).
+const PLAY_S: &str = "3.5";
+/// The errors are compared over the steps that used frames `FROM_SEQ..=TO_SEQ` (1.5 s to 3.3 s
+/// of play at 120 Hz: after the lead-in and the service's 300 ms fade-in).
+const FROM_SEQ: u64 = 180;
+const TO_SEQ: u64 = 400;
+
+/// A TCP port free on 127.0.0.1 now.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// The counts a bridge prints as it ends: `manikin bridge: carried k=v ...`.
+fn carried(err: &str) -> BTreeMap<String, u64> {
+    let line = err
+        .lines()
+        .find(|l| l.starts_with("manikin bridge: carried "))
+        .unwrap_or_else(|| panic!("no counts line in: {err}"));
+    line["manikin bridge: carried ".len()..]
+        .split_whitespace()
+        .map(|kv| {
+            let (k, v) = kv.split_once('=').unwrap();
+            (k.to_string(), v.parse().unwrap())
+        })
+        .collect()
+}
+
+fn service_bridge(b: &Instance, port: u16, key: &str) -> usize {
+    let hz = AVATAR_HZ.to_string();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    b.spawn(
+        "bridge-b",
+        &[
+            "bridge",
+            "--zenoh",
+            "--listen",
+            &listen,
+            "--key",
+            key,
+            "--avatar-hz",
+            &hz,
+        ],
+    )
+}
+
+fn remote_bridge(a: &Instance, port: u16, key: &str) -> usize {
+    let connect = format!("tcp/127.0.0.1:{port}");
+    a.spawn(
+        "bridge-a",
+        &[
+            "bridge",
+            "--zenoh",
+            "--remote-service",
+            "--connect",
+            &connect,
+            "--key",
+            key,
+        ],
+    )
+}
+
+/// Per point, the RMS position error of the steps that used frames FROM_SEQ..=TO_SEQ, read from
+/// `r` until a step used a frame past TO_SEQ (or the source ended: `done`).
+fn errors_over_the_window(
+    r: &mut Reader<AvatarState>,
+    mut done: impl FnMut() -> bool,
+) -> BTreeMap<u32, (f64, usize)> {
+    let mut sums: BTreeMap<u32, (f64, usize)> = BTreeMap::new();
+    let end = Instant::now() + BOUND;
+    loop {
+        assert!(
+            Instant::now() < end,
+            "no step used frame {TO_SEQ} within {BOUND:?}"
+        );
+        match r.latest().unwrap() {
+            Some(a) if a.mocap_seq > TO_SEQ => break,
+            Some(a) if a.mocap_seq >= FROM_SEQ => {
+                for p in &a.points[..a.point_count as usize] {
+                    if p.flags & point_flags::ACTIVE != 0 {
+                        let e = sums.entry(p.point).or_default();
+                        e.0 += p.error_m * p.error_m;
+                        e.1 += 1;
+                    }
+                }
+            }
+            _ => {
+                assert!(
+                    !done(),
+                    "the mocap source ended before frame {TO_SEQ} was used"
+                );
+                std::thread::sleep(Duration::from_micros(300));
+            }
+        }
+    }
+    sums.into_iter()
+        .map(|(k, (s, n))| (k, ((s / n as f64).sqrt(), n)))
+        .collect()
+}
+
+/// The clip played by a local `manikin mocap` into a local `manikin serve`: the reference errors.
+fn local_errors() -> BTreeMap<u32, (f64, usize)> {
+    let l = Instance::new("brL", Duration::from_secs(60));
+    l.spawn("serve", &["serve"]);
+    let mut diag = Reader::<Diagnostics>::diagnostics(&l.domain()).unwrap();
+    support::diagnostics_until(&mut diag, "the local service running", BOUND, |_| true);
+    let mut avatar = Reader::<AvatarState>::avatar(&l.domain()).unwrap();
+    let hz = MOCAP_HZ.to_string();
+    let m = l.spawn(
+        "mocap",
+        &["mocap", CLIP, "--rate-hz", &hz, "--duration", PLAY_S],
+    );
+    let e = errors_over_the_window(&mut avatar, || !l.running(m));
+    let _ = l.finish(m, BOUND);
+    e
+}
+
+#[test]
+fn a_clip_in_a_drives_b_as_a_local_bridge_and_b_reaches_a_decimated() {
+    let _g = serial();
+    let reference = local_errors();
+
+    let a = Instance::new("brA", Duration::from_secs(90));
+    let b = Instance::new("brB", Duration::from_secs(90));
+    let (port, key) = (free_port(), format!("manikin-test-{}", std::process::id()));
+    let serve = b.spawn("serve", &["serve"]);
+    let bridge_b = service_bridge(&b, port, &key);
+    let bridge_a = remote_bridge(&a, port, &key);
+    // B's Diagnostics in A: the session is up, both ways declared.
+    let mut diag_a = Reader::<Diagnostics>::diagnostics(&a.domain()).unwrap();
+    let first = support::diagnostics_until(&mut diag_a, "B's Diagnostics in A", BOUND, |_| true);
+    let mut avatar_b = Reader::<AvatarState>::avatar(&b.domain()).unwrap();
+    let session_b = wait_for("B's AvatarState", BOUND, || avatar_b.latest().unwrap()).session;
+
+    let hz = MOCAP_HZ.to_string();
+    let mocap = a.spawn(
+        "mocap",
+        &["mocap", CLIP, "--rate-hz", &hz, "--duration", PLAY_S],
+    );
+    // Every AvatarState A receives while the clip plays, and B's own errors over the window.
+    let domain_a = a.domain();
+    let reading = std::thread::spawn(move || {
+        let mut avatar_a = Reader::<AvatarState>::avatar(&domain_a).unwrap();
+        let mut got: Vec<AvatarState> = Vec::new();
+        let end = Instant::now() + BOUND;
+        while Instant::now() < end && got.len() < 150 {
+            if let Some(s) = avatar_a.latest().unwrap() {
+                got.push(s);
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        got
+    });
+    let bridged = errors_over_the_window(&mut avatar_b, || false);
+    let in_a = reading.join().unwrap();
+    let (code, _, mocap_err) = a.finish(mocap, BOUND);
+    assert!(code.success(), "{mocap_err}");
+    eprintln!("{mocap_err}");
+
+    // The errors are those of the local bridge (the bridges add well under a millisecond to
+    // frames 8 ms apart), for the same points: no worse than the local ones by more than half
+    // and a millimetre.
+    eprintln!("RMS error per point, local vs bridged: {reference:?} {bridged:?}");
+    assert_eq!(
+        reference.keys().collect::<Vec<_>>(),
+        bridged.keys().collect::<Vec<_>>(),
+        "the same points are driven"
+    );
+    assert!(!bridged.is_empty());
+    for (p, (e, n)) in &bridged {
+        let (r, _) = reference[p];
+        assert!(*n >= 100, "point {p}: only {n} steps in the window");
+        assert!(
+            *e <= 1.5 * r + 0.001,
+            "point {}: RMS error {e:.4} m through the bridges, {r:.4} m locally",
+            point::name_of(*p).unwrap()
+        );
+    }
+
+    // A's AvatarState is B's, decimated: one sample per 1/AVATAR_HZ of its own timestamps.
+    assert!(in_a.len() >= 100, "{} AvatarStates reached A", in_a.len());
+    let period_ns = (1e9 / AVATAR_HZ) as u64;
+    for w in in_a.windows(2) {
+        assert_eq!(w[1].session, session_b, "A reads B's service");
+        assert!(
+            w[1].seq > w[0].seq,
+            "seq went back: {} then {}",
+            w[0].seq,
+            w[1].seq
+        );
+        // Never two in one period of the samples' timestamps.
+        assert!(w[1].timestamp_ns / period_ns > w[0].timestamp_ns / period_ns);
+    }
+    let span_ns = in_a.last().unwrap().timestamp_ns - in_a[0].timestamp_ns;
+    let periods = span_ns as f64 / period_ns as f64;
+    let intervals = (in_a.len() - 1) as f64;
+    assert!(
+        intervals >= 0.9 * periods - 1.0 && intervals <= periods + 1.0,
+        "{intervals} intervals over {periods:.1} periods of 1/{AVATAR_HZ} s"
+    );
+    // And A's Diagnostics are B's, the service's own 10 Hz.
+    let d = support::diagnostics_until(&mut diag_a, "newer Diagnostics in A", BOUND, |d| {
+        d.seq > first.seq
+    });
+    assert_eq!(d.session, first.session);
+    assert!(d.mocap_seq > 0, "B's service used the frames: {d:?}");
+
+    // Accounting: every frame published in A (seq 1 to n) was sent by bridge A, received by
+    // bridge B and accepted by B's service (none refused, the last one used).
+    let (_, _, err_a) = a.stop(bridge_a);
+    let (_, _, err_b) = b.stop(bridge_b);
+    let (ca, cb) = (carried(&err_a), carried(&err_b));
+    eprintln!("bridge A {ca:?}\nbridge B {cb:?}");
+    let n = ca["mocap_out"];
+    assert!(n > TO_SEQ, "bridge A sent {n} frames: {err_a}");
+    assert_eq!(cb["mocap_in"], n, "bridge B published every frame: {err_b}");
+    assert_eq!(cb["malformed"] + ca["malformed"], 0);
+    assert!(ca["avatar_in"] >= in_a.len() as u64 && cb["avatar_out"] >= ca["avatar_in"]);
+    let mut diag_b = Reader::<Diagnostics>::diagnostics(&b.domain()).unwrap();
+    let db = support::diagnostics_until(&mut diag_b, "B's Diagnostics", BOUND, |_| true);
+    assert_eq!(db.rejected_inputs, 0, "{:?}", db.rejected);
+    assert_eq!(db.mocap_seq, n, "the service used the last frame");
+    drop((diag_a, diag_b, avatar_b));
+    b.stop(serve);
+    assert!(a.leftover_files().is_empty(), "{:?}", a.leftover_files());
+    assert!(b.leftover_files().is_empty(), "{:?}", b.leftover_files());
+}
+
+/// The left hand's flags and the frame of the newest AvatarState of B.
+fn left_hand(r: &mut Reader<AvatarState>) -> Option<(u32, u64)> {
+    let a = r.latest().unwrap()?;
+    let p = a.points[..a.point_count as usize]
+        .iter()
+        .find(|p| p.point == point::LEFT_HAND)?;
+    Some((p.flags, a.mocap_seq))
+}
+
+/// Waits until B's left hand follows frames newer than `after`; returns the frame's seq.
+fn tracking(r: &mut Reader<AvatarState>, after: u64, what: &str) -> u64 {
+    wait_for(what, BOUND, || {
+        left_hand(r).and_then(|(f, seq)| {
+            (f & point_flags::ACTIVE != 0 && f & point_flags::HELD == 0 && seq > after + 10)
+                .then_some(seq)
+        })
+    })
+}
+
+/// After the frames stop: the hand is held (flag HELD) on the last frame, then faded out
+/// (inactive), the frame not moving. Returns the last frame's seq.
+fn held_then_faded(r: &mut Reader<AvatarState>, what: &str) -> u64 {
+    let (_, held_seq) = wait_for(&format!("{what}: held"), BOUND, || {
+        left_hand(r).filter(|(f, _)| f & point_flags::HELD != 0)
+    });
+    let (_, faded_seq) = wait_for(&format!("{what}: faded out"), BOUND, || {
+        left_hand(r).filter(|(f, _)| f & point_flags::ACTIVE == 0)
+    });
+    assert_eq!(held_seq, faded_seq, "{what}: no frame arrived while held");
+    faded_seq
+}
+
+#[test]
+fn a_lost_bridge_holds_then_fades_the_points_and_reconnection_resumes_them() {
+    let _g = serial();
+    let a = Instance::new("brKA", Duration::from_secs(120));
+    let b = Instance::new("brKB", Duration::from_secs(120));
+    let (port, key) = (free_port(), format!("manikin-test-k{}", std::process::id()));
+    let serve = b.spawn(
+        "serve",
+        &[
+            "serve",
+            "--mocap-timeout-ms",
+            "200",
+            "--mocap-fade-ms",
+            "300",
+        ],
+    );
+    let bridge_b = service_bridge(&b, port, &key);
+    let bridge_a = remote_bridge(&a, port, &key);
+    let mocap = a.spawn("mocap", &["mocap", "--scripted"]);
+    let mut avatar = Reader::<AvatarState>::avatar(&b.domain()).unwrap();
+    let seq = tracking(&mut avatar, 0, "the scripted mocap driving B");
+
+    // The mocap room's bridge dies: B's service holds, then fades, as for a silent local bridge.
+    a.signal(bridge_a, libc::SIGKILL);
+    let _ = a.finish(bridge_a, BOUND);
+    let last = held_then_faded(&mut avatar, "bridge A killed");
+    assert!(last >= seq);
+    // Restarted, it resumes the same source's frames (the seq goes on: none refused).
+    let bridge_a = remote_bridge(&a, port, &key);
+    let seq = tracking(&mut avatar, last, "bridge A restarted");
+
+    // The service host's bridge dies (its publisher with it): the same hold and fade. Restarted
+    // on the same port, bridge A (not restarted) reconnects by itself.
+    b.signal(bridge_b, libc::SIGKILL);
+    let _ = b.finish(bridge_b, BOUND);
+    let last = held_then_faded(&mut avatar, "bridge B killed");
+    assert!(last >= seq);
+    let bridge_b = service_bridge(&b, port, &key);
+    tracking(
+        &mut avatar,
+        last,
+        "bridge B restarted, bridge A reconnected",
+    );
+
+    let mut diag = Reader::<Diagnostics>::diagnostics(&b.domain()).unwrap();
+    let d = support::diagnostics_until(&mut diag, "B's Diagnostics", BOUND, |_| true);
+    assert_eq!(d.rejected_inputs, 0, "{:?}", d.rejected);
+    assert_eq!(d.mocap_connected, 1);
+    drop((avatar, diag));
+    for (inst, i) in [(&a, mocap), (&a, bridge_a), (&b, bridge_b), (&b, serve)] {
+        let (status, _, err) = inst.stop(i);
+        assert!(status.success(), "{err}");
+    }
+    assert!(a.leftover_files().is_empty(), "{:?}", a.leftover_files());
+    assert!(b.leftover_files().is_empty(), "{:?}", b.leftover_files());
+}
+
+#[test]
+fn the_device_services_are_refused_with_the_reason() {
+    for allow in ["mocap,device", "device/state", "WrenchCommand"] {
+        let out = Command::new(env!("CARGO_BIN_EXE_manikin"))
+            .args([
+                "bridge",
+                "--zenoh",
+                "--prefix",
+                "it-bridge-refused",
+                "--allow",
+                allow,
+            ])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "--allow {allow}: {err}");
+        assert!(
+            err.contains("never leave this host") && err.contains("delayed system"),
+            "--allow {allow}: {err}"
+        );
+    }
+    // Endpoints are explicit TCP ones.
+    let out = Command::new(env!("CARGO_BIN_EXE_manikin"))
+        .args(["bridge", "--zenoh", "--prefix", "it-bridge-refused"])
+        .args(["--connect", "udp/224.0.0.224:7446"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(client::domain::instance_files("it-bridge-refused").is_empty());
+}
