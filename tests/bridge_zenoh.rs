@@ -265,30 +265,65 @@ fn left_hand(r: &mut Reader<AvatarState>) -> Option<(u32, u64)> {
     let p = a.points[..a.point_count as usize]
         .iter()
         .find(|p| p.point == point::LEFT_HAND)?;
+    if std::env::var("BRDBG").is_ok() {
+        eprintln!(
+            "step {} flags {} seq {} err {:.4} ts {}",
+            a.step_index,
+            p.flags,
+            a.mocap_seq,
+            p.error_m,
+            a.timestamp_ns / 1_000_000
+        );
+    }
     Some((p.flags, a.mocap_seq))
 }
 
-/// Waits until B's left hand follows frames newer than `after`; returns the frame's seq.
+/// Waits until B's left hand follows frames newer than `after`, ten frames in a row beyond the
+/// first one seen (the frames flow again, not one frame); returns the last frame's seq.
 fn tracking(r: &mut Reader<AvatarState>, after: u64, what: &str) -> u64 {
+    let mut first = None;
     wait_for(what, BOUND, || {
-        left_hand(r).and_then(|(f, seq)| {
-            (f & point_flags::ACTIVE != 0 && f & point_flags::HELD == 0 && seq > after + 10)
-                .then_some(seq)
-        })
+        let (f, seq) = left_hand(r)?;
+        if seq <= after {
+            return None;
+        }
+        let first = *first.get_or_insert(seq);
+        (f & point_flags::ACTIVE != 0 && f & point_flags::HELD == 0 && seq >= first + 10)
+            .then_some(seq)
     })
 }
 
 /// After the frames stop: the hand is held (flag HELD) on the last frame, then faded out
 /// (inactive), the frame not moving. Returns the last frame's seq.
 fn held_then_faded(r: &mut Reader<AvatarState>, what: &str) -> u64 {
-    let (_, held_seq) = wait_for(&format!("{what}: held"), BOUND, || {
-        left_hand(r).filter(|(f, _)| f & point_flags::HELD != 0)
-    });
-    let (_, faded_seq) = wait_for(&format!("{what}: faded out"), BOUND, || {
-        left_hand(r).filter(|(f, _)| f & point_flags::ACTIVE == 0)
-    });
-    assert_eq!(held_seq, faded_seq, "{what}: no frame arrived while held");
-    faded_seq
+    // The hand's (flags, frame) as they change, for the failure message.
+    let mut seen: Vec<(u32, u64)> = Vec::new();
+    let mut held_seq = None;
+    let end = Instant::now() + BOUND;
+    loop {
+        if let Some((f, seq)) = left_hand(r) {
+            if seen
+                .last()
+                .is_none_or(|&(lf, ls)| lf != f || (ls != seq && seen.len() < 200))
+            {
+                seen.push((f, seq));
+            }
+            if f & point_flags::HELD != 0 && held_seq.is_none() {
+                held_seq = Some(seq);
+            }
+            if f & point_flags::ACTIVE == 0 {
+                let held =
+                    held_seq.unwrap_or_else(|| panic!("{what}: faded without a hold: {seen:?}"));
+                assert_eq!(held, seq, "{what}: no frame arrived while held: {seen:?}");
+                return seq;
+            }
+        }
+        assert!(
+            Instant::now() < end,
+            "{what}: not held then faded within {BOUND:?}: {seen:?}"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
 }
 
 #[test]
@@ -377,4 +412,101 @@ fn the_device_services_are_refused_with_the_reason() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(client::domain::instance_files("it-bridge-refused").is_empty());
+}
+
+/// A zenoh peer of the test's own, connected to `port` with scouting off.
+fn test_peer(port: u16) -> zenoh::Session {
+    use zenoh::Wait;
+    let mut c = zenoh::Config::default();
+    for (k, v) in [
+        ("mode", "\"peer\"".to_string()),
+        ("connect/endpoints", format!("[\"tcp/127.0.0.1:{port}\"]")),
+        ("listen/endpoints", "[]".to_string()),
+        ("scouting/multicast/enabled", "false".to_string()),
+        ("scouting/gossip/enabled", "false".to_string()),
+    ] {
+        c.insert_json5(k, &v).unwrap();
+    }
+    zenoh::open(c).wait().unwrap()
+}
+
+/// Malformed remote samples (too short, another schema version, NaN) are counted and dropped by
+/// the bridge; a duplicate and an older frame reach the service, whose sequence check refuses
+/// them as it does a local bridge's.
+#[test]
+fn malformed_remote_samples_are_dropped_and_duplicates_refused_by_the_service() {
+    use zenoh::Wait;
+    let _g = serial();
+    let b = Instance::new("brM", Duration::from_secs(60));
+    let (port, key) = (free_port(), format!("manikin-test-m{}", std::process::id()));
+    let serve = b.spawn("serve", &["serve"]);
+    let mut diag = Reader::<Diagnostics>::diagnostics(&b.domain()).unwrap();
+    support::diagnostics_until(&mut diag, "the service running", BOUND, |_| true);
+    let bridge = service_bridge(&b, port, &key);
+    let peer = test_peer(port);
+    let good_key = format!("{key}/mocap/frame/manikin.MocapFrame.v1");
+    // The bridge's AvatarState reaching the test's peer: connected, both ways declared.
+    let avatars = peer
+        .declare_subscriber(format!("{key}/avatar/state/*"))
+        .wait()
+        .unwrap();
+    wait_for("AvatarState from the bridge", BOUND, || {
+        avatars.try_recv().unwrap()
+    });
+
+    let mut frame = shm_types::MocapFrame {
+        seq: 5,
+        session: 77,
+        count: 1,
+        ..Default::default()
+    };
+    frame.points[0].point = point::HEAD;
+    frame.points[0].pose.position_m = [0.1, 0.0, 1.6];
+    frame.points[0].weight = 1.0;
+    let bytes = |f: &shm_types::MocapFrame| shm_types::bytes::as_bytes(f).to_vec();
+    let mut nan = frame;
+    nan.seq = 6;
+    nan.points[0].twist[2] = f64::NAN;
+    let put = |k: &str, b: Vec<u8>| peer.put(k, b).wait().unwrap();
+    put(&good_key, bytes(&frame)[..100].to_vec());
+    put(
+        &format!("{key}/mocap/frame/manikin.MocapFrame.v0"),
+        bytes(&frame),
+    );
+    put(&good_key, bytes(&nan));
+    put(&good_key, bytes(&frame)); // seq 5: used
+    let used = support::diagnostics_until(&mut diag, "frame 5 used", BOUND, |d| d.mocap_seq == 5);
+    assert_eq!(used.rejected_inputs, 0, "{:?}", used.rejected);
+    // The service reads the newest frame only: one refusal at a time.
+    put(&good_key, bytes(&frame)); // seq 5 again: a duplicate
+    support::diagnostics_until(&mut diag, "the duplicate refused", BOUND, |d| {
+        d.rejected.sequence_not_increasing >= 1
+    });
+    let mut older = frame;
+    older.seq = 4;
+    put(&good_key, bytes(&older)); // reordered
+    let d = support::diagnostics_until(&mut diag, "the older frame refused", BOUND, |d| {
+        d.rejected.sequence_not_increasing >= 2
+    });
+    assert_eq!(d.rejected.sequence_not_increasing, 2, "{:?}", d.rejected);
+    assert_eq!(
+        d.rejected_inputs, 2,
+        "only the sequence check refused: {:?}",
+        d.rejected
+    );
+    assert_eq!(d.mocap_seq, 5);
+
+    drop(avatars);
+    peer.close().wait().unwrap();
+    let (status, _, err) = b.stop(bridge);
+    assert!(status.success(), "{err}");
+    let c = carried(&err);
+    assert_eq!(c["malformed"], 3, "{err}");
+    assert_eq!(
+        c["mocap_in"], 3,
+        "the good frame, its duplicate and the older one: {err}"
+    );
+    drop(diag);
+    b.stop(serve);
+    assert!(b.leftover_files().is_empty(), "{:?}", b.leftover_files());
 }
