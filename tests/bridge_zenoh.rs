@@ -94,12 +94,14 @@ fn remote_bridge(a: &Instance, port: u16, key: &str) -> usize {
 }
 
 /// Per point, the RMS position error of the steps that used frames FROM_SEQ..=TO_SEQ, read from
-/// `r` until a step used a frame past TO_SEQ (or the source ended: `done`).
+/// `r` until a step used a frame past TO_SEQ (or the source ended: `done`). Every frame of the
+/// window is used by about eight steps (1 kHz, 120 Hz): the reader sees nearly all of them used.
 fn errors_over_the_window(
     r: &mut Reader<AvatarState>,
     mut done: impl FnMut() -> bool,
 ) -> BTreeMap<u32, (f64, usize)> {
     let mut sums: BTreeMap<u32, (f64, usize)> = BTreeMap::new();
+    let mut used = std::collections::BTreeSet::new();
     let end = Instant::now() + BOUND;
     loop {
         assert!(
@@ -109,6 +111,7 @@ fn errors_over_the_window(
         match r.latest().unwrap() {
             Some(a) if a.mocap_seq > TO_SEQ => break,
             Some(a) if a.mocap_seq >= FROM_SEQ => {
+                used.insert(a.mocap_seq);
                 for p in &a.points[..a.point_count as usize] {
                     if p.flags & point_flags::ACTIVE != 0 {
                         let e = sums.entry(p.point).or_default();
@@ -126,6 +129,12 @@ fn errors_over_the_window(
             }
         }
     }
+    let window = (TO_SEQ - FROM_SEQ + 1) as usize;
+    assert!(
+        used.len() * 100 >= window * 95,
+        "the steps used {} of the window's {window} frames",
+        used.len()
+    );
     sums.into_iter()
         .map(|(k, (s, n))| (k, ((s / n as f64).sqrt(), n)))
         .collect()
@@ -265,16 +274,6 @@ fn left_hand(r: &mut Reader<AvatarState>) -> Option<(u32, u64)> {
     let p = a.points[..a.point_count as usize]
         .iter()
         .find(|p| p.point == point::LEFT_HAND)?;
-    if std::env::var("BRDBG").is_ok() {
-        eprintln!(
-            "step {} flags {} seq {} err {:.4} ts {}",
-            a.step_index,
-            p.flags,
-            a.mocap_seq,
-            p.error_m,
-            a.timestamp_ns / 1_000_000
-        );
-    }
     Some((p.flags, a.mocap_seq))
 }
 

@@ -572,7 +572,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             )?);
         }
     }
-    drop(tx);
+    // `tx` lives to the end: a bridge with no zenoh subscriber (`--remote-service --allow
+    // mocap`) still waits on the channel.
     let names = |dir: bool| {
         carried
             .iter()
@@ -614,9 +615,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let r = match first.take() {
                 Some(Ok(r)) => r,
                 Some(Err(RecvTimeoutError::Timeout)) => break,
-                Some(Err(RecvTimeoutError::Disconnected)) => {
-                    return Err(anyhow!("zenoh: the session's subscribers are gone"))
-                }
+                Some(Err(RecvTimeoutError::Disconnected)) => break,
                 None => match rx.try_recv() {
                     Ok(r) => r,
                     Err(_) => break,
@@ -697,7 +696,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             peers = n;
         }
     }
-    drop(subscribers);
+    drop((subscribers, tx));
     let _ = session.close().wait();
     let c = &counts;
     eprintln!(
