@@ -15,6 +15,8 @@
 //!    and 5 ms of device delay, passivity controller off and on (in-process, deterministic);
 //! 7. overload: the service and a driver beside two busy processes per core, under the default
 //!    scheduler and with `--fifo 80` (rate, late ticks, overruns, the driver's watchdog trips).
+//! 8. the latency a MocapFrame gains through two `manikin bridge --zenoh` (another host's mocap
+//!    room, on loopback), beside the local path, on the same frames.
 //!
 //! `--soak SECONDS` runs only the soak instead (`soak`): every process of a session for SECONDS,
 //! watched from outside.
@@ -24,6 +26,7 @@
 //! its own instance prefix, and its files are removed at the end.
 
 mod capi;
+mod bridge;
 mod ipc;
 mod jitter;
 mod overload;
@@ -137,6 +140,7 @@ struct Plan {
     round_trip_s: f64,
     jitter_s: f64,
     overload_s: f64,
+    bridge_s: f64,
 }
 
 const SPIN_US: u64 = 50;
@@ -247,6 +251,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             round_trip_s: 1.5,
             jitter_s: a.jitter_s.unwrap_or(2.0),
             overload_s: 2.0,
+            bridge_s: 1.0,
         }
     } else {
         Plan {
@@ -258,6 +263,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             round_trip_s: 15.0,
             jitter_s: a.jitter_s.unwrap_or(60.0),
             overload_s: 20.0,
+
+            bridge_s: 10.0,
         }
     };
     std::fs::create_dir_all(&a.out)
@@ -284,7 +291,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut step_p50_16 = 0.0;
     for contacts in [0usize, 16, 64] {
         progress(&format!(
-            "1/7 step cost, {contacts} contacts, {} steps",
+            "1/8 step cost, {contacts} contacts, {} steps",
             plan.step_samples
         ));
         let (mut c, margin) = default_controller(contacts)?;
@@ -296,7 +303,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let count = valgrind && (!plan.quick || contacts == 0);
         if count {
             progress(&format!(
-                "1/7 callgrind, {contacts} contacts, {} steps",
+                "1/8 callgrind, {contacts} contacts, {} steps",
                 plan.callgrind_steps
             ));
             row.instructions_per_step =
@@ -313,7 +320,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
 
     // 2. IPC floor and round trips.
     progress(&format!(
-        "2/7 raw iceoryx2 ping-pong, poll / poll-notify / event in turns, {:.0} s each",
+        "2/8 raw iceoryx2 ping-pong, poll / poll-notify / event in turns, {:.0} s each",
         plan.floor_s
     ));
     let floors = ping_pong(&a.prefix, &work, plan.floor_s)?;
@@ -324,7 +331,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             anyhow::bail!("interrupted");
         }
         progress(&format!(
-            "2/7 device round trip, --wake {wake}, {:.0} s",
+            "2/8 device round trip, --wake {wake}, {:.0} s",
             plan.round_trip_s
         ));
         trips.push(round_trip(
@@ -338,7 +345,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
 
     progress(&format!(
-        "2/7 C driver round trip (the C ABI), --wake block, {:.0} s",
+        "2/8 C driver round trip (the C ABI), --wake block, {:.0} s",
         plan.round_trip_s
     ));
     let c_driver = capi::c_driver_round_trip(&a.prefix, &work, "block", plan.round_trip_s, &trips)?;
@@ -352,13 +359,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         let tag = if pinned { "pinned" } else { "unpinned" };
         progress(&format!(
-            "3/7 bare 1 kHz loop, {tag}, {:.0} s",
+            "3/8 bare 1 kHz loop, {tag}, {:.0} s",
             plan.jitter_s
         ));
         let cpu = (pinned && cpu_count() >= 2).then_some(1);
         let b = bare_loop(plan.jitter_s, cpu)?;
         progress(&format!(
-            "3/7 service --clock timer with device-sim, mocap and a 60 Hz viewer, {tag}, {:.0} s",
+            "3/8 service --clock timer with device-sim, mocap and a 60 Hz viewer, {tag}, {:.0} s",
             plan.jitter_s
         ));
         let v = service_jitter(
@@ -375,7 +382,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             // iceoryx2 blocks come from the system allocator (its tick percentiles and calls go
             // to the memory table; its lateness is not one of the jitter rows).
             progress(&format!(
-                "3/7 the same, unpinned, serve --no-alloc-pool, {:.0} s",
+                "3/8 the same, unpinned, serve --no-alloc-pool, {:.0} s",
                 plan.jitter_s
             ));
             service_jitter(
@@ -399,7 +406,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let mut c = synthetic_controller(branches, depth)?;
         let dof = c.model().nv;
         progress(&format!(
-            "4/7 scaling, {dof} dof, {} steps",
+            "4/8 scaling, {dof} dof, {} steps",
             plan.scaling_samples
         ));
         let st = time_steps(&mut c, plan.scaling_samples)?;
@@ -413,7 +420,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     for contacts in [8usize, 32] {
         progress(&format!(
-            "4/7 scaling, {contacts} contacts, {} steps",
+            "4/8 scaling, {contacts} contacts, {} steps",
             plan.scaling_samples.max(1000)
         ));
         let (mut c, margin) = default_controller(contacts)?;
@@ -461,7 +468,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
 
     // 6. Z-width.
-    progress("6/7 Z-width: free air and the stiffest passive wall, 0/1/2/5 ms, controller off/on");
+    progress("6/8 Z-width: free air and the stiffest passive wall, 0/1/2/5 ms, controller off/on");
     let zwidth = zwidth::zwidth(
         &crate::cmd::common::ManikinArgs::embedded(),
         if plan.quick { 5 } else { 8 },
@@ -475,6 +482,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         overload_runs.push(overload::overload(&a.prefix, &work, plan.overload_s, fifo)?);
     }
+
+    // 8. Mocap across hosts.
+    if client::signal::termination_requested() {
+        anyhow::bail!("interrupted");
+    }
+    progress(&format!(
+        "8/8 MocapFrame through two zenoh bridges beside the local path, {:.0} s",
+        plan.bridge_s
+    ));
+    let bridge = bridge::bridge_latency(&a.prefix, &work, plan.bridge_s)?;
 
     // Goals.
     let mut goals = vec![Goal::new(
@@ -550,11 +567,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         ));
     }
     goals.push(Goal::new(
+        "MocapFrame latency added by two zenoh bridges, p99".into(),
+        bridge.added_p99_us,
+        2000.0,
+        "µs",
+        format!(
+            "bridged p99 {:.0} µs against the local {:.1} µs; a quarter of a 120 Hz frame period",
+            bridge.bridged_us.p99, bridge.local_us.p99
+        ),
+    ));
+    goals.push(Goal::new(
         "calls to the system allocator from the service loop after start-up".into(),
         loop_allocs,
         0.0,
         "",
-        "sum over every service run".into(),
+        "sum over the service runs with the pool".into(),
     ));
 
     let report = Report {
@@ -578,6 +605,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         memory,
         zwidth,
         overload: overload_runs,
+        bridge,
         goals,
         valgrind,
     };

@@ -118,7 +118,7 @@ pub(super) fn overload(
     let busy = 2 * cpu_count();
     let load = Load::start(busy)?;
     progress(&format!(
-        "7/7 overload, {busy} busy processes, {tag}, {secs:.0} s"
+        "7/8 overload, {busy} busy processes, {tag}, {secs:.0} s"
     ));
     std::thread::sleep(Duration::from_secs_f64(secs));
     drop(load);

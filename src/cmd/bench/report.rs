@@ -10,6 +10,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use super::overload::OverloadRun;
+use super::bridge::BridgeLatency;
 use super::system::cpu_count;
 use super::zwidth::{StiffestWall, ZWidth};
 
@@ -29,6 +30,8 @@ pub(super) struct Report {
     pub zwidth: ZWidth,
     /// The service under two busy processes per core, default scheduler and `--fifo`.
     pub overload: Vec<OverloadRun>,
+    /// A MocapFrame through two zenoh bridges, beside the local path.
+    pub bridge: BridgeLatency,
     pub goals: Vec<Goal>,
     pub valgrind: bool,
 }
@@ -597,6 +600,33 @@ pub(super) fn markdown(r: &Report) -> String {
     }
     zwidth_markdown(&mut m, &r.zwidth);
     overload_markdown(&mut m, &r.overload);
+    let z = &r.bridge;
+    let _ = writeln!(
+        m,
+        "\n**Mocap across hosts** (MocapFrame at {:.0} Hz; publish → subscriber, µs; {} of {} frames crossed)\n",
+        z.rate_hz, z.frames_received, z.frames_sent
+    );
+    let _ = writeln!(m, "| path | p50 | p99 | p99.9 | max |");
+    let _ = writeln!(m, "|---|---:|---:|---:|---:|");
+    for (name, h) in [
+        ("local (iceoryx2, same domain)", &z.local_us),
+        ("through two zenoh bridges (TCP on loopback)", &z.bridged_us),
+    ] {
+        let _ = writeln!(
+            m,
+            "| {name} | {} | {} | {} | {} |",
+            f2(h.p50),
+            f2(h.p99),
+            f2(h.p999),
+            f1(h.max)
+        );
+    }
+    let _ = writeln!(
+        m,
+        "\nAdded by the bridges: p50 {} µs, p99 {} µs.",
+        f1(z.added_p50_us),
+        f1(z.added_p99_us)
+    );
     let _ = writeln!(m, "\n**Goals**\n");
     let _ = writeln!(m, "| goal | measured | limit | met |");
     let _ = writeln!(m, "|---|---:|---:|:---:|");
