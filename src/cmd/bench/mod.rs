@@ -25,8 +25,8 @@
 //! values are the helpers (the pong side of the ping-pong, and N steps for callgrind). Every run uses
 //! its own instance prefix, and its files are removed at the end.
 
-mod capi;
 mod bridge;
+mod capi;
 mod ipc;
 mod jitter;
 mod overload;

@@ -9,8 +9,8 @@ use hdrhistogram::Histogram;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
-use super::overload::OverloadRun;
 use super::bridge::BridgeLatency;
+use super::overload::OverloadRun;
 use super::system::cpu_count;
 use super::zwidth::{StiffestWall, ZWidth};
 
