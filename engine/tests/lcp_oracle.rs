@@ -63,6 +63,7 @@ fn settings(tolerance: f64) -> LcpSettings {
         max_iterations: 1000,
         tolerance,
         warm_start: true,
+        active_set_shortcut: true,
     }
 }
 

@@ -68,7 +68,7 @@ use nalgebra::Vector3;
 use crate::contact::collision::{Collision, CollisionConfig, Contact, ContactOther};
 use crate::contact::lcp::{LcpReport, LcpSettings, LcpSolver, LcpStatus};
 use crate::contact::scene::Scene;
-use crate::control::Eq10Solver;
+use crate::control::{Eq10Solver, TreeLtl};
 use crate::kinematics::{Kinematics, PointJacobian};
 use crate::model::{quat_at, JointKind, JointLimits, Model};
 
@@ -94,6 +94,10 @@ pub struct ConstraintConfig {
     pub max_recovery_speed: f64,
     /// Pivot budget, tolerance and warm start of the LCP solve.
     pub lcp: LcpSettings,
+    /// Build `N A Nᵀ` from the tree factor along each row's chains (issue 19); false: one dense
+    /// solve of `nv` per row, as before (the oracle, and the bench's "before"). Only with eq. 10's
+    /// tree factor; the dense factor always takes the dense path.
+    pub sparse_rows: bool,
     /// A control point whose position error exceeds this (m) ...
     pub infeasible_error_m: f64,
     /// ... or whose rotation error exceeds this (rad) ...
@@ -122,7 +126,9 @@ impl ConstraintConfig {
                 max_iterations: 200,
                 tolerance: 1e-9,
                 warm_start: true,
+                active_set_shortcut: true,
             },
+            sparse_rows: true,
             infeasible_error_m: DEFAULT_INFEASIBILITY.0,
             infeasible_error_rad: DEFAULT_INFEASIBILITY.1,
             infeasible_after_steps: DEFAULT_INFEASIBILITY.2,
@@ -249,8 +255,17 @@ pub struct ConstraintStage {
     kinds: Vec<RowKind>,
     /// Rows, row-major `capacity x nv`.
     n: Vec<f64>,
-    /// `A Nᵀ`, column-major `nv x capacity` (column k is `A n_kᵀ`).
+    /// `A Nᵀ`, column-major `nv x capacity` (column k is `A n_kᵀ`): the dense factor's path only.
     an: Vec<f64>,
+    /// The deepest dof of each row's one or two chains (the contact's link and the other link, or
+    /// the limited joint's last dof): the row is zero outside those chains.
+    chains: Vec<(Option<usize>, Option<usize>)>,
+    /// Each row's support (its chains' dofs, decreasing), `capacity x nv`, and its length.
+    support: Vec<u32>,
+    support_len: Vec<usize>,
+    /// `y_j = L⁻ᵀ n_jᵀ` of each solved row `j` (the tree factor's path), `nv x capacity`: zero
+    /// outside the row's support, and `M_jk = y_j · y_k`.
+    y: Vec<f64>,
     m: Vec<f64>,
     q: Vec<f64>,
     z: Vec<f64>,
@@ -297,6 +312,10 @@ impl ConstraintStage {
             kinds: Vec::with_capacity(capacity),
             n: vec![0.0; capacity * nv],
             an: vec![0.0; capacity * nv],
+            chains: Vec::with_capacity(capacity),
+            support: vec![0; capacity * nv],
+            support_len: vec![0; capacity],
+            y: vec![0.0; capacity * nv],
             m: vec![0.0; capacity * capacity],
             q: vec![0.0; capacity],
             z: vec![0.0; capacity],
@@ -360,6 +379,7 @@ impl ConstraintStage {
         self.collision.generate(&kin.link_poses);
         let nv = self.nv;
         self.kinds.clear();
+        self.chains.clear();
         let mut rep = ConstraintReport {
             contacts: self.collision.contacts().len(),
             overflow: self.collision.overflow(),
@@ -384,12 +404,14 @@ impl ConstraintStage {
             for (col, &i) in jac.cols.iter().zip(&jac.v_indices) {
                 row[i] -= c.normal.x * col[0] + c.normal.y * col[1] + c.normal.z * col[2];
             }
+            let mut chain = (jac.v_indices.last().copied(), None);
             if let ContactOther::Link(o) = c.other {
                 let jac = &mut self.jacs[o];
                 kin.point_jacobian(model, &c.other_point, jac);
                 for (col, &i) in jac.cols.iter().zip(&jac.v_indices) {
                     row[i] += c.normal.x * col[0] + c.normal.y * col[1] + c.normal.z * col[2];
                 }
+                chain.1 = jac.v_indices.last().copied();
             }
             if !row.iter().all(|x| x.is_finite()) || !c.gap.is_finite() {
                 continue;
@@ -403,6 +425,7 @@ impl ConstraintStage {
             self.q[r] = bias(c.gap);
             self.z[r] = c.lambda.max(0.0);
             self.kinds.push(RowKind::Contact(k));
+            self.chains.push(chain);
         }
         // Joint-limit rows.
         if self.config.joint_limits {
@@ -479,6 +502,13 @@ impl ConstraintStage {
         }
         let m = self.kinds.len();
         self.bias[..m].copy_from_slice(&self.q[..m]);
+        if let Some(tree) = self.tree(solver) {
+            for r in 0..m {
+                let (a, b) = self.chains[r];
+                let out = &mut self.support[r * nv..(r + 1) * nv];
+                self.support_len[r] = tree.chain_union(a, b, out);
+            }
+        }
         rep.rows = m;
         rep.limit_rows = self
             .kinds
@@ -509,14 +539,20 @@ impl ConstraintStage {
             };
             if l > 0.0 {
                 rep.active_rows += 1;
-                let col = &self.an[r * nv..(r + 1) * nv];
-                for (d, a) in self.delta_nu.iter_mut().zip(col) {
-                    *d += a * l;
-                }
             }
             self.set_lambda(r, l);
             self.lambda0[r] = l;
         }
+        // Δν = A Nᵀ λ with the multipliers just applied.
+        let mut delta_nu = std::mem::take(&mut self.delta_nu);
+        self.correction(
+            self.tree(solver),
+            m,
+            true,
+            &self.lambda0[..m],
+            &mut delta_nu,
+        );
+        self.delta_nu = delta_nu;
         if usable && self.delta_nu.iter().all(|x| x.is_finite()) {
             for (v, d) in nu.iter_mut().zip(&self.delta_nu) {
                 *v += d;
@@ -540,23 +576,94 @@ impl ConstraintStage {
         self.report = rep;
     }
 
-    /// `A Nᵀ` with the current eq. 10 factor, `M = N A Nᵀ` and `q = b + N ν_free` for `m` of the
-    /// rows built at the step's start (all of them in order when `all`, else those listed in
-    /// `stage_rows`), and the LCP solved from the warm start in `z`. Entry `j` of `z`, `w`, `q` and
-    /// column `j` of `an` belong to the `j`-th row solved.
+    /// `M = N A Nᵀ` and `q = b + N ν_free` for `m` of the rows built at the step's start (all of
+    /// them in order when `all`, else those listed in `stage_rows`) with the current eq. 10 factor,
+    /// and the LCP solved from the warm start in `z`. Entry `j` of `z`, `w`, `q` belongs to the
+    /// `j`-th row solved (and so does `y_j`, or column `j` of `an` with the dense factor).
     fn solve_lcp(&mut self, solver: &mut Eq10Solver, nu: &[f64], m: usize, all: bool) -> LcpReport {
+        match self.tree(solver) {
+            Some(tree) => self.assemble_sparse(tree, nu, m, all),
+            None => self.assemble_dense(solver, nu, m, all),
+        }
+        self.lcp.solve(
+            &self.m[..m * m],
+            &self.q[..m],
+            &mut self.z[..m],
+            &mut self.w[..m],
+            &self.config.lcp,
+        )
+    }
+
+    /// The tree factor the sparse rows are built from, when they are on and eq. 10 has one.
+    fn tree<'a>(&self, solver: &'a Eq10Solver) -> Option<&'a TreeLtl> {
+        solver.tree_factor().filter(|_| self.config.sparse_rows)
+    }
+
+    /// The row built at the step's start that is the `j`-th row solved.
+    #[inline]
+    fn solved_row(&self, j: usize, all: bool) -> usize {
+        if all {
+            j
+        } else {
+            self.stage_rows[j]
+        }
+    }
+
+    /// `M` and `q` from the tree factor `H = LᵀL` along each row's chains only: with
+    /// `y_j = L⁻ᵀ n_jᵀ` (zero outside row `j`'s support, [`TreeLtl::solve_lt_sparse`]),
+    /// `M_jk = n_j H⁻¹ n_kᵀ = y_j · y_k`, summed over the shorter support; `q_j = b_j + n_j ν_free`
+    /// over row `j`'s support. No dense vector of `nv` is solved per row.
+    fn assemble_sparse(&mut self, tree: &TreeLtl, nu: &[f64], m: usize, all: bool) {
         let nv = self.nv;
-        let row = |sel: &[usize], j: usize| if all { j } else { sel[j] };
-        // A Nᵀ with the eq. 10 factor, one column at a time: faer's multi-column triangular solve
-        // goes through gemm, whose thread-local scratch is allocated on first use in a thread.
         for j in 0..m {
-            let r = row(&self.stage_rows, j);
+            let r = self.solved_row(j, all);
+            let supp = &self.support[r * nv..r * nv + self.support_len[r]];
+            let nr = &self.n[r * nv..(r + 1) * nv];
+            let y = &mut self.y[j * nv..(j + 1) * nv];
+            y.fill(0.0);
+            let mut qj = self.bias[r];
+            for &i in supp {
+                let i = i as usize;
+                y[i] = nr[i];
+                qj += nr[i] * nu[i];
+            }
+            tree.solve_lt_sparse(y, supp);
+            self.q[j] = qj;
+        }
+        for j in 0..m {
+            let rj = self.solved_row(j, all);
+            let yj = &self.y[j * nv..(j + 1) * nv];
+            for c in j..m {
+                let rc = self.solved_row(c, all);
+                let yc = &self.y[c * nv..(c + 1) * nv];
+                // Both are zero outside their own supports: the shorter one holds every product.
+                let r = if self.support_len[rc] < self.support_len[rj] {
+                    rc
+                } else {
+                    rj
+                };
+                let mut s = 0.0;
+                for &i in &self.support[r * nv..r * nv + self.support_len[r]] {
+                    s += yj[i as usize] * yc[i as usize];
+                }
+                self.m[j * m + c] = s;
+                self.m[c * m + j] = s;
+            }
+        }
+    }
+
+    /// `M` and `q` with the dense factor: `A Nᵀ` one column at a time (faer's multi-column
+    /// triangular solve goes through gemm, whose thread-local scratch is allocated on first use in
+    /// a thread), then `M = N (A Nᵀ)` symmetrised.
+    fn assemble_dense(&mut self, solver: &mut Eq10Solver, nu: &[f64], m: usize, all: bool) {
+        let nv = self.nv;
+        for j in 0..m {
+            let r = self.solved_row(j, all);
             self.an[j * nv..(j + 1) * nv].copy_from_slice(&self.n[r * nv..(r + 1) * nv]);
             solver.solve_factored(&mut self.an[j * nv..(j + 1) * nv]);
         }
-        // M = N A Nᵀ (symmetrised), q = N ν_free + bias.
         for j in 0..m {
-            let r = row(&self.stage_rows, j);
+            let r = self.solved_row(j, all);
             let nr = &self.n[r * nv..(r + 1) * nv];
             for c in j..m {
                 let ac = &self.an[c * nv..(c + 1) * nv];
@@ -573,13 +680,44 @@ impl ConstraintStage {
             }
             self.q[j] = s;
         }
-        self.lcp.solve(
-            &self.m[..m * m],
-            &self.q[..m],
-            &mut self.z[..m],
-            &mut self.w[..m],
-            &self.config.lcp,
-        )
+    }
+
+    /// `Δν = A Nᵀ λ` for the multipliers `lambda` of the `m` rows last solved (`all` as in
+    /// [`Self::solve_lcp`]); a multiplier that is not positive and finite adds nothing. With the
+    /// tree factor, `A Nᵀ λ = L⁻¹ (Σ_j λ_j y_j)`: one dense solve whatever the number of rows.
+    fn correction(
+        &self,
+        tree: Option<&TreeLtl>,
+        m: usize,
+        all: bool,
+        lambda: &[f64],
+        out: &mut [f64],
+    ) {
+        let nv = self.nv;
+        out.fill(0.0);
+        for (j, &l) in lambda.iter().enumerate().take(m) {
+            if !(l > 0.0 && l.is_finite()) {
+                continue;
+            }
+            match tree {
+                Some(_) => {
+                    let r = self.solved_row(j, all);
+                    let y = &self.y[j * nv..(j + 1) * nv];
+                    for &i in &self.support[r * nv..r * nv + self.support_len[r]] {
+                        out[i as usize] += l * y[i as usize];
+                    }
+                }
+                None => {
+                    let col = &self.an[j * nv..(j + 1) * nv];
+                    for (d, a) in out.iter_mut().zip(col) {
+                        *d += a * l;
+                    }
+                }
+            }
+        }
+        if let Some(tree) = tree {
+            tree.solve_l_in_place(out);
+        }
     }
 
     /// The constraint solve of RKMK stages 1-3 (module doc, "Integration"): the rows and biases of
@@ -600,7 +738,6 @@ impl ConstraintStage {
             // nor do the other stages.
             return;
         }
-        let nv = self.nv;
         for j in 0..m {
             self.z[j] = self.lambda0[self.stage_rows[j]];
         }
@@ -608,16 +745,9 @@ impl ConstraintStage {
         let mut ok = report.status == LcpStatus::Solved;
         if ok {
             // This stage's Δν = A Nᵀ λ.
-            self.stage_dv.fill(0.0);
-            for j in 0..m {
-                let l = self.z[j];
-                if l > 0.0 && l.is_finite() {
-                    let col = &self.an[j * nv..(j + 1) * nv];
-                    for (d, a) in self.stage_dv.iter_mut().zip(col) {
-                        *d += a * l;
-                    }
-                }
-            }
+            let mut dv = std::mem::take(&mut self.stage_dv);
+            self.correction(self.tree(solver), m, false, &self.z[..m], &mut dv);
+            self.stage_dv = dv;
             ok = self.stage_dv.iter().all(|x| x.is_finite());
         }
         if ok {
@@ -664,6 +794,8 @@ impl ConstraintStage {
         self.q[r] = bias(gap + self.config.rest_gap);
         self.z[r] = self.limit_lambda[5 * joint + kind as usize];
         self.kinds.push(RowKind::Limit(joint, kind));
+        // The entries are one joint's dofs: the chain of the last one holds them all.
+        self.chains.push((entries.iter().map(|e| e.0).max(), None));
     }
 
     /// Why a control point on `link` would not reach its target, from the multipliers of the last

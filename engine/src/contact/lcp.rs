@@ -66,6 +66,9 @@ pub struct LcpSettings {
     pub tolerance: f64,
     /// Start from the support of the incoming `z` (`z_i > 0`). When false, `z` is ignored on input.
     pub warm_start: bool,
+    /// With a warm start, first try the incoming active set by one small factorisation
+    /// ([`LcpSolver::solve`]'s shortcut, issue 19); false pivots it into the basis as before.
+    pub active_set_shortcut: bool,
 }
 
 impl Default for LcpSettings {
@@ -74,6 +77,7 @@ impl Default for LcpSettings {
             max_iterations: 1000,
             tolerance: 1e-9,
             warm_start: true,
+            active_set_shortcut: true,
         }
     }
 }
@@ -258,6 +262,14 @@ impl LcpSolver {
             inv_alpha: 1.0 / alpha,
             inv_beta: 1.0 / beta,
         };
+
+        // The warm start's active set still holds (most steps of a resting contact): solved by
+        // one small factorisation, no pivot.
+        if settings.warm_start && settings.active_set_shortcut {
+            if let Some(report) = self.warm_active_set(m, q, z, w, alpha, tolerance) {
+                return report;
+            }
+        }
 
         let mut iterations = 0usize;
         let report = self.attempt(
@@ -688,6 +700,96 @@ impl LcpSolver {
         (0..n).filter(|&j| self.row_of[n + j] != NONBASIC).count()
     }
 
+    /// The active-set shortcut of a warm start: with `S = {i : z_i > 0}` of the incoming `z`, solves
+    /// `M_SS z_S = −q_S` by Cholesky (with the polish's refinement) and accepts the answer when it
+    /// solves the LCP: `z_S > 0`, `w = M z + q ≥ −tolerance` off S and `|z_i w_i| ≤ tolerance`. That
+    /// is the answer Lemke's method reaches from the same basis (a complementary feasible basis
+    /// needs no pivot), without building the basis inverse (`O(n²)` per warm pivot). Declines (and
+    /// leaves `z` untouched) when S is empty, when a pivot of the factorisation is small against
+    /// its diagonal (the warm start's own test, [`WARM_SCHUR_RATIO`]: a nearly dependent set is left
+    /// to the pivoting), or when the answer does not solve the problem (the active set changed).
+    fn warm_active_set(
+        &mut self,
+        m: &[f64],
+        q: &[f64],
+        z: &mut [f64],
+        w: &mut [f64],
+        alpha: f64,
+        tolerance: f64,
+    ) -> Option<LcpReport> {
+        let n = q.len();
+        let mut k = 0;
+        for (j, &zj) in z.iter().enumerate() {
+            if zj > 0.0 && zj.is_finite() {
+                self.support[k] = j;
+                k += 1;
+            }
+        }
+        if k == 0 {
+            return None;
+        }
+        let s = &self.support[..k];
+        // M_SS = L Lᵀ, L row-major in `lu`.
+        let l = &mut self.lu[..k * k];
+        for a in 0..k {
+            for b in 0..=a {
+                let mut v = m[s[a] * n + s[b]];
+                for c in 0..b {
+                    v -= l[a * k + c] * l[b * k + c];
+                }
+                if a == b {
+                    let diagonal = m[s[a] * n + s[a]].abs();
+                    if !(v > (WARM_PIVOT_TOL * alpha).max(WARM_SCHUR_RATIO * diagonal)) {
+                        return None;
+                    }
+                    l[a * k + a] = v.sqrt();
+                } else {
+                    l[a * k + b] = v / l[b * k + b];
+                }
+            }
+        }
+        for (a, &i) in s.iter().enumerate() {
+            self.rhs[a] = -q[i];
+        }
+        cholesky_solve(&self.lu[..k * k], k, &self.rhs[..k], &mut self.tmp[..k]);
+        for _ in 0..REFINE_STEPS {
+            for (a, &i) in s.iter().enumerate() {
+                let row = &m[i * n..(i + 1) * n];
+                self.rhs[a] = -dot2(
+                    q[i],
+                    s.iter().zip(&self.tmp[..k]).map(|(&j, &v)| (row[j], v)),
+                );
+            }
+            cholesky_solve(&self.lu[..k * k], k, &self.rhs[..k], &mut self.sol[..k]);
+            for a in 0..k {
+                self.tmp[a] += self.sol[a];
+            }
+        }
+        if !self.tmp[..k].iter().all(|&v| v > 0.0 && v.is_finite()) {
+            return None;
+        }
+        // w = M z + q (compensated, as the polish's), checked before z is written.
+        for i in 0..n {
+            let row = &m[i * n..(i + 1) * n];
+            let wi = dot2(
+                q[i],
+                s.iter().zip(&self.tmp[..k]).map(|(&j, &v)| (row[j], v)),
+            );
+            let zi = s.iter().position(|&j| j == i).map_or(0.0, |a| self.tmp[a]);
+            if !(wi >= -tolerance && (zi * wi).abs() <= tolerance) {
+                return None;
+            }
+            self.rhs[i] = wi;
+        }
+        z.fill(0.0);
+        for (a, &j) in s.iter().enumerate() {
+            z[j] = self.tmp[a];
+        }
+        w.copy_from_slice(&self.rhs[..n]);
+        let report = finish(LcpStatus::Solved, 0, true, z, w, tolerance);
+        (report.status == LcpStatus::Solved).then_some(report)
+    }
+
     /// Solves `M_SS z_S = -q_S` for the basic set S from the original data, with refinement; indices
     /// whose value comes out negative (degenerate zeros) leave S and it is solved again. Writes `z`
     /// (zero off S) and leaves S in `support` (and in `row_of`). False if `M_SS` is singular, in which
@@ -880,6 +982,24 @@ fn lu_factor(a: &mut [f64], perm: &mut [usize], k: usize) -> bool {
         }
     }
     true
+}
+
+/// Solves `L Lᵀ x = b` for the k×k row-major lower factor `l`.
+fn cholesky_solve(l: &[f64], k: usize, b: &[f64], x: &mut [f64]) {
+    for i in 0..k {
+        let mut s = b[i];
+        for j in 0..i {
+            s -= l[i * k + j] * x[j];
+        }
+        x[i] = s / l[i * k + i];
+    }
+    for i in (0..k).rev() {
+        let mut s = x[i];
+        for j in i + 1..k {
+            s -= l[j * k + i] * x[j];
+        }
+        x[i] = s / l[i * k + i];
+    }
 }
 
 /// Solves `A x = b` from the factors of [`lu_factor`].

@@ -215,6 +215,16 @@ impl Eq10Solver {
         }
     }
 
+    /// The tree factor `H = LᵀL` of the last successful [`Self::solve`], when the solver uses
+    /// [`Eq10Factorization::Tree`] (`None` with the dense factor). The constraint stage builds its
+    /// rows of `N H⁻¹ Nᵀ` from it along the contacts' chains only.
+    pub fn tree_factor(&self) -> Option<&TreeLtl> {
+        match self.factorization {
+            Eq10Factorization::Tree => Some(&self.tree),
+            Eq10Factorization::DenseFaer => None,
+        }
+    }
+
     /// Γ_g = Σ_links J_comᵀ m g added to the right-hand side (see [`add_gravity_torque`]).
     fn add_gravity(&mut self, model: &Model, kin: &Kinematics, g: &Vector3<f64>) {
         add_gravity_torque(

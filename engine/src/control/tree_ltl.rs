@@ -162,6 +162,15 @@ impl TreeLtl {
     /// Solves `H x = b` in place with the factor of the last successful [`Self::factor`]:
     /// `Lᵀ y = b` from the leaves up, then `L x = y` from the root down.
     pub fn solve_in_place(&self, b: &mut [f64]) {
+        if b.len() < self.dim() {
+            return;
+        }
+        self.solve_lt_in_place(b);
+        self.solve_l_in_place(b);
+    }
+
+    /// `Lᵀ y = b` in place (the first half of [`Self::solve_in_place`]), from the leaves up.
+    pub fn solve_lt_in_place(&self, b: &mut [f64]) {
         let n = self.dim();
         if b.len() < n {
             return;
@@ -176,6 +185,14 @@ impl TreeLtl {
                 i = self.parent[i];
             }
         }
+    }
+
+    /// `L x = y` in place (the second half of [`Self::solve_in_place`]), from the root down.
+    pub fn solve_l_in_place(&self, b: &mut [f64]) {
+        let n = self.dim();
+        if b.len() < n {
+            return;
+        }
         for k in 0..n {
             let row = &self.data[self.offset[k]..=self.offset[k] + self.depth[k]];
             let mut s = b[k];
@@ -186,5 +203,60 @@ impl TreeLtl {
             }
             b[k] = s / row[0];
         }
+    }
+
+    /// `Lᵀ y = b` in place for a `b` that is zero outside `support`, a set of dofs closed under
+    /// [`Self::parent`] listed in decreasing order (one or two chains from the root, as
+    /// [`Self::chain_union`] builds them). `y` is zero outside `support` too: row `k` of `Lᵀ`
+    /// reaches only `k`'s ancestors (Featherstone, IJRR 2005, §5: a back-substitution with `Lᵀ`
+    /// keeps the sparsity of a branch). Costs `Σ_{k ∈ support} depth(k)` instead of the whole tree's.
+    pub fn solve_lt_sparse(&self, b: &mut [f64], support: &[u32]) {
+        for &k in support {
+            let k = k as usize;
+            let row = &self.data[self.offset[k]..=self.offset[k] + self.depth[k]];
+            let y = b[k] / row[0];
+            b[k] = y;
+            let mut i = self.parent[k];
+            for l in &row[1..] {
+                b[i] -= l * y;
+                i = self.parent[i];
+            }
+        }
+    }
+
+    /// `λ(i)`, the parent dof of `i`; `None` at a root (or for an index out of range).
+    pub fn parent(&self, i: usize) -> Option<usize> {
+        self.parent.get(i).copied().filter(|&p| p != NO_PARENT)
+    }
+
+    /// Writes into `out`, in decreasing order, the dofs of the chains from `a` and from `b` up to the
+    /// root (the union; a shared tail once), and returns how many. `None` adds no chain. `out` must
+    /// hold `dim()` entries; nothing allocates.
+    pub fn chain_union(&self, a: Option<usize>, b: Option<usize>, out: &mut [u32]) -> usize {
+        let n = self.dim();
+        let valid = |x: Option<usize>| x.filter(|&x| x < n).unwrap_or(NO_PARENT);
+        let (mut a, mut b) = (valid(a), valid(b));
+        let mut len = 0;
+        // Walk both chains down the index order: the larger index is never an ancestor of the
+        // smaller one, so it is emitted and replaced by its parent; equal indices are the shared tail.
+        loop {
+            let k = match (a == NO_PARENT, b == NO_PARENT) {
+                (true, true) => break,
+                (false, true) => a,
+                (true, false) => b,
+                (false, false) => a.max(b),
+            };
+            if len < out.len() {
+                out[len] = k as u32;
+                len += 1;
+            }
+            if a == k {
+                a = self.parent[a];
+            }
+            if b == k {
+                b = self.parent[b];
+            }
+        }
+        len
     }
 }
