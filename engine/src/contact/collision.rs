@@ -43,6 +43,12 @@ pub struct CollisionConfig {
     pub self_collision: bool,
     /// Link pairs (by name, either order) that never collide with each other.
     pub ignored_pairs: Vec<(String, String)>,
+    /// Capsules and spheres against each other by the exact closest points of their segments
+    /// (issue 19; [`segment_closest_points`]) instead of GJK; false: GJK for every pair, as before.
+    pub analytic_capsules: bool,
+    /// The broad phase's world-aligned boxes after the bounding spheres, and no floor query for a
+    /// shape whose box is above the margin (issue 19); false: spheres only, as before.
+    pub box_bounds: bool,
 }
 
 impl Default for CollisionConfig {
@@ -53,6 +59,8 @@ impl Default for CollisionConfig {
             derived_radius: 0.04,
             self_collision: true,
             ignored_pairs: Vec::new(),
+            analytic_capsules: true,
+            box_bounds: true,
         }
     }
 }
@@ -122,9 +130,14 @@ struct Shape {
     /// Bounding sphere in the local frame.
     bound_center: Vector3<f64>,
     bound_radius: f64,
+    /// Half sizes of the core's box in the local frame (about `bound_center`).
+    local_half: Vector3<f64>,
     /// Updated each query.
     world: PPose,
     world_center: Vector3<f64>,
+    /// Half sizes of the world-aligned box around the shape (radius included), about
+    /// `world_center`: the broad phase's second, tighter test.
+    world_half: Vector3<f64>,
 }
 
 fn to_ppose(p: &Pose) -> PPose {
@@ -157,21 +170,63 @@ impl Shape {
         }
         let c = (lo + hi) * 0.5;
         let bound_radius = (hi - lo).norm() * 0.5 + radius;
-        Shape {
+        let mut shape = Shape {
             link,
             core,
             radius,
             local,
             bound_center: c,
             bound_radius,
+            local_half: (hi - lo) * 0.5,
             world: to_ppose(&local),
-            world_center: (local * Point3::from(c)).coords,
+            world_center: Vector3::zeros(),
+            world_half: Vector3::zeros(),
+        };
+        shape.set_world(&local);
+        shape
+    }
+
+    /// Whether the bounding volumes of `self` and `other` come within `margin`: spheres, then
+    /// world-aligned boxes (a capsule along a box's face has a sphere far larger than its box).
+    #[inline]
+    fn near(&self, other: &Shape, margin: f64, boxes: bool) -> bool {
+        let d = self.world_center - other.world_center;
+        if d.norm_squared() > (self.bound_radius + other.bound_radius + margin).powi(2) {
+            return false;
+        }
+        if !boxes {
+            return true;
+        }
+        let reach = self.world_half + other.world_half;
+        (0..3).all(|k| d[k].abs() <= reach[k] + margin)
+    }
+
+    /// The core as a world segment, when it is one (a capsule's axis, or a sphere's centre twice).
+    fn world_segment(&self) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        match &self.core {
+            Core::Segment(s) => Some((
+                from_pvec(self.world.transform_point(s.a)),
+                from_pvec(self.world.transform_point(s.b)),
+            )),
+            Core::Point(_) => {
+                let c = from_pvec(self.world.translation);
+                Some((c, c))
+            }
+            _ => None,
         }
     }
 
     fn set_world(&mut self, pose: &Pose) {
         self.world = to_ppose(pose);
         self.world_center = (pose * Point3::from(self.bound_center)).coords;
+        let r = pose.rotation.to_rotation_matrix();
+        let r = r.matrix();
+        for k in 0..3 {
+            self.world_half[k] = r[(k, 0)].abs() * self.local_half.x
+                + r[(k, 1)].abs() * self.local_half.y
+                + r[(k, 2)].abs() * self.local_half.z
+                + self.radius;
+        }
     }
 }
 
@@ -490,7 +545,10 @@ impl Collision {
         // The new contacts are collected behind the previous ones, then moved to the front.
         for i in 0..nb {
             let boxed = matches!(self.body[i].core, Core::Cuboid(_));
-            if let Some(z) = self.floor {
+            // Nothing of the shape within the margin of the floor: no floor query.
+            let boxes = self.config.box_bounds;
+            let above = |s: &Shape, z: f64| boxes && s.world_center.z - s.world_half.z - z > margin;
+            if let Some(z) = self.floor.filter(|&z| !above(&self.body[i], z)) {
                 if boxed {
                     // A box resting on the floor needs its corners, not one support point.
                     for v in 0..8 {
@@ -519,8 +577,7 @@ impl Collision {
                 }
             }
             for k in 0..ns {
-                let d = (self.body[i].world_center - self.scene[k].world_center).norm();
-                if d > self.body[i].bound_radius + self.scene[k].bound_radius + margin {
+                if !self.body[i].near(&self.scene[k], margin, boxes) {
                     continue;
                 }
                 let other = ContactOther::Scene(k);
@@ -559,8 +616,7 @@ impl Collision {
         }
         for p in 0..self.self_pairs.len() {
             let (i, j) = (self.self_pairs[p].0 as usize, self.self_pairs[p].1 as usize);
-            let d = (self.body[i].world_center - self.body[j].world_center).norm();
-            if d > self.body[i].bound_radius + self.body[j].bound_radius + margin {
+            if !self.body[i].near(&self.body[j], margin, self.config.box_bounds) {
                 continue;
             }
             let (li, lj) = (
@@ -738,6 +794,27 @@ impl Collision {
     fn pair_hit(&mut self, i: usize, j: usize, scene: bool, margin: f64) -> Option<Hit> {
         let a = &self.body[i];
         let b = if scene { &self.scene[j] } else { &self.body[j] };
+        if self.config.analytic_capsules {
+            if let (Some((p1, q1)), Some((p2, q2))) = (a.world_segment(), b.world_segment()) {
+                let (c1, c2) = segment_closest_points(&p1, &q1, &p2, &q2);
+                let d = c2 - c1;
+                let core_dist = d.norm();
+                // Cores that touch have no direction between them: GJK and EPA decide below.
+                if core_dist > 1e-9 {
+                    let dist = core_dist - (a.radius + b.radius);
+                    if dist > margin {
+                        return None;
+                    }
+                    let n = d / core_dist;
+                    return Some(Hit {
+                        p1: c1 + n * a.radius,
+                        p2: c2 - n * b.radius,
+                        n,
+                        dist,
+                    });
+                }
+            }
+        }
         let (g1, g2) = (a.core.support(), b.core.support());
         let pos12 = a.world.inv_mul(&b.world);
         let dir = pos12.translation.try_normalize().unwrap_or(PVec::X);
@@ -833,6 +910,47 @@ impl Collision {
 }
 
 /// Vertex `v` (0..8) of a box shape, in the world.
+/// The closest points `(c1, c2)` of the segments `p1 q1` and `p2 q2` (either may be a point):
+/// C. Ericson, "Real-Time Collision Detection" (2005), §5.1.9. Parallel segments give one of their
+/// closest pairs.
+pub fn segment_closest_points(
+    p1: &Vector3<f64>,
+    q1: &Vector3<f64>,
+    p2: &Vector3<f64>,
+    q2: &Vector3<f64>,
+) -> (Vector3<f64>, Vector3<f64>) {
+    const EPS: f64 = 1e-18;
+    let (d1, d2, r) = (q1 - p1, q2 - p2, p1 - p2);
+    let (a, e, f) = (d1.dot(&d1), d2.dot(&d2), d2.dot(&r));
+    let (s, t) = if a <= EPS && e <= EPS {
+        (0.0, 0.0)
+    } else if a <= EPS {
+        (0.0, (f / e).clamp(0.0, 1.0))
+    } else {
+        let c = d1.dot(&r);
+        if e <= EPS {
+            ((-c / a).clamp(0.0, 1.0), 0.0)
+        } else {
+            let b = d1.dot(&d2);
+            let denom = a * e - b * b;
+            let s = if denom > 0.0 {
+                ((b * f - c * e) / denom).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let t = (b * s + f) / e;
+            if t < 0.0 {
+                ((-c / a).clamp(0.0, 1.0), 0.0)
+            } else if t > 1.0 {
+                (((b - c) / a).clamp(0.0, 1.0), 1.0)
+            } else {
+                (s, t)
+            }
+        }
+    };
+    (p1 + d1 * s, p2 + d2 * t)
+}
+
 fn box_vertex(s: &Shape, v: usize) -> Option<PVec> {
     let Core::Cuboid(c) = &s.core else {
         return None;
@@ -887,4 +1005,65 @@ fn vertex_box(a: &Shape, v: usize, b: &Shape, margin: f64) -> Option<Hit> {
     let p1 = from_pvec(pw) + n * a.radius;
     let p2 = from_pvec(b.world.transform_point(closest)) - n * b.radius;
     Some(Hit { p1, p2, n, dist })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `segment_closest_points` against a dense sampling of both segments: its distance is never
+    /// above the sampled minimum, never below any sampled pair, and its points lie on the segments.
+    #[test]
+    fn segment_closest_points_are_the_closest_pair() {
+        let mut seed = 7u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        };
+        let n = 100;
+        for case in 0..300 {
+            let mut v = || Vector3::new(rnd(), rnd(), rnd());
+            let (p1, mut q1, p2, mut q2) = (v(), v(), v(), v());
+            match case % 5 {
+                0 => q1 = p1,                   // a point and a segment
+                1 => q2 = p2 + (q1 - p1) * 0.5, // parallel
+                2 => (q1, q2) = (p1, p2),       // two points
+                _ => {}
+            }
+            let (c1, c2) = segment_closest_points(&p1, &q1, &p2, &q2);
+            let d = (c2 - c1).norm();
+            let on = |c: &Vector3<f64>, p: &Vector3<f64>, q: &Vector3<f64>| {
+                let e = q - p;
+                let t = if e.norm_squared() > 0.0 {
+                    (c - p).dot(&e) / e.norm_squared()
+                } else {
+                    0.0
+                };
+                (-1e-12..=1.0 + 1e-12).contains(&t) && (p + e * t - c).norm() < 1e-12
+            };
+            assert!(
+                on(&c1, &p1, &q1) && on(&c2, &p2, &q2),
+                "case {case}: points off the segments"
+            );
+            let mut best = f64::INFINITY;
+            for i in 0..=n {
+                let a = p1 + (q1 - p1) * (i as f64 / n as f64);
+                for j in 0..=n {
+                    let b = p2 + (q2 - p2) * (j as f64 / n as f64);
+                    best = best.min((b - a).norm());
+                }
+            }
+            let step = ((q1 - p1).norm() + (q2 - p2).norm()) / n as f64;
+            assert!(
+                d <= best + 1e-12,
+                "case {case}: {d} above the sampled minimum {best}"
+            );
+            assert!(
+                d >= best - step,
+                "case {case}: {d} far below the sampled minimum {best}"
+            );
+        }
+    }
 }

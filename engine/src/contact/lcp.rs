@@ -769,13 +769,18 @@ impl LcpSolver {
             return None;
         }
         // w = M z + q (compensated, as the polish's), checked before z is written.
+        // S is in increasing order: `a` walks it beside i. Off S only the sign of w matters (z_i = 0),
+        // so a plain dot product does; on S, w_i ~ 0 and the compensated one keeps z_i w_i tiny.
+        let mut a = 0;
         for i in 0..n {
             let row = &m[i * n..(i + 1) * n];
-            let wi = dot2(
-                q[i],
-                s.iter().zip(&self.tmp[..k]).map(|(&j, &v)| (row[j], v)),
-            );
-            let zi = s.iter().position(|&j| j == i).map_or(0.0, |a| self.tmp[a]);
+            let terms = s.iter().zip(&self.tmp[..k]).map(|(&j, &v)| (row[j], v));
+            let (wi, zi) = if a < k && s[a] == i {
+                a += 1;
+                (dot2(q[i], terms), self.tmp[a - 1])
+            } else {
+                (terms.fold(q[i], |acc, (x, v)| acc + x * v), 0.0)
+            };
             if !(wi >= -tolerance && (zi * wi).abs() <= tolerance) {
                 return None;
             }

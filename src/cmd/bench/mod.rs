@@ -53,8 +53,8 @@ use report::{
     Scaling,
 };
 use step::{
-    default_controller, have_valgrind, instructions_per_step, loglog_slope, role_steps, step_cost,
-    synthetic_controller, time_steps,
+    case_controller, default_controller, have_valgrind, instructions_per_step, loglog_slope,
+    role_steps, step_cost, synthetic_controller, time_steps, StagePath, StepCase,
 };
 use system::cpu_count;
 
@@ -127,6 +127,9 @@ pub struct Args {
     pub steps: u64,
     #[arg(long, hide = true, default_value_t = 0)]
     pub contacts: usize,
+    /// With `--role steps`: the constraint stage before issue 19.
+    #[arg(long, hide = true)]
+    pub former: bool,
 }
 
 /// Durations and counts of one invocation.
@@ -210,7 +213,7 @@ fn s(x: &str) -> String {
 pub fn run(a: Args) -> anyhow::Result<()> {
     match a.role {
         Some(Role::Pong) => return role_pong(&a.prefix, a.pong_mode),
-        Some(Role::Steps) => return role_steps(a.steps, a.contacts),
+        Some(Role::Steps) => return role_steps(a.steps, a.contacts, a.former),
         None => {}
     }
     if a.prefix.len() > 30 {
@@ -288,28 +291,42 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let valgrind = !a.no_callgrind && have_valgrind();
     let mut steps = Vec::new();
     let mut contact_scaling = Vec::new();
-    let mut step_p50_16 = 0.0;
-    for contacts in [0usize, 16, 64] {
+    let cases = [
+        (StepCase::Free, StagePath::Current),
+        (StepCase::Clear, StagePath::Current),
+        (StepCase::Clear, StagePath::Former),
+        (StepCase::Contacts(16), StagePath::Current),
+        (StepCase::Contacts(16), StagePath::Former),
+        (StepCase::Contacts(64), StagePath::Current),
+        (StepCase::Contacts(64), StagePath::Former),
+    ];
+    for (case, path) in cases {
         progress(&format!(
-            "1/8 step cost, {contacts} contacts, {} steps",
+            "1/8 step cost, {}, {} stage, {} steps",
+            case.label(),
+            path.name(),
             plan.step_samples
         ));
-        let (mut c, margin) = default_controller(contacts)?;
+        let (mut c, margin) = case_controller(case, path)?;
         let st = time_steps(&mut c, plan.step_samples)?;
-        let mut row = step_cost(contacts, margin, &st);
-        if contacts == 16 {
-            step_p50_16 = us(st.time.value_at_quantile(0.5));
-        }
-        let count = valgrind && (!plan.quick || contacts == 0);
+        let mut row = step_cost(case, path, margin, &st);
+        let count = valgrind && (!plan.quick || case == StepCase::Free);
         if count {
             progress(&format!(
-                "1/8 callgrind, {contacts} contacts, {} steps",
+                "1/8 callgrind, {}, {} stage, {} steps",
+                case.label(),
+                path.name(),
                 plan.callgrind_steps
             ));
-            row.instructions_per_step =
-                instructions_per_step(&exe, &work, plan.callgrind_steps, contacts);
+            row.instructions_per_step = instructions_per_step(
+                &exe,
+                &work,
+                plan.callgrind_steps,
+                case.code(),
+                path == StagePath::Former,
+            );
         }
-        if contacts > 0 {
+        if matches!(case, StepCase::Contacts(_)) && path == StagePath::Current {
             contact_scaling.push(row.clone());
         }
         steps.push(row);
@@ -425,7 +442,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         ));
         let (mut c, margin) = default_controller(contacts)?;
         let st = time_steps(&mut c, plan.scaling_samples.max(1000))?;
-        contact_scaling.push(step_cost(contacts, margin, &st));
+        contact_scaling.push(step_cost(
+            StepCase::Contacts(contacts),
+            StagePath::Current,
+            margin,
+            &st,
+        ));
     }
     contact_scaling.sort_by_key(|r| r.contacts);
     let contact_points: Vec<(f64, f64)> = contact_scaling
@@ -494,13 +516,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let bridge = bridge::bridge_latency(&a.prefix, &work, plan.bridge_s)?;
 
     // Goals.
-    let mut goals = vec![Goal::new(
-        "step p50 with 16 contacts".into(),
-        step_p50_16,
-        25.0,
-        "µs",
-        "default manikin, 5 control points".into(),
-    )];
+    let mut goals = step_goals(&steps);
     for t in &trips {
         goals.push(Goal::new(
             format!(
@@ -620,4 +636,61 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     progress(&format!("done in {:.0} s", started.elapsed().as_secs_f64()));
     println!("{}", out.display());
     Ok(())
+}
+
+/// Issue 19's goals from the step-cost rows of this run: instructions with 16 and 64 contacts
+/// against the free step's, the stage's fixed cost with nothing near (time above the free step's,
+/// p50), and the 16-contact step against MuJoCo's Euler step with floor contacts on the same model
+/// (32 µs on this machine, measured by the issue; not re-measured here).
+fn step_goals(steps: &[report::StepCost]) -> Vec<Goal> {
+    let row = |case: StepCase, path: StagePath| {
+        steps
+            .iter()
+            .find(|r| r.case == case.label() && r.path == path.name())
+    };
+    let free = row(StepCase::Free, StagePath::Current);
+    let free_ins = free.and_then(|r| r.instructions_per_step);
+    let free_p50 = free.map_or(f64::NAN, |r| r.time_us.p50);
+    let mut goals = Vec::new();
+    for (n, limit) in [(16usize, 1.5), (64, 3.0)] {
+        let now = row(StepCase::Contacts(n), StagePath::Current);
+        let before = row(StepCase::Contacts(n), StagePath::Former);
+        let ratio = |r: Option<&report::StepCost>| match (
+            r.and_then(|r| r.instructions_per_step),
+            free_ins,
+        ) {
+            (Some(a), Some(f)) if f > 0.0 => a / f,
+            _ => f64::NAN,
+        };
+        goals.push(Goal::new(
+            format!("instructions per step, {n} contacts / free step"),
+            ratio(now),
+            limit,
+            "×",
+            format!(
+                "callgrind; the former stage in the same run: {:.2}×",
+                ratio(before)
+            ),
+        ));
+    }
+    let clear = |path| row(StepCase::Clear, path).map_or(f64::NAN, |r| r.time_us.p50 - free_p50);
+    goals.push(Goal::new(
+        "stage on, nothing near: p50 above the free step's".into(),
+        clear(StagePath::Current),
+        2.0,
+        "µs",
+        format!(
+            "the former stage in the same run: {:.1} µs",
+            clear(StagePath::Former)
+        ),
+    ));
+    goals.push(Goal::new(
+        "step p50 with 16 contacts".into(),
+        row(StepCase::Contacts(16), StagePath::Current).map_or(f64::NAN, |r| r.time_us.p50),
+        32.0,
+        "µs",
+        "MuJoCo 4.0.1's Euler step with floor contacts on the same model (issue 19's figure)"
+            .into(),
+    ));
+    goals
 }

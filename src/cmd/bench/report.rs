@@ -91,6 +91,11 @@ pub(super) fn p50_or_zero(p: Option<ServicePercentiles>) -> f64 {
 /// Step cost of the default manikin with `contacts` contacts.
 #[derive(Serialize, Clone, Debug)]
 pub(super) struct StepCost {
+    /// "free step (no stage)", "stage on, nothing near", "N contacts".
+    pub case: String,
+    /// "issue 19" or "former" (the constraint stage before issue 19, same run).
+    pub path: &'static str,
+    /// The contact capacity (0: free or clear).
     pub contacts: usize,
     pub gap_margin_m: f64,
     pub steps: u64,
@@ -430,14 +435,16 @@ pub(super) fn markdown(r: &Report) -> String {
         r.command, r.machine.summary
     );
     let _ = writeln!(m, "**Step** (default manikin, 5 control points)\n");
-    let _ = writeln!(m, "| contacts | p50 µs | p99 µs | max µs | LCP iterations (mean / max) | instructions / step | allocations |");
-    let _ = writeln!(m, "|---:|---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(m, "| case | stage | contacts found / rows (mean) | p50 µs | p99 µs | max µs | LCP iterations (mean / max) | instructions / step | allocations |");
+    let _ = writeln!(m, "|---|---|---:|---:|---:|---:|---:|---:|---:|");
     for s in &r.step {
         let _ = writeln!(
             m,
-            "| {} ({:.0} found) | {} | {} | {} | {} / {} | {} | {} |",
-            s.contacts,
+            "| {} | {} | {:.1} / {:.1} | {} | {} | {} | {} / {} | {} | {} |",
+            s.case,
+            s.path,
             s.contacts_mean,
+            s.lcp_rows_mean,
             f2(s.time_us.p50),
             f2(s.time_us.p99),
             f1(s.time_us.max),

@@ -17,26 +17,114 @@ use nalgebra::{Isometry3, Translation3, Vector3};
 use super::report::{Percentiles, StepCost};
 use super::{hist, progress};
 
-/// The default manikin standing, 5 control points, and `contacts` contacts (0: constraints off).
-/// The contact capacity is `contacts`; the gap margin is widened until at least that many pairs are
-/// found, so the LCP has `contacts` contact rows (plus joint-limit rows).
+/// Which constraint stage a step-cost row runs: issue 19's (sparse rows from the tree factor, the
+/// LCP's active-set shortcut, capsules by their segments, box bounds), or the former one (dense
+/// rows, every warm start pivoted in, GJK for every pair, bounding spheres only), in the same run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum StagePath {
+    Current,
+    Former,
+}
+
+impl StagePath {
+    pub(super) fn name(self) -> &'static str {
+        match self {
+            StagePath::Current => "issue 19",
+            StagePath::Former => "former",
+        }
+    }
+
+    fn apply(self, cc: &mut ConstraintConfig) {
+        let on = self == StagePath::Current;
+        cc.sparse_rows = on;
+        cc.lcp.active_set_shortcut = on;
+        cc.collision.analytic_capsules = on;
+        cc.collision.box_bounds = on;
+    }
+}
+
+/// The case a step-cost row measures.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum StepCase {
+    /// No constraint stage.
+    Free,
+    /// The stage on with nothing within its gap margin: the manikin 0.5 m above the floor, joint
+    /// limits off (so no row at all): its fixed cost.
+    Clear,
+    /// This many contacts (the capacity; the gap margin is widened until that many are found).
+    Contacts(usize),
+}
+
+impl StepCase {
+    /// The `--contacts` value of the callgrind role: 0 free, `usize::MAX` clear.
+    pub(super) fn code(self) -> usize {
+        match self {
+            StepCase::Free => 0,
+            StepCase::Clear => usize::MAX,
+            StepCase::Contacts(n) => n,
+        }
+    }
+
+    pub(super) fn from_code(code: usize) -> StepCase {
+        match code {
+            0 => StepCase::Free,
+            usize::MAX => StepCase::Clear,
+            n => StepCase::Contacts(n),
+        }
+    }
+
+    pub(super) fn label(self) -> String {
+        match self {
+            StepCase::Free => "free step (no stage)".into(),
+            StepCase::Clear => "stage on, nothing near".into(),
+            StepCase::Contacts(n) => format!("{n} contacts"),
+        }
+    }
+}
+
+/// The default manikin standing, 5 control points, and `contacts` contacts (0: constraints off),
+/// with the former constraint stage when `former`. The contact capacity is `contacts`; the gap
+/// margin is widened until at least that many pairs are found, so the LCP has `contacts` contact
+/// rows (plus joint-limit rows).
 pub(super) fn default_controller(contacts: usize) -> anyhow::Result<(Controller, f64)> {
+    case_controller(StepCase::from_code(contacts), StagePath::Current)
+}
+
+/// The benchmark controller of `case` with the constraint stage of `path`, and its gap margin.
+pub(super) fn case_controller(
+    case: StepCase,
+    path: StagePath,
+) -> anyhow::Result<(Controller, f64)> {
     let build = |margin: f64| -> anyhow::Result<Controller> {
         let model = default_manikin(1.75, 75.0).map_err(|e| anyhow!("default manikin: {e}"))?;
         let mut cfg = StepConfig::default_for(&model);
         cfg.control_points.truncate(5);
-        cfg.q0 = Some(standing_configuration(&model, 1.75));
-        if contacts > 0 {
-            let mut cc = ConstraintConfig::default_workshop();
-            cc.collision.capacity = contacts;
-            cc.collision.margin = margin;
-            cfg.constraints = Some(cc);
+        let mut q0 = standing_configuration(&model, 1.75);
+        match case {
+            StepCase::Free => {}
+            StepCase::Clear => {
+                // The root's z (q is [x, y, z, quaternion, ...]).
+                q0[2] += 0.5;
+                let mut cc = ConstraintConfig::default_workshop();
+                cc.joint_limits = false;
+                path.apply(&mut cc);
+                cfg.constraints = Some(cc);
+            }
+            StepCase::Contacts(n) => {
+                let mut cc = ConstraintConfig::default_workshop();
+                cc.collision.capacity = n;
+                cc.collision.margin = margin;
+                path.apply(&mut cc);
+                cfg.constraints = Some(cc);
+            }
         }
+        cfg.q0 = Some(q0);
         Controller::new(model, cfg).context("building the benchmark controller")
     };
-    if contacts == 0 {
-        return Ok((build(0.0)?, 0.0));
-    }
+    let contacts = match case {
+        StepCase::Free | StepCase::Clear => return Ok((build(0.02)?, 0.02)),
+        StepCase::Contacts(n) => n,
+    };
     let margins = [0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.8];
     for (i, &m) in margins.iter().enumerate() {
         let mut c = build(m)?;
@@ -134,10 +222,15 @@ pub(super) fn time_steps(c: &mut Controller, n: usize) -> anyhow::Result<StepSta
 
 /// The report's row of `s`, measured with `contacts` contacts wanted at gap margin `margin`; no
 /// instruction count yet.
-pub(super) fn step_cost(contacts: usize, margin: f64, s: &StepStats) -> StepCost {
+pub(super) fn step_cost(case: StepCase, path: StagePath, margin: f64, s: &StepStats) -> StepCost {
     let n = s.samples.max(1) as f64;
     StepCost {
-        contacts,
+        case: case.label(),
+        path: path.name(),
+        contacts: match case {
+            StepCase::Contacts(n) => n,
+            _ => 0,
+        },
         gap_margin_m: margin,
         steps: s.samples,
         time_us: Percentiles::of(&s.time),
@@ -152,8 +245,13 @@ pub(super) fn step_cost(contacts: usize, margin: f64, s: &StepStats) -> StepCost
 }
 
 /// The hidden `--role steps`: build the controller and run N steps, nothing else.
-pub(super) fn role_steps(steps: u64, contacts: usize) -> anyhow::Result<()> {
-    let (mut c, _) = default_controller(contacts)?;
+pub(super) fn role_steps(steps: u64, contacts: usize, former: bool) -> anyhow::Result<()> {
+    let path = if former {
+        StagePath::Former
+    } else {
+        StagePath::Current
+    };
+    let (mut c, _) = case_controller(StepCase::from_code(contacts), path)?;
     let mut d = Driver::new(&c);
     for _ in 0..steps {
         d.step(&mut c);
@@ -167,8 +265,9 @@ pub(super) fn callgrind_total(
     out: &Path,
     steps: u64,
     contacts: usize,
+    former: bool,
 ) -> anyhow::Result<u64> {
-    let file = out.join(format!("callgrind.{contacts}.{steps}.out"));
+    let file = out.join(format!("callgrind.{contacts}.{former}.{steps}.out"));
     let status = Command::new("valgrind")
         .arg("--tool=callgrind")
         .arg(format!("--callgrind-out-file={}", file.display()))
@@ -177,6 +276,7 @@ pub(super) fn callgrind_total(
         .arg(steps.to_string())
         .arg("--contacts")
         .arg(contacts.to_string())
+        .args(former.then_some("--former"))
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -213,9 +313,10 @@ pub(super) fn instructions_per_step(
     out: &Path,
     steps: u64,
     contacts: usize,
+    former: bool,
 ) -> Option<f64> {
-    let r = callgrind_total(exe, out, steps, contacts)
-        .and_then(|full| Ok((full, callgrind_total(exe, out, 0, contacts)?)));
+    let r = callgrind_total(exe, out, steps, contacts, former)
+        .and_then(|full| Ok((full, callgrind_total(exe, out, 0, contacts, former)?)));
     match r {
         Ok((full, empty)) => Some(full.saturating_sub(empty) as f64 / steps.max(1) as f64),
         Err(e) => {
