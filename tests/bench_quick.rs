@@ -58,7 +58,7 @@ fn quick_bench_writes_its_report() {
     all_finite(&report, "bench");
     assert_eq!(report["quick"], Value::Bool(true));
     let steps = report["step"].as_array().unwrap();
-    assert_eq!(steps.len(), 3);
+    assert_eq!(steps.len(), 7);
     for (i, s) in steps.iter().enumerate() {
         for k in ["p50", "p99", "max"] {
             number(s, &format!("time_us.{k}"));
@@ -68,9 +68,21 @@ fn quick_bench_writes_its_report() {
         let ins = &s["instructions_per_step"];
         assert!(ins.is_null() || ins.as_f64().is_some(), "step.{i}: {ins}");
     }
-    for (i, c) in [0, 16, 64].iter().enumerate() {
+    // Issue 19's table: free, then each case with its constraint stage and the former one.
+    for (i, c) in [0, 0, 0, 16, 16, 64, 64].iter().enumerate() {
         assert_eq!(number(&report, &format!("step.{i}.contacts")), *c as f64);
     }
+    let paths: Vec<&str> = steps.iter().map(|s| s["path"].as_str().unwrap()).collect();
+    assert_eq!(
+        paths,
+        ["issue 19", "issue 19", "former", "issue 19", "former", "issue 19", "former"]
+    );
+    assert_eq!(steps[1]["case"], "stage on, nothing near");
+    assert_eq!(
+        number(&report, "step.1.lcp_rows_mean"),
+        0.0,
+        "nothing near means no row"
+    );
     let floors = report["ipc"]["floor"].as_array().unwrap();
     assert_eq!(floors.len(), 4);
     for f in floors {
@@ -162,7 +174,7 @@ fn quick_bench_writes_its_report() {
     }
     let md = std::fs::read_to_string(dir.join("bench.md")).unwrap();
     assert!(
-        md.contains("| contacts |")
+        md.contains("| case | stage |")
             && md.contains("**Goals**")
             && md.contains("**Z-width**")
             && md.contains("**Mocap across hosts**"),

@@ -662,16 +662,20 @@ fn step_goals(steps: &[report::StepCost]) -> Vec<Goal> {
             (Some(a), Some(f)) if f > 0.0 => a / f,
             _ => f64::NAN,
         };
-        goals.push(Goal::new(
-            format!("instructions per step, {n} contacts / free step"),
-            ratio(now),
-            limit,
-            "×",
-            format!(
-                "callgrind; the former stage in the same run: {:.2}×",
-                ratio(before)
-            ),
-        ));
+        // Without callgrind (or with --quick, which counts the free step only) there is nothing
+        // to judge.
+        if ratio(now).is_finite() {
+            goals.push(Goal::new(
+                format!("instructions per step, {n} contacts / free step"),
+                ratio(now),
+                limit,
+                "×",
+                format!(
+                    "callgrind; the former stage in the same run: {:.2}×",
+                    ratio(before)
+                ),
+            ));
+        }
     }
     let clear = |path| row(StepCase::Clear, path).map_or(f64::NAN, |r| r.time_us.p50 - free_p50);
     goals.push(Goal::new(
