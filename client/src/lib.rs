@@ -13,6 +13,7 @@ pub mod exo_sim;
 pub mod live;
 pub mod mocap;
 pub mod motion;
+pub mod natnet;
 pub mod reader;
 pub mod retarget;
 pub mod signal;

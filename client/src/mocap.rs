@@ -284,17 +284,38 @@ impl LiveInput {
         if text.is_empty() {
             return Ok(None);
         }
-        let r = self.parse(text, line, arrival_s);
-        let f = match r {
-            Ok(f) => f,
-            Err(e) => {
-                self.bad_lines += 1;
-                return Err(e);
-            }
-        };
+        let f = self.parse(text, line, arrival_s).inspect_err(|_| self.bad_lines += 1)?;
+        self.take(&f, arrival_s, out);
+        Ok(Some(f.t))
+    }
+
+    /// Takes one frame of a non-text source (NatNet) received at `arrival_s` (the bridge's
+    /// clock, s), with the same checks, counts and buffer as [`LiveInput::line`]: a good frame
+    /// fills `out` with the targets of every point seen so far and counts as a good line; a bad
+    /// one is counted as a refused line and its reason returned (the caller names the frame).
+    pub fn frame(
+        &mut self,
+        f: &crate::live::LiveFrame,
+        arrival_s: f64,
+        out: &mut Vec<TrackedPoint>,
+    ) -> Result<(), String> {
+        self.check(f, arrival_s).inspect_err(|_| self.bad_lines += 1)?;
+        self.take(f, arrival_s, out);
+        Ok(())
+    }
+
+    /// Forgets the source's clock and the buffered poses: the next frame is taken as a first one
+    /// whatever its time (a restarted NatNet server starts its clock again). The counts stay.
+    pub fn restart(&mut self) {
+        self.last_t = None;
+        self.buffer = crate::live::LiveBuffer::new(self.buffer.timeout_s, self.buffer.fade_s);
+    }
+
+    /// Counts a checked frame, buffers it and fills `out` (see [`LiveInput::line`]).
+    fn take(&mut self, f: &crate::live::LiveFrame, arrival_s: f64, out: &mut Vec<TrackedPoint>) {
         self.good_lines += 1;
         self.last_t = Some((f.t, arrival_s));
-        self.buffer.push(&f);
+        self.buffer.push(f);
         out.clear();
         for i in 0..crate::motion::POINTS.len() {
             if let Some(tg) = self.buffer.target(i, f.t) {
@@ -303,7 +324,6 @@ impl LiveInput {
                 }
             }
         }
-        Ok(Some(f.t))
     }
 
     fn parse(
@@ -331,23 +351,31 @@ impl LiveInput {
             obj.insert("t".into(), serde_json::json!(arrival_s));
         }
         let f = crate::live::parse_line(&v.to_string(), &self.source, line)?;
+        self.check(&f, arrival_s).map_err(err)?;
+        Ok(f)
+    }
+
+    /// What is wrong with a parsed frame received at `arrival_s`, if anything: its time not after
+    /// the previous frame's or too far ahead of it, a position beyond
+    /// [`shm_types::validate::MAX_TARGET_DISTANCE_M`], no point at all.
+    fn check(&self, f: &crate::live::LiveFrame, arrival_s: f64) -> Result<(), String> {
         if let Some((last, last_arrival)) = self.last_t {
             if f.t <= last {
-                return Err(err(format!(
-                    "`t` {} is not after the previous line's {}",
+                return Err(format!(
+                    "`t` {} is not after the previous frame's {}",
                     f.t, last
-                )));
+                ));
             }
             // A sender's clock runs with ours: `t` may not run ahead of the time between the two
             // arrivals by more than MAX_LIVE_T_LEAD_S (one absurd `t` would otherwise make every
             // later line's `t` "not after the previous one").
             let lead = (f.t - last) - (arrival_s - last_arrival);
             if lead > MAX_LIVE_T_LEAD_S {
-                return Err(err(format!(
-                    "`t` {} is {lead:.3} s ahead of the previous line's {last} plus the time \
+                return Err(format!(
+                    "`t` {} is {lead:.3} s ahead of the previous frame's {last} plus the time \
                      between their arrivals (at most {MAX_LIVE_T_LEAD_S} s)",
                     f.t
-                )));
+                ));
             }
         }
         if let Some(p) = f
@@ -356,15 +384,15 @@ impl LiveInput {
             .flatten()
             .find(|p| p.translation.vector.norm() > shm_types::validate::MAX_TARGET_DISTANCE_M)
         {
-            return Err(err(format!(
+            return Err(format!(
                 "a position {:?} m is farther than {} m from the origin",
                 p.translation.vector.as_slice(),
                 shm_types::validate::MAX_TARGET_DISTANCE_M
-            )));
+            ));
         }
         if f.points.iter().all(|p| p.is_none()) {
-            return Err(err("`points` is empty".into()));
+            return Err("`points` is empty".into());
         }
-        Ok(f)
+        Ok(())
     }
 }

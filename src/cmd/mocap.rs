@@ -5,7 +5,10 @@
 //! - a motion file (BVH or DeepMimic clip), retargeted to the manikin (`--stature`, or `--urdf`) and
 //!   replayed in real time at `--rate-hz`, independent of the file's rate (resampled), once or
 //!   `--loop`ing;
-//! - live tracked poses, one JSON object per line on stdin or a loopback UDP socket (`--live`);
+//! - live tracked poses, one JSON object per line on stdin or a loopback UDP socket (`--live`),
+//!   or OptiTrack Motive's NatNet stream (`--live natnet:SERVER[:PORT]`, `client::natnet`): both
+//!   are sources of `client::live::LiveFrame`s through the same `LiveInput` (checks, counts,
+//!   hold and fade);
 //! - without either, the scripted trajectory `manikin demo` uses (`--scripted`, the default): the
 //!   pelvis sways, the head follows, the left hand (the lamp) moves in a slow circle and the feet
 //!   stay planted, around the manikin's initial pose; the right hand is left to the exoskeleton.
@@ -32,7 +35,7 @@ use super::bad_input;
 use super::common::{point_map_arg, ManikinArgs, RetargetPoints};
 
 const LIVE_HELP: &str = "\
-LIVE INPUT (--live stdin | --live udp:PORT)
+LIVE INPUT (--live stdin | --live udp:PORT | --live natnet:SERVER[:PORT])
   One JSON object per line (UDP: one or more lines per datagram, on 127.0.0.1 only):
     {\"t\": 12.345, \"points\": {\"left_hand\": {\"position\": [0.3, 0.2, 1.1], \"rotation\": [1, 0, 0, 0]}, ...}}
   points    names among pelvis, head, left_hand, right_hand, left_foot, right_foot
@@ -41,7 +44,15 @@ LIVE INPUT (--live stdin | --live udp:PORT)
   t         seconds on the sender's clock, increasing (optional: the arrival time)
   A frame is published per good line, with every point seen so far (held, then faded out after
   --live-timeout-s). A bad line is refused with its line number and reason on stderr and
-  counted; the bridge keeps going. At the end of stdin the bridge prints the counts and exits 0.";
+  counted; the bridge keeps going. At the end of stdin the bridge prints the counts and exits 0.
+
+  natnet:SERVER[:PORT]  OptiTrack Motive's NatNet stream (3.0-4.1, unicast or multicast as the
+  server says; command port 1510 by default). Skeleton bones or rigid bodies drive the points by
+  name: the built-in map `motive` (Hip, Head, LHand, RHand, LFoot, RFoot) or --map FILE of
+  `point = name` lines (rigid body or bone names). Motive's Y-up metres become the world's Z up
+  ((x, y, z) = (z, x, y) of Motive), and each frame's own timestamp is its time. Streamed names the
+  map does not use are listed once; a datagram that does not decode is refused, counted and
+  skipped; after a second without frames the bridge connects again (a restarted Motive).";
 
 #[derive(clap::Args, Debug, Clone)]
 #[command(
@@ -57,9 +68,18 @@ pub struct Args {
     /// without FILE.
     #[arg(long, conflicts_with = "live")]
     pub scripted: bool,
-    /// Live tracked poses as JSON lines: `stdin` or `udp:PORT` (bound on 127.0.0.1).
-    #[arg(long, value_name = "stdin|udp:PORT")]
+    /// Live tracked poses: JSON lines on `stdin` or `udp:PORT` (bound on 127.0.0.1), or a
+    /// NatNet server `natnet:SERVER[:PORT]` (OptiTrack Motive).
+    #[arg(long, value_name = "stdin|udp:PORT|natnet:SERVER[:PORT]")]
     pub live: Option<String>,
+    /// NatNet: the local IPv4 address to use (a multicast stream is joined there); by default
+    /// the one that routes to the server.
+    #[arg(long, value_name = "IP")]
+    pub natnet_interface: Option<std::net::Ipv4Addr>,
+    /// NatNet: how Motive streams skeleton bones (Streaming > Skeleton Coordinates): `local`
+    /// (relative to the parent bone, Motive's default) or `global`.
+    #[arg(long, value_name = "local|global", default_value = "local")]
+    pub natnet_bones: String,
     /// Instance name (iceoryx2 domain and service-name root).
     #[arg(long, value_name = "NAME", default_value = "manikin")]
     pub prefix: String,
@@ -80,7 +100,8 @@ pub struct Args {
     #[arg(long)]
     pub no_foot_lock: bool,
     /// Joint map of the file: a built-in (deepmimic, mocapbank, mixamo, cmu) or a file of
-    /// `point = joint` lines. Default: detected from the joint names.
+    /// `point = joint` lines. Default: detected from the joint names. With `--live natnet:`, the
+    /// names are rigid bodies' or skeleton bones' (built-in and default: motive).
     #[arg(long, value_name = "NAME|FILE")]
     pub map: Option<String>,
     /// Length unit of a BVH file: auto, m, cm, mm, in.
@@ -556,9 +577,11 @@ fn run_live(a: &Args, spec: &str) -> anyhow::Result<()> {
         sock.set_read_timeout(Some(Duration::from_millis(50)))?;
         let name = format!("udp:{}", sock.local_addr()?);
         (LiveSource::Udp(sock), name)
+    } else if let Some(server) = spec.strip_prefix("natnet:") {
+        return run_natnet(a, spec, server);
     } else {
         return Err(bad_input(format!(
-            "--live {spec:?}: expected `stdin` or `udp:PORT`"
+            "--live {spec:?}: expected `stdin`, `udp:PORT` or `natnet:SERVER[:PORT]`"
         )));
     };
     let domain = Domain::new(&a.prefix).map_err(|e| bad_input(e.to_string()))?;
@@ -629,6 +652,145 @@ fn run_live(a: &Args, spec: &str) -> anyhow::Result<()> {
     eprintln!(
         "manikin mocap: {name}: {} good lines, {} refused, {published} frames published",
         live.good_lines, live.bad_lines
+    );
+    Ok(())
+}
+
+/// `--live natnet:SERVER[:PORT]`: frames of a NatNet server (`client::natnet`) through the same
+/// [`LiveInput`] as the JSON lines, published as they come.
+fn run_natnet(a: &Args, spec: &str, server: &str) -> anyhow::Result<()> {
+    use client::natnet::{self, BoneCoordinates, Event, NatNetClient};
+    let server = natnet::parse_server(server).map_err(|e| bad_input(format!("--live {spec}: {e}")))?;
+    let bones = BoneCoordinates::parse(&a.natnet_bones).ok_or_else(|| {
+        bad_input(format!(
+            "--natnet-bones {}: expected local or global",
+            a.natnet_bones
+        ))
+    })?;
+    let map = match a.map.as_deref() {
+        None | Some("motive") => natnet::motive_map(),
+        Some(m) => point_map_arg(m)?,
+    };
+    let name = format!("natnet:{server}");
+    let mut client = NatNetClient::new(server, a.natnet_interface, map, bones)
+        .map_err(|e| anyhow::anyhow!("{name}: cannot open a socket towards the server: {e}"))?;
+    let domain = Domain::new(&a.prefix).map_err(|e| bad_input(e.to_string()))?;
+    client::signal::install_termination_handler();
+    let mut source = MocapSource::attach(&domain)?;
+    let mut live = LiveInput::new(&name, a.live_timeout_s, a.live_fade_s);
+    if !a.quiet {
+        eprintln!(
+            "manikin mocap: live poses from {name} (map {}, {} bones) on --prefix {}",
+            client.map_name(),
+            a.natnet_bones,
+            a.prefix
+        );
+    }
+    let t0 = monotonic_ns();
+    let end = a.duration.map(|d| t0 + (d * 1e9) as u64);
+    let mut points = Vec::with_capacity(shm_types::MAX_TRACKED_POINTS);
+    let mut refusals = Refusals::default();
+    let (mut published, mut untracked) = (0u64, 0u64);
+    let mut next_cleanup = t0 + 1_000_000_000;
+    while !client::signal::termination_requested() && end.is_none_or(|e| monotonic_ns() < e) {
+        match client
+            .poll()
+            .map_err(|e| anyhow::anyhow!("{name}: receive failed: {e}"))?
+        {
+            Some(Event::Connected {
+                description,
+                reconnect,
+            }) => {
+                if reconnect {
+                    // A restarted server starts its clock again: its first frame is a first one.
+                    live.restart();
+                }
+                if !a.quiet || reconnect {
+                    eprintln!(
+                        "manikin mocap: {name}: {} {description}",
+                        if reconnect { "connected again:" } else { "connected:" }
+                    );
+                }
+            }
+            Some(Event::Model {
+                driven,
+                new_unmapped,
+                missing,
+            }) => {
+                if !a.quiet {
+                    let d: Vec<String> = driven
+                        .iter()
+                        .enumerate()
+                        .filter_map(|(i, n)| n.as_ref().map(|n| format!("{} <- {n}", POINTS[i])))
+                        .collect();
+                    eprintln!("manikin mocap: {name}: driving {}", d.join(", "));
+                }
+                if !new_unmapped.is_empty() {
+                    eprintln!(
+                        "manikin mocap: {name}: warning: the map `{}` does not use these streamed \
+                         names (ignored): {}",
+                        client.map_name(),
+                        new_unmapped.join(", ")
+                    );
+                }
+                if !missing.is_empty() {
+                    eprintln!(
+                        "manikin mocap: {name}: warning: the map `{}` names bodies the server does \
+                         not stream: {}",
+                        client.map_name(),
+                        missing.join(", ")
+                    );
+                }
+            }
+            Some(Event::Frame {
+                frame,
+                number,
+                restarted,
+            }) => {
+                if restarted {
+                    live.restart();
+                    eprintln!(
+                        "manikin mocap: {name}: frames resume after a silence or a restart of the \
+                         server: taken afresh from frame {number} at {:.3} s on its clock",
+                        frame.t
+                    );
+                }
+                if frame.points.iter().all(Option::is_none) {
+                    untracked += 1;
+                    continue;
+                }
+                let arrival = (monotonic_ns() - t0) as f64 * 1e-9;
+                match live.frame(&frame, arrival, &mut points) {
+                    Ok(()) => {
+                        let t_ns = if frame.t >= 0.0 { (frame.t * 1e9) as u64 } else { 0 };
+                        source.publish(t_ns, &points)?;
+                        published += 1;
+                    }
+                    Err(reason) => {
+                        refusals.report(&format!("{name}: frame {number}: {reason}"), monotonic_ns())
+                    }
+                }
+            }
+            Some(Event::Malformed(why)) => {
+                refusals.report(&format!("{name}: skipped {why}"), monotonic_ns())
+            }
+            Some(Event::Note(note)) => eprintln!("manikin mocap: {name}: {note}"),
+            None => {}
+        }
+        let now = monotonic_ns();
+        if now >= next_cleanup {
+            next_cleanup = now + 1_000_000_000;
+            source.cleanup_dead_nodes();
+        }
+    }
+    client.disconnect();
+    refusals.flush(monotonic_ns());
+    let c = client.counts;
+    eprintln!(
+        "manikin mocap: {name}: {} datagrams, {} frames ({published} published, {} refused, \
+         {untracked} with no mapped body tracked, {} before the model), {} malformed datagrams \
+         skipped, {} bodies with a non-finite pose, {} connections",
+        c.datagrams, c.frames, live.bad_lines, c.before_model, c.malformed, c.bad_bodies, c.connections
     );
     Ok(())
 }
