@@ -79,8 +79,7 @@ const BONES: [(&str, i32, i32, Option<u32>); 17] = [
 ];
 /// The names of [`BONES`] no control point uses.
 const UNMAPPED: [&str; 11] = [
-    "Ab", "Chest", "Neck", "LUArm", "LFArm", "RUArm", "RFArm", "LThigh", "LShin", "RThigh",
-    "RShin",
+    "Ab", "Chest", "Neck", "LUArm", "LFArm", "RUArm", "RFArm", "LThigh", "LShin", "RThigh", "RShin",
 ];
 const SKELETON_ID: i32 = 1;
 
@@ -114,7 +113,9 @@ fn skeleton_at(points: &[(u32, Isometry3<f64>)], t: f64) -> Skeleton {
         .map(|&(_, id, _, p)| match p {
             Some(p) => path(points, p, t),
             None => Isometry3::from_parts(
-                Translation3::from(hip.translation.vector + Vector3::new(0.01, 0.02, 0.1) * id as f64),
+                Translation3::from(
+                    hip.translation.vector + Vector3::new(0.01, 0.02, 0.1) * id as f64,
+                ),
                 UnitQuaternion::from_scaled_axis(Vector3::new(0.3, -0.2, 0.5) * id as f64),
             ),
         })
@@ -219,8 +220,12 @@ impl Server {
             Arc::new(AtomicU64::new(0)),
         );
         let thread = {
-            let (stop, frames, garbage, keepalives) =
-                (stop.clone(), frames.clone(), garbage.clone(), keepalives.clone());
+            let (stop, frames, garbage, keepalives) = (
+                stop.clone(),
+                frames.clone(),
+                garbage.clone(),
+                keepalives.clone(),
+            );
             std::thread::spawn(move || {
                 serve(&sock, &cfg, &points, &stop, &frames, &garbage, &keepalives)
             })
@@ -275,7 +280,8 @@ fn serve(
     garbage: &AtomicU64,
     keepalives: &AtomicU64,
 ) {
-    let synthetic = SyntheticServer::new(cfg.version, 1_000_000).with_clock_offset_secs(cfg.clock_offset_s);
+    let synthetic =
+        SyntheticServer::new(cfg.version, 1_000_000).with_clock_offset_secs(cfg.clock_offset_s);
     let model = model_of(&cfg.scene).to_datagram(cfg.version).unwrap();
     let info = ServerInfo {
         application_name: "Synthetic Motive".into(),
@@ -301,7 +307,11 @@ fn serve(
     let mut k: u64 = 0;
     while !stop.load(Ordering::Relaxed) {
         while let Ok((n, from)) = sock.recv_from(&mut buf) {
-            let id = if n >= 2 { u16::from_le_bytes([buf[0], buf[1]]) } else { u16::MAX };
+            let id = if n >= 2 {
+                u16::from_le_bytes([buf[0], buf[1]])
+            } else {
+                u16::MAX
+            };
             match id {
                 natnet::NAT_CONNECT => {
                     client = Some(from);
@@ -365,7 +375,9 @@ fn serve(
                     // followed by junk.
                     let junk: Vec<u8> = match (k / g.every) % 4 {
                         0 => dgram[..dgram.len() / 2].to_vec(),
-                        1 => (0..300u32).map(|i| (i.wrapping_mul(2654435761) >> 13) as u8).collect(),
+                        1 => (0..300u32)
+                            .map(|i| (i.wrapping_mul(2654435761) >> 13) as u8)
+                            .collect(),
                         2 => vec![7],
                         _ => [&[7u8, 0, 200, 0][..], &[0xff; 200][..]].concat(),
                     };
@@ -410,7 +422,12 @@ fn wire_position(f: &MocapFrame, id: u32) -> Option<(Vector3<f64>, UnitQuaternio
 /// Checks frame `f` against the path at its own time: `source_time_ns` is the server's clock
 /// (`offset_s` ahead of the path's) on its 120 Hz grid, and every point in it is the path's pose
 /// there, in the world's Z up (to f32 rounding). Returns the path time.
-fn check_on_path(f: &MocapFrame, points: &[(u32, Isometry3<f64>)], ids: &[u32], offset_s: f64) -> f64 {
+fn check_on_path(
+    f: &MocapFrame,
+    points: &[(u32, Isometry3<f64>)],
+    ids: &[u32],
+    offset_s: f64,
+) -> f64 {
     let t = f.source_time_ns as f64 * 1e-9 - offset_s;
     let k = t * RATE_HZ;
     assert!(
@@ -432,7 +449,12 @@ fn check_on_path(f: &MocapFrame, points: &[(u32, Isometry3<f64>)], ids: &[u32], 
             want.translation.vector
         );
         let a = q.angle_to(&want.rotation);
-        assert!(a < 1e-3, "frame {}: {} turned {a} rad off", f.seq, point::name_of(id).unwrap());
+        assert!(
+            a < 1e-3,
+            "frame {}: {} turned {a} rad off",
+            f.seq,
+            point::name_of(id).unwrap()
+        );
     }
     t
 }
@@ -446,9 +468,16 @@ fn frames_until(
     let end = Instant::now() + BOUND;
     let mut got: Vec<MocapFrame> = Vec::new();
     while !until(&got) {
-        assert!(Instant::now() < end, "timed out waiting for {what}; {} frames", got.len());
+        assert!(
+            Instant::now() < end,
+            "timed out waiting for {what}; {} frames",
+            got.len()
+        );
         if let Some(f) = reader.latest().unwrap() {
-            if got.last().is_none_or(|l| l.seq != f.seq || l.session != f.session) {
+            if got
+                .last()
+                .is_none_or(|l| l.seq != f.seq || l.session != f.session)
+            {
                 got.push(f);
             }
         }
@@ -507,7 +536,9 @@ fn a_skeleton_on_a_known_path_reaches_the_service_in_z_up_at_its_own_timestamps(
     let inst = Instance::new("natnet_path", Duration::from_secs(90));
     inst.spawn("serve", &["serve"]);
     let mut avatar = Reader::<AvatarState>::avatar(&inst.domain()).unwrap();
-    wait_for("the service's AvatarState", BOUND, || avatar.latest().unwrap());
+    wait_for("the service's AvatarState", BOUND, || {
+        avatar.latest().unwrap()
+    });
     let offset = 1234.5;
     let server = Server::start(
         ServerConfig {
@@ -564,12 +595,22 @@ fn a_restarted_server_is_connected_again_with_its_new_clock_and_ids() {
     let inst = Instance::new("natnet_restart", Duration::from_secs(90));
     inst.spawn("serve", &["serve"]);
     let mut avatar = Reader::<AvatarState>::avatar(&inst.domain()).unwrap();
-    wait_for("the service's AvatarState", BOUND, || avatar.latest().unwrap());
+    wait_for("the service's AvatarState", BOUND, || {
+        avatar.latest().unwrap()
+    });
     let dir = std::env::temp_dir().join(format!("natnet_restart_{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let map = dir.join("bodies.map");
-    std::fs::write(&map, "# hand-held rigid bodies\nleft_hand = LeftWand\nright_hand = RightWand\n").unwrap();
-    let group_port = UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    std::fs::write(
+        &map,
+        "# hand-held rigid bodies\nleft_hand = LeftWand\nright_hand = RightWand\n",
+    )
+    .unwrap();
+    let group_port = UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
     let bodies = |l: i32, r: i32| {
         Scene::RigidBodies(vec![
             (l, "LeftWand", point::LEFT_HAND),
@@ -610,16 +651,24 @@ fn a_restarted_server_is_connected_again_with_its_new_clock_and_ids() {
     );
     // Frames on the new clock (source times well below the first server's 500 s).
     let after = frames_until(&mut reader, "frames of the restarted server", |f| {
-        f.iter().filter(|f| f.source_time_ns < 100_000_000_000).count() >= 60
+        f.iter()
+            .filter(|f| f.source_time_ns < 100_000_000_000)
+            .count()
+            >= 60
     });
-    let after: Vec<&MocapFrame> = after.iter().filter(|f| f.source_time_ns < 100_000_000_000).collect();
+    let after: Vec<&MocapFrame> = after
+        .iter()
+        .filter(|f| f.source_time_ns < 100_000_000_000)
+        .collect();
     for f in &after {
         check_on_path(f, &points, &hands, 0.0);
     }
     let last = after.last().unwrap().seq;
-    wait_for("a step using a frame of the restarted server", BOUND, || {
-        avatar.latest().unwrap().filter(|a| a.mocap_seq >= last)
-    });
+    wait_for(
+        "a step using a frame of the restarted server",
+        BOUND,
+        || avatar.latest().unwrap().filter(|a| a.mocap_seq >= last),
+    );
     let (status, _, err) = inst.stop(mocap);
     drop(server);
     std::fs::remove_dir_all(&dir).unwrap();
@@ -689,14 +738,24 @@ fn garbage_datagrams_are_counted_and_skipped_and_unused_names_listed_once() {
     let (frames_taken, published, refused, before_model) = (n[6], n[7], n[8], n[10]);
     assert_eq!(published, frames_taken, "{summary}");
     assert_eq!(refused, 0, "{summary}");
-    assert!(frames_taken + before_model <= sent_frames, "{summary}; {sent_frames} sent");
-    assert!(frames_taken + before_model + 5 >= sent_frames, "{summary}; {sent_frames} sent");
+    assert!(
+        frames_taken + before_model <= sent_frames,
+        "{summary}; {sent_frames} sent"
+    );
+    assert!(
+        frames_taken + before_model + 5 >= sent_frames,
+        "{summary}; {sent_frames} sent"
+    );
     assert!(err.contains("skipped a datagram from 127.0.0.1"), "{err}");
     let warnings: Vec<&str> = err.lines().filter(|l| l.contains("does not use")).collect();
     assert_eq!(warnings.len(), 1, "listed once: {warnings:?}");
     assert!(warnings[0].contains("the map `motive`"), "{}", warnings[0]);
     for name in UNMAPPED {
-        assert!(warnings[0].contains(name), "{name} not listed: {}", warnings[0]);
+        assert!(
+            warnings[0].contains(name),
+            "{name} not listed: {}",
+            warnings[0]
+        );
     }
     assert!(!warnings[0].contains("LHand"), "{}", warnings[0]);
 }
@@ -713,10 +772,19 @@ fn bad_specs_and_map_files_exit_2_naming_what_and_where() {
     std::fs::write(&map, "left_hand = LeftWand\nleft_elbow = Elbow\n").unwrap();
     let map = map.to_str().unwrap().to_string();
     let cases: [(&[&str], &str); 4] = [
-        (&["--live", "natnet:127.0.0.1:nope"], "--live natnet:127.0.0.1:nope: the port `nope`"),
+        (
+            &["--live", "natnet:127.0.0.1:nope"],
+            "--live natnet:127.0.0.1:nope: the port `nope`",
+        ),
         (&["--live", "natnet:"], "no server"),
-        (&["--live", "natnet:127.0.0.1", "--natnet-bones", "upside"], "--natnet-bones upside"),
-        (&["--live", "natnet:127.0.0.1", "--map", &map], "bad.map: line 2: `left_elbow`"),
+        (
+            &["--live", "natnet:127.0.0.1", "--natnet-bones", "upside"],
+            "--natnet-bones upside",
+        ),
+        (
+            &["--live", "natnet:127.0.0.1", "--map", &map],
+            "bad.map: line 2: `left_elbow`",
+        ),
     ];
     for (args, want) in cases {
         let mut a = vec!["mocap"];
@@ -727,5 +795,9 @@ fn bad_specs_and_map_files_exit_2_naming_what_and_where() {
         assert!(err.contains(want), "{args:?}: wanted {want:?} in {err}");
     }
     std::fs::remove_dir_all(&dir).unwrap();
-    assert!(inst.leftover_files().is_empty(), "{:?}", inst.leftover_files());
+    assert!(
+        inst.leftover_files().is_empty(),
+        "{:?}",
+        inst.leftover_files()
+    );
 }

@@ -284,7 +284,9 @@ impl LiveInput {
         if text.is_empty() {
             return Ok(None);
         }
-        let f = self.parse(text, line, arrival_s).inspect_err(|_| self.bad_lines += 1)?;
+        let f = self
+            .parse(text, line, arrival_s)
+            .inspect_err(|_| self.bad_lines += 1)?;
         self.take(&f, arrival_s, out);
         Ok(Some(f.t))
     }
@@ -299,7 +301,8 @@ impl LiveInput {
         arrival_s: f64,
         out: &mut Vec<TrackedPoint>,
     ) -> Result<(), String> {
-        self.check(f, arrival_s).inspect_err(|_| self.bad_lines += 1)?;
+        self.check(f, arrival_s)
+            .inspect_err(|_| self.bad_lines += 1)?;
         self.take(f, arrival_s, out);
         Ok(())
     }

@@ -238,10 +238,11 @@ impl BodyMap {
                     .iter()
                     .find(|b| b.id == id)
                     .and_then(|b| tracked_pose(b, bad_bodies)),
-                Body::Bone { skeleton, bone } => skeletons
-                    .iter()
-                    .find(|s| s.id == skeleton)
-                    .and_then(|s| self.bone_pose(skeleton, bone, &s.rigid_bodies, bones, bad_bodies)),
+                Body::Bone { skeleton, bone } => {
+                    skeletons.iter().find(|s| s.id == skeleton).and_then(|s| {
+                        self.bone_pose(skeleton, bone, &s.rigid_bodies, bones, bad_bodies)
+                    })
+                }
             };
             points[i] = pose;
         }
@@ -594,8 +595,7 @@ impl NatNetClient {
         let reconnect = self.counts.connections > 0;
         // The same server answering a repeated NAT_CONNECT while its frames flow, or while it
         // has sent none since the last answer (Motive paused): nothing changes.
-        if self.info.as_ref() == Some(&info) && (!self.silent() || self.frames_since_connect == 0)
-        {
+        if self.info.as_ref() == Some(&info) && (!self.silent() || self.frames_since_connect == 0) {
             self.last_frame = Some(Instant::now());
             return;
         }
@@ -768,7 +768,10 @@ mod tests {
     #[test]
     fn y_up_becomes_z_up_and_local_bones_compose() {
         // Motive: up is +y; the manikin's world: up is +z.
-        assert_eq!(position_to_world([1.0, 2.0, 3.0]), Vector3::new(3.0, 1.0, 2.0));
+        assert_eq!(
+            position_to_world([1.0, 2.0, 3.0]),
+            Vector3::new(3.0, 1.0, 2.0)
+        );
         // 90° about Motive's up (y) is 90° about the world's up (z).
         let s = std::f32::consts::FRAC_1_SQRT_2;
         let r = rotation_to_world([0.0, s, 0.0, s]).unwrap();

@@ -534,7 +534,7 @@ impl Refusals {
     fn flush(&mut self, now_ns: u64) {
         if self.unreported > 0 {
             eprintln!(
-                "manikin mocap: refused {} more lines (last: {})",
+                "manikin mocap: refused {} more (last: {})",
                 self.unreported, self.last
             );
             self.unreported = 0;
@@ -660,7 +660,8 @@ fn run_live(a: &Args, spec: &str) -> anyhow::Result<()> {
 /// [`LiveInput`] as the JSON lines, published as they come.
 fn run_natnet(a: &Args, spec: &str, server: &str) -> anyhow::Result<()> {
     use client::natnet::{self, BoneCoordinates, Event, NatNetClient};
-    let server = natnet::parse_server(server).map_err(|e| bad_input(format!("--live {spec}: {e}")))?;
+    let server =
+        natnet::parse_server(server).map_err(|e| bad_input(format!("--live {spec}: {e}")))?;
     let bones = BoneCoordinates::parse(&a.natnet_bones).ok_or_else(|| {
         bad_input(format!(
             "--natnet-bones {}: expected local or global",
@@ -708,7 +709,11 @@ fn run_natnet(a: &Args, spec: &str, server: &str) -> anyhow::Result<()> {
                 if !a.quiet || reconnect {
                     eprintln!(
                         "manikin mocap: {name}: {} {description}",
-                        if reconnect { "connected again:" } else { "connected:" }
+                        if reconnect {
+                            "connected again:"
+                        } else {
+                            "connected:"
+                        }
                     );
                 }
             }
@@ -762,13 +767,16 @@ fn run_natnet(a: &Args, spec: &str, server: &str) -> anyhow::Result<()> {
                 let arrival = (monotonic_ns() - t0) as f64 * 1e-9;
                 match live.frame(&frame, arrival, &mut points) {
                     Ok(()) => {
-                        let t_ns = if frame.t >= 0.0 { (frame.t * 1e9) as u64 } else { 0 };
+                        let t_ns = if frame.t >= 0.0 {
+                            (frame.t * 1e9) as u64
+                        } else {
+                            0
+                        };
                         source.publish(t_ns, &points)?;
                         published += 1;
                     }
-                    Err(reason) => {
-                        refusals.report(&format!("{name}: frame {number}: {reason}"), monotonic_ns())
-                    }
+                    Err(reason) => refusals
+                        .report(&format!("{name}: frame {number}: {reason}"), monotonic_ns()),
                 }
             }
             Some(Event::Malformed(why)) => {
@@ -789,8 +797,14 @@ fn run_natnet(a: &Args, spec: &str, server: &str) -> anyhow::Result<()> {
     eprintln!(
         "manikin mocap: {name}: {} datagrams, {} frames ({published} published, {} refused, \
          {untracked} with no mapped body tracked, {} before the model), {} malformed datagrams \
-         skipped, {} bodies with a non-finite pose, {} connections",
-        c.datagrams, c.frames, live.bad_lines, c.before_model, c.malformed, c.bad_bodies, c.connections
+         skipped, {} bodies with a non-finite pose, connected {} times",
+        c.datagrams,
+        c.frames,
+        live.bad_lines,
+        c.before_model,
+        c.malformed,
+        c.bad_bodies,
+        c.connections
     );
     Ok(())
 }
