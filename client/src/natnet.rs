@@ -320,7 +320,7 @@ pub enum Event {
     /// A frame of data, mapped.
     Frame {
         /// The frame's points at its own timestamp.
-        frame: LiveFrame,
+        frame: Box<LiveFrame>,
         /// Motive's frame number.
         number: i32,
         /// The first frame after a silence of [`RECONNECT_AFTER`] or more, or one whose timestamp
@@ -686,7 +686,7 @@ impl NatNetClient {
                 self.restart_pending = false;
                 self.last_timestamp = Some(f.t);
                 self.events.push_back(Event::Frame {
-                    frame: f,
+                    frame: Box::new(f),
                     number: frame.frame_number,
                     restarted,
                 });
@@ -795,7 +795,12 @@ mod tests {
         assert_eq!(map.driven()[0], Some("Hip"));
         assert_eq!(map.driven()[2], Some("LHand"));
         assert_eq!(map.unmapped, vec!["Ab".to_string()]);
-        assert_eq!(map.missing.len(), 3, "{:?}", map.missing);
+        assert_eq!(
+            map.missing.len(),
+            4,
+            "head, right hand, feet: {:?}",
+            map.missing
+        );
         // Hip at 1 m up, turned 90° about up; Ab 0.2 m up from it; the hand 0.3 m along the
         // Ab's +z: after the turn, along Motive's +x (world +y).
         let skeleton = Skeleton {
