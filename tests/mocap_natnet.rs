@@ -6,8 +6,8 @@
 //! - a skeleton (bones parent-relative, Motive's Y up, its own clock 1234.5 s ahead) moving on a
 //!   known path: every published frame carries the path at the frame's own timestamp in the
 //!   world's Z up, and the service tracks it (AvatarState errors);
-//! - rigid bodies by a map file over multicast, the server restarted with its clock at 0 and its
-//!   ids swapped: the bridge connects again and publishes the new server's poses;
+//! - rigid bodies by a map file, multicast and unicast, the server restarted with its clock at 0
+//!   and its ids swapped: the bridge takes it again and publishes the new server's poses;
 //! - truncated and garbage datagrams are counted and skipped, the bridge goes on; the streamed
 //!   names the map does not use are listed once, naming the map;
 //! - a bad `--live natnet:` spec and a bad map file exit 2, naming what and where.
@@ -170,6 +170,8 @@ struct Server {
     frames: Arc<AtomicU64>,
     garbage: Arc<AtomicU64>,
     keepalives: Arc<AtomicU64>,
+    /// `CLOCK_MONOTONIC` ns at which frame `k` (0-based) was sent.
+    sent_ns: Arc<std::sync::Mutex<Vec<u64>>>,
 }
 
 #[derive(Clone)]
@@ -219,15 +221,23 @@ impl Server {
             Arc::new(AtomicU64::new(0)),
             Arc::new(AtomicU64::new(0)),
         );
+        let sent_ns = Arc::new(std::sync::Mutex::new(Vec::new()));
         let thread = {
-            let (stop, frames, garbage, keepalives) = (
+            let (stop, frames, garbage, keepalives, sent) = (
                 stop.clone(),
                 frames.clone(),
                 garbage.clone(),
                 keepalives.clone(),
+                sent_ns.clone(),
             );
             std::thread::spawn(move || {
-                serve(&sock, &cfg, &points, &stop, &frames, &garbage, &keepalives)
+                let counts = Counts {
+                    frames: &frames,
+                    garbage: &garbage,
+                    keepalives: &keepalives,
+                    sent_ns: &sent,
+                };
+                serve(&sock, &cfg, &points, &stop, &counts)
             })
         };
         Server {
@@ -237,8 +247,17 @@ impl Server {
             frames,
             garbage,
             keepalives,
+            sent_ns,
         }
     }
+}
+
+/// What [`serve`] counts.
+struct Counts<'a> {
+    frames: &'a AtomicU64,
+    garbage: &'a AtomicU64,
+    keepalives: &'a AtomicU64,
+    sent_ns: &'a std::sync::Mutex<Vec<u64>>,
 }
 
 impl Drop for Server {
@@ -270,16 +289,19 @@ fn model_of(scene: &Scene) -> ModelDef {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
 fn serve(
     sock: &UdpSocket,
     cfg: &ServerConfig,
     points: &[(u32, Isometry3<f64>)],
     stop: &AtomicBool,
-    frames: &AtomicU64,
-    garbage: &AtomicU64,
-    keepalives: &AtomicU64,
+    counts: &Counts<'_>,
 ) {
+    let Counts {
+        frames,
+        garbage,
+        keepalives,
+        sent_ns,
+    } = counts;
     let synthetic =
         SyntheticServer::new(cfg.version, 1_000_000).with_clock_offset_secs(cfg.clock_offset_s);
     let model = model_of(&cfg.scene).to_datagram(cfg.version).unwrap();
@@ -368,6 +390,10 @@ fn serve(
         };
         if multicast.is_some() || client.is_some() {
             send(&dgram);
+            let mut sent = sent_ns.lock().unwrap();
+            sent.resize(k as usize + 1, 0);
+            sent[k as usize] = client::clock::monotonic_ns();
+            drop(sent);
             frames.fetch_add(1, Ordering::Relaxed);
             if let Some(g) = cfg.garbage {
                 if k % g.every == g.every / 2 {
@@ -563,6 +589,26 @@ fn a_skeleton_on_a_known_path_reaches_the_service_in_z_up_at_its_own_timestamps(
         assert!(t > previous, "frame {} at {t} s after {previous} s", f.seq);
         previous = t;
     }
+    // How long from the server's send to the bridge's publication (a figure, not a bound).
+    let sent = server.sent_ns.lock().unwrap().clone();
+    let mut latency_us: Vec<f64> = frames
+        .iter()
+        .filter_map(|f| {
+            let k = ((f.source_time_ns as f64 * 1e-9 - offset) * RATE_HZ).round() as usize;
+            sent.get(k)
+                .filter(|&&s| s > 0)
+                .map(|&s| (f.timestamp_ns as f64 - s as f64) * 1e-3)
+        })
+        .collect();
+    latency_us.sort_by(f64::total_cmp);
+    let pct = |q: f64| latency_us[((latency_us.len() - 1) as f64 * q) as usize];
+    eprintln!(
+        "server send -> MocapFrame published, {} frames: p50 {:.0} us, p99 {:.0} us, max {:.0} us",
+        latency_us.len(),
+        pct(0.5),
+        pct(0.99),
+        pct(1.0)
+    );
     let errors = avatar_errors(&mut avatar, 500);
     let (_, _, err) = inst.stop(mocap);
     let keepalives = server.keepalives.load(Ordering::Relaxed);
@@ -586,19 +632,39 @@ fn a_skeleton_on_a_known_path_reaches_the_service_in_z_up_at_its_own_timestamps(
 
 /// Rigid bodies named by a map file, NatNet 3.0 multicast: frames flow; the server stops for
 /// 2 s and comes back on the same port with its clock at 0 and the two hands' ids swapped: the
-/// bridge asks for the new MODELDEF and publishes the new server's poses (a bridge
-/// that kept the old ids would swap the hands), and the service uses them.
+/// bridge asks for the new MODELDEF and publishes the new server's poses (a bridge that kept the
+/// old ids would swap the hands), and the service uses them.
 #[test]
-fn a_restarted_server_is_connected_again_with_its_new_clock_and_ids() {
+fn a_restarted_multicast_server_is_taken_again_with_its_new_clock_and_ids() {
+    restarted_server(true);
+}
+
+/// As [`a_restarted_multicast_server_is_taken_again_with_its_new_clock_and_ids`], unicast (NatNet
+/// 3.0): the restarted server streams nothing before a client connects, so the bridge's repeated
+/// NAT_CONNECT is what brings the frames back ("connected again").
+#[test]
+fn a_restarted_unicast_server_is_connected_again_with_its_new_clock_and_ids() {
+    restarted_server(false);
+}
+
+fn restarted_server(multicast: bool) {
     let _g = serial();
     let points = standing_points(&standing_controller());
-    let inst = Instance::new("natnet_restart", Duration::from_secs(90));
+    let inst = Instance::new(
+        if multicast {
+            "natnet_restart_m"
+        } else {
+            "natnet_restart_u"
+        },
+        Duration::from_secs(90),
+    );
     inst.spawn("serve", &["serve"]);
     let mut avatar = Reader::<AvatarState>::avatar(&inst.domain()).unwrap();
     wait_for("the service's AvatarState", BOUND, || {
         avatar.latest().unwrap()
     });
-    let dir = std::env::temp_dir().join(format!("natnet_restart_{}", std::process::id()));
+    let dir =
+        std::env::temp_dir().join(format!("natnet_restart_{}_{multicast}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let map = dir.join("bodies.map");
     std::fs::write(
@@ -619,7 +685,7 @@ fn a_restarted_server_is_connected_again_with_its_new_clock_and_ids() {
         ])
     };
     let first = ServerConfig {
-        multicast_port: Some(group_port),
+        multicast_port: multicast.then_some(group_port),
         clock_offset_s: 500.0,
         ..config(Version::new(3, 0, 0, 0), bodies(10, 11))
     };
@@ -644,9 +710,9 @@ fn a_restarted_server_is_connected_again_with_its_new_clock_and_ids() {
         ServerConfig {
             port,
             clock_offset_s: 0.0,
-            ..config(Version::new(3, 0, 0, 0), bodies(11, 10))
+            ..first.clone()
         }
-        .with_multicast(group_port),
+        .with_scene(bodies(11, 10)),
         points.clone(),
     );
     // Frames on the new clock (source times well below the first server's 500 s).
@@ -675,11 +741,15 @@ fn a_restarted_server_is_connected_again_with_its_new_clock_and_ids() {
     eprintln!("{err}");
     assert!(status.success(), "{err}");
     assert!(err.contains("taken afresh"), "{err}");
+    if !multicast {
+        assert!(err.contains("connected again"), "{err}");
+        assert!(err.contains("connected 2 times"), "{err}");
+    }
 }
 
 impl ServerConfig {
-    fn with_multicast(mut self, port: u16) -> ServerConfig {
-        self.multicast_port = Some(port);
+    fn with_scene(mut self, scene: Scene) -> ServerConfig {
+        self.scene = scene;
         self
     }
 }
