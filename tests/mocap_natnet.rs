@@ -781,10 +781,14 @@ fn garbage_datagrams_are_counted_and_skipped_and_unused_names_listed_once() {
     for f in &frames {
         check_on_path(f, &points, &ALL, 0.0);
     }
-    // Stop the garbage first, then the bridge, so both sides count the same datagrams.
-    let sent_garbage = server.garbage.load(Ordering::Relaxed);
-    let sent_frames = server.frames.load(Ordering::Relaxed);
+    // Stop the server first (its thread joined), then the bridge, so both sides count the same
+    // datagrams.
+    let (garbage, sent) = (server.garbage.clone(), server.frames.clone());
     drop(server);
+    let (sent_garbage, sent_frames) = (
+        garbage.load(Ordering::Relaxed),
+        sent.load(Ordering::Relaxed),
+    );
     std::thread::sleep(Duration::from_millis(200));
     let (status, _, err) = inst.stop(mocap);
     eprintln!("{err}");
