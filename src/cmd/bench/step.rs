@@ -48,8 +48,9 @@ impl StagePath {
 pub(super) enum StepCase {
     /// No constraint stage.
     Free,
-    /// The stage on with nothing within its gap margin: the manikin 0.5 m above the floor, joint
-    /// limits off (so no row at all): its fixed cost.
+    /// The stage on with nothing within its gap margin: the manikin 0.5 m above the floor, a 1 cm
+    /// margin (at 2 cm the pelvis and a thigh come within it as the targets sway), joint limits off:
+    /// no row at all, the stage's fixed cost (broad phase over every pair included).
     Clear,
     /// This many contacts (the capacity; the gap margin is widened until that many are found).
     Contacts(usize),
@@ -90,6 +91,9 @@ pub(super) fn default_controller(contacts: usize) -> anyhow::Result<(Controller,
     case_controller(StepCase::from_code(contacts), StagePath::Current)
 }
 
+/// The gap margin of [`StepCase::Clear`] (m).
+const CLEAR_MARGIN: f64 = 0.01;
+
 /// The benchmark controller of `case` with the constraint stage of `path`, and its gap margin.
 pub(super) fn case_controller(
     case: StepCase,
@@ -107,6 +111,7 @@ pub(super) fn case_controller(
                 q0[2] += 0.5;
                 let mut cc = ConstraintConfig::default_workshop();
                 cc.joint_limits = false;
+                cc.collision.margin = margin;
                 path.apply(&mut cc);
                 cfg.constraints = Some(cc);
             }
@@ -122,7 +127,8 @@ pub(super) fn case_controller(
         Controller::new(model, cfg).context("building the benchmark controller")
     };
     let contacts = match case {
-        StepCase::Free | StepCase::Clear => return Ok((build(0.02)?, 0.02)),
+        StepCase::Free => return Ok((build(0.0)?, 0.0)),
+        StepCase::Clear => return Ok((build(CLEAR_MARGIN)?, CLEAR_MARGIN)),
         StepCase::Contacts(n) => n,
     };
     let margins = [0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.8];
