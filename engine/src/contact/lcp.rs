@@ -739,7 +739,8 @@ impl LcpSolver {
                 }
                 if a == b {
                     let diagonal = m[s[a] * n + s[a]].abs();
-                    if !(v > (WARM_PIVOT_TOL * alpha).max(WARM_SCHUR_RATIO * diagonal)) {
+                    let floor = (WARM_PIVOT_TOL * alpha).max(WARM_SCHUR_RATIO * diagonal);
+                    if v.is_nan() || v <= floor {
                         return None;
                     }
                     l[a * k + a] = v.sqrt();

@@ -176,14 +176,21 @@ impl TreeLtl {
             return;
         }
         for k in (0..n).rev() {
-            let row = &self.data[self.offset[k]..=self.offset[k] + self.depth[k]];
-            let y = b[k] / row[0];
-            b[k] = y;
-            let mut i = self.parent[k];
-            for l in &row[1..] {
-                b[i] -= l * y;
-                i = self.parent[i];
-            }
+            self.lt_eliminate(b, k);
+        }
+    }
+
+    /// One column of the `Lᵀ` back-substitution: `y_k = b_k / L_kk`, then `b_i −= L_ki y_k` for each
+    /// ancestor `i` of `k` (the only rows column `k` of `Lᵀ` reaches).
+    #[inline]
+    fn lt_eliminate(&self, b: &mut [f64], k: usize) {
+        let row = &self.data[self.offset[k]..=self.offset[k] + self.depth[k]];
+        let y = b[k] / row[0];
+        b[k] = y;
+        let mut i = self.parent[k];
+        for l in &row[1..] {
+            b[i] -= l * y;
+            i = self.parent[i];
         }
     }
 
@@ -212,15 +219,7 @@ impl TreeLtl {
     /// keeps the sparsity of a branch). Costs `Σ_{k ∈ support} depth(k)` instead of the whole tree's.
     pub fn solve_lt_sparse(&self, b: &mut [f64], support: &[u32]) {
         for &k in support {
-            let k = k as usize;
-            let row = &self.data[self.offset[k]..=self.offset[k] + self.depth[k]];
-            let y = b[k] / row[0];
-            b[k] = y;
-            let mut i = self.parent[k];
-            for l in &row[1..] {
-                b[i] -= l * y;
-                i = self.parent[i];
-            }
+            self.lt_eliminate(b, k as usize);
         }
     }
 
