@@ -17,7 +17,12 @@ pub struct MocapSource {
     publisher: Publisher<ipc::Service, MocapFrame, ()>,
     session: u64,
     seq: u64,
+    /// When [`MocapSource::housekeeping`] next removes dead nodes (monotonic ns).
+    next_cleanup_ns: u64,
 }
+
+/// How often [`MocapSource::housekeeping`] removes dead nodes (ns).
+const CLEANUP_INTERVAL_NS: u64 = 1_000_000_000;
 
 impl MocapSource {
     /// Attaches a bridge to the instance `domain` (removing dead nodes first, as a crashed bridge
@@ -42,6 +47,8 @@ impl MocapSource {
             publisher,
             session: new_session(),
             seq: 0,
+            // attach has just cleaned up: the next one is due a second from now.
+            next_cleanup_ns: monotonic_ns() + CLEANUP_INTERVAL_NS,
         })
     }
 
@@ -80,8 +87,14 @@ impl MocapSource {
         self.session
     }
 
-    /// Removes dead nodes of crashed processes; returns how many.
-    pub fn cleanup_dead_nodes(&self) -> u64 {
+    /// Removes dead nodes of crashed processes once a second (as `DeviceLink::housekeeping`); call
+    /// from the publishing loop with the monotonic time, cheap when not due. Returns how many it
+    /// removed.
+    pub fn housekeeping(&mut self, now_ns: u64) -> u64 {
+        if now_ns < self.next_cleanup_ns {
+            return 0;
+        }
+        self.next_cleanup_ns = now_ns + CLEANUP_INTERVAL_NS;
         Domain::cleanup_dead_nodes(&self.node, Duration::ZERO)
     }
 }

@@ -244,7 +244,6 @@ fn paced(
     let mut k: u64 = 0;
     let mut published = 0;
     let mut skipped = 0;
-    let mut next_cleanup = t0 + 1_000_000_000;
     while !client::signal::termination_requested() && end.is_none_or(|e| monotonic_ns() < e) {
         let t_ns = k * period_ns;
         sleep_until_ns(t0 + t_ns);
@@ -255,10 +254,7 @@ fn paced(
         published += 1;
         k += 1;
         let now = monotonic_ns();
-        if now >= next_cleanup {
-            next_cleanup = now + 1_000_000_000;
-            source.cleanup_dead_nodes();
-        }
+        source.housekeeping(now);
         if now > t0 + k * period_ns + 10 * period_ns {
             let next = (now - t0) / period_ns + 1;
             skipped += next - k;
@@ -600,7 +596,6 @@ fn run_live(a: &Args, spec: &str) -> anyhow::Result<()> {
     let mut published = 0u64;
     let mut udp_line = 0usize;
     let mut buf = vec![0u8; 65_536];
-    let mut next_cleanup = t0 + 1_000_000_000;
     let mut refusals = Refusals::default();
     let mut take = |n: usize, text: &str, source: &mut MocapSource| -> anyhow::Result<()> {
         if let Some(reason) = text.strip_prefix('\u{0}') {
@@ -611,8 +606,7 @@ fn run_live(a: &Args, spec: &str) -> anyhow::Result<()> {
         let arrival = (monotonic_ns() - t0) as f64 * 1e-9;
         match live.line(text, n, arrival, &mut points) {
             Ok(Some(t)) => {
-                let t_ns = if t >= 0.0 { (t * 1e9) as u64 } else { 0 };
-                source.publish(t_ns, &points)?;
+                source.publish(source_time_ns(t), &points)?;
                 published += 1;
             }
             Ok(None) => {}
@@ -643,10 +637,7 @@ fn run_live(a: &Args, spec: &str) -> anyhow::Result<()> {
             },
         }
         let now = monotonic_ns();
-        if now >= next_cleanup {
-            next_cleanup = now + 1_000_000_000;
-            source.cleanup_dead_nodes();
-        }
+        source.housekeeping(now);
     }
     refusals.flush(monotonic_ns());
     eprintln!(
@@ -654,6 +645,16 @@ fn run_live(a: &Args, spec: &str) -> anyhow::Result<()> {
         live.good_lines, live.bad_lines
     );
     Ok(())
+}
+
+/// A live frame's source time in seconds as the MocapFrame's nanoseconds (0 before the sender's
+/// epoch).
+fn source_time_ns(t: f64) -> u64 {
+    if t >= 0.0 {
+        (t * 1e9) as u64
+    } else {
+        0
+    }
 }
 
 /// `--live natnet:SERVER[:PORT]`: frames of a NatNet server (`client::natnet`) through the same
@@ -692,7 +693,6 @@ fn run_natnet(a: &Args, spec: &str, server: &str) -> anyhow::Result<()> {
     let mut points = Vec::with_capacity(shm_types::MAX_TRACKED_POINTS);
     let mut refusals = Refusals::default();
     let (mut published, mut untracked) = (0u64, 0u64);
-    let mut next_cleanup = t0 + 1_000_000_000;
     while !client::signal::termination_requested() && end.is_none_or(|e| monotonic_ns() < e) {
         match client
             .poll()
@@ -767,12 +767,7 @@ fn run_natnet(a: &Args, spec: &str, server: &str) -> anyhow::Result<()> {
                 let arrival = (monotonic_ns() - t0) as f64 * 1e-9;
                 match live.frame(&frame, arrival, &mut points) {
                     Ok(()) => {
-                        let t_ns = if frame.t >= 0.0 {
-                            (frame.t * 1e9) as u64
-                        } else {
-                            0
-                        };
-                        source.publish(t_ns, &points)?;
+                        source.publish(source_time_ns(frame.t), &points)?;
                         published += 1;
                     }
                     Err(reason) => refusals
@@ -786,10 +781,7 @@ fn run_natnet(a: &Args, spec: &str, server: &str) -> anyhow::Result<()> {
             None => {}
         }
         let now = monotonic_ns();
-        if now >= next_cleanup {
-            next_cleanup = now + 1_000_000_000;
-            source.cleanup_dead_nodes();
-        }
+        source.housekeeping(now);
     }
     client.disconnect();
     refusals.flush(monotonic_ns());
