@@ -14,7 +14,12 @@ use nalgebra::{Isometry3, Translation3, Vector3};
 
 fn run(constraints: bool) -> (f64, usize, usize) {
     let model = default_manikin(1.75, 75.0).unwrap();
-    let mut probe = Collision::new(&model, &Scene::empty(), CollisionConfig::default());
+    // GJK for every pair: the probe does not share the stage's capsule routine.
+    let probe_config = CollisionConfig {
+        analytic_capsules: false,
+        ..CollisionConfig::default()
+    };
+    let mut probe = Collision::new(&model, &Scene::empty(), probe_config);
     let mut config = StepConfig::default_for(&model);
     config.q0 = Some(standing_configuration(&model, 1.75));
     if constraints {

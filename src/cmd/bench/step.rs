@@ -84,9 +84,9 @@ impl StepCase {
 }
 
 /// The default manikin standing, 5 control points, and `contacts` contacts (0: constraints off),
-/// with the former constraint stage when `former`. The contact capacity is `contacts`; the gap
-/// margin is widened until at least that many pairs are found, so the LCP has `contacts` contact
-/// rows (plus joint-limit rows).
+/// with issue 19's constraint stage. The contact capacity is `contacts`; the gap margin is widened
+/// until at least that many pairs are found, so the LCP has `contacts` contact rows (plus
+/// joint-limit rows).
 pub(super) fn default_controller(contacts: usize) -> anyhow::Result<(Controller, f64)> {
     case_controller(StepCase::from_code(contacts), StagePath::Current)
 }
