@@ -7,7 +7,7 @@
 
 #![allow(clippy::unwrap_used)] // tests: a panic is a failure report
 
-use client::exo_sim::{ExoSim, ExoSimConfig, Intent};
+use client::exo_sim::{Approach, ExoSim, ExoSimConfig, Intent};
 use engine::haptic::{CommandLimits, GuardConfig, HapticPort, PassivityConfig, PortConfig};
 use engine::math::Vec6;
 use nalgebra::Vector3;
@@ -121,8 +121,29 @@ fn intent(wall: &Wall) -> Intent {
 }
 
 fn simulate(wall: Wall, exo: ExoSimConfig, port: PortConfig, seconds: f64) -> Trace {
+    simulate_after_hover(wall, exo, port, 0.0, seconds)
+}
+
+/// [`simulate`], the operator first holding the device still at the intent's start for `hover_s`
+/// (an [`Approach`] whose one waypoint is the start), then reaching: with `hover_s` past the
+/// engage ramp, the wall is touched at full gain. A contact during the ramp meets the wall scaled
+/// by `σ(t)`, which is not passive while `σ` rises: the spring gives back, at the higher gain,
+/// more than it took (`∫ ½ K p² σ' dt`), and the controller rightly pays for it.
+fn simulate_after_hover(
+    wall: Wall,
+    exo: ExoSimConfig,
+    port: PortConfig,
+    hover_s: f64,
+    seconds: f64,
+) -> Trace {
     let intent = intent(&wall);
-    let mut sim = ExoSim::new(exo, intent);
+    let mut sim = if hover_s > 0.0 {
+        let hover = Approach::through(intent.start, &[intent.start], hover_s).unwrap();
+        ExoSim::with_approach(exo, hover, intent)
+    } else {
+        ExoSim::new(exo, intent)
+    };
+    let seconds = seconds + hover_s;
     let mut port = HapticPort::new(port);
     let period_ns = (exo.period_s * 1e9).round() as u64;
     let mut cmd = [0.0; 6];
@@ -296,6 +317,55 @@ fn wall_active() -> (Wall, ExoSimConfig) {
     )
 }
 
+/// How long the passive cases hold the device before reaching: the engage ramp and 0.1 s.
+fn hover_s() -> f64 {
+    PortConfig::default().engage.ramp_s + 0.1
+}
+
+/// Found by `random_passive_walls_the_controller_stays_silent` when its reach began at the
+/// attach: a stiff wall with the least extra damping, a heavy device on a soft arm. Touched while
+/// the engage ramp rises (contact at 0.32 s of its 0.5 s), the rendered wall `σ(t)·wall` gives
+/// back more than it took and the observed energy falls below zero: the controller acts, and the
+/// energy stays above −ε. The same wall touched after the ramp is passive: the controller is
+/// silent.
+#[test]
+fn a_wall_touched_during_the_engage_ramp_is_active_and_paid_for_after_it_passive() {
+    let stiffness = 2941.47;
+    let wall = Wall {
+        z: 1.0,
+        stiffness,
+        damping: stiffness * 1e-3 / 2.0 + 0.5,
+    };
+    let (mass, arm_stiffness) = (2.9239, 100.0);
+    let exo = ExoSimConfig {
+        mass_kg: mass,
+        arm_stiffness,
+        arm_damping: 2.0 * (arm_stiffness * mass).sqrt(),
+        ..ExoSimConfig::default()
+    };
+    let during = simulate(wall, exo, port_config(&wall, true), 2.5);
+    let after = simulate_after_hover(wall, exo, port_config(&wall, true), hover_s(), 2.5);
+    let first_contact = |tr: &Trace| tr.t[tr.z.iter().position(|&z| z < wall.z).unwrap()];
+    eprintln!(
+        "touched at {:.3} s: min E {:.3e} J, {} activations; at {:.3} s: min E {:.3e} J, {} activations",
+        first_contact(&during),
+        during.min_energy(),
+        during.activations,
+        first_contact(&after),
+        after.min_energy(),
+        after.activations
+    );
+    assert!(first_contact(&during) < PortConfig::default().engage.ramp_s);
+    assert!(during.activations > 0, "the ramp's energy went unseen");
+    assert!(during.min_energy() >= -EPS_J);
+    assert!(first_contact(&after) > hover_s());
+    assert_eq!(
+        after.activations, 0,
+        "the controller acted on a passive wall"
+    );
+    assert!(after.min_energy() >= 0.0, "min E {}", after.min_energy());
+}
+
 #[test]
 fn passive_case_moderate_stiffness_no_delay_the_controller_never_acts() {
     let wall = Wall {
@@ -304,7 +374,7 @@ fn passive_case_moderate_stiffness_no_delay_the_controller_never_acts() {
         damping: 5.0,
     };
     let exo = ExoSimConfig::default();
-    let tr = simulate(wall, exo, port_config(&wall, true), 3.0);
+    let tr = simulate_after_hover(wall, exo, port_config(&wall, true), hover_s(), 3.0);
     let min_e = tr.energy.iter().cloned().fold(f64::INFINITY, f64::min);
     eprintln!(
         "passive: min E = {min_e:.3e} J, final E = {:.3e} J, activations = {}, final force = {:.2} N",
@@ -522,8 +592,8 @@ proptest! {
         prop_assert!(tr.force.iter().all(|f| f.is_finite() && f.abs() <= 400.0));
     }
 
-    /// Random passive environments (walls whose damping exceeds the sampling's `K·T/2`, no delay):
-    /// the controller stays silent.
+    /// Random passive environments (walls whose damping exceeds the sampling's `K·T/2`, no delay,
+    /// touched after the engage ramp): the controller stays silent.
     #[test]
     fn random_passive_walls_the_controller_stays_silent(
         stiffness in 200.0f64..3_000.0,
@@ -538,7 +608,7 @@ proptest! {
             arm_damping: 2.0 * (arm_stiffness * mass).sqrt(),
             ..ExoSimConfig::default()
         };
-        let tr = simulate(wall, exo, port_config(&wall, true), 2.5);
+        let tr = simulate_after_hover(wall, exo, port_config(&wall, true), hover_s(), 2.5);
         let min_e = tr.energy.iter().cloned().fold(f64::INFINITY, f64::min);
         prop_assert_eq!(tr.activations, 0);
         prop_assert!(min_e >= 0.0, "min E {}", min_e);
