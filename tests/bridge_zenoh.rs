@@ -20,7 +20,7 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use client::Reader;
-use shm_types::{point, point_flags, AvatarState, Diagnostics};
+use shm_types::{point, point_flags, topology, AvatarState, Diagnostics};
 use support::{serial, wait_for, Instance, BOUND};
 
 /// The AvatarState rate the service's bridge sends to A, Hz.
@@ -93,47 +93,69 @@ fn remote_bridge(a: &Instance, port: u16, key: &str) -> usize {
     )
 }
 
+/// A reader of `domain`'s AvatarState that sees every step: one second of samples buffered.
+fn every_step(domain: &client::Domain) -> Reader<AvatarState> {
+    Reader::attach_buffered(
+        domain,
+        topology::AVATAR_STATE,
+        "test-every-step",
+        topology::RECORDER_BUFFER_SIZE,
+    )
+    .unwrap()
+}
+
 /// Per point, the RMS position error of the steps that used frames FROM_SEQ..=TO_SEQ, read from
-/// `r` until a step used a frame past TO_SEQ (or the source ended: `done`). Every frame of the
-/// window is used by about eight steps (1 kHz, 120 Hz): the reader sees nearly all of them used.
+/// `r` (every step: [`every_step`]) until a step used a frame past TO_SEQ (or the source ended:
+/// `done`). The reader must lose no step of the window (consecutive seqs), so the errors are those
+/// of every step that used the window's frames, however the test process was scheduled; which
+/// frames the service used depends on the service's and the bridges' timing and is only printed
+/// (that every frame reached the service is the bridges' and the service's counts, below).
 fn errors_over_the_window(
     r: &mut Reader<AvatarState>,
     mut done: impl FnMut() -> bool,
 ) -> BTreeMap<u32, (f64, usize)> {
     let mut sums: BTreeMap<u32, (f64, usize)> = BTreeMap::new();
     let mut used = std::collections::BTreeSet::new();
+    let mut prev_seq: Option<u64> = None;
     let end = Instant::now() + BOUND;
     loop {
         assert!(
             Instant::now() < end,
             "no step used frame {TO_SEQ} within {BOUND:?}"
         );
-        match r.latest().unwrap() {
-            Some(a) if a.mocap_seq > TO_SEQ => break,
-            Some(a) if a.mocap_seq >= FROM_SEQ => {
-                used.insert(a.mocap_seq);
-                for p in &a.points[..a.point_count as usize] {
-                    if p.flags & point_flags::ACTIVE != 0 {
-                        let e = sums.entry(p.point).or_default();
-                        e.0 += p.error_m * p.error_m;
-                        e.1 += 1;
-                    }
-                }
+        let Some(a) = r.oldest().unwrap() else {
+            assert!(
+                !done(),
+                "the mocap source ended before frame {TO_SEQ} was used"
+            );
+            std::thread::sleep(Duration::from_micros(300));
+            continue;
+        };
+        if a.mocap_seq >= FROM_SEQ {
+            // From the window's first step on, no step is missing.
+            if let Some(p) = prev_seq {
+                assert_eq!(a.seq, p + 1, "the reader lost steps {} to {}", p + 1, a.seq);
             }
-            _ => {
-                assert!(
-                    !done(),
-                    "the mocap source ended before frame {TO_SEQ} was used"
-                );
-                std::thread::sleep(Duration::from_micros(300));
+            prev_seq = Some(a.seq);
+        }
+        if a.mocap_seq > TO_SEQ {
+            break;
+        }
+        if a.mocap_seq >= FROM_SEQ {
+            used.insert(a.mocap_seq);
+            for p in &a.points[..a.point_count as usize] {
+                if p.flags & point_flags::ACTIVE != 0 {
+                    let e = sums.entry(p.point).or_default();
+                    e.0 += p.error_m * p.error_m;
+                    e.1 += 1;
+                }
             }
         }
     }
-    let window = (TO_SEQ - FROM_SEQ + 1) as usize;
-    assert!(
-        used.len() * 100 >= window * 95,
-        "the steps used {} of the window's {window} frames",
-        used.len()
+    eprintln!(
+        "the steps used {} of the window's {} frames",
+        used.len(),
+        TO_SEQ - FROM_SEQ + 1
     );
     sums.into_iter()
         .map(|(k, (s, n))| (k, ((s / n as f64).sqrt(), n)))
@@ -146,7 +168,7 @@ fn local_errors() -> BTreeMap<u32, (f64, usize)> {
     l.spawn("serve", &["serve"]);
     let mut diag = Reader::<Diagnostics>::diagnostics(&l.domain()).unwrap();
     support::diagnostics_until(&mut diag, "the local service running", BOUND, |_| true);
-    let mut avatar = Reader::<AvatarState>::avatar(&l.domain()).unwrap();
+    let mut avatar = every_step(&l.domain());
     let hz = MOCAP_HZ.to_string();
     let m = l.spawn(
         "mocap",
@@ -171,7 +193,7 @@ fn a_clip_in_a_drives_b_as_a_local_bridge_and_b_reaches_a_decimated() {
     // B's Diagnostics in A: the session is up, both ways declared.
     let mut diag_a = Reader::<Diagnostics>::diagnostics(&a.domain()).unwrap();
     let first = support::diagnostics_until(&mut diag_a, "B's Diagnostics in A", BOUND, |_| true);
-    let mut avatar_b = Reader::<AvatarState>::avatar(&b.domain()).unwrap();
+    let mut avatar_b = every_step(&b.domain());
     let session_b = wait_for("B's AvatarState", BOUND, || avatar_b.latest().unwrap()).session;
 
     let hz = MOCAP_HZ.to_string();
@@ -182,14 +204,14 @@ fn a_clip_in_a_drives_b_as_a_local_bridge_and_b_reaches_a_decimated() {
     // Every AvatarState A receives while the clip plays, and B's own errors over the window.
     let domain_a = a.domain();
     let reading = std::thread::spawn(move || {
-        let mut avatar_a = Reader::<AvatarState>::avatar(&domain_a).unwrap();
+        let mut avatar_a = every_step(&domain_a);
         let mut got: Vec<AvatarState> = Vec::new();
         let end = Instant::now() + BOUND;
         while Instant::now() < end && got.len() < 150 {
-            if let Some(s) = avatar_a.latest().unwrap() {
-                got.push(s);
+            match avatar_a.oldest().unwrap() {
+                Some(s) => got.push(s),
+                None => std::thread::sleep(Duration::from_millis(1)),
             }
-            std::thread::sleep(Duration::from_millis(1));
         }
         got
     });

@@ -1,6 +1,7 @@
 //! [`Reader`]: a latest-sample reader for watchers, viewers and recorders. Its subscriber buffers
 //! one sample with safe overflow (`subscriber_max_buffer_size(1)`), so however slowly it reads, the
-//! publisher never waits and the reader sees only the newest sample.
+//! publisher never waits and the reader sees only the newest sample. A buffered one
+//! ([`Reader::attach_buffered`], [`Reader::oldest`]) sees every sample of a window.
 
 use core::fmt::Debug;
 use core::time::Duration;
@@ -31,6 +32,38 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Reader<T> {
             node,
             last: None,
         })
+    }
+
+    /// A reader of `leaf` whose subscriber buffers up to `buffer` samples (at most
+    /// [`topology::SUBSCRIBER_MAX_BUFFER_SIZE`]): read with [`Reader::oldest`] it sees every
+    /// sample as long as it drains them faster than `buffer` arrive; when it does not, the oldest
+    /// are dropped (the publisher never waits) and the samples' seqs show the gap.
+    pub fn attach_buffered(
+        domain: &Domain,
+        leaf: &str,
+        node_name: &str,
+        buffer: usize,
+    ) -> Result<Reader<T>, AttachError> {
+        let node = domain.node(node_name)?;
+        let subscriber = domain.subscriber_with_buffer::<T>(&node, leaf, buffer)?;
+        Ok(Reader {
+            subscriber,
+            node,
+            last: None,
+        })
+    }
+
+    /// The oldest sample waiting, if any (for a reader made by [`Reader::attach_buffered`]).
+    pub fn oldest(&mut self) -> Result<Option<T>, IoError> {
+        let s = self
+            .subscriber
+            .receive()
+            .map_err(IoError::Receive)?
+            .map(|sample| *sample.payload());
+        if s.is_some() {
+            self.last = s;
+        }
+        Ok(s)
     }
 
     /// The newest sample that arrived since the last call, if any (older ones were overwritten).
