@@ -16,7 +16,7 @@ fn run(constraints: bool) -> (f64, usize, usize) {
     let model = default_manikin(1.75, 75.0).unwrap();
     // GJK for every pair: the probe does not share the stage's capsule routine.
     let probe_config = CollisionConfig {
-        analytic_capsules: false,
+        analytic_pairs: false,
         ..CollisionConfig::default()
     };
     let mut probe = Collision::new(&model, &Scene::empty(), probe_config);

@@ -44,8 +44,10 @@ pub struct CollisionConfig {
     /// Link pairs (by name, either order) that never collide with each other.
     pub ignored_pairs: Vec<(String, String)>,
     /// Capsules and spheres against each other by the exact closest points of their segments
-    /// (issue 19; [`segment_closest_points`]) instead of GJK; false: GJK for every pair, as before.
-    pub analytic_capsules: bool,
+    /// ([`segment_closest_points`]), and against boxes by the closest points of a segment and a
+    /// box ([`segment_box_closest_points`]), instead of GJK (issue 19; GJK/EPA still decide when
+    /// the cores touch); false: GJK for every pair, as before.
+    pub analytic_pairs: bool,
     /// The broad phase's world-aligned boxes after the bounding spheres, and no floor query for a
     /// shape whose box is above the margin (issue 19); false: spheres only, as before.
     pub box_bounds: bool,
@@ -59,7 +61,7 @@ impl Default for CollisionConfig {
             derived_radius: 0.04,
             self_collision: true,
             ignored_pairs: Vec::new(),
-            analytic_capsules: true,
+            analytic_pairs: true,
             box_bounds: true,
         }
     }
@@ -794,55 +796,12 @@ impl Collision {
     fn pair_hit(&mut self, i: usize, j: usize, scene: bool, margin: f64) -> Option<Hit> {
         let a = &self.body[i];
         let b = if scene { &self.scene[j] } else { &self.body[j] };
-        if self.config.analytic_capsules {
-            if let (Some((p1, q1)), Some((p2, q2))) = (a.world_segment(), b.world_segment()) {
-                let (c1, c2) = segment_closest_points(&p1, &q1, &p2, &q2);
-                let d = c2 - c1;
-                let core_dist = d.norm();
-                // Cores that touch have no direction between them: GJK and EPA decide below.
-                if core_dist > 1e-9 {
-                    let dist = core_dist - (a.radius + b.radius);
-                    if dist > margin {
-                        return None;
-                    }
-                    let n = d / core_dist;
-                    return Some(Hit {
-                        p1: c1 + n * a.radius,
-                        p2: c2 - n * b.radius,
-                        n,
-                        dist,
-                    });
-                }
+        if self.config.analytic_pairs {
+            if let Some(h) = analytic_closest(a, b) {
+                return (h.dist <= margin).then_some(h);
             }
         }
-        let (g1, g2) = (a.core.support(), b.core.support());
-        let pos12 = a.world.inv_mul(&b.world);
-        let dir = pos12.translation.try_normalize().unwrap_or(PVec::X);
-        self.simplex
-            .reset(CsoPoint::from_shapes(&pos12, g1, g2, dir));
-        let rr = a.radius + b.radius;
-        let (p1, p2, n1) =
-            match gjk::closest_points(&pos12, g1, g2, margin + rr, true, &mut self.simplex) {
-                GJKResult::ClosestPoints(p1, p2, n1) => (p1, p2, n1),
-                GJKResult::Intersection => {
-                    self.epa.closest_points(&pos12, g1, g2, &self.simplex)?
-                }
-                GJKResult::NoIntersection(_) | GJKResult::Proximity(_) => return None,
-            };
-        let core_dist = (p2 - p1).dot(n1);
-        let n = from_pvec(a.world.rotation * n1);
-        let q1 = from_pvec(a.world.transform_point(p1));
-        let q2 = from_pvec(a.world.transform_point(p2));
-        let dist = core_dist - rr;
-        if !(dist.is_finite() && n.iter().all(|x| x.is_finite())) || dist > margin {
-            return None;
-        }
-        Some(Hit {
-            p1: q1 + n * a.radius,
-            p2: q2 - n * b.radius,
-            n,
-            dist,
-        })
+        gjk_hit(a, b, margin, &mut self.simplex, &mut self.epa)
     }
 
     /// The deepest penetrations (m, >= 0) at `link_poses`: (scene and floor, self). Checks every
@@ -909,7 +868,165 @@ impl Collision {
     }
 }
 
-/// Vertex `v` (0..8) of a box shape, in the world.
+/// The closest points of `a` and `b` by GJK (EPA when the cores overlap), within `margin`.
+fn gjk_hit(
+    a: &Shape,
+    b: &Shape,
+    margin: f64,
+    simplex: &mut VoronoiSimplex,
+    epa: &mut EPA,
+) -> Option<Hit> {
+    let (g1, g2) = (a.core.support(), b.core.support());
+    let pos12 = a.world.inv_mul(&b.world);
+    let dir = pos12.translation.try_normalize().unwrap_or(PVec::X);
+    simplex.reset(CsoPoint::from_shapes(&pos12, g1, g2, dir));
+    let rr = a.radius + b.radius;
+    let (p1, p2, n1) = match gjk::closest_points(&pos12, g1, g2, margin + rr, true, simplex) {
+        GJKResult::ClosestPoints(p1, p2, n1) => (p1, p2, n1),
+        GJKResult::Intersection => epa.closest_points(&pos12, g1, g2, simplex)?,
+        GJKResult::NoIntersection(_) | GJKResult::Proximity(_) => return None,
+    };
+    let core_dist = (p2 - p1).dot(n1);
+    let n = from_pvec(a.world.rotation * n1);
+    let q1 = from_pvec(a.world.transform_point(p1));
+    let q2 = from_pvec(a.world.transform_point(p2));
+    let dist = core_dist - rr;
+    if !(dist.is_finite() && n.iter().all(|x| x.is_finite())) || dist > margin {
+        return None;
+    }
+    Some(Hit {
+        p1: q1 + n * a.radius,
+        p2: q2 - n * b.radius,
+        n,
+        dist,
+    })
+}
+
+/// The closest points of `a` and `b` without GJK when their cores are segments (capsules,
+/// spheres) or a segment and a box, at any distance (the caller applies the margin). `None` when
+/// GJK must decide: other cores, or cores that touch (no direction between
+/// them; EPA gives the penetration).
+fn analytic_closest(a: &Shape, b: &Shape) -> Option<Hit> {
+    // (closest point of a's core, of b's core), world.
+    let (c1, c2) = match (a.world_segment(), b.world_segment()) {
+        (Some((p1, q1)), Some((p2, q2))) => segment_closest_points(&p1, &q1, &p2, &q2),
+        (Some(_), None) | (None, Some(_)) if std::env::var_os("TMP_NOBOX").is_some() => {
+            return None
+        }
+        (Some((p, q)), None) => {
+            let (on_seg, on_box) = segment_box_world(&p, &q, b)?;
+            (on_seg, on_box)
+        }
+        (None, Some((p, q))) => {
+            let (on_seg, on_box) = segment_box_world(&p, &q, a)?;
+            (on_box, on_seg)
+        }
+        (None, None) => return None,
+    };
+    let d = c2 - c1;
+    let core_dist = d.norm();
+    if core_dist <= 1e-9 || !core_dist.is_finite() {
+        return None;
+    }
+    let n = d / core_dist;
+    Some(Hit {
+        p1: c1 + n * a.radius,
+        p2: c2 - n * b.radius,
+        n,
+        dist: core_dist - (a.radius + b.radius),
+    })
+}
+
+/// The closest points (on the segment, on the box) of the world segment `p q` and box shape `b`,
+/// world; `None` if `b` is not a box.
+fn segment_box_world(
+    p: &Vector3<f64>,
+    q: &Vector3<f64>,
+    b: &Shape,
+) -> Option<(Vector3<f64>, Vector3<f64>)> {
+    let Core::Cuboid(c) = &b.core else {
+        return None;
+    };
+    let local = |x: &Vector3<f64>| from_pvec(b.world.inverse_transform_point(to_pvec(x)));
+    let world = |x: &Vector3<f64>| from_pvec(b.world.transform_point(to_pvec(x)));
+    let (s, k) = segment_box_closest_points(&local(p), &local(q), &from_pvec(c.half_extents));
+    Some((world(&s), world(&k)))
+}
+
+/// The closest points `(on the segment, on the box)` of the segment `p q` and the box
+/// `[-h, h]` (its own frame). The squared distance to the box along the segment,
+/// `f(t) = Σ_k max(0, |p_k + t d_k| − h_k)²`, is convex and quadratic between the (at most six)
+/// values of `t` where the segment crosses a face's plane: each piece is minimised in closed form
+/// and the least kept. A segment parallel to a face gives one of its closest pairs.
+pub fn segment_box_closest_points(
+    p: &Vector3<f64>,
+    q: &Vector3<f64>,
+    h: &Vector3<f64>,
+) -> (Vector3<f64>, Vector3<f64>) {
+    let d = q - p;
+    // The pieces' ends: 0, the crossings inside (0, 1), 1, in increasing order.
+    let mut ends = [0.0f64; 8];
+    let mut n = 1;
+    for k in 0..3 {
+        if d[k] != 0.0 {
+            for plane in [-h[k], h[k]] {
+                let t = (plane - p[k]) / d[k];
+                if t > 0.0 && t < 1.0 {
+                    ends[n] = t;
+                    n += 1;
+                }
+            }
+        }
+    }
+    ends[n] = 1.0;
+    n += 1;
+    ends[..n].sort_unstable_by(f64::total_cmp);
+    let excess2 = |t: f64| {
+        let x = p + d * t;
+        (0..3)
+            .map(|k| (x[k].abs() - h[k]).max(0.0).powi(2))
+            .sum::<f64>()
+    };
+    let (mut best_t, mut best) = (0.0, excess2(0.0));
+    for w in ends[..n].windows(2) {
+        let (t0, t1) = (w[0], w[1]);
+        if t1 <= t0 {
+            continue;
+        }
+        // On this piece each axis is below, inside or above the box throughout: the piece is
+        // Σ over the outside axes of (p_k − bound_k + t d_k)², minimised at t = −B / A.
+        let mid = p + d * (0.5 * (t0 + t1));
+        let (mut qa, mut qb) = (0.0, 0.0);
+        for k in 0..3 {
+            let bound = if mid[k] > h[k] {
+                h[k]
+            } else if mid[k] < -h[k] {
+                -h[k]
+            } else {
+                continue;
+            };
+            qa += d[k] * d[k];
+            qb += d[k] * (p[k] - bound);
+        }
+        let t = if qa > 0.0 {
+            (-qb / qa).clamp(t0, t1)
+        } else {
+            t0
+        };
+        let f = excess2(t);
+        if f < best {
+            (best_t, best) = (t, f);
+        }
+    }
+    let on_segment = p + d * best_t;
+    let on_box = Vector3::new(
+        on_segment.x.clamp(-h.x, h.x),
+        on_segment.y.clamp(-h.y, h.y),
+        on_segment.z.clamp(-h.z, h.z),
+    );
+    (on_segment, on_box)
+}
+
 /// The closest points `(c1, c2)` of the segments `p1 q1` and `p2 q2` (either may be a point):
 /// C. Ericson, "Real-Time Collision Detection" (2005), §5.1.9. Parallel segments give one of their
 /// closest pairs.
@@ -951,6 +1068,7 @@ pub fn segment_closest_points(
     (p1 + d1 * s, p2 + d2 * t)
 }
 
+/// Vertex `v` (0..8) of a box shape, in the world.
 fn box_vertex(s: &Shape, v: usize) -> Option<PVec> {
     let Core::Cuboid(c) = &s.core else {
         return None;
@@ -1065,5 +1183,129 @@ mod tests {
                 "case {case}: {d} far below the sampled minimum {best}"
             );
         }
+    }
+
+    /// `segment_box_closest_points` against a dense sampling of the segment: its distance is never
+    /// above the sampled minimum, never below it by more than a sampling step, and its points lie
+    /// on the segment and on the box.
+    #[test]
+    fn segment_box_closest_points_are_the_closest_pair() {
+        let mut seed = 11u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        };
+        let n = 4000;
+        for case in 0..400 {
+            let h = Vector3::new(0.05 + rnd().abs(), 0.05 + rnd().abs(), 0.05 + rnd().abs()) * 0.5;
+            let mut v = || Vector3::new(rnd(), rnd(), rnd()) * 1.5;
+            let (p, mut q) = (v(), v());
+            match case % 4 {
+                0 => q = p,                                     // a sphere's centre
+                1 => q = p + Vector3::new(q.x - p.x, 0.0, 0.0), // along an axis: parallel faces
+                _ => {}
+            }
+            let (on_seg, on_box) = segment_box_closest_points(&p, &q, &h);
+            let box_dist = |x: &Vector3<f64>| {
+                Vector3::new(
+                    (x.x.abs() - h.x).max(0.0),
+                    (x.y.abs() - h.y).max(0.0),
+                    (x.z.abs() - h.z).max(0.0),
+                )
+                .norm()
+            };
+            let e = q - p;
+            let t = if e.norm_squared() > 0.0 {
+                (on_seg - p).dot(&e) / e.norm_squared()
+            } else {
+                0.0
+            };
+            assert!(
+                (-1e-12..=1.0 + 1e-12).contains(&t) && (p + e * t - on_seg).norm() < 1e-12,
+                "case {case}: the point is off the segment"
+            );
+            assert!(
+                (0..3).all(|k| on_box[k].abs() <= h[k]),
+                "case {case}: the point is off the box"
+            );
+            let d = (on_box - on_seg).norm();
+            assert!(
+                (d - box_dist(&on_seg)).abs() < 1e-12,
+                "case {case}: not the box's closest point"
+            );
+            let best = (0..=n)
+                .map(|i| box_dist(&(p + e * (i as f64 / n as f64))))
+                .fold(f64::INFINITY, f64::min);
+            assert!(
+                d <= best + 1e-12,
+                "case {case}: {d} above the sampled minimum {best}"
+            );
+            assert!(
+                d >= best - e.norm() / n as f64,
+                "case {case}: {d} far below the sampled minimum {best}"
+            );
+        }
+    }
+
+    /// Capsules and spheres against boxes, by their segments and by GJK: the same distance and
+    /// normal wherever the cores are apart (GJK's own tolerance, 1e-6 m), at random poses.
+    #[test]
+    fn capsules_against_boxes_agree_with_gjk() {
+        let mut seed = 3u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        };
+        let (mut simplex, mut epa) = (VoronoiSimplex::new(), EPA::new());
+        let mut compared = 0;
+        for case in 0..500 {
+            let mut pose = || {
+                let axis = Vector3::new(rnd(), rnd(), rnd());
+                Isometry3::from_parts(
+                    Vector3::new(rnd(), rnd(), rnd()).scale(0.3).into(),
+                    UnitQuaternion::from_scaled_axis(axis * 2.0),
+                )
+            };
+            let (pa, pb) = (pose(), pose());
+            let h = Vector3::new(0.1 + 0.1 * rnd(), 0.06 + 0.05 * rnd(), 0.12 + 0.1 * rnd());
+            let bx = Shape::new(None, Core::Cuboid(Cuboid::new(to_pvec(&h))), 0.005, pb);
+            let half = if case % 3 == 0 {
+                0.0
+            } else {
+                0.15 * rnd().abs()
+            };
+            let core = if half == 0.0 {
+                Core::Point(Ball::new(0.0))
+            } else {
+                Core::Segment(Segment::new(
+                    PVec::new(0.0, 0.0, -half),
+                    PVec::new(0.0, 0.0, half),
+                ))
+            };
+            let cap = Shape::new(Some(0), core, 0.04, pa);
+            for (a, b) in [(&cap, &bx), (&bx, &cap)] {
+                let Some(fast) = analytic_closest(a, b) else {
+                    continue; // cores touching: GJK/EPA's case
+                };
+                let slow = gjk_hit(a, b, f64::INFINITY, &mut simplex, &mut epa).unwrap();
+                assert!(
+                    (fast.dist - slow.dist).abs() < 1e-6,
+                    "case {case}: distance {} by segments, {} by GJK",
+                    fast.dist,
+                    slow.dist
+                );
+                assert!(
+                    fast.n.dot(&slow.n) > 1.0 - 1e-6,
+                    "case {case}: normals differ"
+                );
+                assert!((fast.p2 - fast.p1 - fast.n * fast.dist).norm() < 1e-9);
+                compared += 1;
+            }
+        }
+        assert!(compared > 600, "{compared} pairs apart");
     }
 }

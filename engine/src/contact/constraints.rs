@@ -281,6 +281,15 @@ pub struct ConstraintStage {
     stage_dv: Vec<f64>,
     /// The rows RKMK stages 1-3 solve: active or nearly active at stage 0.
     stage_rows: Vec<usize>,
+    /// The rows of the LCP being solved, in its order: entry `j` of `y`, `m`, `q`, `z`, `w` (or of
+    /// `zs`, `ws`) belongs to row `solved[j]`.
+    solved: Vec<usize>,
+    /// The warm set's multipliers and slacks ([`Self::solve_warm_set`]), in `solved`'s order.
+    zs: Vec<f64>,
+    ws: Vec<f64>,
+    /// The warm set's answer by row: multiplier and slack of every candidate row.
+    lambda_row: Vec<f64>,
+    w_row: Vec<f64>,
     delta_nu: Vec<f64>,
     report: ConstraintReport,
 }
@@ -328,6 +337,11 @@ impl ConstraintStage {
             lambda0: vec![0.0; capacity],
             stage_dv: vec![0.0; nv],
             stage_rows: Vec::with_capacity(capacity),
+            solved: Vec::with_capacity(capacity),
+            zs: vec![0.0; capacity],
+            ws: vec![0.0; capacity],
+            lambda_row: vec![0.0; capacity],
+            w_row: vec![0.0; capacity],
             delta_nu: vec![0.0; nv],
             report: ConstraintReport::default(),
             config,
@@ -522,7 +536,29 @@ impl ConstraintStage {
             self.report = rep;
             return;
         }
-        let report = self.solve_lcp(solver, nu, m, true);
+        // The warm active set alone when it solves the whole LCP (issue 19), else every row.
+        let mut delta_nu = std::mem::take(&mut self.delta_nu);
+        let warm = if self.warm_set_on() {
+            self.tree(solver)
+                .and_then(|tree| self.solve_warm_set(tree, nu, m, false, &mut delta_nu))
+        } else {
+            None
+        };
+        let corrected = warm.is_some();
+        let report = match warm {
+            Some(report) => {
+                for r in 0..m {
+                    self.z[r] = self.lambda_row[r];
+                    self.w[r] = self.w_row[r];
+                }
+                report
+            }
+            None => {
+                self.solved.clear();
+                self.solved.extend(0..m);
+                self.solve_lcp(solver, nu, m)
+            }
+        };
         rep.status = Some(report.status);
         rep.iterations = report.iterations;
         rep.complementarity = report.complementarity;
@@ -543,15 +579,10 @@ impl ConstraintStage {
             self.set_lambda(r, l);
             self.lambda0[r] = l;
         }
-        // Δν = A Nᵀ λ with the multipliers just applied.
-        let mut delta_nu = std::mem::take(&mut self.delta_nu);
-        self.correction(
-            self.tree(solver),
-            m,
-            true,
-            &self.lambda0[..m],
-            &mut delta_nu,
-        );
+        // Δν = A Nᵀ λ with the multipliers just applied (the warm set computed it already).
+        if !corrected {
+            self.correction(self.tree(solver), m, &self.lambda0[..m], &mut delta_nu);
+        }
         self.delta_nu = delta_nu;
         if usable && self.delta_nu.iter().all(|x| x.is_finite()) {
             for (v, d) in nu.iter_mut().zip(&self.delta_nu) {
@@ -576,14 +607,13 @@ impl ConstraintStage {
         self.report = rep;
     }
 
-    /// `M = N A Nᵀ` and `q = b + N ν_free` for `m` of the rows built at the step's start (all of
-    /// them in order when `all`, else those listed in `stage_rows`) with the current eq. 10 factor,
-    /// and the LCP solved from the warm start in `z`. Entry `j` of `z`, `w`, `q` belongs to the
-    /// `j`-th row solved (and so does `y_j`, or column `j` of `an` with the dense factor).
-    fn solve_lcp(&mut self, solver: &mut Eq10Solver, nu: &[f64], m: usize, all: bool) -> LcpReport {
+    /// `M = N A Nᵀ` and `q = b + N ν_free` for the `m` rows listed in `solved` with the current
+    /// eq. 10 factor, and the LCP solved from the warm start in `z`. Entry `j` of `z`, `w`, `q`
+    /// belongs to row `solved[j]` (and so does `y_j`, or column `j` of `an` with the dense factor).
+    fn solve_lcp(&mut self, solver: &mut Eq10Solver, nu: &[f64], m: usize) -> LcpReport {
         match self.tree(solver) {
-            Some(tree) => self.assemble_sparse(tree, nu, m, all),
-            None => self.assemble_dense(solver, nu, m, all),
+            Some(tree) => self.assemble_sparse(tree, nu, m),
+            None => self.assemble_dense(solver, nu, m),
         }
         self.lcp.solve(
             &self.m[..m * m],
@@ -599,24 +629,117 @@ impl ConstraintStage {
         solver.tree_factor().filter(|_| self.config.sparse_rows)
     }
 
+    /// Whether [`Self::solve_warm_set`] is tried first: the LCP's warm start and its shortcut on
+    /// (with the tree factor, which [`Self::tree`] checks).
+    fn warm_set_on(&self) -> bool {
+        self.config.lcp.warm_start && self.config.lcp.active_set_shortcut
+    }
+
+    /// The LCP on the warm active set alone (issue 19): of the `m` candidate rows (every row at
+    /// stage 0, `stage_rows` at stages 1-3), those `S` whose warm multiplier is positive (the last
+    /// step's at stage 0, stage 0's at stages 1-3) are solved as an LCP of their own, `M_SS`,
+    /// `q_S` from their `y` only; then `Δν = L⁻¹ Σ_S λ_j y_j` into `dv`, and every other candidate
+    /// row's slack `w_r = b_r + n_r (ν_free + Δν)` by one dot product over its support. With
+    /// `λ_r = 0` off `S`, `w_r = q_r + M_rS λ_S` is the whole LCP's slack, so when the small LCP is
+    /// solved and no other slack is below −tolerance this is the whole LCP's solution, found
+    /// without `y_r` or a row of `M` for any row off `S`. Multipliers and slacks by row in
+    /// `lambda_row`, `w_row`. `None` (and `dv` to be recomputed) when it is not the solution: the
+    /// caller solves every row. Allocation-free.
+    fn solve_warm_set(
+        &mut self,
+        tree: &TreeLtl,
+        nu: &[f64],
+        m: usize,
+        stage: bool,
+        dv: &mut [f64],
+    ) -> Option<LcpReport> {
+        let nv = self.nv;
+        let candidate = |s: &Self, i: usize| if stage { s.stage_rows[i] } else { i };
+        let warm = |s: &Self, r: usize| if stage { s.lambda0[r] } else { s.z[r] };
+        self.solved.clear();
+        for i in 0..m {
+            let r = candidate(self, i);
+            let l = warm(self, r);
+            if l > 0.0 && l.is_finite() {
+                self.solved.push(r);
+                self.zs[self.solved.len() - 1] = l;
+            }
+        }
+        let k = self.solved.len();
+        let mut report = LcpReport {
+            status: LcpStatus::Solved,
+            iterations: 0,
+            complementarity: 0.0,
+            min_w: f64::INFINITY,
+            min_z: 0.0,
+            warm_started: k > 0,
+        };
+        if k > 0 {
+            self.assemble_sparse(tree, nu, k);
+            report = self.lcp.solve(
+                &self.m[..k * k],
+                &self.q[..k],
+                &mut self.zs[..k],
+                &mut self.ws[..k],
+                &self.config.lcp,
+            );
+            if report.status != LcpStatus::Solved {
+                return None;
+            }
+        }
+        if k == 0 {
+            dv.fill(0.0);
+        } else {
+            self.correction(Some(tree), k, &self.zs[..k], dv);
+        }
+        if !dv.iter().all(|x| x.is_finite()) {
+            return None;
+        }
+        let tolerance = self.config.lcp.tolerance.abs();
+        for i in 0..m {
+            let r = candidate(self, i);
+            let row = &self.n[r * nv..(r + 1) * nv];
+            let mut w = self.bias[r];
+            for &v in &self.support[r * nv..r * nv + self.support_len[r]] {
+                let v = v as usize;
+                w += row[v] * (nu[v] + dv[v]);
+            }
+            let l = warm(self, r);
+            if !(l > 0.0 && l.is_finite()) {
+                // Off S: λ_r = 0, so its slack must hold (and NaN never does).
+                if w.is_nan() || w < -tolerance {
+                    return None;
+                }
+                report.min_w = report.min_w.min(w);
+            }
+            self.lambda_row[r] = 0.0;
+            self.w_row[r] = w;
+        }
+        for j in 0..k {
+            let r = self.solved[j];
+            self.lambda_row[r] = self.zs[j];
+            self.w_row[r] = self.ws[j];
+        }
+        if k == 0 && m == 0 {
+            report.min_w = 0.0;
+        }
+        Some(report)
+    }
+
     /// The row built at the step's start that is the `j`-th row solved.
     #[inline]
-    fn solved_row(&self, j: usize, all: bool) -> usize {
-        if all {
-            j
-        } else {
-            self.stage_rows[j]
-        }
+    fn solved_row(&self, j: usize) -> usize {
+        self.solved[j]
     }
 
     /// `M` and `q` from the tree factor `H = LᵀL` along each row's chains only: with
     /// `y_j = L⁻ᵀ n_jᵀ` (zero outside row `j`'s support, [`TreeLtl::solve_lt_sparse`]),
     /// `M_jk = n_j H⁻¹ n_kᵀ = y_j · y_k`, summed over the shorter support; `q_j = b_j + n_j ν_free`
     /// over row `j`'s support. No dense vector of `nv` is solved per row.
-    fn assemble_sparse(&mut self, tree: &TreeLtl, nu: &[f64], m: usize, all: bool) {
+    fn assemble_sparse(&mut self, tree: &TreeLtl, nu: &[f64], m: usize) {
         let nv = self.nv;
         for j in 0..m {
-            let r = self.solved_row(j, all);
+            let r = self.solved_row(j);
             let supp = &self.support[r * nv..r * nv + self.support_len[r]];
             let nr = &self.n[r * nv..(r + 1) * nv];
             let y = &mut self.y[j * nv..(j + 1) * nv];
@@ -631,10 +754,10 @@ impl ConstraintStage {
             self.q[j] = qj;
         }
         for j in 0..m {
-            let rj = self.solved_row(j, all);
+            let rj = self.solved_row(j);
             let yj = &self.y[j * nv..(j + 1) * nv];
             for c in j..m {
-                let rc = self.solved_row(c, all);
+                let rc = self.solved_row(c);
                 let yc = &self.y[c * nv..(c + 1) * nv];
                 // Both are zero outside their own supports: the shorter one holds every product.
                 let r = if self.support_len[rc] < self.support_len[rj] {
@@ -655,15 +778,15 @@ impl ConstraintStage {
     /// `M` and `q` with the dense factor: `A Nᵀ` one column at a time (faer's multi-column
     /// triangular solve goes through gemm, whose thread-local scratch is allocated on first use in
     /// a thread), then `M = N (A Nᵀ)` symmetrised.
-    fn assemble_dense(&mut self, solver: &mut Eq10Solver, nu: &[f64], m: usize, all: bool) {
+    fn assemble_dense(&mut self, solver: &mut Eq10Solver, nu: &[f64], m: usize) {
         let nv = self.nv;
         for j in 0..m {
-            let r = self.solved_row(j, all);
+            let r = self.solved_row(j);
             self.an[j * nv..(j + 1) * nv].copy_from_slice(&self.n[r * nv..(r + 1) * nv]);
             solver.solve_factored(&mut self.an[j * nv..(j + 1) * nv]);
         }
         for j in 0..m {
-            let r = self.solved_row(j, all);
+            let r = self.solved_row(j);
             let nr = &self.n[r * nv..(r + 1) * nv];
             for c in j..m {
                 let ac = &self.an[c * nv..(c + 1) * nv];
@@ -682,17 +805,10 @@ impl ConstraintStage {
         }
     }
 
-    /// `Δν = A Nᵀ λ` for the multipliers `lambda` of the `m` rows last solved (`all` as in
-    /// [`Self::solve_lcp`]); a multiplier that is not positive and finite adds nothing. With the
+    /// `Δν = A Nᵀ λ` for the multipliers `lambda` of the `m` rows last solved (`solved`); a
+    /// multiplier that is not positive and finite adds nothing. With the
     /// tree factor, `A Nᵀ λ = L⁻¹ (Σ_j λ_j y_j)`: one dense solve whatever the number of rows.
-    fn correction(
-        &self,
-        tree: Option<&TreeLtl>,
-        m: usize,
-        all: bool,
-        lambda: &[f64],
-        out: &mut [f64],
-    ) {
+    fn correction(&self, tree: Option<&TreeLtl>, m: usize, lambda: &[f64], out: &mut [f64]) {
         let nv = self.nv;
         out.fill(0.0);
         for (j, &l) in lambda.iter().enumerate().take(m) {
@@ -701,7 +817,7 @@ impl ConstraintStage {
             }
             match tree {
                 Some(_) => {
-                    let r = self.solved_row(j, all);
+                    let r = self.solved_row(j);
                     let y = &self.y[j * nv..(j + 1) * nv];
                     for &i in &self.support[r * nv..r * nv + self.support_len[r]] {
                         out[i as usize] += l * y[i as usize];
@@ -738,18 +854,30 @@ impl ConstraintStage {
             // nor do the other stages.
             return;
         }
-        for j in 0..m {
-            self.z[j] = self.lambda0[self.stage_rows[j]];
+        // This stage's Δν = A Nᵀ λ: from the stage-0 active set alone when it solves the stage's
+        // LCP (issue 19), else from the LCP on every row of `stage_rows`.
+        let mut dv = std::mem::take(&mut self.stage_dv);
+        let warm = if self.warm_set_on() {
+            self.tree(solver)
+                .and_then(|tree| self.solve_warm_set(tree, nu, m, true, &mut dv))
+        } else {
+            None
+        };
+        let mut ok = warm.is_some();
+        if !ok {
+            self.solved.clear();
+            self.solved.extend_from_slice(&self.stage_rows);
+            for j in 0..m {
+                self.z[j] = self.lambda0[self.stage_rows[j]];
+            }
+            let report = self.solve_lcp(solver, nu, m);
+            ok = report.status == LcpStatus::Solved;
+            if ok {
+                self.correction(self.tree(solver), m, &self.z[..m], &mut dv);
+                ok = dv.iter().all(|x| x.is_finite());
+            }
         }
-        let report = self.solve_lcp(solver, nu, m, false);
-        let mut ok = report.status == LcpStatus::Solved;
-        if ok {
-            // This stage's Δν = A Nᵀ λ.
-            let mut dv = std::mem::take(&mut self.stage_dv);
-            self.correction(self.tree(solver), m, false, &self.z[..m], &mut dv);
-            self.stage_dv = dv;
-            ok = self.stage_dv.iter().all(|x| x.is_finite());
-        }
+        self.stage_dv = dv;
         if ok {
             for (v, d) in nu.iter_mut().zip(&self.stage_dv) {
                 *v += d;

@@ -38,7 +38,7 @@ impl StagePath {
         let on = self == StagePath::Current;
         cc.sparse_rows = on;
         cc.lcp.active_set_shortcut = on;
-        cc.collision.analytic_capsules = on;
+        cc.collision.analytic_pairs = on;
         cc.collision.box_bounds = on;
     }
 }
