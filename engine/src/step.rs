@@ -452,14 +452,19 @@ impl Controller {
             if constraints.is_some() {
                 ledger_scratch.nu_free.copy_from_slice(&nu[..model.nv]);
             }
+            // Whether the constraint stage changed ν this stage (else ν is ν_free bit for bit, and
+            // the twists, wrenches and the ledger's contact term are eq. 10's own).
+            let mut corrected = false;
             if let Some(cs) = constraints.as_mut() {
                 // Rows built at the step's start; each stage solves them with its own factor and
                 // free velocity (module doc of `constraints`, "Integration").
-                if stage == 0 {
-                    cs.solve(model, kin, solver, qs, nu, config.dt);
+                corrected = if stage == 0 {
+                    cs.solve(model, kin, solver, qs, nu, config.dt)
                 } else {
-                    cs.solve_stage(solver, nu);
-                }
+                    cs.solve_stage(solver, nu)
+                };
+            }
+            if corrected {
                 // The ports see the constrained motion: twist and wrench from the corrected ν.
                 for ((cp, tg), st) in points
                     .iter()
@@ -488,7 +493,7 @@ impl Controller {
                     targets,
                     states: &stage_states[stage],
                     nu,
-                    constrained: constraints.is_some(),
+                    constrained: corrected,
                     internal,
                     joint_damping: &solver.joint_damping,
                     gravity: solver.gravity,

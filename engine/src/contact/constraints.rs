@@ -380,7 +380,8 @@ impl ConstraintStage {
 
     /// The constraint solve at the configuration `q` (whose forward kinematics `kin` holds), for the
     /// free velocity `nu` of eq. 10 (`solver` holds its factor). Writes `ν = ν_free + A Nᵀ λ` into `nu`
-    /// and keeps `A Nᵀ λ` for the other stages. Allocation-free.
+    /// and keeps `A Nᵀ λ` for the other stages. Returns whether `nu` changed (some multiplier is
+    /// positive); when it did not, `nu` is `ν_free` bit for bit. Allocation-free.
     pub fn solve(
         &mut self,
         model: &Model,
@@ -389,7 +390,7 @@ impl ConstraintStage {
         q: &[f64],
         nu: &mut [f64],
         dt: f64,
-    ) {
+    ) -> bool {
         self.collision.generate(&kin.link_poses);
         let nv = self.nv;
         self.kinds.clear();
@@ -534,7 +535,7 @@ impl ConstraintStage {
         if m == 0 {
             self.limit_lambda.fill(0.0);
             self.report = rep;
-            return;
+            return false;
         }
         // The warm active set alone when it solves the whole LCP (issue 19), else every row.
         let mut delta_nu = std::mem::take(&mut self.delta_nu);
@@ -584,9 +585,12 @@ impl ConstraintStage {
             self.correction(self.tree(solver), m, &self.lambda0[..m], &mut delta_nu);
         }
         self.delta_nu = delta_nu;
+        let changed = usable && rep.active_rows > 0;
         if usable && self.delta_nu.iter().all(|x| x.is_finite()) {
-            for (v, d) in nu.iter_mut().zip(&self.delta_nu) {
-                *v += d;
+            if changed {
+                for (v, d) in nu.iter_mut().zip(&self.delta_nu) {
+                    *v += d;
+                }
             }
         } else {
             self.delta_nu.fill(0.0);
@@ -598,6 +602,7 @@ impl ConstraintStage {
             rep.fallback = true;
             rep.fallbacks += 1;
         }
+        let changed = changed && !rep.fallback;
         // The rows stages 1-3 solve again (`solve_stage`).
         for r in 0..m {
             if self.lambda0[r] > 0.0 || self.w[r] < STAGE_ROW_SLACK {
@@ -605,6 +610,7 @@ impl ConstraintStage {
             }
         }
         self.report = rep;
+        changed
     }
 
     /// `M = N A Nᵀ` and `q = b + N ν_free` for the `m` rows listed in `solved` with the current
@@ -841,18 +847,19 @@ impl ConstraintStage {
     /// [`STAGE_ROW_SLACK`]), this stage's eq. 10 factor (in `solver`) and free velocity `nu`, warm
     /// started from the stage-0 multipliers. Writes `ν = ν_free + A Nᵀ λ` into `nu`. When the stage's
     /// LCP is not solved (or its correction is not finite), the stage-0 correction is added instead
-    /// and [`ConstraintReport::stage_fallbacks`] counts it. Allocation-free.
+    /// and [`ConstraintReport::stage_fallbacks`] counts it. Returns whether `nu` changed (false
+    /// when there is nothing to solve again: `nu` is then `ν_free` bit for bit). Allocation-free.
     ///
     /// Why only those rows: a row inactive at stage 0 carries no force, so it does no work at any
     /// stage, and its slack keeps it satisfied to first order in Δt over the step (the former
     /// scheme's accuracy for every row). Solving the few active rows instead of every row within
     /// the gap margin keeps stages 1-3 cheap.
-    pub fn solve_stage(&mut self, solver: &mut Eq10Solver, nu: &mut [f64]) {
+    pub fn solve_stage(&mut self, solver: &mut Eq10Solver, nu: &mut [f64]) -> bool {
         let m = self.stage_rows.len();
         if m == 0 || self.report.fallback {
             // No active rows (stage 0's correction is then 0), or stage 0 applied no correction:
             // nor do the other stages.
-            return;
+            return false;
         }
         // This stage's Δν = A Nᵀ λ: from the stage-0 active set alone when it solves the stage's
         // LCP (issue 19), else from the LCP on every row of `stage_rows`.
@@ -888,6 +895,7 @@ impl ConstraintStage {
             }
             self.report.stage_fallbacks += 1;
         }
+        true
     }
 
     fn set_lambda(&mut self, r: usize, l: f64) {
