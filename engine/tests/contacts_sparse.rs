@@ -127,3 +127,60 @@ fn sparse_rows_and_the_active_set_shortcut_follow_the_dense_lemke_path() {
         fast.no_pivot
     );
 }
+
+/// With the stage on and nothing within its margin (the manikin 0.5 m above the floor, a 1 cm
+/// margin, no limit rows; the bench's "nothing near" case), the step is the free step bit for bit:
+/// link poses and the ledger.
+#[test]
+fn with_nothing_near_the_stage_on_is_the_free_step_bit_for_bit() {
+    let make = |stage: bool| {
+        let model = default_manikin(1.75, 75.0).unwrap();
+        let mut config = StepConfig::default_for(&model);
+        config.control_points.truncate(5);
+        let mut q0 = standing_configuration(&model, 1.75);
+        q0[2] += 0.5;
+        config.q0 = Some(q0);
+        if stage {
+            let mut cc = ConstraintConfig::default_workshop();
+            cc.joint_limits = false;
+            cc.collision.margin = 0.01;
+            config.constraints = Some(cc);
+        }
+        Controller::new(model, config).unwrap()
+    };
+    let (mut on, mut off) = (make(true), make(false));
+    let np = on.point_names().len();
+    let start: Vec<Isometry3<f64>> = (0..np).map(|i| on.point_pose(i)).collect();
+    let mut targets: Vec<Target> = start.iter().map(|p| Target::hold(*p)).collect();
+    for k in 0..1500 {
+        let t = k as f64 * 1e-3;
+        for (i, tg) in targets.iter_mut().enumerate() {
+            let d = 0.02 * (t * (1.0 + i as f64)).sin();
+            tg.pose = Isometry3::from_parts(
+                Translation3::from(start[i].translation.vector + Vector3::new(0.0, 0.0, d)),
+                start[i].rotation,
+            );
+        }
+        let a = on.step(&targets).clone();
+        let b = off.step(&targets).clone();
+        assert_eq!(a.constraints.rows, 0, "step {k}: something came near");
+        assert_eq!(a.constraints.contacts, 0, "step {k}");
+        for (l, (pa, pb)) in a.link_poses.iter().zip(&b.link_poses).enumerate() {
+            let (x, y) = (pa.to_homogeneous(), pb.to_homogeneous());
+            assert!(
+                x.iter()
+                    .zip(y.iter())
+                    .all(|(u, v)| u.to_bits() == v.to_bits()),
+                "step {k}, link {l}: {pa:?} vs {pb:?}"
+            );
+        }
+        let bits = |l: &engine::ledger::EnergyLedger| {
+            [l.supplied, l.stored, l.dissipated, l.injected, l.residual].map(|e| e.total.to_bits())
+        };
+        assert_eq!(
+            bits(&a.ledger),
+            bits(&b.ledger),
+            "step {k}: the ledgers differ"
+        );
+    }
+}
