@@ -1129,17 +1129,21 @@ fn vertex_box(a: &Shape, v: usize, b: &Shape, margin: f64) -> Option<Hit> {
 mod tests {
     use super::*;
 
-    /// `segment_closest_points` against a dense sampling of both segments: its distance is never
-    /// above the sampled minimum, never below any sampled pair, and its points lie on the segments.
-    #[test]
-    fn segment_closest_points_are_the_closest_pair() {
-        let mut seed = 7u64;
-        let mut rnd = || {
+    /// Uniform numbers in [-1, 1) from a linear congruential generator seeded with `seed`.
+    fn uniform(mut seed: u64) -> impl FnMut() -> f64 {
+        move || {
             seed = seed
                 .wrapping_mul(6364136223846793005)
                 .wrapping_add(1442695040888963407);
             ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-        };
+        }
+    }
+
+    /// `segment_closest_points` against a dense sampling of both segments: its distance is never
+    /// above the sampled minimum, never below any sampled pair, and its points lie on the segments.
+    #[test]
+    fn segment_closest_points_are_the_closest_pair() {
+        let mut rnd = uniform(7);
         let n = 100;
         for case in 0..300 {
             let mut v = || Vector3::new(rnd(), rnd(), rnd());
@@ -1190,13 +1194,7 @@ mod tests {
     /// on the segment and on the box.
     #[test]
     fn segment_box_closest_points_are_the_closest_pair() {
-        let mut seed = 11u64;
-        let mut rnd = || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-        };
+        let mut rnd = uniform(11);
         let n = 4000;
         for case in 0..400 {
             let h = Vector3::new(0.05 + rnd().abs(), 0.05 + rnd().abs(), 0.05 + rnd().abs()) * 0.5;
@@ -1253,13 +1251,7 @@ mod tests {
     /// normal wherever the cores are apart (GJK's own tolerance, 1e-6 m), at random poses.
     #[test]
     fn capsules_against_boxes_agree_with_gjk() {
-        let mut seed = 3u64;
-        let mut rnd = || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-        };
+        let mut rnd = uniform(3);
         let (mut simplex, mut epa) = (VoronoiSimplex::new(), EPA::new());
         let mut compared = 0;
         for case in 0..500 {

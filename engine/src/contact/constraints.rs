@@ -539,12 +539,7 @@ impl ConstraintStage {
         }
         // The warm active set alone when it solves the whole LCP (issue 19), else every row.
         let mut delta_nu = std::mem::take(&mut self.delta_nu);
-        let warm = if self.warm_set_on() {
-            self.tree(solver)
-                .and_then(|tree| self.solve_warm_set(tree, nu, m, false, &mut delta_nu))
-        } else {
-            None
-        };
+        let warm = self.solve_warm_set(solver, nu, m, false, &mut delta_nu);
         let corrected = warm.is_some();
         let report = match warm {
             Some(report) => {
@@ -635,12 +630,6 @@ impl ConstraintStage {
         solver.tree_factor().filter(|_| self.config.sparse_rows)
     }
 
-    /// Whether [`Self::solve_warm_set`] is tried first: the LCP's warm start and its shortcut on
-    /// (with the tree factor, which [`Self::tree`] checks).
-    fn warm_set_on(&self) -> bool {
-        self.config.lcp.warm_start && self.config.lcp.active_set_shortcut
-    }
-
     /// The LCP on the warm active set alone (issue 19): of the `m` candidate rows (every row at
     /// stage 0, `stage_rows` at stages 1-3), those `S` whose warm multiplier is positive (the last
     /// step's at stage 0, stage 0's at stages 1-3) are solved as an LCP of their own, `M_SS`,
@@ -650,15 +639,20 @@ impl ConstraintStage {
     /// solved and no other slack is below −tolerance this is the whole LCP's solution, found
     /// without `y_r` or a row of `M` for any row off `S`. Multipliers and slacks by row in
     /// `lambda_row`, `w_row`. `None` (and `dv` to be recomputed) when it is not the solution: the
-    /// caller solves every row. Allocation-free.
+    /// caller solves every row; also when the LCP's warm start or its shortcut is off, or eq. 10
+    /// has no tree factor. Allocation-free.
     fn solve_warm_set(
         &mut self,
-        tree: &TreeLtl,
+        solver: &Eq10Solver,
         nu: &[f64],
         m: usize,
         stage: bool,
         dv: &mut [f64],
     ) -> Option<LcpReport> {
+        if !(self.config.lcp.warm_start && self.config.lcp.active_set_shortcut) {
+            return None;
+        }
+        let tree = self.tree(solver)?;
         let nv = self.nv;
         let candidate = |s: &Self, i: usize| if stage { s.stage_rows[i] } else { i };
         let warm = |s: &Self, r: usize| if stage { s.lambda0[r] } else { s.z[r] };
@@ -864,12 +858,7 @@ impl ConstraintStage {
         // This stage's Δν = A Nᵀ λ: from the stage-0 active set alone when it solves the stage's
         // LCP (issue 19), else from the LCP on every row of `stage_rows`.
         let mut dv = std::mem::take(&mut self.stage_dv);
-        let warm = if self.warm_set_on() {
-            self.tree(solver)
-                .and_then(|tree| self.solve_warm_set(tree, nu, m, true, &mut dv))
-        } else {
-            None
-        };
+        let warm = self.solve_warm_set(solver, nu, m, true, &mut dv);
         let mut ok = warm.is_some();
         if !ok {
             self.solved.clear();
