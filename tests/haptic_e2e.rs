@@ -543,7 +543,12 @@ fn device_sim_pushes_the_hand_onto_the_table_the_felt_force_balances_and_the_por
         "operator's arm {arm:.2} N against felt {:.2} N",
         late.z
     );
-    assert_eq!(summary["port"]["zero_force_fault_commands"], 0);
+    // Stale-flagged commands only if a process stalled (they are what a 20 ms stall causes).
+    support::assert_zero_force_faults_only_stale(
+        &summary,
+        &serve_summary,
+        engine::haptic::GuardConfig::default().stale_ns,
+    );
     assert_eq!(serve_summary["nonfinite_outputs"], 0);
     // The service reports the calibration it used (normalised: equal to rounding).
     let used =

@@ -109,7 +109,12 @@ fn a_4khz_device_gets_one_command_per_state_and_the_manikin_lives_in_real_time()
         "the manikin lived {sim_s} s (+{lost_s} s lost) in {device_s} s of the device's time"
     );
     assert_eq!(s["nonfinite_outputs"], 0);
-    assert_eq!(d["port"]["zero_force_fault_commands"], 0);
+    // Stale-flagged commands only if a process stalled (they are what a 20 ms stall causes).
+    support::assert_zero_force_faults_only_stale(
+        &d,
+        &s,
+        engine::haptic::GuardConfig::default().stale_ns,
+    );
 }
 
 #[test]

@@ -190,7 +190,14 @@ struct Felt {
     max_alpha: f64,
     saturated: u64,
     rate_limited: u64,
+    /// Commands zeroed by the service's guard, whatever the fault (stale included).
     faults: u64,
+    /// ... of which flagged [`command_flags::DEVICE_STALE`]: the state was too old on arrival or
+    /// none came for too long, which a stall of either process (tens of ms) legitimately causes.
+    stale: u64,
+    /// ... of which flagged with another fault (teleport, second publisher, non-finite or
+    /// implausible state): none of them follows from a slow moment.
+    other_faults: u64,
     last_seq: u64,
 }
 
@@ -211,12 +218,13 @@ impl Felt {
         self.passivity_commands += count(command_flags::PASSIVITY_ACTIVE);
         self.saturated += count(command_flags::SATURATED);
         self.rate_limited += count(command_flags::RATE_LIMITED);
-        self.faults += count(
-            command_flags::DEVICE_STALE
-                | command_flags::DEVICE_TELEPORT
-                | command_flags::SECOND_PUBLISHER
-                | command_flags::DEVICE_NONFINITE,
-        );
+        let other = command_flags::DEVICE_TELEPORT
+            | command_flags::SECOND_PUBLISHER
+            | command_flags::DEVICE_NONFINITE
+            | command_flags::DEVICE_IMPLAUSIBLE;
+        self.faults += count(command_flags::DEVICE_STALE | other);
+        self.stale += count(command_flags::DEVICE_STALE);
+        self.other_faults += count(other);
     }
 }
 
@@ -519,6 +527,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "saturated_commands": felt.saturated,
             "rate_limited_commands": felt.rate_limited,
             "zero_force_fault_commands": felt.faults,
+            "stale_commands": felt.stale,
+            "non_stale_fault_commands": felt.other_faults,
         },
     });
     drop(link);

@@ -390,3 +390,59 @@ pub fn run_to_end(args: &[String], limit: Duration) -> ExitStatus {
         std::thread::sleep(Duration::from_millis(100));
     }
 }
+
+/// The zero-force faults device-sim's summary (`device`) reports, against `serve`'s summary:
+/// none but stale ones, and stale ones only if a process was slow enough to cause them. A state
+/// is stale when it is older than the guard's bound (`stale_ns`, serve's default unless given) at
+/// the service's tick, or from after it by as much; with one state per device period, that needs
+/// a gap of at least half the bound between two of device-sim's period starts (its
+/// `max_period_interval_ns`), or a tick of the service that long (its `step_time_us` or
+/// `lateness_us`): a 20 ms stall of either process on a loaded machine does it, legitimately. The
+/// service must also have counted them (`device_stale`). Returns the stale commands' count.
+pub fn assert_zero_force_faults_only_stale(
+    device: &serde_json::Value,
+    serve: &serde_json::Value,
+    stale_ns: u64,
+) -> u64 {
+    let port = &device["port"];
+    let stale = port["stale_commands"].as_u64().unwrap();
+    let stalls_ns = [
+        device["max_period_interval_ns"].as_f64().unwrap(),
+        serve["step_time_us"]["max"].as_f64().unwrap() * 1e3,
+        serve["lateness_us"]["max"].as_f64().unwrap() * 1e3,
+    ];
+    let longest_ns = stalls_ns.iter().copied().fold(0.0, f64::max);
+    eprintln!(
+        "zero-force commands: {} ({stale} stale, {} other faults); longest stall: device-sim's \
+         period interval {:.1} ms, serve's tick {:.1} ms, serve's lateness {:.1} ms; serve \
+         counted {} stale",
+        port["zero_force_fault_commands"],
+        port["non_stale_fault_commands"],
+        stalls_ns[0] * 1e-6,
+        stalls_ns[1] * 1e-6,
+        stalls_ns[2] * 1e-6,
+        serve["haptic"]["device_stale"]
+    );
+    assert_eq!(
+        port["non_stale_fault_commands"], 0,
+        "commands zeroed for a fault other than staleness"
+    );
+    assert_eq!(
+        port["zero_force_fault_commands"].as_u64().unwrap(),
+        stale,
+        "the zero-force commands are not the stale and the other ones"
+    );
+    if stale > 0 {
+        assert!(
+            serve["haptic"]["device_stale"].as_u64().unwrap() > 0,
+            "device-sim got {stale} stale-flagged commands, the service counted none"
+        );
+        assert!(
+            longest_ns >= stale_ns as f64 / 2.0,
+            "{stale} stale commands, but neither process was stalled for {} ms (longest {:.1} ms)",
+            stale_ns as f64 * 0.5e-6,
+            longest_ns * 1e-6
+        );
+    }
+    stale
+}
