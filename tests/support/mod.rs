@@ -396,9 +396,11 @@ pub fn run_to_end(args: &[String], limit: Duration) -> ExitStatus {
 /// is stale when it is older than the guard's bound (`stale_ns`, serve's default unless given) at
 /// the service's tick, or from after it by as much; with one state per device period, that needs
 /// a gap of at least half the bound between two of device-sim's period starts (its
-/// `max_period_interval_ns`), or a tick of the service that long (its `step_time_us` or
-/// `lateness_us`): a 20 ms stall of either process on a loaded machine does it, legitimately. The
-/// service must also have counted them (`device_stale`). Returns the stale commands' count.
+/// `max_period_interval_ns`), or the service stalled that long between waking for a tick and
+/// publishing its command (`clock_summary.command_latency_us.max`: a stall before the tick wakes
+/// makes nothing stale, it takes the newest state): a 20 ms stall of either process on a loaded
+/// machine does it, legitimately. The service must also have counted them (`device_stale`).
+/// Returns the stale commands' count.
 pub fn assert_zero_force_faults_only_stale(
     device: &serde_json::Value,
     serve: &serde_json::Value,
@@ -408,19 +410,19 @@ pub fn assert_zero_force_faults_only_stale(
     let stale = port["stale_commands"].as_u64().unwrap();
     let stalls_ns = [
         device["max_period_interval_ns"].as_f64().unwrap(),
-        serve["step_time_us"]["max"].as_f64().unwrap() * 1e3,
-        serve["lateness_us"]["max"].as_f64().unwrap() * 1e3,
+        serve["clock_summary"]["command_latency_us"]["max"]
+            .as_f64()
+            .unwrap()
+            * 1e3,
     ];
     let longest_ns = stalls_ns.iter().copied().fold(0.0, f64::max);
     eprintln!(
         "zero-force commands: {} ({stale} stale, {} other faults); longest stall: device-sim's \
-         period interval {:.1} ms, serve's tick {:.1} ms, serve's lateness {:.1} ms; serve \
-         counted {} stale",
+         period interval {:.1} ms, serve's wake to command {:.1} ms; serve counted {} stale",
         port["zero_force_fault_commands"],
         port["non_stale_fault_commands"],
         stalls_ns[0] * 1e-6,
         stalls_ns[1] * 1e-6,
-        stalls_ns[2] * 1e-6,
         serve["haptic"]["device_stale"]
     );
     assert_eq!(
