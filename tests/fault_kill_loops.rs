@@ -2,13 +2,16 @@
 //! looping `mocap` clip, a `watch` and a `view`, and 20 rounds of SIGKILL at random moments of one
 //! of them (the service every fourth round), each victim restarted.
 //!
-//! Checked all along by this test, reading every DeviceState and WrenchCommand it can:
+//! Checked all along by this test, reading every DeviceState and WrenchCommand (buffered readers:
+//! a descheduled checker catches up on the samples' own seqs and timestamps, and a lost one
+//! fails the test):
 //! - every command is finite and within the device's limits;
 //! - the driver's watchdog: a state whose command is 3 periods old or older renders zero force;
 //! - after each kill of the service, the running driver and bridge are taken by the restarted
 //!   service without being restarted themselves (a command of the new service's session reaches
 //!   the driver, which renders it; the new service reports the mocap connected), and the force
-//!   ramps in: at most 5 N during the first 100 ms of the new session's commands.
+//!   ramps in: its first command (seq 1, which the checker must have read) is at most 0.5 N and
+//!   none of its commands in the 100 ms after it (their own timestamps) exceeds 10 N.
 //!
 //! At the end, once the last process of the domain has stopped, nothing of it is left in
 //! /dev/shm or /tmp/iceoryx2, iceoryx2's per-domain management segment included.
@@ -22,7 +25,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use client::Reader;
-use shm_types::{device_flags, DeviceState, Diagnostics, WrenchCommand};
+use shm_types::{device_flags, topology, DeviceState, Diagnostics, WrenchCommand};
 use support::{command_wrong, diagnostics_until, serial, wait_for, Instance, BOUND};
 
 const ROUNDS: usize = 20;
@@ -42,8 +45,12 @@ struct Checked {
     wrong: u64,
     first_wrong: Option<String>,
     /// (service session, first command's timestamp, largest |f| within the engage window, |f|
-    /// of its first command).
-    sessions: Vec<(u64, u64, f64, f64)>,
+    /// of its first command, seq of its first command read, seq of its last command read).
+    sessions: Vec<(u64, u64, f64, f64, u64, u64)>,
+    /// Commands and states of a session missing between two read (the reader's buffer
+    /// overflowed: the checker was descheduled for over a second).
+    command_gaps: u64,
+    state_gaps: u64,
     /// The newest device state seen.
     last_state: Option<DeviceState>,
 }
@@ -58,49 +65,83 @@ fn checker(
     seen: Arc<Mutex<Checked>>,
 ) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
-        let mut commands = Reader::<WrenchCommand>::wrench_command(&domain).unwrap();
-        let mut states = Reader::<DeviceState>::device_state(&domain).unwrap();
+        let mut commands = Reader::<WrenchCommand>::attach_buffered(
+            &domain,
+            topology::WRENCH_COMMAND,
+            "kill-loops-command-checker",
+            topology::RECORDER_BUFFER_SIZE,
+        )
+        .unwrap();
+        let mut states = Reader::<DeviceState>::attach_buffered(
+            &domain,
+            topology::DEVICE_STATE,
+            "kill-loops-state-checker",
+            topology::RECORDER_BUFFER_SIZE,
+        )
+        .unwrap();
         let (mut last_c, mut last_s) = ((0u64, 0u64), (0u64, 0u64));
-        while !stop.load(Ordering::Relaxed) {
-            if let Some(c) = commands.latest().unwrap() {
-                if (c.session, c.seq) != last_c {
-                    last_c = (c.session, c.seq);
-                    let mut s = seen.lock().unwrap();
-                    s.commands += 1;
-                    let f = norm3(&c.wrench[..3]);
-                    if let Some(w) = command_wrong(&c) {
-                        s.wrong += 1;
-                        s.first_wrong.get_or_insert(w);
-                    }
-                    match s.sessions.last_mut() {
-                        Some(l) if l.0 == c.session => {
-                            if c.timestamp_ns < l.1 + ENGAGE_WINDOW_NS {
-                                l.2 = l.2.max(f);
-                            }
+        // Drains both readers on each pass (every sample, oldest first), until `stop` and then
+        // once more.
+        let mut stopping = false;
+        loop {
+            let mut any = true;
+            while any {
+                any = false;
+                if let Some(c) = commands.oldest().unwrap() {
+                    any = true;
+                    if (c.session, c.seq) != last_c {
+                        if c.session == last_c.0 && c.seq > last_c.1 + 1 {
+                            seen.lock().unwrap().command_gaps += c.seq - last_c.1 - 1;
                         }
-                        _ => s.sessions.push((c.session, c.timestamp_ns, f, f)),
+                        last_c = (c.session, c.seq);
+                        let mut s = seen.lock().unwrap();
+                        s.commands += 1;
+                        let f = norm3(&c.wrench[..3]);
+                        if let Some(w) = command_wrong(&c) {
+                            s.wrong += 1;
+                            s.first_wrong.get_or_insert(w);
+                        }
+                        match s.sessions.last_mut() {
+                            Some(l) if l.0 == c.session => {
+                                if c.timestamp_ns < l.1 + ENGAGE_WINDOW_NS {
+                                    l.2 = l.2.max(f);
+                                }
+                                l.5 = c.seq;
+                            }
+                            _ => s
+                                .sessions
+                                .push((c.session, c.timestamp_ns, f, f, c.seq, c.seq)),
+                        }
                     }
                 }
-            }
-            if let Some(st) = states.latest().unwrap() {
-                if (st.session, st.seq) != last_s {
-                    last_s = (st.session, st.seq);
-                    let mut s = seen.lock().unwrap();
-                    s.states += 1;
-                    s.last_state = Some(st);
-                    // The watchdog: a command 3 periods old or older is never rendered.
-                    let stale =
-                        st.command_age_ns != u64::MAX && st.command_age_ns >= 3 * st.period_ns;
-                    let rendered = st.applied_wrench.iter().any(|x| *x != 0.0);
-                    if stale && rendered {
-                        s.wrong += 1;
-                        s.first_wrong.get_or_insert(format!(
+                if let Some(st) = states.oldest().unwrap() {
+                    any = true;
+                    if (st.session, st.seq) != last_s {
+                        if st.session == last_s.0 && st.seq > last_s.1 + 1 {
+                            seen.lock().unwrap().state_gaps += st.seq - last_s.1 - 1;
+                        }
+                        last_s = (st.session, st.seq);
+                        let mut s = seen.lock().unwrap();
+                        s.states += 1;
+                        s.last_state = Some(st);
+                        // The watchdog: a command 3 periods old or older is never rendered.
+                        let stale =
+                            st.command_age_ns != u64::MAX && st.command_age_ns >= 3 * st.period_ns;
+                        let rendered = st.applied_wrench.iter().any(|x| *x != 0.0);
+                        if stale && rendered {
+                            s.wrong += 1;
+                            s.first_wrong.get_or_insert(format!(
                             "state {} renders {:?} with a command {} ns old (period {} ns, flags {:#x})",
                             st.seq, st.applied_wrench, st.command_age_ns, st.period_ns, st.flags
                         ));
+                        }
                     }
                 }
             }
+            if stopping {
+                return;
+            }
+            stopping = stop.load(Ordering::Relaxed);
             std::thread::sleep(Duration::from_micros(100));
         }
     })
@@ -215,6 +256,20 @@ fn twenty_rounds_of_sigkill_leave_no_wrong_command_and_nothing_behind() {
         seen.sessions.len()
     );
     assert_eq!(seen.wrong, 0, "first wrong output: {:?}", seen.first_wrong);
+    // Every command and state of a session was read (none lost to a descheduled checker), and
+    // each restarted service's from its first on: the engage checks below saw all of its window.
+    assert_eq!(
+        (seen.command_gaps, seen.state_gaps),
+        (0, 0),
+        "commands and states missed by the checker"
+    );
+    for s in seen.sessions.iter().skip(1) {
+        assert_eq!(
+            s.4, 1,
+            "the first command read of service session {:#x} is its seq {}, not its first",
+            s.0, s.4
+        );
+    }
     assert_eq!(
         seen.sessions.len(),
         service_kills + 1,
