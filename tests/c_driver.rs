@@ -36,6 +36,8 @@ const WATCHDOG: u32 = 3;
 /// The force of the last command before the kill must be at least this, N (so that the zeroing
 /// is seen: the driver pushes 2 cm into the held arm, which takes several N).
 const MIN_FORCE_BEFORE_KILL_N: f64 = 0.5;
+/// serve's `--device-stale-ms`: a minute (see the test).
+const DEVICE_STALE_MS: &str = "60000";
 
 /// Where cargo put `libmanikin_capi.{a,so}`: the directory of this test's executable.
 fn lib_dir() -> PathBuf {
@@ -195,7 +197,12 @@ fn a_c_driver_is_answered_falls_to_zero_force_when_serve_dies_and_a_second_is_re
     );
 
     let inst = Instance::new("cdriver", Duration::from_secs(120));
-    let serve = inst.spawn("serve", &["serve"]);
+    // Staleness is not what this test is about: with the default 20 ms, a stall of the driver or
+    // of the service shortly before the kill refuses a state, zeroes the force and re-engages
+    // through the 0.5 s ramp, and the last command before the kill pushes less than
+    // MIN_FORCE_BEFORE_KILL_N. A minute of staleness leaves the watchdog (the driver's own
+    // clock) as the only thing that zeroes the force here.
+    let serve = inst.spawn("serve", &["serve", "--device-stale-ms", DEVICE_STALE_MS]);
     let mut diag = Reader::<Diagnostics>::diagnostics(&inst.domain()).unwrap();
     diagnostics_until(&mut diag, "the service running", BOUND, |_| true);
     inst.spawn("mocap", &["mocap"]);
