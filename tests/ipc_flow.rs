@@ -42,8 +42,8 @@ fn measurement() -> Measurement {
 const ROUND_TRIP_STATES: u64 = 300;
 /// How old (ms) a device state may be when the service reads it. The default (20 ms) refuses a
 /// state read after a stall of this test or of the service between publishing and reading, which
-/// a shared VM has now and then, and such a state is never answered: the round trip allows a
-/// minute, so that every state must be answered.
+/// a shared VM has now and then, and such a state is never answered (nor used): the round trip
+/// and the malformed-samples test allow a minute, so that every state must be answered or used.
 const DEVICE_STALE_MS: &str = "60000";
 
 fn round_trip(clock: &str) {
@@ -293,7 +293,10 @@ fn processes_start_in_any_order() {
 fn malformed_samples_are_rejected_counted_and_the_last_valid_input_is_used() {
     let _g = serial();
     let inst = Instance::new("malformed", Duration::from_secs(90));
-    let serve = inst.spawn("serve", &["serve"]);
+    // Single valid states, published once, must be used: staleness is not what this test is
+    // about, and the default (20 ms) would refuse one read after a stall of this test or of the
+    // service between stamping and reading it (as in the round trip).
+    let serve = inst.spawn("serve", &["serve", "--device-stale-ms", DEVICE_STALE_MS]);
     let domain = inst.domain();
     let mut diag = Reader::<Diagnostics>::diagnostics(&domain).unwrap();
     diagnostics_until(&mut diag, "the service's first Diagnostics", START, |_| {
