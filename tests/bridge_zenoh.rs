@@ -115,6 +115,8 @@ fn errors_over_the_window(
     mut done: impl FnMut() -> bool,
 ) -> BTreeMap<u32, (f64, usize)> {
     let mut sums: BTreeMap<u32, (f64, usize)> = BTreeMap::new();
+    // Per point, the steps flagged HELD (printed; see the test's report).
+    let mut held: BTreeMap<u32, usize> = BTreeMap::new();
     let mut used = std::collections::BTreeSet::new();
     let mut prev_seq: Option<u64> = None;
     let end = Instant::now() + BOUND;
@@ -145,6 +147,9 @@ fn errors_over_the_window(
             used.insert(a.mocap_seq);
             for p in &a.points[..a.point_count as usize] {
                 if p.flags & point_flags::ACTIVE != 0 {
+                    if p.flags & point_flags::HELD != 0 {
+                        *held.entry(p.point).or_default() += 1;
+                    }
                     let e = sums.entry(p.point).or_default();
                     e.0 += p.error_m * p.error_m;
                     e.1 += 1;
@@ -153,7 +158,7 @@ fn errors_over_the_window(
         }
     }
     eprintln!(
-        "the steps used {} of the window's {} frames",
+        "the steps used {} of the window's {} frames; steps flagged HELD per point: {held:?}",
         used.len(),
         TO_SEQ - FROM_SEQ + 1
     );
@@ -244,7 +249,11 @@ fn a_clip_in_a_drives_b_as_a_local_bridge_and_b_reaches_a_decimated() {
     // A's AvatarState is B's, decimated: one sample per 1/AVATAR_HZ of its own timestamps.
     assert!(in_a.len() >= 100, "{} AvatarStates reached A", in_a.len());
     let period_ns = (1e9 / AVATAR_HZ) as u64;
+    // Slots of 1/AVATAR_HZ between two samples A received in which it received none.
+    let mut missing_slots = 0;
     for w in in_a.windows(2) {
+        missing_slots +=
+            (w[1].timestamp_ns / period_ns).saturating_sub(w[0].timestamp_ns / period_ns + 1);
         assert_eq!(w[1].session, session_b, "A reads B's service");
         assert!(
             w[1].seq > w[0].seq,
@@ -259,7 +268,7 @@ fn a_clip_in_a_drives_b_as_a_local_bridge_and_b_reaches_a_decimated() {
     let periods = span_ns as f64 / period_ns as f64;
     let intervals = (in_a.len() - 1) as f64;
     assert!(
-        intervals >= 0.9 * periods - 1.0 && intervals <= periods + 1.0,
+        intervals <= periods + 1.0,
         "{intervals} intervals over {periods:.1} periods of 1/{AVATAR_HZ} s"
     );
     // And A's Diagnostics are B's, the service's own 10 Hz.
@@ -277,6 +286,24 @@ fn a_clip_in_a_drives_b_as_a_local_bridge_and_b_reaches_a_decimated() {
     eprintln!("bridge A {ca:?}\nbridge B {cb:?}");
     let n = ca["mocap_out"];
     assert!(n > TO_SEQ, "bridge A sent {n} frames: {err_a}");
+    assert_eq!(
+        ca["mocap_gaps"], 0,
+        "bridge A's buffer dropped frames: {err_a}"
+    );
+    // Every slot of 1/AVATAR_HZ A received no AvatarState in is one B sent none in (B reads the
+    // newest AvatarState: a slot passes unsent only when B or the service was descheduled for a
+    // whole period, which B counts); so a stall cannot fail this, a lost sample does.
+    eprintln!(
+        "{intervals} intervals over {periods:.1} periods of 1/{AVATAR_HZ} s in A: {missing_slots} \
+         slots without a sample; bridge B skipped {} slots",
+        cb["avatar_slots_skipped"]
+    );
+    assert!(
+        missing_slots <= cb["avatar_slots_skipped"],
+        "A received no AvatarState in {missing_slots} slots of 1/{AVATAR_HZ} s, bridge B skipped \
+         only {}: {err_b}",
+        cb["avatar_slots_skipped"]
+    );
     assert_eq!(cb["mocap_in"], n, "bridge B published every frame: {err_b}");
     assert_eq!(cb["malformed"] + ca["malformed"], 0);
     assert!(ca["avatar_in"] >= in_a.len() as u64 && cb["avatar_out"] >= ca["avatar_in"]);
@@ -290,13 +317,17 @@ fn a_clip_in_a_drives_b_as_a_local_bridge_and_b_reaches_a_decimated() {
     assert!(b.leftover_files().is_empty(), "{:?}", b.leftover_files());
 }
 
-/// The left hand's flags and the frame of the newest AvatarState of B.
-fn left_hand(r: &mut Reader<AvatarState>) -> Option<(u32, u64)> {
-    let a = r.latest().unwrap()?;
+/// The left hand's flags and the frame of AvatarState `a`.
+fn left_hand_of(a: &AvatarState) -> Option<(u32, u64)> {
     let p = a.points[..a.point_count as usize]
         .iter()
         .find(|p| p.point == point::LEFT_HAND)?;
     Some((p.flags, a.mocap_seq))
+}
+
+/// The left hand's flags and the frame of the newest AvatarState of B.
+fn left_hand(r: &mut Reader<AvatarState>) -> Option<(u32, u64)> {
+    left_hand_of(&r.latest().unwrap()?)
 }
 
 /// Waits until B's left hand follows frames newer than `after`, ten frames in a row beyond the
@@ -315,14 +346,34 @@ fn tracking(r: &mut Reader<AvatarState>, after: u64, what: &str) -> u64 {
 }
 
 /// After the frames stop: the hand is held (flag HELD) on the last frame, then faded out
-/// (inactive), the frame not moving. Returns the last frame's seq.
+/// (inactive), the frame not moving. Every step is read (`r` is [`every_step`]'s; none may be
+/// lost), so a descheduled test cannot miss the hold. Returns the last frame's seq.
 fn held_then_faded(r: &mut Reader<AvatarState>, what: &str) -> u64 {
     // The hand's (flags, frame) as they change, for the failure message.
     let mut seen: Vec<(u32, u64)> = Vec::new();
     let mut held_seq = None;
+    let mut prev_seq: Option<u64> = None;
     let end = Instant::now() + BOUND;
     loop {
-        if let Some((f, seq)) = left_hand(r) {
+        let Some(a) = r.oldest().unwrap() else {
+            assert!(
+                Instant::now() < end,
+                "{what}: not held then faded within {BOUND:?}: {seen:?}"
+            );
+            std::thread::sleep(Duration::from_millis(2));
+            continue;
+        };
+        if let Some(p) = prev_seq {
+            assert_eq!(
+                a.seq,
+                p + 1,
+                "{what}: the reader lost steps {} to {}",
+                p + 1,
+                a.seq
+            );
+        }
+        prev_seq = Some(a.seq);
+        if let Some((f, seq)) = left_hand_of(&a) {
             if seen
                 .last()
                 .is_none_or(|&(lf, ls)| lf != f || (ls != seq && seen.len() < 200))
@@ -332,6 +383,11 @@ fn held_then_faded(r: &mut Reader<AvatarState>, what: &str) -> u64 {
             if f & point_flags::HELD != 0 && held_seq.is_none() {
                 held_seq = Some(seq);
             }
+            // A hold the frames ended (a slow moment before the kill, read from the buffer) is
+            // not the last one.
+            if f & point_flags::ACTIVE != 0 && f & point_flags::HELD == 0 {
+                held_seq = None;
+            }
             if f & point_flags::ACTIVE == 0 {
                 let held =
                     held_seq.unwrap_or_else(|| panic!("{what}: faded without a hold: {seen:?}"));
@@ -339,11 +395,6 @@ fn held_then_faded(r: &mut Reader<AvatarState>, what: &str) -> u64 {
                 return seq;
             }
         }
-        assert!(
-            Instant::now() < end,
-            "{what}: not held then faded within {BOUND:?}: {seen:?}"
-        );
-        std::thread::sleep(Duration::from_millis(2));
     }
 }
 
@@ -366,7 +417,8 @@ fn a_lost_bridge_holds_then_fades_the_points_and_reconnection_resumes_them() {
     let bridge_b = service_bridge(&b, port, &key);
     let bridge_a = remote_bridge(&a, port, &key);
     let mocap = a.spawn("mocap", &["mocap", "--scripted"]);
-    let mut avatar = Reader::<AvatarState>::avatar(&b.domain()).unwrap();
+    // Every step, for `held_then_faded` (`tracking` reads the newest, draining the rest).
+    let mut avatar = every_step(&b.domain());
     let seq = tracking(&mut avatar, 0, "the scripted mocap driving B");
 
     // The mocap room's bridge dies: B's service holds, then fades, as for a silent local bridge.
@@ -392,9 +444,12 @@ fn a_lost_bridge_holds_then_fades_the_points_and_reconnection_resumes_them() {
     );
 
     let mut diag = Reader::<Diagnostics>::diagnostics(&b.domain()).unwrap();
-    let d = support::diagnostics_until(&mut diag, "B's Diagnostics", BOUND, |_| true);
+    // Connected (a frame within the 200 ms timeout): a Diagnostics saying so, not the first one
+    // read, which a stall of a bridge for 200 ms may make say otherwise.
+    let d = support::diagnostics_until(&mut diag, "B's mocap connected", BOUND, |d| {
+        d.mocap_connected == 1
+    });
     assert_eq!(d.rejected_inputs, 0, "{:?}", d.rejected);
-    assert_eq!(d.mocap_connected, 1);
     drop((avatar, diag));
     for (inst, i) in [(&a, mocap), (&a, bridge_a), (&b, bridge_b), (&b, serve)] {
         let (status, _, err) = inst.stop(i);

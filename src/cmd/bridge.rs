@@ -58,8 +58,10 @@ const POLL: Duration = Duration::from_micros(250);
 /// Remote samples queued between zenoh's threads and the loop; beyond, the newest are dropped
 /// (counted).
 const QUEUE: usize = 256;
-/// MocapFrames the local subscriber of a `--remote-service` bridge buffers (every frame is sent).
-const MOCAP_BUFFER: usize = 16;
+/// MocapFrames the local subscriber of a `--remote-service` bridge buffers (every frame is sent):
+/// about a second at 120 Hz, so a bridge descheduled for hundreds of ms loses none (a frame the
+/// buffer dropped shows as a gap of its source's seqs, counted).
+const MOCAP_BUFFER: usize = 128;
 /// Zenoh's connection retries, ms: a lost peer is tried again at least this often.
 const RETRY_INIT_MS: u64 = 250;
 const RETRY_MAX_MS: u64 = 1000;
@@ -260,6 +262,9 @@ struct Counts {
     out_of_order: u64,
     /// Failed local loans/sends and zenoh puts.
     send_errors: u64,
+    /// Local MocapFrames missing between two sent of one session (seq gaps: the local buffer
+    /// overflowed).
+    mocap_gaps: u64,
 }
 
 /// A sample from zenoh: which service (by key) and its bytes.
@@ -387,6 +392,9 @@ fn each<T: core::fmt::Debug + ZeroCopySend + Copy + 'static>(
 struct Decimator {
     period_ns: u64,
     last_slot: Option<u64>,
+    /// Slots between two sent ones in which no sample was taken (the bridge or the service was
+    /// descheduled for a period or more: the bridge reads only the newest AvatarState).
+    skipped: u64,
 }
 
 impl Decimator {
@@ -394,6 +402,7 @@ impl Decimator {
         Decimator {
             period_ns: ((1e9 / hz).round() as u64).max(1),
             last_slot: None,
+            skipped: 0,
         }
     }
 
@@ -402,6 +411,9 @@ impl Decimator {
         let slot = t_ns / self.period_ns;
         if self.last_slot.is_some_and(|l| slot <= l) {
             return false;
+        }
+        if let Some(l) = self.last_slot {
+            self.skipped += slot - l - 1;
         }
         self.last_slot = Some(slot);
         true
@@ -603,6 +615,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut decimator = Decimator::new(a.avatar_hz);
     let mut avatar_seq = SequenceTracker::new();
     let mut diag_seq = SequenceTracker::new();
+    // (session, seq) of the last local MocapFrame sent.
+    let mut mocap_last: Option<(u64, u64)> = None;
     let t0 = monotonic_ns();
     let end = a.duration.map(|d| t0 + (d * 1e9) as u64);
     let mut next_cleanup = t0 + 1_000_000_000;
@@ -659,6 +673,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         // Local samples.
         if let (Some(s), Some(p)) = (&local.mocap_sub, &mocap_out) {
             each(s, |f| {
+                if let Some((session, seq)) = mocap_last {
+                    if session == f.session && f.seq > seq + 1 {
+                        counts.mocap_gaps += f.seq - seq - 1;
+                    }
+                }
+                mocap_last = Some((f.session, f.seq));
                 if put(p, f, &mut counts) {
                     counts.mocap_out += 1;
                 }
@@ -702,7 +722,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     eprintln!(
         "manikin bridge: carried mocap_in={} mocap_out={} avatar_in={} avatar_out={} \
          diagnostics_in={} diagnostics_out={} malformed={} out_of_order={} queue_dropped={} \
-         send_errors={}",
+         send_errors={} mocap_gaps={} avatar_slots_skipped={}",
         c.mocap_in,
         c.mocap_out,
         c.avatar_in,
@@ -712,7 +732,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         c.malformed,
         c.out_of_order,
         dropped.load(Ordering::Relaxed),
-        c.send_errors
+        c.send_errors,
+        c.mocap_gaps,
+        decimator.skipped
     );
     drop(local);
     Ok(())
@@ -769,5 +791,9 @@ mod tests {
         assert!(d.take(t0));
         assert!(!d.take(t0));
         assert!(!d.take(t0 - 1));
+        assert_eq!(d.skipped, 0);
+        // Five periods without a sample: the four slots between are counted skipped.
+        assert!(d.take(t0 + 5 * d.period_ns));
+        assert_eq!(d.skipped, 4);
     }
 }
