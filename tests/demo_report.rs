@@ -71,8 +71,8 @@ fn demo_pushes_the_hand_onto_the_table_and_reports_the_balance_the_clearance_and
         num(p, "operator_time_s") >= num(p, "push_settled_from_s") + num(p, "balance_window.s"),
         "{p}"
     );
-    // ... and the windows the figures come from were read across (the demo reads every ~1 ms;
-    // these only make sure each window was seen, not how often).
+    // ... and the windows the figures come from were read across (the demo reads every command
+    // and state, one second buffered; these only make sure each window was seen).
     for w in ["balance_window", "rest_window"] {
         assert!(
             num(p, &format!("{w}.commands")) >= MIN_READS

@@ -36,7 +36,7 @@ use client::{MocapSource, Reader};
 use engine::model::SkinShape;
 use engine::wire::pose_from_wire;
 use nalgebra::{Isometry3, Point3, Translation3, Unit, UnitQuaternion, Vector3};
-use shm_types::{point, AvatarState, Diagnostics, Pose, TrackedPoint, WrenchCommand};
+use shm_types::{point, topology, AvatarState, Diagnostics, Pose, TrackedPoint, WrenchCommand};
 use support::{diagnostics_until, serial, standing_controller, Instance, BOUND};
 
 /// Port energy floor, J.
@@ -257,8 +257,14 @@ fn device_sim_pushes_the_hand_onto_the_table_the_felt_force_balances_and_the_por
     diagnostics_until(&mut diag, "mocap connected", BOUND, |d| {
         d.mocap_connected == 1
     });
-    let mut avatar = Reader::<AvatarState>::avatar(&domain).unwrap();
-    let mut commands = Reader::<WrenchCommand>::wrench_command(&domain).unwrap();
+    // Every AvatarState and WrenchCommand (one second buffered): the windows below see every step
+    // of theirs however this thread is scheduled.
+    let buffer = topology::RECORDER_BUFFER_SIZE;
+    let mut avatar: Reader<AvatarState> =
+        Reader::attach_buffered(&domain, topology::AVATAR_STATE, "test-avatar", buffer).unwrap();
+    let mut commands: Reader<WrenchCommand> =
+        Reader::attach_buffered(&domain, topology::WRENCH_COMMAND, "test-commands", buffer)
+            .unwrap();
     let device = inst.spawn(
         "device-sim",
         &[
@@ -307,7 +313,7 @@ fn device_sim_pushes_the_hand_onto_the_table_the_felt_force_balances_and_the_por
             "timed out after {SESSION_BOUND:?}: the operator's timeline did not reach {DURATION_S} s"
         );
         assert!(inst.running(device), "device-sim exited");
-        if let Some(s) = avatar.latest().unwrap() {
+        while let Some(s) = avatar.oldest().unwrap() {
             if s.link_count as usize > hand_link && s.device_seq > 0 {
                 n_states += 1;
                 let pts = skin_points(&skin, &pose_from_wire(&s.links[hand_link]));
@@ -325,7 +331,7 @@ fn device_sim_pushes_the_hand_onto_the_table_the_felt_force_balances_and_the_por
                 states.push((s.device_seq, low));
             }
         }
-        if let Some(cmd) = commands.latest().unwrap() {
+        while let Some(cmd) = commands.oldest().unwrap() {
             n_commands += 1;
             if cmd.device_seq > 0 {
                 command_seqs.push(cmd.device_seq);

@@ -14,7 +14,7 @@ use std::time::Duration;
 
 use client::mocap::to_wire_pose as wire;
 use client::{MocapSource, Reader};
-use shm_types::{point, point_flags, AvatarState, Diagnostics, TrackedPoint};
+use shm_types::{point, point_flags, topology, AvatarState, Diagnostics, TrackedPoint};
 use support::{diagnostics_until, serial, standing_controller, standing_points, Instance, BOUND};
 
 const PERIOD_S: f64 = 1.0 / 30.0;
@@ -111,15 +111,21 @@ fn targets_are_interpolated_between_30_hz_frames_then_held_and_faded_without_for
         })
     };
 
-    // Every avatar state we can catch (the reader keeps only the newest): step index, the left
-    // hand's flags and spring force, the step's timestamp and the newest frame it used; until
-    // the last frame's targets have faded out and TAIL_STEPS steps more.
-    let mut avatars = Reader::<AvatarState>::avatar(&domain).unwrap();
+    // Every avatar state (one second buffered, so however this thread is scheduled): step index,
+    // the left hand's flags and spring force, the step's timestamp and the newest frame it used;
+    // until the last frame's targets have faded out and TAIL_STEPS steps more.
+    let mut avatars: Reader<AvatarState> = Reader::attach_buffered(
+        &domain,
+        topology::AVATAR_STATE,
+        "test-every-step",
+        topology::RECORDER_BUFFER_SIZE,
+    )
+    .unwrap();
     let mut log: Vec<Row> = Vec::new();
     let end = std::time::Instant::now() + BOUND;
     let mut faded_at: Option<u64> = None;
-    loop {
-        if let Some(a) = avatars.latest().unwrap() {
+    'read: loop {
+        while let Some(a) = avatars.oldest().unwrap() {
             let n = a.point_count as usize;
             if let Some(p) = a.points[..n].iter().find(|p| p.point == point::LEFT_HAND) {
                 log.push(Row {
@@ -133,7 +139,7 @@ fn targets_are_interpolated_between_30_hz_frames_then_held_and_faded_without_for
                     faded_at = Some(a.step_index);
                 }
                 if faded_at.is_some_and(|s| a.step_index >= s + TAIL_STEPS) {
-                    break;
+                    break 'read;
                 }
             }
         }

@@ -11,7 +11,7 @@ use client::clock::monotonic_ns;
 use client::{Domain, Reader};
 use nalgebra::{Isometry3, Vector3};
 use serde_json::json;
-use shm_types::{point, AvatarState, Diagnostics, WrenchCommand};
+use shm_types::{point, topology, AvatarState, Diagnostics, WrenchCommand};
 
 use super::push::{operator_s, since, PushLog, TablePush};
 use super::Args;
@@ -184,8 +184,20 @@ pub(super) fn session(
         );
     }
     let t0 = monotonic_ns();
-    let mut avatar = Reader::<AvatarState>::avatar(&domain)?;
-    let mut commands = Reader::<WrenchCommand>::wrench_command(&domain)?;
+    // Every AvatarState and WrenchCommand (one second buffered): the push's figures see every step
+    // however this process is scheduled.
+    let mut avatar: Reader<AvatarState> = Reader::attach_buffered(
+        &domain,
+        topology::AVATAR_STATE,
+        "manikin-demo-avatar",
+        topology::RECORDER_BUFFER_SIZE,
+    )?;
+    let mut commands: Reader<WrenchCommand> = Reader::attach_buffered(
+        &domain,
+        topology::WRENCH_COMMAND,
+        "manikin-demo-commands",
+        topology::RECORDER_BUFFER_SIZE,
+    )?;
     let mut log = PushLog::default();
     // The scripted mocap first: the held body is in place when the operator starts lifting.
     let mocap = children.spawn("mocap", &mocap_args, &log_of("mocap"), Stdio::piped())?;
@@ -219,20 +231,21 @@ pub(super) fn session(
     let mut next_row = t0;
     let mut stderr = std::io::stderr();
     let mut exited = None;
-    // Every 1 ms: the newest AvatarState and WrenchCommand (the service steps at 1 kHz, so most of
-    // them) for the push; every 10 ms a row of hand.csv.
+    // Every 1 ms: the AvatarStates and WrenchCommands that came (all of them) for the push; every
+    // 10 ms a row of hand.csv from the newest state.
     let running = |log: &PushLog| {
         let now = monotonic_ns();
         now < last_end && (now < end || !log.push_covered(push))
     };
     while running(&log) && !client::signal::termination_requested() {
         std::thread::sleep(Duration::from_millis(1));
-        if let Some(c) = commands.latest()? {
+        while let Some(c) = commands.oldest()? {
             log.record_command(&c);
         }
-        let state = avatar.latest()?;
-        if let Some(st) = state.as_ref() {
-            log.record_state(push, st);
+        let mut state = None;
+        while let Some(st) = avatar.oldest()? {
+            log.record_state(push, &st);
+            state = Some(st);
         }
         if let Some(d) = diag.latest()?.filter(|d| d.device_seq > 0) {
             log.diagnostics.push((
