@@ -5,8 +5,8 @@
 //!
 //! - **Interpolation** (the normal case). Targets are rendered one frame period late on the
 //!   source's clock: the loop maps its clock to the source timestamps by the smallest
-//!   transport latency seen (`rx - t_source`, allowed to creep up by 1 ms per second so that a
-//!   lasting change of latency is followed), and samples the trajectory through the two newest
+//!   transport latency seen (`rx - t_source`) over the last 0.5 to 1 s (a two-window
+//!   minimum, [`LATENCY_WINDOW_NS`]), and samples the trajectory through the two newest
 //!   frames at `now - latency - T`, where `T = t_N - t_{N-1}`. A frame therefore arrives when the
 //!   render time is at (or just past) the previous one, and the target moves on without a jump:
 //!   positions and twists linearly, rotations along the geodesic `R_{N-1} exp(s log(R_{N-1}ᵀ R_N))`
@@ -64,8 +64,15 @@ pub enum Phase {
     Holding,
 }
 
-/// How fast the latency estimate may rise: 1 ms per second of frames.
-const LATENCY_CREEP: f64 = 1e-3;
+/// The latency estimate is the smallest `rx - t_source` of the current window of this length
+/// (by receive time) and of the previous one: a lasting change of latency is followed within two
+/// windows, and so is one frame stamped too early. The loop stamps a frame with its tick's wake
+/// time, and a tick that stalls before it reads (the first read from a new publisher maps its
+/// shared memory: tens of ms) takes a frame published after that time: its latency comes out
+/// too small by the stall. An all-time minimum that crept up by 1 ms per second (the former
+/// estimate) kept such an error for seconds on end, rendering ahead of the newest frame (held
+/// targets, a staircase) for about 20 s after a 20 ms stall at the first frame.
+pub const LATENCY_WINDOW_NS: u64 = 500_000_000;
 
 /// The two newest frames of a session and the fade level (see the module docs).
 #[derive(Debug, Clone)]
@@ -75,8 +82,13 @@ pub struct MocapTargets {
     prev: Option<MocapFrame>,
     /// The newest frame and when it was received (loop clock, ns).
     newest: Option<(MocapFrame, u64)>,
-    /// Smallest `rx - t_source` seen this session (ns), creeping up slowly.
+    /// The latency estimate: the smaller of the two windows' minima (ns).
     latency_ns: i64,
+    /// Smallest `rx - t_source` of the current window, of the previous one (`i64::MAX`: none),
+    /// and when the current window began (loop clock, ns).
+    window_min_ns: i64,
+    last_window_min_ns: i64,
+    window_start_ns: u64,
     /// Fade level in `0..=1` and the time it was last updated.
     level: f64,
     level_at_ns: Option<u64>,
@@ -91,6 +103,9 @@ impl MocapTargets {
             prev: None,
             newest: None,
             latency_ns: 0,
+            window_min_ns: i64::MAX,
+            last_window_min_ns: i64::MAX,
+            window_start_ns: 0,
             level: 0.0,
             level_at_ns: None,
         }
@@ -102,17 +117,26 @@ impl MocapTargets {
     pub fn push(&mut self, frame: &MocapFrame, rx_ns: u64) {
         let latency = (rx_ns as i64).wrapping_sub(frame.source_time_ns as i64);
         self.prev = match &self.newest {
-            Some((n, n_rx))
+            Some((n, _))
                 if n.session == frame.session
                     && frame.source_time_ns > n.source_time_ns
                     && frame.source_time_ns - n.source_time_ns <= MAX_INTERPOLATED_PERIOD_NS =>
             {
-                let creep = (rx_ns.saturating_sub(*n_rx) as f64 * LATENCY_CREEP) as i64;
-                self.latency_ns = latency.min(self.latency_ns.saturating_add(creep));
+                if rx_ns.saturating_sub(self.window_start_ns) >= LATENCY_WINDOW_NS {
+                    self.last_window_min_ns = self.window_min_ns;
+                    self.window_min_ns = latency;
+                    self.window_start_ns = rx_ns;
+                } else {
+                    self.window_min_ns = self.window_min_ns.min(latency);
+                }
+                self.latency_ns = self.window_min_ns.min(self.last_window_min_ns);
                 Some(*n)
             }
             _ => {
                 self.latency_ns = latency;
+                self.window_min_ns = latency;
+                self.last_window_min_ns = i64::MAX;
+                self.window_start_ns = rx_ns;
                 None
             }
         };
@@ -322,6 +346,44 @@ mod tests {
     fn after_start(s: &[(u64, Target, Phase, f64)]) -> &[(u64, Target, Phase, f64)] {
         let i = s.iter().position(|r| r.2 == Phase::Interpolating).unwrap();
         &s[i + 1..]
+    }
+
+    /// One frame stamped 20 ms too early (the loop stalled between waking and reading it, as the
+    /// first read from a new publisher does) makes the latency 20 ms too small and the render
+    /// time run ahead of the newest frame: held targets. The estimate forgets it within two
+    /// windows; the former estimate (an all-time minimum creeping up 1 ms/s) held for ~20 s.
+    #[test]
+    fn a_frame_stamped_too_early_is_forgotten_within_two_windows() {
+        let mut m = MocapTargets::new(timing());
+        let period = 8_333_333u64;
+        let (start, latency) = (1_000 * MS, 2 * MS);
+        let mut held_after = None;
+        let mut interpolating = 0;
+        for seq in 0..(6 * 120) {
+            let src = seq * period;
+            // Frame 3 is taken by a tick that woke 20 ms before it was published.
+            let rx = start + src + latency - if seq == 3 { 20 * MS } else { 0 };
+            m.push(&frame(seq, src), rx);
+            // Two ticks between this frame and the next.
+            for now in [start + src + latency + MS, start + src + latency + 5 * MS] {
+                m.update(now);
+                if seq > 3 && m.phase(now) == Phase::Holding {
+                    held_after = Some(now - start);
+                } else if seq > 3 && m.phase(now) == Phase::Interpolating {
+                    interpolating += 1;
+                }
+            }
+        }
+        let held_after = held_after.unwrap();
+        assert!(
+            held_after <= 2 * LATENCY_WINDOW_NS + 100 * MS,
+            "still holding {} s after the early frame",
+            held_after as f64 * 1e-9
+        );
+        assert!(
+            interpolating > 2 * (6 * 120 - 300),
+            "{interpolating} ticks interpolating"
+        );
     }
 
     #[test]
