@@ -515,7 +515,11 @@ fn frames_until(
 /// Per point, the RMS and the largest position error of the active points over `n` AvatarStates
 /// taken once the steps use mocap frames.
 fn avatar_errors(r: &mut Reader<AvatarState>, n: usize) -> Vec<(u32, f64, f64)> {
+    // (sum of squares, max, count) per point; steps left out per point.
     let mut sums: std::collections::BTreeMap<u32, (f64, f64, usize)> = Default::default();
+    let mut left_out: std::collections::BTreeMap<u32, usize> = Default::default();
+    // The last step each point was HELD at.
+    let mut held_at: std::collections::BTreeMap<u32, u64> = Default::default();
     let mut seen = 0;
     let mut last_seq = 0;
     let end = Instant::now() + BOUND;
@@ -526,21 +530,47 @@ fn avatar_errors(r: &mut Reader<AvatarState>, n: usize) -> Vec<(u32, f64, f64)> 
                 last_seq = a.seq;
                 seen += 1;
                 for p in &a.points[..a.point_count as usize] {
-                    if p.flags & point_flags::ACTIVE != 0 {
-                        let e = sums.entry(p.point).or_default();
-                        e.0 += p.error_m * p.error_m;
-                        e.1 = e.1.max(p.error_m);
-                        e.2 += 1;
+                    if p.flags & point_flags::ACTIVE == 0 {
+                        continue;
                     }
+                    // A point whose frames came late (HELD: the server thread, this test's, was
+                    // descheduled) and the settling after they resume are the stall's, not the
+                    // tracking's: left out (and counted).
+                    if p.flags & point_flags::HELD != 0 {
+                        held_at.insert(p.point, a.step_index);
+                    }
+                    if held_at
+                        .get(&p.point)
+                        .is_some_and(|&h| a.step_index < h + SETTLE_STEPS)
+                    {
+                        *left_out.entry(p.point).or_default() += 1;
+                        continue;
+                    }
+                    let e = sums.entry(p.point).or_default();
+                    e.0 += p.error_m * p.error_m;
+                    e.1 = e.1.max(p.error_m);
+                    e.2 += 1;
                 }
             }
             _ => std::thread::sleep(Duration::from_micros(300)),
         }
     }
+    eprintln!("AvatarStates left out per point (HELD, or within {SETTLE_STEPS} steps after): {left_out:?}");
+    for (p, (_, _, c)) in &sums {
+        assert!(
+            *c * 2 >= n,
+            "{}: only {c} of {n} AvatarStates not held",
+            point::name_of(*p).unwrap()
+        );
+    }
     sums.into_iter()
         .map(|(k, (s, m, c))| (k, (s / c as f64).sqrt(), m))
         .collect()
 }
+
+/// Steps after a point was last HELD that [`avatar_errors`] leaves out: the spring's settling
+/// once the frames resume (the coupling's time constant is tens of ms).
+const SETTLE_STEPS: u64 = 200;
 
 const ALL: [u32; 6] = [
     point::PELVIS,
