@@ -302,7 +302,9 @@ fn run_campaign(test: &str, serve_args: &[&str], seed: u64) {
     let stop = Arc::new(AtomicBool::new(false));
     let check = checker(inst.domain(), stop.clone());
     let t0 = monotonic_ns();
+    let steal_before = support::cpu_steal_jiffies();
     let c = rogue_driver(&inst, &mut diag, seed);
+    let steal = support::max_steal_share(&steal_before, &support::cpu_steal_jiffies());
     let campaign_ns = monotonic_ns() - t0;
     // The good driver, still checked.
     let log = dir.join("good.csv");
@@ -406,8 +408,19 @@ fn run_campaign(test: &str, serve_args: &[&str], seed: u64) {
         );
         // ... and with SCHED_FIFO (serve --fifo, as root in CI) the flood cannot take the core
         // from it: the rate holds within ±5 % on the service's clock. Without it the rate is the
-        // machine's, reported above, not asserted (a 2-core VM under a flood stalls the loop).
-        if a.realtime_scheduling == 1 {
+        // machine's, reported above, not asserted (a 2-core VM under a flood stalls the loop);
+        // nor is it when the hypervisor took 1 % or more of a CPU during the campaign (steal
+        // time: no policy inside the VM takes that back; a CI run lost 30 % of its ticks so).
+        let stolen = steal.is_some_and(|s| s >= 0.01);
+        println!(
+            "steal time during the campaign: {} of a CPU at most",
+            steal.map_or("unknown".to_string(), |s| format!("{:.2} %", 100.0 * s))
+        );
+        if a.realtime_scheduling == 1 && stolen {
+            println!(
+                "the hypervisor took the CPU: the ±5 % rate ({tick_rate:.1} Hz) is not asserted"
+            );
+        } else if a.realtime_scheduling == 1 {
             assert!(
                 (950.0..=1050.0).contains(&tick_rate),
                 "tick rate {tick_rate} Hz during the campaign with SCHED_FIFO"

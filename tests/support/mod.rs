@@ -448,3 +448,45 @@ pub fn assert_zero_force_faults_only_stale(
     }
     stale
 }
+
+/// Per CPU, `(steal, total)` jiffies from `/proc/stat` (empty when it cannot be read): the time
+/// the hypervisor ran something else while this VM's CPU wanted to run, which no scheduling
+/// policy inside the VM can take back.
+pub fn cpu_steal_jiffies() -> Vec<(u64, u64)> {
+    let Ok(text) = std::fs::read_to_string("/proc/stat") else {
+        return Vec::new();
+    };
+    text.lines()
+        .filter(|l| l.starts_with("cpu") && l.as_bytes().get(3).is_some_and(u8::is_ascii_digit))
+        .map(|l| {
+            // user nice system idle iowait irq softirq steal (guest time is inside user).
+            let v: Vec<u64> = l
+                .split_whitespace()
+                .skip(1)
+                .take(8)
+                .filter_map(|x| x.parse().ok())
+                .collect();
+            (v.get(7).copied().unwrap_or(0), v.iter().sum())
+        })
+        .collect()
+}
+
+/// The largest share of any CPU's time stolen by the hypervisor between two
+/// [`cpu_steal_jiffies`] readings; `None` when they cannot be compared.
+pub fn max_steal_share(before: &[(u64, u64)], after: &[(u64, u64)]) -> Option<f64> {
+    if before.is_empty() || before.len() != after.len() {
+        return None;
+    }
+    before
+        .iter()
+        .zip(after)
+        .map(|(b, a)| {
+            let total = a.1.saturating_sub(b.1);
+            if total == 0 {
+                0.0
+            } else {
+                a.0.saturating_sub(b.0) as f64 / total as f64
+            }
+        })
+        .reduce(f64::max)
+}
