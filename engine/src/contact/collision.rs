@@ -904,19 +904,13 @@ fn gjk_hit(
 
 /// The closest points of `a` and `b` without GJK when their cores are segments (capsules,
 /// spheres) or a segment and a box, at any distance (the caller applies the margin). `None` when
-/// GJK must decide: other cores, or cores that touch (no direction between
-/// them; EPA gives the penetration).
+/// GJK must decide: other cores, or cores that touch (no direction between them; EPA gives the
+/// penetration).
 fn analytic_closest(a: &Shape, b: &Shape) -> Option<Hit> {
     // (closest point of a's core, of b's core), world.
     let (c1, c2) = match (a.world_segment(), b.world_segment()) {
         (Some((p1, q1)), Some((p2, q2))) => segment_closest_points(&p1, &q1, &p2, &q2),
-        (Some(_), None) | (None, Some(_)) if std::env::var_os("TMP_NOBOX").is_some() => {
-            return None
-        }
-        (Some((p, q)), None) => {
-            let (on_seg, on_box) = segment_box_world(&p, &q, b)?;
-            (on_seg, on_box)
-        }
+        (Some((p, q)), None) => segment_box_world(&p, &q, b)?,
         (None, Some((p, q))) => {
             let (on_seg, on_box) = segment_box_world(&p, &q, a)?;
             (on_box, on_seg)
