@@ -59,6 +59,21 @@ fn norm3(w: &[f64]) -> f64 {
     (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt()
 }
 
+/// Moves `last` (session, seq) on to a sample's: `None` for the sample already seen, else how
+/// many seqs of the same session were skipped since the last one (0 for a new session).
+fn next_seq(last: &mut (u64, u64), session: u64, seq: u64) -> Option<u64> {
+    if (session, seq) == *last {
+        return None;
+    }
+    let gap = if session == last.0 && seq > last.1 + 1 {
+        seq - last.1 - 1
+    } else {
+        0
+    };
+    *last = (session, seq);
+    Some(gap)
+}
+
 fn checker(
     domain: client::Domain,
     stop: Arc<AtomicBool>,
@@ -89,12 +104,9 @@ fn checker(
                 any = false;
                 if let Some(c) = commands.oldest().unwrap() {
                     any = true;
-                    if (c.session, c.seq) != last_c {
-                        if c.session == last_c.0 && c.seq > last_c.1 + 1 {
-                            seen.lock().unwrap().command_gaps += c.seq - last_c.1 - 1;
-                        }
-                        last_c = (c.session, c.seq);
+                    if let Some(gap) = next_seq(&mut last_c, c.session, c.seq) {
                         let mut s = seen.lock().unwrap();
+                        s.command_gaps += gap;
                         s.commands += 1;
                         let f = norm3(&c.wrench[..3]);
                         if let Some(w) = command_wrong(&c) {
@@ -116,12 +128,9 @@ fn checker(
                 }
                 if let Some(st) = states.oldest().unwrap() {
                     any = true;
-                    if (st.session, st.seq) != last_s {
-                        if st.session == last_s.0 && st.seq > last_s.1 + 1 {
-                            seen.lock().unwrap().state_gaps += st.seq - last_s.1 - 1;
-                        }
-                        last_s = (st.session, st.seq);
+                    if let Some(gap) = next_seq(&mut last_s, st.session, st.seq) {
                         let mut s = seen.lock().unwrap();
+                        s.state_gaps += gap;
                         s.states += 1;
                         s.last_state = Some(st);
                         // The watchdog: a command 3 periods old or older is never rendered.

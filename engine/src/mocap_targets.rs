@@ -82,10 +82,9 @@ pub struct MocapTargets {
     prev: Option<MocapFrame>,
     /// The newest frame and when it was received (loop clock, ns).
     newest: Option<(MocapFrame, u64)>,
-    /// The latency estimate: the smaller of the two windows' minima (ns).
-    latency_ns: i64,
     /// Smallest `rx - t_source` of the current window, of the previous one (`i64::MAX`: none),
-    /// and when the current window began (loop clock, ns).
+    /// and when the current window began (loop clock, ns); the latency estimate is the smaller
+    /// minimum ([`Self::latency_ns`]).
     window_min_ns: i64,
     last_window_min_ns: i64,
     window_start_ns: u64,
@@ -102,7 +101,6 @@ impl MocapTargets {
             timing,
             prev: None,
             newest: None,
-            latency_ns: 0,
             window_min_ns: i64::MAX,
             last_window_min_ns: i64::MAX,
             window_start_ns: 0,
@@ -129,11 +127,9 @@ impl MocapTargets {
                 } else {
                     self.window_min_ns = self.window_min_ns.min(latency);
                 }
-                self.latency_ns = self.window_min_ns.min(self.last_window_min_ns);
                 Some(*n)
             }
             _ => {
-                self.latency_ns = latency;
                 self.window_min_ns = latency;
                 self.last_window_min_ns = i64::MAX;
                 self.window_start_ns = rx_ns;
@@ -183,13 +179,18 @@ impl MocapTargets {
         };
     }
 
+    /// The latency estimate (ns): the smallest `rx - t_source` of the two windows.
+    fn latency_ns(&self) -> i64 {
+        self.window_min_ns.min(self.last_window_min_ns)
+    }
+
     /// Render time on the source clock at `now_ns`, past the newest frame's (ns, may be
     /// negative: before it), with the period, when there are two frames to interpolate.
     fn render(&self, now_ns: u64) -> Option<(i64, u64)> {
         let (p, (n, _)) = (self.prev.as_ref()?, self.newest.as_ref()?);
         let period = n.source_time_ns - p.source_time_ns;
         let r = (now_ns as i64)
-            .wrapping_sub(self.latency_ns)
+            .wrapping_sub(self.latency_ns())
             .wrapping_sub(period as i64);
         Some((r.wrapping_sub(n.source_time_ns as i64), period))
     }

@@ -580,9 +580,8 @@ impl ConstraintStage {
             self.correction(self.tree(solver), m, &self.lambda0[..m], &mut delta_nu);
         }
         self.delta_nu = delta_nu;
-        let changed = usable && rep.active_rows > 0;
         if usable && self.delta_nu.iter().all(|x| x.is_finite()) {
-            if changed {
+            if rep.active_rows > 0 {
                 for (v, d) in nu.iter_mut().zip(&self.delta_nu) {
                     *v += d;
                 }
@@ -597,7 +596,8 @@ impl ConstraintStage {
             rep.fallback = true;
             rep.fallbacks += 1;
         }
-        let changed = changed && !rep.fallback;
+        // A multiplier is positive only in a solved, applied answer (the fallback zeroes them).
+        let changed = rep.active_rows > 0;
         // The rows stages 1-3 solve again (`solve_stage`).
         for r in 0..m {
             if self.lambda0[r] > 0.0 || self.w[r] < STAGE_ROW_SLACK {
@@ -719,9 +719,6 @@ impl ConstraintStage {
             let r = self.solved[j];
             self.lambda_row[r] = self.zs[j];
             self.w_row[r] = self.ws[j];
-        }
-        if k == 0 && m == 0 {
-            report.min_w = 0.0;
         }
         Some(report)
     }
