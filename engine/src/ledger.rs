@@ -22,9 +22,9 @@
 //! so that `W·V = supplied − spring − damper` exactly. On the manikin's side, eq. 10 solves
 //! `H ν_free = Σ Jᵀ(wK e + wB_c ξ_t) + Γ_g + Γ_int` with `H = B_a + Σ JᵀwB_cJ` (eq. 2 and 10; `B_a`
 //! diagonal, `Γ_g` gravity's torque, `Γ_int` the projected rest posture of eq. 12-14), and the
-//! constraint stage adds `Δν = A Nᵀλ` (§II-B.2). With the constraint force defined as
-//! `f_c := H Δν` (H of this stage, all points at their weights), `ν = ν_free + Δν` gives
-//! `B_a ν = Σ JᵀW + Γ_g + Γ_int + f_c`, hence
+//! constraint stage adds `Δν = A Nᵀλ` (§II-B.2), `A = H⁻¹`: the constraint force is `f_c = Nᵀλ`
+//! (the rows and multipliers the stage's ν was corrected with, [`crate::contact::constraints::ConstraintStage::power`]), and
+//! `H ν = H ν_free + f_c` gives `B_a ν = Σ JᵀW + Γ_g + Γ_int + f_c`, hence
 //!
 //! `Σ W·V = νᵀB_aν − ν·Γ_g − ν·Γ_int − ν·f_c`
 //!
@@ -59,7 +59,6 @@ use nalgebra::Vector3;
 
 use crate::control::{ControlPoint, PointState, Target};
 use crate::kinematics::Kinematics;
-use crate::math::Vec6;
 use crate::model::Model;
 
 /// One term of the ledger: this step's energy and the total since the controller was built (J).
@@ -144,7 +143,7 @@ pub struct EnergyLedger {
     pub joint_damping_dissipated: Energy,
     /// `∫ −ν·Γ_g`: gravity's potential, relative to the start.
     pub gravity_stored: Energy,
-    /// `∫ ν·f_c` with `f_c = H Δν`: the constraint stage (contacts, self-collision, joint limits).
+    /// `∫ ν·f_c` with `f_c = Nᵀλ`: the constraint stage (contacts, self-collision, joint limits).
     pub contacts: Injected,
     /// `∫ ν·Γ_int`: the projected rest posture of eq. 12-14.
     pub rest_posture: Injected,
@@ -265,8 +264,6 @@ impl EnergyLedger {
 /// Scratch of the ledger's stage evaluation, sized in `Controller::new`.
 #[derive(Debug, Clone)]
 pub(crate) struct LedgerScratch {
-    /// ν before the constraint correction of the current stage.
-    pub nu_free: Vec<f64>,
     /// Gravity's generalized force `Γ_g` at the stage configuration.
     tau_g: Vec<f64>,
     sub_m: Vec<f64>,
@@ -284,8 +281,9 @@ pub(crate) struct Stage<'a> {
     pub states: &'a [PointState],
     /// The stage's final velocity (after the constraint correction).
     pub nu: &'a [f64],
-    /// Whether `scratch.nu_free` holds the velocity before a constraint correction.
-    pub constrained: bool,
+    /// `ν · f_c`, the constraint forces' power at this stage ([`crate::contact::constraints::ConstraintStage::power`]), when the
+    /// stage's ν was corrected.
+    pub contact_power: Option<f64>,
     pub internal: Option<&'a [f64]>,
     pub joint_damping: &'a [f64],
     pub gravity: Option<Vector3<f64>>,
@@ -298,7 +296,6 @@ pub(crate) struct Stage<'a> {
 impl LedgerScratch {
     pub fn new(model: &Model) -> LedgerScratch {
         LedgerScratch {
-            nu_free: vec![0.0; model.nv],
             tau_g: vec![0.0; model.nv],
             sub_m: vec![0.0; model.links.len()],
             sub_mc: vec![Vector3::zeros(); model.links.len()],
@@ -311,8 +308,7 @@ impl LedgerScratch {
         let h = s.weight;
         let n = s.model.nv;
         let nu = &s.nu[..n];
-        // Ports (eq. 9) and, with constraints, the coupling part of ν·f_c = νᵀB_aΔν + Σ Vᵀ wB_c JΔν.
-        let mut contact = 0.0;
+        // Ports (eq. 9).
         let mut ledger_ramps = 0.0;
         for (((cp, tg), st), pl) in s
             .points
@@ -351,24 +347,14 @@ impl LedgerScratch {
             pl.supplied.add(h * w.dot(&tg.twist));
             pl.spring_stored.add(h * ke.dot(&d));
             pl.damper_dissipated.add(h * d.dot(&bd));
-            if s.constrained {
-                let mut jd = Vec6::zeros();
-                for (c, &i) in cp.jacobian.cols.iter().zip(&cp.jacobian.v_indices) {
-                    jd += c * (nu[i] - self.nu_free[i]);
-                }
-                contact += v.dot(&b.component_mul(&jd));
-            }
         }
         let mut ba = 0.0;
-        for ((v, b), f) in nu.iter().zip(s.joint_damping).zip(&self.nu_free) {
+        for (v, b) in nu.iter().zip(s.joint_damping) {
             ba += b * v * v;
-            if s.constrained {
-                contact += v * b * (v - f);
-            }
         }
         ledger.joint_damping_dissipated.add(h * ba);
-        if s.constrained {
-            ledger.contacts.add(h * contact);
+        if let Some(p) = s.contact_power {
+            ledger.contacts.add(h * p);
         }
         if let Some(g) = s.gravity {
             self.gravity_torque(s.model, s.kin, &g);

@@ -20,7 +20,8 @@ pub use crate::contact::constraints::{
 };
 pub use crate::control::Target;
 use crate::control::{
-    joint_damping, ControlPoint, ControlPointSpec, Eq10Solver, JointDampingSpec, PointState,
+    joint_damping, port_wrenches, ControlPoint, ControlPointSpec, Eq10Solution, Eq10Solver,
+    JointDampingSpec, PointState,
 };
 use crate::integrate::Rkmk4;
 use crate::kinematics::{Kinematics, PointJacobian};
@@ -408,6 +409,10 @@ impl Controller {
         let mut ok_stage = true;
         outputs.ledger.begin_step();
         let dt = config.dt;
+        // Eq. 10 half solved when the constraint stage finishes it (one triangular solve for ν_free
+        // and the correction: `ConstraintStage::solve`); eq. 3's velocity is given solved.
+        let half =
+            priority.is_none() && constraints.as_ref().is_some_and(|cs| cs.takes_half(solver));
         rk.step(model, q, config.dt, |qs, tau, stage, nu| {
             // Stage 0 runs at q itself, whose poses are already in `kin`: every path that changes q
             // (`new`, `set_q`, the end of `step`) runs the forward pass after.
@@ -422,8 +427,20 @@ impl Controller {
                 None => None,
             };
             let solved = match priority.as_mut() {
-                Some(ps) => ps.solve(
-                    solver,
+                Some(ps) => ps
+                    .solve(
+                        solver,
+                        model,
+                        kin,
+                        points,
+                        targets,
+                        tau,
+                        &mut stage_states[stage],
+                        internal,
+                        nu,
+                    )
+                    .map(|()| Eq10Solution::Velocity),
+                None if half => solver.solve_half(
                     model,
                     kin,
                     points,
@@ -433,53 +450,47 @@ impl Controller {
                     internal,
                     nu,
                 ),
-                None => solver.solve(
-                    model,
-                    kin,
-                    points,
-                    targets,
-                    tau,
-                    &mut stage_states[stage],
-                    internal,
-                    nu,
-                ),
+                None => solver
+                    .solve(
+                        model,
+                        kin,
+                        points,
+                        targets,
+                        tau,
+                        &mut stage_states[stage],
+                        internal,
+                        nu,
+                    )
+                    .map(|()| Eq10Solution::Velocity),
             };
-            if solved.is_err() {
-                ok_stage = false;
-                nu.fill(0.0);
-                return;
-            }
-            if constraints.is_some() {
-                ledger_scratch.nu_free.copy_from_slice(&nu[..model.nv]);
-            }
+            let given = match solved {
+                Ok(g) if nu.iter().all(|x| x.is_finite()) => g,
+                _ => {
+                    ok_stage = false;
+                    nu.fill(0.0);
+                    return;
+                }
+            };
             // Whether the constraint stage changed ν this stage (else ν is ν_free bit for bit, and
-            // the twists, wrenches and the ledger's contact term are eq. 10's own).
+            // the ledger has no contact term).
             let mut corrected = false;
             if let Some(cs) = constraints.as_mut() {
                 // Rows built at the step's start; each stage solves them with its own factor and
                 // free velocity (module doc of `constraints`, "Integration").
                 corrected = if stage == 0 {
-                    cs.solve(model, kin, solver, qs, nu, config.dt)
+                    cs.solve(model, kin, solver, qs, nu, given, config.dt)
                 } else {
-                    cs.solve_stage(solver, nu)
+                    cs.solve_stage(solver, nu, given)
                 };
             }
-            if corrected {
-                // The ports see the constrained motion: twist and wrench from the corrected ν.
-                for ((cp, tg), st) in points
-                    .iter()
-                    .zip(targets.iter())
-                    .zip(stage_states[stage].iter_mut())
-                {
-                    st.twist = cp.jacobian.twist(nu);
-                    st.wrench = if tg.weight > 0.0 {
-                        (cp.spec.stiffness * tg.weight).component_mul(&st.error)
-                            + (cp.spec.coupling_damping * tg.weight)
-                                .component_mul(&(tg.twist - st.twist))
-                    } else {
-                        Vec6::zeros()
-                    };
-                }
+            // The ports see the final motion: twist and wrench from the corrected ν (eq. 10 set them
+            // from ν_free, or not at all when half solved).
+            if (corrected || given == Eq10Solution::Half)
+                && port_wrenches(points, targets, &mut stage_states[stage], nu).is_err()
+            {
+                ok_stage = false;
+                nu.fill(0.0);
+                return;
             }
             if stage == 0 {
                 nu0.copy_from_slice(nu);
@@ -493,7 +504,10 @@ impl Controller {
                     targets,
                     states: &stage_states[stage],
                     nu,
-                    constrained: corrected,
+                    contact_power: match constraints.as_ref() {
+                        Some(cs) if corrected => Some(cs.power(nu)),
+                        _ => None,
+                    },
                     internal,
                     joint_damping: &solver.joint_damping,
                     gravity: solver.gravity,
@@ -552,12 +566,7 @@ impl Controller {
             }
         }
         outputs.constraints = match constraints.as_mut() {
-            Some(cs) => {
-                if failed {
-                    cs.clear();
-                }
-                *cs.report()
-            }
+            Some(cs) => *cs.report(),
             None => ConstraintReport::default(),
         };
         outputs.nonfinite = failed;

@@ -187,14 +187,6 @@ fn an_unsolved_lcp_is_flagged_counted_and_not_applied() {
                 assert!(rep.fallback, "step {k}: {rep:?}");
                 flagged += 1;
                 assert_eq!(rep.fallbacks, flagged, "step {k}");
-                assert!(
-                    c.constraint_stage_mut()
-                        .unwrap()
-                        .delta_nu()
-                        .iter()
-                        .all(|&d| d == 0.0),
-                    "step {k}: a correction was applied"
-                );
                 assert!(c.contacts().iter().all(|ct| ct.lambda == 0.0), "step {k}");
                 assert_eq!(contacts_energy, 0.0, "step {k}: contacts did work");
                 // ν = ν_free: bounded by eq. 10, bit for bit the unconstrained step.

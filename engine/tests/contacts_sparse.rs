@@ -5,6 +5,7 @@
 #![allow(clippy::unwrap_used)]
 
 use engine::contact::constraints::ConstraintConfig;
+use engine::control::{NullSpaceProjection, TaskPriority};
 use engine::math::Vec6;
 use engine::model::anthropometry::{default_manikin, standing_configuration};
 use engine::step::{Controller, StepConfig, Target};
@@ -126,6 +127,35 @@ fn sparse_rows_and_the_active_set_shortcut_follow_the_dense_lemke_path() {
          sets equal in {same_active}",
         fast.no_pivot
     );
+}
+
+/// With eq. 3's task priority the stage is given ν_free solved, not half solved, and takes
+/// `u = L ν_free` from it: the sparse stage still follows the dense one.
+#[test]
+fn with_the_task_priority_the_sparse_stage_follows_the_dense_one() {
+    let with_priority = |fast: bool| {
+        let mut c = controller(fast);
+        let mut config = c.config().clone();
+        config.priority = Some(TaskPriority {
+            first: vec!["left_foot".into()],
+            projection: NullSpaceProjection::Weighted,
+        });
+        config.q0 = Some(c.q().to_vec());
+        c = Controller::new(c.model().clone(), config).unwrap();
+        c
+    };
+    let n = 1000;
+    let fast = drive(&mut with_priority(true), n);
+    let slow = drive(&mut with_priority(false), n);
+    assert!(fast.largest_lambda > 1.0, "λ {}", fast.largest_lambda);
+    let mut worst = 0.0f64;
+    for k in 0..n {
+        for (a, b) in fast.positions[k].iter().zip(&slow.positions[k]) {
+            worst = worst.max((a - b).norm());
+        }
+    }
+    println!("with the task priority: largest link position difference {worst:.2e} m");
+    assert!(worst < 1e-9, "largest link position difference {worst:e} m");
 }
 
 /// With the stage on and nothing within its margin (the manikin 0.5 m above the floor, a 1 cm

@@ -202,6 +202,15 @@ fn tree_factor_reconstructs_random_tree_matrices() {
         );
         assert!(err < 1e-13, "{}: LᵀL differs from H by {err:e}", m.name);
         assert!(e_solve < 1e-11, "{}: solve differs by {e_solve:e}", m.name);
+        // `L b` against the dense L, and undone by `L x = y`.
+        let lb = &l * &b;
+        let mut y = (0..n).map(|i| b[(i, 0)]).collect::<Vec<_>>();
+        t.mul_l_in_place(&mut y);
+        let lb_ref: Vec<f64> = (0..n).map(|i| lb[(i, 0)]).collect();
+        assert!(rel(&y, &lb_ref) < 1e-13, "{}: L b differs", m.name);
+        t.solve_l_in_place(&mut y);
+        let b_ref: Vec<f64> = (0..n).map(|i| b[(i, 0)]).collect();
+        assert!(rel(&y, &b_ref) < 1e-11, "{}: L⁻¹ L b is not b", m.name);
     }
     // A matrix that is not positive definite is refused with the pivot's dof, not factored.
     let m = &models[0];

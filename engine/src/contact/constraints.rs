@@ -50,6 +50,14 @@
 //! velocity changes across the step (a body standing on its feet: `ν_free` is its fall under
 //! gravity), and a resting manikin created 1e-3 J/s that way.
 //!
+//! One triangular solve (issue 19): with eq. 10's tree factor `H = LᵀL`, eq. 10 stops at
+//! `u = L⁻ᵀ r` ([`Eq10Solver::solve_half`]) and the stage forms `ν = L⁻¹ (u + Σ λ_j y_j)` with
+//! `y_j = L⁻ᵀ n_jᵀ`: that is `H⁻¹ (r + Nᵀλ) = ν_free + A Nᵀλ`, for the cost of eq. 10's own second
+//! half. The LCP's `q_j = b_j + n_j ν_free` is `b_j + y_j·u`, and the constraint force the ledger
+//! weighs is `f_c = Nᵀλ` ([`ConstraintStage::power`]). With no multiplier applied, ν is `L⁻¹ u`,
+//! the same operations as eq. 10's solve. Eq. 3's velocity (the task priority) is given solved;
+//! the stage takes `u = L ν_free` from it.
+//!
 //! Fallback: only an LCP answer with [`LcpStatus::Solved`] is applied. Any other status (the pivot
 //! budget ran out, a ray, an inaccurate polish, non-finite data, too many rows) and a solved answer
 //! whose correction is not finite apply **no correction**: `Δν = 0`, `ν = ν_free`, every multiplier
@@ -57,7 +65,7 @@
 //! so ([`ConstraintReport::fallback`], counted in [`ConstraintReport::fallbacks`]). Why no
 //! correction rather than the unconverged λ clamped to `λ >= 0`: that λ satisfies neither `w >= 0`
 //! nor `λ·w = 0`, so it may pull a separating contact or push harder than the bias asks, and the
-//! work `ν·(HΔν)` it does has no sign and no bound (an ill-conditioned basis gives large cancelling
+//! work `ν·Nᵀλ` it does has no sign and no bound (an ill-conditioned basis gives large cancelling
 //! λ). `Δν = 0` leaves eq. 10's velocity, which is bounded by eq. 10 itself and passive: the
 //! constraint stage injects exactly nothing in that step (the ledger's contacts term is 0). The cost
 //! is one step without the constraints: a penetration grows by at most `|N ν_free| Δt`, and the next
@@ -68,7 +76,7 @@ use nalgebra::Vector3;
 use crate::contact::collision::{Collision, CollisionConfig, Contact, ContactOther};
 use crate::contact::lcp::{LcpReport, LcpSettings, LcpSolver, LcpStatus};
 use crate::contact::scene::Scene;
-use crate::control::{Eq10Solver, TreeLtl};
+use crate::control::{Eq10Solution, Eq10Solver, TreeLtl};
 use crate::kinematics::{Kinematics, PointJacobian};
 use crate::model::{quat_at, JointKind, JointLimits, Model};
 
@@ -210,7 +218,7 @@ pub struct ConstraintReport {
     pub fallback: bool,
     /// Steps with `fallback` since the stage was built.
     pub fallbacks: u64,
-    /// RKMK stages 1-3 whose own LCP was not solved, so that the stage-0 correction was used
+    /// RKMK stages 1-3 whose own LCP was not solved, so that stage 0's multipliers were applied
     /// instead ([`ConstraintStage::solve_stage`]), since the stage was built.
     pub stage_fallbacks: u64,
 }
@@ -263,6 +271,8 @@ pub struct ConstraintStage {
     /// Each row's support (its chains' dofs, decreasing), `capacity x nv`, and its length.
     support: Vec<u32>,
     support_len: Vec<usize>,
+    /// Whether `support` holds this step's rows (the tree factor's path).
+    supported: bool,
     /// `y_j = L⁻ᵀ n_jᵀ` of each solved row `j` (the tree factor's path), `nv x capacity`: zero
     /// outside the row's support, and `M_jk = y_j · y_k`.
     y: Vec<f64>,
@@ -277,8 +287,17 @@ pub struct ConstraintStage {
     bias: Vec<f64>,
     /// The stage-0 multipliers of the rows, the warm start of stages 1-3.
     lambda0: Vec<f64>,
-    /// The correction of the current RKMK stage 1-3.
-    stage_dv: Vec<f64>,
+    /// What the current RKMK stage's free velocity was given as ([`Self::take_free`]).
+    given: Eq10Solution,
+    /// The stage's free velocity half solved, `u = L⁻ᵀ r` (`ν_free = L⁻¹ u`; the tree factor's path).
+    u: Vec<f64>,
+    /// The stage's free velocity `ν_free` as given (the dense path, and eq. 3's velocity).
+    free: Vec<f64>,
+    /// Multipliers to apply, in `solved`'s order ([`Self::correction`]).
+    lam: Vec<f64>,
+    /// The rows and multipliers the current stage's ν was corrected with: `f_c = Σ λ_r n_rᵀ`.
+    applied: Vec<usize>,
+    applied_lambda: Vec<f64>,
     /// The rows RKMK stages 1-3 solve: active or nearly active at stage 0.
     stage_rows: Vec<usize>,
     /// The rows of the LCP being solved, in its order: entry `j` of `y`, `m`, `q`, `z`, `w` (or of
@@ -290,7 +309,6 @@ pub struct ConstraintStage {
     /// The warm set's answer by row: multiplier and slack of every candidate row.
     lambda_row: Vec<f64>,
     w_row: Vec<f64>,
-    delta_nu: Vec<f64>,
     report: ConstraintReport,
 }
 
@@ -324,6 +342,7 @@ impl ConstraintStage {
             chains: Vec::with_capacity(capacity),
             support: vec![0; capacity * nv],
             support_len: vec![0; capacity],
+            supported: false,
             y: vec![0.0; capacity * nv],
             m: vec![0.0; capacity * capacity],
             q: vec![0.0; capacity],
@@ -335,14 +354,18 @@ impl ConstraintStage {
                 .collect(),
             bias: vec![0.0; capacity],
             lambda0: vec![0.0; capacity],
-            stage_dv: vec![0.0; nv],
+            given: Eq10Solution::Velocity,
+            u: vec![0.0; nv],
+            free: vec![0.0; nv],
+            lam: vec![0.0; capacity],
+            applied: Vec::with_capacity(capacity),
+            applied_lambda: Vec::with_capacity(capacity),
             stage_rows: Vec::with_capacity(capacity),
             solved: Vec::with_capacity(capacity),
             zs: vec![0.0; capacity],
             ws: vec![0.0; capacity],
             lambda_row: vec![0.0; capacity],
             w_row: vec![0.0; capacity],
-            delta_nu: vec![0.0; nv],
             report: ConstraintReport::default(),
             config,
         }
@@ -368,20 +391,44 @@ impl ConstraintStage {
         &self.report
     }
 
-    /// The velocity correction `A Nᵀ λ` of the last solve.
-    pub fn delta_nu(&self) -> &[f64] {
-        &self.delta_nu
+    /// Whether the stage takes eq. 10's free velocity half solved ([`Eq10Solver::solve_half`]): with
+    /// the sparse rows on eq. 10's tree factor. Otherwise give it `ν_free`.
+    pub fn takes_half(&self, solver: &Eq10Solver) -> bool {
+        self.tree(solver).is_some()
     }
 
-    /// Sets the correction to zero (a failed step).
-    pub fn clear(&mut self) {
-        self.delta_nu.fill(0.0);
+    /// The power of the constraint forces of the current RKMK stage on the velocity `nu`,
+    /// `ν · f_c` with `f_c = Nᵀ λ = Σ λ_r n_rᵀ` over the rows its ν was corrected with (0 when none
+    /// was): the energy ledger's contact term. Equal to `ν · H Δν`, the force the correction
+    /// `Δν = H⁻¹ Nᵀ λ` stands for.
+    pub fn power(&self, nu: &[f64]) -> f64 {
+        let nv = self.nv;
+        let sparse = self.supported;
+        let mut p = 0.0;
+        for (&r, &l) in self.applied.iter().zip(&self.applied_lambda) {
+            let row = &self.n[r * nv..(r + 1) * nv];
+            let mut v = 0.0;
+            if sparse {
+                for &i in &self.support[r * nv..r * nv + self.support_len[r]] {
+                    v += row[i as usize] * nu[i as usize];
+                }
+            } else {
+                for (a, b) in row.iter().zip(nu) {
+                    v += a * b;
+                }
+            }
+            p += l * v;
+        }
+        p
     }
 
     /// The constraint solve at the configuration `q` (whose forward kinematics `kin` holds), for the
-    /// free velocity `nu` of eq. 10 (`solver` holds its factor). Writes `ν = ν_free + A Nᵀ λ` into `nu`
-    /// and keeps `A Nᵀ λ` for the other stages. Returns whether `nu` changed (some multiplier is
-    /// positive); when it did not, `nu` is `ν_free` bit for bit. Allocation-free.
+    /// free velocity in `nu` as `given` (`solver` holds eq. 10's factor): `ν_free`, or half solved
+    /// when [`Self::takes_half`]. Writes `ν = ν_free + A Nᵀ λ` into `nu`, `A = H⁻¹`: with the tree
+    /// factor as `L⁻¹ (u + Σ λ_j y_j)`, one triangular solve for eq. 10 and the contacts together.
+    /// Returns whether a multiplier was applied; when none was, `nu` is `ν_free`, bit for bit
+    /// eq. 10's. Allocation-free.
+    #[allow(clippy::too_many_arguments)]
     pub fn solve(
         &mut self,
         model: &Model,
@@ -389,6 +436,7 @@ impl ConstraintStage {
         solver: &mut Eq10Solver,
         q: &[f64],
         nu: &mut [f64],
+        given: Eq10Solution,
         dt: f64,
     ) -> bool {
         self.collision.generate(&kin.link_poses);
@@ -517,6 +565,7 @@ impl ConstraintStage {
         }
         let m = self.kinds.len();
         self.bias[..m].copy_from_slice(&self.q[..m]);
+        self.supported = self.tree(solver).is_some();
         if let Some(tree) = self.tree(solver) {
             for r in 0..m {
                 let (a, b) = self.chains[r];
@@ -530,17 +579,17 @@ impl ConstraintStage {
             .iter()
             .filter(|k| matches!(k, RowKind::Limit(..)))
             .count();
-        self.delta_nu.fill(0.0);
         self.stage_rows.clear();
+        self.take_free(solver, nu, given);
         if m == 0 {
             self.limit_lambda.fill(0.0);
             self.report = rep;
+            self.write_free(solver, nu);
             return false;
         }
         // The warm active set alone when it solves the whole LCP (issue 19), else every row.
-        let mut delta_nu = std::mem::take(&mut self.delta_nu);
-        let warm = self.solve_warm_set(solver, nu, m, false, &mut delta_nu);
-        let corrected = warm.is_some();
+        let warm = self.solve_warm_set(solver, m, false, nu);
+        let formed = warm.is_some();
         let report = match warm {
             Some(report) => {
                 for r in 0..m {
@@ -552,7 +601,7 @@ impl ConstraintStage {
             None => {
                 self.solved.clear();
                 self.solved.extend(0..m);
-                self.solve_lcp(solver, nu, m)
+                self.solve_lcp(solver, m)
             }
         };
         rep.status = Some(report.status);
@@ -575,19 +624,15 @@ impl ConstraintStage {
             self.set_lambda(r, l);
             self.lambda0[r] = l;
         }
-        // Δν = A Nᵀ λ with the multipliers just applied (the warm set computed it already).
-        if !corrected {
-            self.correction(self.tree(solver), m, &self.lambda0[..m], &mut delta_nu);
+        // ν with the multipliers just applied (the warm set formed it already).
+        if !formed && usable {
+            self.lam[..m].copy_from_slice(&self.lambda0[..m]);
+            self.correction(self.tree(solver), m, nu);
         }
-        self.delta_nu = delta_nu;
-        if usable && self.delta_nu.iter().all(|x| x.is_finite()) {
-            if rep.active_rows > 0 {
-                for (v, d) in nu.iter_mut().zip(&self.delta_nu) {
-                    *v += d;
-                }
-            }
-        } else {
-            self.delta_nu.fill(0.0);
+        if !(usable && nu.iter().all(|x| x.is_finite())) {
+            self.applied.clear();
+            self.applied_lambda.clear();
+            self.write_free(solver, nu);
             for r in 0..m {
                 self.set_lambda(r, 0.0);
                 self.lambda0[r] = 0.0;
@@ -611,10 +656,10 @@ impl ConstraintStage {
     /// `M = N A Nᵀ` and `q = b + N ν_free` for the `m` rows listed in `solved` with the current
     /// eq. 10 factor, and the LCP solved from the warm start in `z`. Entry `j` of `z`, `w`, `q`
     /// belongs to row `solved[j]` (and so does `y_j`, or column `j` of `an` with the dense factor).
-    fn solve_lcp(&mut self, solver: &mut Eq10Solver, nu: &[f64], m: usize) -> LcpReport {
+    fn solve_lcp(&mut self, solver: &mut Eq10Solver, m: usize) -> LcpReport {
         match self.tree(solver) {
-            Some(tree) => self.assemble_sparse(tree, nu, m),
-            None => self.assemble_dense(solver, nu, m),
+            Some(tree) => self.assemble_sparse(tree, m),
+            None => self.assemble_dense(solver, m),
         }
         self.lcp.solve(
             &self.m[..m * m],
@@ -633,21 +678,20 @@ impl ConstraintStage {
     /// The LCP on the warm active set alone (issue 19): of the `m` candidate rows (every row at
     /// stage 0, `stage_rows` at stages 1-3), those `S` whose warm multiplier is positive (the last
     /// step's at stage 0, stage 0's at stages 1-3) are solved as an LCP of their own, `M_SS`,
-    /// `q_S` from their `y` only; then `Δν = L⁻¹ Σ_S λ_j y_j` into `dv`, and every other candidate
-    /// row's slack `w_r = b_r + n_r (ν_free + Δν)` by one dot product over its support. With
+    /// `q_S` from their `y` only; then `ν = L⁻¹ (u + Σ_S λ_j y_j)` into `nu`, and every other
+    /// candidate row's slack `w_r = b_r + n_r ν` by one dot product over its support. With
     /// `λ_r = 0` off `S`, `w_r = q_r + M_rS λ_S` is the whole LCP's slack, so when the small LCP is
     /// solved and no other slack is below −tolerance this is the whole LCP's solution, found
     /// without `y_r` or a row of `M` for any row off `S`. Multipliers and slacks by row in
-    /// `lambda_row`, `w_row`. `None` (and `dv` to be recomputed) when it is not the solution: the
+    /// `lambda_row`, `w_row`. `None` (and `nu` to be rewritten) when it is not the solution: the
     /// caller solves every row; also when the LCP's warm start or its shortcut is off, or eq. 10
     /// has no tree factor. Allocation-free.
     fn solve_warm_set(
         &mut self,
         solver: &Eq10Solver,
-        nu: &[f64],
         m: usize,
         stage: bool,
-        dv: &mut [f64],
+        nu: &mut [f64],
     ) -> Option<LcpReport> {
         if !(self.config.lcp.warm_start && self.config.lcp.active_set_shortcut) {
             return None;
@@ -675,7 +719,7 @@ impl ConstraintStage {
             warm_started: k > 0,
         };
         if k > 0 {
-            self.assemble_sparse(tree, nu, k);
+            self.assemble_sparse(tree, k);
             report = self.lcp.solve(
                 &self.m[..k * k],
                 &self.q[..k],
@@ -687,12 +731,9 @@ impl ConstraintStage {
                 return None;
             }
         }
-        if k == 0 {
-            dv.fill(0.0);
-        } else {
-            self.correction(Some(tree), k, &self.zs[..k], dv);
-        }
-        if !dv.iter().all(|x| x.is_finite()) {
+        self.lam[..k].copy_from_slice(&self.zs[..k]);
+        self.correction(Some(tree), k, nu);
+        if !nu.iter().all(|x| x.is_finite()) {
             return None;
         }
         let tolerance = self.config.lcp.tolerance.abs();
@@ -702,7 +743,7 @@ impl ConstraintStage {
             let mut w = self.bias[r];
             for &v in &self.support[r * nv..r * nv + self.support_len[r]] {
                 let v = v as usize;
-                w += row[v] * (nu[v] + dv[v]);
+                w += row[v] * nu[v];
             }
             let l = warm(self, r);
             if !(l > 0.0 && l.is_finite()) {
@@ -731,9 +772,10 @@ impl ConstraintStage {
 
     /// `M` and `q` from the tree factor `H = LᵀL` along each row's chains only: with
     /// `y_j = L⁻ᵀ n_jᵀ` (zero outside row `j`'s support, [`TreeLtl::solve_lt_sparse`]),
-    /// `M_jk = n_j H⁻¹ n_kᵀ = y_j · y_k`, summed over the shorter support; `q_j = b_j + n_j ν_free`
-    /// over row `j`'s support. No dense vector of `nv` is solved per row.
-    fn assemble_sparse(&mut self, tree: &TreeLtl, nu: &[f64], m: usize) {
+    /// `M_jk = n_j H⁻¹ n_kᵀ = y_j · y_k`, summed over the shorter support, and
+    /// `q_j = b_j + n_j ν_free = b_j + y_j · u` (`ν_free = L⁻¹ u`) over row `j`'s support. No dense
+    /// vector of `nv` is solved per row.
+    fn assemble_sparse(&mut self, tree: &TreeLtl, m: usize) {
         let nv = self.nv;
         for j in 0..m {
             let r = self.solved_row(j);
@@ -741,13 +783,14 @@ impl ConstraintStage {
             let nr = &self.n[r * nv..(r + 1) * nv];
             let y = &mut self.y[j * nv..(j + 1) * nv];
             y.fill(0.0);
-            let mut qj = self.bias[r];
             for &i in supp {
-                let i = i as usize;
-                y[i] = nr[i];
-                qj += nr[i] * nu[i];
+                y[i as usize] = nr[i as usize];
             }
             tree.solve_lt_sparse(y, supp);
+            let mut qj = self.bias[r];
+            for &i in supp {
+                qj += y[i as usize] * self.u[i as usize];
+            }
             self.q[j] = qj;
         }
         for j in 0..m {
@@ -775,7 +818,7 @@ impl ConstraintStage {
     /// `M` and `q` with the dense factor: `A Nᵀ` one column at a time (faer's multi-column
     /// triangular solve goes through gemm, whose thread-local scratch is allocated on first use in
     /// a thread), then `M = N (A Nᵀ)` symmetrised.
-    fn assemble_dense(&mut self, solver: &mut Eq10Solver, nu: &[f64], m: usize) {
+    fn assemble_dense(&mut self, solver: &mut Eq10Solver, m: usize) {
         let nv = self.nv;
         for j in 0..m {
             let r = self.solved_row(j);
@@ -796,92 +839,151 @@ impl ConstraintStage {
             }
             let mut s = self.bias[r];
             for i in 0..nv {
-                s += nr[i] * nu[i];
+                s += nr[i] * self.free[i];
             }
             self.q[j] = s;
         }
     }
 
-    /// `Δν = A Nᵀ λ` for the multipliers `lambda` of the `m` rows last solved (`solved`); a
-    /// multiplier that is not positive and finite adds nothing. With the
-    /// tree factor, `A Nᵀ λ = L⁻¹ (Σ_j λ_j y_j)`: one dense solve whatever the number of rows.
-    fn correction(&self, tree: Option<&TreeLtl>, m: usize, lambda: &[f64], out: &mut [f64]) {
+    /// `ν = ν_free + A Nᵀ λ` into `nu` for the multipliers `lam[..m]` of the `m` rows last solved
+    /// (`solved`), recorded in `applied` for [`Self::power`]; a multiplier that is not positive and
+    /// finite adds nothing, and with none `nu` is `ν_free` ([`Self::write_free`]). With the tree
+    /// factor `ν = L⁻¹ (u + Σ_j λ_j y_j)`: one triangular solve for eq. 10's velocity and the
+    /// correction together, whatever the number of rows.
+    fn correction(&mut self, tree: Option<&TreeLtl>, m: usize, nu: &mut [f64]) {
         let nv = self.nv;
-        out.fill(0.0);
-        for (j, &l) in lambda.iter().enumerate().take(m) {
-            if !(l > 0.0 && l.is_finite()) {
+        self.applied.clear();
+        self.applied_lambda.clear();
+        let positive = |l: f64| l > 0.0 && l.is_finite();
+        if !self.lam[..m].iter().any(|&l| positive(l)) {
+            self.write_free_with(tree, nu);
+            return;
+        }
+        nu.copy_from_slice(if tree.is_some() { &self.u } else { &self.free });
+        for j in 0..m {
+            let l = self.lam[j];
+            if !positive(l) {
                 continue;
             }
+            let r = self.solved_row(j);
+            self.applied.push(r);
+            self.applied_lambda.push(l);
             match tree {
                 Some(_) => {
-                    let r = self.solved_row(j);
                     let y = &self.y[j * nv..(j + 1) * nv];
                     for &i in &self.support[r * nv..r * nv + self.support_len[r]] {
-                        out[i as usize] += l * y[i as usize];
+                        nu[i as usize] += l * y[i as usize];
                     }
                 }
                 None => {
                     let col = &self.an[j * nv..(j + 1) * nv];
-                    for (d, a) in out.iter_mut().zip(col) {
+                    for (d, a) in nu.iter_mut().zip(col) {
                         *d += a * l;
                     }
                 }
             }
         }
         if let Some(tree) = tree {
-            tree.solve_l_in_place(out);
+            tree.solve_l_in_place(nu);
+        }
+    }
+
+    /// Keeps the stage's free velocity from `nu`, `given` as eq. 10 wrote it: `u` with the tree
+    /// factor (from `ν_free` by `u = L ν_free` when given solved, eq. 3's case), `ν_free` itself
+    /// otherwise (the dense path never takes it half solved: [`Self::takes_half`]).
+    fn take_free(&mut self, solver: &Eq10Solver, nu: &[f64], given: Eq10Solution) {
+        self.given = given;
+        let nu = &nu[..self.nv];
+        match (self.tree(solver), given) {
+            (Some(_), Eq10Solution::Half) => self.u.copy_from_slice(nu),
+            (Some(tree), Eq10Solution::Velocity) => {
+                self.free.copy_from_slice(nu);
+                self.u.copy_from_slice(nu);
+                tree.mul_l_in_place(&mut self.u);
+            }
+            (None, _) => {
+                debug_assert_eq!(given, Eq10Solution::Velocity, "the dense path takes ν_free");
+                self.free.copy_from_slice(nu);
+            }
+        }
+    }
+
+    /// `ν_free` into `nu` (no correction): `L⁻¹ u` when it was given half solved (the same
+    /// operations as eq. 10's own solve, so bit for bit its ν), else `ν_free` as given.
+    fn write_free(&self, solver: &Eq10Solver, nu: &mut [f64]) {
+        self.write_free_with(self.tree(solver), nu);
+    }
+
+    fn write_free_with(&self, tree: Option<&TreeLtl>, nu: &mut [f64]) {
+        match (tree, self.given) {
+            (Some(tree), Eq10Solution::Half) => {
+                nu.copy_from_slice(&self.u);
+                tree.solve_l_in_place(nu);
+            }
+            _ => nu.copy_from_slice(&self.free),
         }
     }
 
     /// The constraint solve of RKMK stages 1-3 (module doc, "Integration"): the rows and biases of
     /// the step's start that stage 0 left active or nearly so (`λ > 0`, or slack `w` below
-    /// [`STAGE_ROW_SLACK`]), this stage's eq. 10 factor (in `solver`) and free velocity `nu`, warm
-    /// started from the stage-0 multipliers. Writes `ν = ν_free + A Nᵀ λ` into `nu`. When the stage's
-    /// LCP is not solved (or its correction is not finite), the stage-0 correction is added instead
-    /// and [`ConstraintReport::stage_fallbacks`] counts it. Returns whether `nu` changed (false
-    /// when there is nothing to solve again: `nu` is then `ν_free` bit for bit). Allocation-free.
+    /// [`STAGE_ROW_SLACK`]), this stage's eq. 10 factor (in `solver`) and free velocity in `nu`
+    /// (`given` as in [`Self::solve`]), warm started from the stage-0 multipliers. Writes
+    /// `ν = ν_free + A Nᵀ λ` into `nu`. When the stage's LCP is not solved, stage 0's multipliers
+    /// are applied instead, with this stage's factor (the force `Nᵀ λ₀`, so that the ledger's
+    /// `ν · f_c` stays the force that moved ν), and [`ConstraintReport::stage_fallbacks`] counts
+    /// it. Returns whether a multiplier was applied; when none was, `nu` is `ν_free`, bit for bit
+    /// eq. 10's. Allocation-free.
     ///
     /// Why only those rows: a row inactive at stage 0 carries no force, so it does no work at any
     /// stage, and its slack keeps it satisfied to first order in Δt over the step (the former
     /// scheme's accuracy for every row). Solving the few active rows instead of every row within
     /// the gap margin keeps stages 1-3 cheap.
-    pub fn solve_stage(&mut self, solver: &mut Eq10Solver, nu: &mut [f64]) -> bool {
+    pub fn solve_stage(
+        &mut self,
+        solver: &mut Eq10Solver,
+        nu: &mut [f64],
+        given: Eq10Solution,
+    ) -> bool {
+        self.take_free(solver, nu, given);
+        self.applied.clear();
+        self.applied_lambda.clear();
         let m = self.stage_rows.len();
         if m == 0 || self.report.fallback {
             // No active rows (stage 0's correction is then 0), or stage 0 applied no correction:
             // nor do the other stages.
+            self.write_free(solver, nu);
             return false;
         }
-        // This stage's Δν = A Nᵀ λ: from the stage-0 active set alone when it solves the stage's
-        // LCP (issue 19), else from the LCP on every row of `stage_rows`.
-        let mut dv = std::mem::take(&mut self.stage_dv);
-        let warm = self.solve_warm_set(solver, nu, m, true, &mut dv);
-        let mut ok = warm.is_some();
-        if !ok {
+        // From the stage-0 active set alone when it solves the stage's LCP (issue 19), else from
+        // the LCP on every row of `stage_rows`.
+        if self.solve_warm_set(solver, m, true, nu).is_none() {
             self.solved.clear();
             self.solved.extend_from_slice(&self.stage_rows);
             for j in 0..m {
                 self.z[j] = self.lambda0[self.stage_rows[j]];
             }
-            let report = self.solve_lcp(solver, nu, m);
-            ok = report.status == LcpStatus::Solved;
+            let report = self.solve_lcp(solver, m);
+            let mut ok = report.status == LcpStatus::Solved;
             if ok {
-                self.correction(self.tree(solver), m, &self.z[..m], &mut dv);
-                ok = dv.iter().all(|x| x.is_finite());
+                self.lam[..m].copy_from_slice(&self.z[..m]);
+                self.correction(self.tree(solver), m, nu);
+                ok = nu.iter().all(|x| x.is_finite());
+            }
+            if !ok {
+                // Stage 0's multipliers on the rows just assembled with this stage's factor.
+                self.report.stage_fallbacks += 1;
+                for j in 0..m {
+                    self.lam[j] = self.lambda0[self.stage_rows[j]];
+                }
+                self.correction(self.tree(solver), m, nu);
+                if !nu.iter().all(|x| x.is_finite()) {
+                    self.applied.clear();
+                    self.applied_lambda.clear();
+                    self.write_free(solver, nu);
+                }
             }
         }
-        self.stage_dv = dv;
-        if ok {
-            for (v, d) in nu.iter_mut().zip(&self.stage_dv) {
-                *v += d;
-            }
-        } else {
-            for (v, d) in nu.iter_mut().zip(&self.delta_nu) {
-                *v += d;
-            }
-            self.report.stage_fallbacks += 1;
-        }
-        true
+        !self.applied.is_empty()
     }
 
     fn set_lambda(&mut self, r: usize, l: f64) {

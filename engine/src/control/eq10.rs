@@ -25,6 +25,15 @@ pub struct Eq10Solver {
     sub_mc: Vec<Vector3<f64>>,
 }
 
+/// What [`Eq10Solver::solve_half`] wrote.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Eq10Solution {
+    /// The velocity ν_free of eq. 10 (or of eq. 3, with the task priority).
+    Velocity,
+    /// `u = L⁻ᵀ r` with the tree factor `H = LᵀL`: `ν_free = L⁻¹ u`.
+    Half,
+}
+
 /// Why eq. 10 could not be solved this evaluation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum SolveError {
@@ -103,6 +112,31 @@ impl Eq10Solver {
         extra_tau: Option<&[f64]>,
         nu: &mut [f64],
     ) -> Result<(), SolveError> {
+        let solution = self.solve_half(model, kin, points, targets, tau, states, extra_tau, nu)?;
+        if solution == Eq10Solution::Half {
+            self.tree.solve_l_in_place(nu);
+        }
+        port_wrenches(points, targets, states, nu)
+    }
+
+    /// [`Self::solve`] up to its last triangular solve, for the constraint stage. With the tree
+    /// factor `H = LᵀL`, writes `u = L⁻ᵀ r` (r eq. 10's right side) into `nu` and returns
+    /// [`Eq10Solution::Half`]: `ν_free = L⁻¹ u` is not formed, the constraint stage forms
+    /// `ν = L⁻¹ (u + Σ λ_j y_j)` once. With the dense factor, writes ν_free and returns
+    /// [`Eq10Solution::Velocity`]. Either way the points' twists and wrenches are left to
+    /// [`port_wrenches`] on the final ν (their poses and errors are set).
+    #[allow(clippy::too_many_arguments)]
+    pub fn solve_half(
+        &mut self,
+        model: &Model,
+        kin: &Kinematics,
+        points: &mut [ControlPoint],
+        targets: &[Target],
+        tau: f64,
+        states: &mut [PointState],
+        extra_tau: Option<&[f64]>,
+        nu: &mut [f64],
+    ) -> Result<Eq10Solution, SolveError> {
         let n = model.nv;
         self.tree.clear();
         self.rhs.fill(0.0);
@@ -160,7 +194,8 @@ impl Eq10Solver {
                 self.tree
                     .factor()
                     .map_err(SolveError::NotPositiveDefinite)?;
-                self.tree.solve_in_place(nu);
+                self.tree.solve_lt_in_place(nu);
+                Ok(Eq10Solution::Half)
             }
             Eq10Factorization::DenseFaer => {
                 // Lower triangle only: that is all the factorisation reads.
@@ -184,9 +219,9 @@ impl Eq10Solver {
                 })?;
                 let col = faer::MatMut::from_column_major_slice_mut(nu, n, 1);
                 solve::solve_in_place(self.h.as_ref(), col, Par::Seq, stack);
+                Ok(Eq10Solution::Velocity)
             }
         }
-        port_wrenches(points, targets, states, nu)
     }
 
     /// Solves `H x = b` in place with the factor of the last successful [`Self::solve`]

@@ -295,7 +295,7 @@ pub enum Eq10Factorization {
 
 /// With the velocity ν solved: each point's twist `J ν` and its port wrench, the spring-damper of
 /// eq. 9 `W = K e + B_c (v_d - J ν)` (both scaled by the target's weight). Refuses a non-finite ν.
-fn port_wrenches(
+pub fn port_wrenches(
     points: &[ControlPoint],
     targets: &[Target],
     states: &mut [PointState],

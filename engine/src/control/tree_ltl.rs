@@ -194,6 +194,26 @@ impl TreeLtl {
         }
     }
 
+    /// `b ← L b` in place, from the leaves up (each row reads only its ancestors, not yet
+    /// overwritten): the inverse of [`Self::solve_l_in_place`], which turns a solved velocity
+    /// `ν = L⁻¹ u` back into its half-solved `u` (the constraint stage, with eq. 3's velocity).
+    pub fn mul_l_in_place(&self, b: &mut [f64]) {
+        let n = self.dim();
+        if b.len() < n {
+            return;
+        }
+        for k in (0..n).rev() {
+            let row = &self.data[self.offset[k]..=self.offset[k] + self.depth[k]];
+            let mut s = row[0] * b[k];
+            let mut j = self.parent[k];
+            for l in &row[1..] {
+                s += l * b[j];
+                j = self.parent[j];
+            }
+            b[k] = s;
+        }
+    }
+
     /// `L x = y` in place (the second half of [`Self::solve_in_place`]), from the root down.
     pub fn solve_l_in_place(&self, b: &mut [f64]) {
         let n = self.dim();
