@@ -426,42 +426,24 @@ impl Controller {
                 Some(r) => Some(r.torque(model, kin, qs, points, targets, &solver.joint_damping)),
                 None => None,
             };
+            let states = &mut stage_states[stage];
             let solved = match priority.as_mut() {
                 Some(ps) => ps
                     .solve(
-                        solver,
-                        model,
-                        kin,
-                        points,
-                        targets,
-                        tau,
-                        &mut stage_states[stage],
-                        internal,
-                        nu,
+                        solver, model, kin, points, targets, tau, states, internal, nu,
                     )
                     .map(|()| Eq10Solution::Velocity),
-                None if half => solver.solve_half(
-                    model,
-                    kin,
-                    points,
-                    targets,
-                    tau,
-                    &mut stage_states[stage],
-                    internal,
-                    nu,
-                ),
                 None => solver
-                    .solve(
-                        model,
-                        kin,
-                        points,
-                        targets,
-                        tau,
-                        &mut stage_states[stage],
-                        internal,
-                        nu,
-                    )
-                    .map(|()| Eq10Solution::Velocity),
+                    .solve_half(model, kin, points, targets, tau, states, internal, nu)
+                    .and_then(|s| {
+                        if half {
+                            Ok(s)
+                        } else {
+                            solver
+                                .finish(s, points, targets, states, nu)
+                                .map(|()| Eq10Solution::Velocity)
+                        }
+                    }),
             };
             let given = match solved {
                 Ok(g) if nu.iter().all(|x| x.is_finite()) => g,
@@ -486,7 +468,7 @@ impl Controller {
             // The ports see the final motion: twist and wrench from the corrected ν (eq. 10 set them
             // from ν_free, or not at all when half solved).
             if (corrected || given == Eq10Solution::Half)
-                && port_wrenches(points, targets, &mut stage_states[stage], nu).is_err()
+                && port_wrenches(points, targets, states, nu).is_err()
             {
                 ok_stage = false;
                 nu.fill(0.0);
@@ -502,7 +484,7 @@ impl Controller {
                     kin,
                     points,
                     targets,
-                    states: &stage_states[stage],
+                    states,
                     nu,
                     contact_power: match constraints.as_ref() {
                         Some(cs) if corrected => Some(cs.power(nu)),

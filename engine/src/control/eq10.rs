@@ -113,6 +113,19 @@ impl Eq10Solver {
         nu: &mut [f64],
     ) -> Result<(), SolveError> {
         let solution = self.solve_half(model, kin, points, targets, tau, states, extra_tau, nu)?;
+        self.finish(solution, points, targets, states, nu)
+    }
+
+    /// Completes [`Self::solve_half`]: `ν = L⁻¹ u` when `nu` holds `u`, then the points' twists and
+    /// wrenches ([`port_wrenches`]).
+    pub fn finish(
+        &self,
+        solution: Eq10Solution,
+        points: &[ControlPoint],
+        targets: &[Target],
+        states: &mut [PointState],
+        nu: &mut [f64],
+    ) -> Result<(), SolveError> {
         if solution == Eq10Solution::Half {
             self.tree.solve_l_in_place(nu);
         }
