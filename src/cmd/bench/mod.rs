@@ -119,6 +119,11 @@ pub struct Args {
     /// Skip the callgrind instruction counts even when valgrind is installed.
     #[arg(long)]
     pub no_callgrind: bool,
+    /// MuJoCo's step on the same manikin measured in this sitting: the JSON of
+    /// `python3 benches/mujoco/step.py --manikin target/release/manikin`. The 16-contact goal then
+    /// compares with its Euler step with floor contacts instead of issue 19's 32 µs.
+    #[arg(long, value_name = "FILE")]
+    pub mujoco: Option<PathBuf>,
     #[arg(long, hide = true, value_enum)]
     pub role: Option<Role>,
     #[arg(long, hide = true, value_enum, default_value_t = PongMode::Poll)]
@@ -231,6 +236,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             )));
         }
     }
+    let mujoco = match &a.mujoco {
+        Some(path) => Some(MujocoStep::read(path)?),
+        None => None,
+    };
     if let Some(secs) = a.soak {
         if !(secs.is_finite() && secs > 0.0 && secs <= 86_400.0) {
             return Err(bad_input(format!(
@@ -516,7 +525,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let bridge = bridge::bridge_latency(&a.prefix, &work, plan.bridge_s)?;
 
     // Goals.
-    let mut goals = step_goals(&steps);
+    let mut goals = step_goals(&steps, mujoco.as_ref());
     for t in &trips {
         goals.push(Goal::new(
             format!(
@@ -638,11 +647,59 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// MuJoCo's Euler step with floor contacts on the same manikin, from `benches/mujoco/step.py`'s JSON.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct MujocoStep {
+    /// Its p50 per step (µs).
+    pub p50_us: f64,
+    /// Where it came from, for the report.
+    pub source: String,
+}
+
+impl MujocoStep {
+    fn read(path: &std::path::Path) -> anyhow::Result<MujocoStep> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| bad_input(format!("--mujoco {}: {e}", path.display())))?;
+        MujocoStep::parse(&text)
+            .map(|p50_us| MujocoStep {
+                p50_us,
+                source: path.display().to_string(),
+            })
+            .map_err(|e| bad_input(format!("--mujoco {}: {e}", path.display())))
+    }
+
+    /// The p50 (µs) of the case with integrator `euler`, contacts `on` and no widened pair gap.
+    fn parse(text: &str) -> Result<f64, String> {
+        let v: serde_json::Value = serde_json::from_str(text)
+            .map_err(|e| format!("not JSON at line {}, column {}: {e}", e.line(), e.column()))?;
+        let cases = v
+            .get("cases")
+            .and_then(|c| c.as_array())
+            .ok_or("no `cases` array (is it the output of benches/mujoco/step.py?)")?;
+        let case = cases
+            .iter()
+            .find(|c| {
+                c.get("integrator").and_then(|x| x.as_str()) == Some("euler")
+                    && c.get("contacts").and_then(|x| x.as_str()) == Some("on")
+                    && c.get("pair_gap_m").and_then(|x| x.as_f64()) == Some(0.0)
+            })
+            .ok_or("no case with integrator \"euler\", contacts \"on\" and pair_gap_m 0")?;
+        let p50 = case
+            .pointer("/time_us_per_step/p50")
+            .and_then(|x| x.as_f64())
+            .ok_or("the Euler case has no time_us_per_step.p50")?;
+        if !(p50.is_finite() && p50 > 0.0) {
+            return Err(format!("the Euler case's p50 {p50} is not a positive time"));
+        }
+        Ok(p50)
+    }
+}
+
 /// Issue 19's goals from the step-cost rows of this run: instructions with 16 and 64 contacts
 /// against the free step's, the stage's fixed cost with nothing near (time above the free step's,
-/// p50), and the 16-contact step against MuJoCo's Euler step with floor contacts on the same model
-/// (32 µs on this machine, measured by the issue; not re-measured here).
-fn step_goals(steps: &[report::StepCost]) -> Vec<Goal> {
+/// p50), and the 16-contact step against MuJoCo's Euler step with floor contacts on the same model:
+/// `mujoco`'s, measured in this sitting, or else the issue's 32 µs (another sitting's).
+fn step_goals(steps: &[report::StepCost], mujoco: Option<&MujocoStep>) -> Vec<Goal> {
     let row = |case: StepCase, path: StagePath| {
         steps
             .iter()
@@ -688,13 +745,58 @@ fn step_goals(steps: &[report::StepCost]) -> Vec<Goal> {
             clear(StagePath::Former)
         ),
     ));
+    let (limit, note) = match mujoco {
+        Some(m) => (
+            m.p50_us,
+            format!(
+                "MuJoCo's Euler step with floor contacts on the same manikin, this sitting ({})",
+                m.source
+            ),
+        ),
+        None => (
+            32.0,
+            "MuJoCo 4.0.1's Euler step with floor contacts on the same model (issue 19's figure, \
+             another sitting; --mujoco for this one's)"
+                .into(),
+        ),
+    };
     goals.push(Goal::new(
         "step p50 with 16 contacts".into(),
         row(StepCase::Contacts(16), StagePath::Current).map_or(f64::NAN, |r| r.time_us.p50),
-        32.0,
+        limit,
         "µs",
-        "MuJoCo 4.0.1's Euler step with floor contacts on the same model (issue 19's figure)"
-            .into(),
+        note,
     ));
     goals
+}
+
+#[cfg(test)]
+mod tests {
+    use super::MujocoStep;
+
+    #[test]
+    fn mujoco_json_gives_the_euler_floor_contact_p50() {
+        let case = |integrator: &str, contacts: &str, gap: f64, p50: f64| {
+            format!(
+                r#"{{"integrator": "{integrator}", "contacts": "{contacts}", "pair_gap_m": {gap},
+                    "time_us_per_step": {{"p50": {p50}, "p90": 1.0}}}}"#
+            )
+        };
+        let doc = format!(
+            r#"{{"mujoco_version": "4.0.1", "cases": [{}, {}, {}, {}]}}"#,
+            case("euler", "off", 0.0, 30.5),
+            case("rk4", "on", 0.0, 159.0),
+            case("euler", "on", 0.05, 46.6),
+            case("euler", "on", 0.0, 42.45)
+        );
+        assert_eq!(MujocoStep::parse(&doc), Ok(42.45));
+        // What is wrong, said.
+        let err = |t: &str| MujocoStep::parse(t).unwrap_err();
+        assert!(err("{\"cases\": [").contains("not JSON at line 1"));
+        assert!(err("{}").contains("no `cases` array"));
+        let no_euler = format!(r#"{{"cases": [{}]}}"#, case("rk4", "on", 0.0, 1.0));
+        assert!(err(&no_euler).contains("no case with integrator"));
+        let negative = format!(r#"{{"cases": [{}]}}"#, case("euler", "on", 0.0, -1.0));
+        assert!(err(&negative).contains("not a positive time"));
+    }
 }
