@@ -838,8 +838,8 @@ impl ConstraintStage {
                 self.m[c * m + j] = s;
             }
             let mut s = self.bias[r];
-            for i in 0..nv {
-                s += nr[i] * self.free[i];
+            for (a, b) in nr.iter().zip(&self.free) {
+                s += a * b;
             }
             self.q[j] = s;
         }
