@@ -487,7 +487,7 @@ impl Controller {
                     states,
                     nu,
                     contact_power: match constraints.as_ref() {
-                        Some(cs) if corrected => Some(cs.power(nu)),
+                        Some(cs) if corrected => Some(cs.power(solver, nu)),
                         _ => None,
                     },
                     internal,

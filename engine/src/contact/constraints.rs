@@ -271,8 +271,6 @@ pub struct ConstraintStage {
     /// Each row's support (its chains' dofs, decreasing), `capacity x nv`, and its length.
     support: Vec<u32>,
     support_len: Vec<usize>,
-    /// Whether `support` holds this step's rows (the tree factor's path).
-    supported: bool,
     /// `y_j = L⁻ᵀ n_jᵀ` of each solved row `j` (the tree factor's path), `nv x capacity`: zero
     /// outside the row's support, and `M_jk = y_j · y_k`.
     y: Vec<f64>,
@@ -342,7 +340,6 @@ impl ConstraintStage {
             chains: Vec::with_capacity(capacity),
             support: vec![0; capacity * nv],
             support_len: vec![0; capacity],
-            supported: false,
             y: vec![0.0; capacity * nv],
             m: vec![0.0; capacity * capacity],
             q: vec![0.0; capacity],
@@ -401,9 +398,10 @@ impl ConstraintStage {
     /// `ν · f_c` with `f_c = Nᵀ λ = Σ λ_r n_rᵀ` over the rows its ν was corrected with (0 when none
     /// was): the energy ledger's contact term. Equal to `ν · H Δν`, the force the correction
     /// `Δν = H⁻¹ Nᵀ λ` stands for.
-    pub fn power(&self, nu: &[f64]) -> f64 {
+    pub fn power(&self, solver: &Eq10Solver, nu: &[f64]) -> f64 {
         let nv = self.nv;
-        let sparse = self.supported;
+        // The rows' supports are built on the tree factor's path only.
+        let sparse = self.tree(solver).is_some();
         let mut p = 0.0;
         for (&r, &l) in self.applied.iter().zip(&self.applied_lambda) {
             let row = &self.n[r * nv..(r + 1) * nv];
@@ -565,7 +563,6 @@ impl ConstraintStage {
         }
         let m = self.kinds.len();
         self.bias[..m].copy_from_slice(&self.q[..m]);
-        self.supported = self.tree(solver).is_some();
         if let Some(tree) = self.tree(solver) {
             for r in 0..m {
                 let (a, b) = self.chains[r];
@@ -584,7 +581,7 @@ impl ConstraintStage {
         if m == 0 {
             self.limit_lambda.fill(0.0);
             self.report = rep;
-            self.write_free(solver, nu);
+            self.no_correction(self.tree(solver), nu);
             return false;
         }
         // The warm active set alone when it solves the whole LCP (issue 19), else every row.
@@ -630,9 +627,7 @@ impl ConstraintStage {
             self.correction(self.tree(solver), m, nu);
         }
         if !(usable && nu.iter().all(|x| x.is_finite())) {
-            self.applied.clear();
-            self.applied_lambda.clear();
-            self.write_free(solver, nu);
+            self.no_correction(self.tree(solver), nu);
             for r in 0..m {
                 self.set_lambda(r, 0.0);
                 self.lambda0[r] = 0.0;
@@ -847,18 +842,18 @@ impl ConstraintStage {
 
     /// `ν = ν_free + A Nᵀ λ` into `nu` for the multipliers `lam[..m]` of the `m` rows last solved
     /// (`solved`), recorded in `applied` for [`Self::power`]; a multiplier that is not positive and
-    /// finite adds nothing, and with none `nu` is `ν_free` ([`Self::write_free`]). With the tree
+    /// finite adds nothing, and with none `nu` is `ν_free` ([`Self::no_correction`]). With the tree
     /// factor `ν = L⁻¹ (u + Σ_j λ_j y_j)`: one triangular solve for eq. 10's velocity and the
     /// correction together, whatever the number of rows.
     fn correction(&mut self, tree: Option<&TreeLtl>, m: usize, nu: &mut [f64]) {
         let nv = self.nv;
-        self.applied.clear();
-        self.applied_lambda.clear();
         let positive = |l: f64| l > 0.0 && l.is_finite();
         if !self.lam[..m].iter().any(|&l| positive(l)) {
-            self.write_free_with(tree, nu);
+            self.no_correction(tree, nu);
             return;
         }
+        self.applied.clear();
+        self.applied_lambda.clear();
         nu.copy_from_slice(if tree.is_some() { &self.u } else { &self.free });
         for j in 0..m {
             let l = self.lam[j];
@@ -908,13 +903,12 @@ impl ConstraintStage {
         }
     }
 
-    /// `ν_free` into `nu` (no correction): `L⁻¹ u` when it was given half solved (the same
-    /// operations as eq. 10's own solve, so bit for bit its ν), else `ν_free` as given.
-    fn write_free(&self, solver: &Eq10Solver, nu: &mut [f64]) {
-        self.write_free_with(self.tree(solver), nu);
-    }
-
-    fn write_free_with(&self, tree: Option<&TreeLtl>, nu: &mut [f64]) {
+    /// No correction: nothing applied, and `ν_free` into `nu`: `L⁻¹ u` when it was given half
+    /// solved (the same operations as eq. 10's own solve, so bit for bit its ν), else `ν_free` as
+    /// given.
+    fn no_correction(&mut self, tree: Option<&TreeLtl>, nu: &mut [f64]) {
+        self.applied.clear();
+        self.applied_lambda.clear();
         match (tree, self.given) {
             (Some(tree), Eq10Solution::Half) => {
                 nu.copy_from_slice(&self.u);
@@ -945,13 +939,11 @@ impl ConstraintStage {
         given: Eq10Solution,
     ) -> bool {
         self.take_free(solver, nu, given);
-        self.applied.clear();
-        self.applied_lambda.clear();
         let m = self.stage_rows.len();
         if m == 0 || self.report.fallback {
             // No active rows (stage 0's correction is then 0), or stage 0 applied no correction:
             // nor do the other stages.
-            self.write_free(solver, nu);
+            self.no_correction(self.tree(solver), nu);
             return false;
         }
         // From the stage-0 active set alone when it solves the stage's LCP (issue 19), else from
@@ -977,9 +969,7 @@ impl ConstraintStage {
                 }
                 self.correction(self.tree(solver), m, nu);
                 if !nu.iter().all(|x| x.is_finite()) {
-                    self.applied.clear();
-                    self.applied_lambda.clear();
-                    self.write_free(solver, nu);
+                    self.no_correction(self.tree(solver), nu);
                 }
             }
         }
