@@ -64,6 +64,10 @@ pub const MANIKIN_COMMAND_SECOND_PUBLISHER: u32 = 512;
 pub const MANIKIN_COMMAND_DEVICE_NONFINITE: u32 = 1024;
 /// `ManikinWrenchCommand.flags`: zero wrench, a device state was physically implausible.
 pub const MANIKIN_COMMAND_DEVICE_IMPLAUSIBLE: u32 = 2048;
+/// `ManikinWrenchCommand.flags`: zero (or fading) wrench, the worn device's segment is untracked.
+pub const MANIKIN_COMMAND_MOUNT_UNTRACKED: u32 = 4096;
+/// `ManikinWrenchCommand.flags`: the hand cannot follow; the force is bounded below the limit.
+pub const MANIKIN_COMMAND_CONFLICT: u32 = 8192;
 /// `ManikinDeviceState.flags` (set by [`manikin_publish`]): the watchdog renders zero force.
 pub const MANIKIN_DEVICE_WATCHDOG_ZERO_FORCE: u32 = 1;
 /// `ManikinDeviceState.flags` (set by [`manikin_publish`]): the last command was a safe-stop.
@@ -711,6 +715,11 @@ mod tests {
                 MANIKIN_COMMAND_DEVICE_IMPLAUSIBLE,
                 command_flags::DEVICE_IMPLAUSIBLE,
             ),
+            (
+                MANIKIN_COMMAND_MOUNT_UNTRACKED,
+                command_flags::MOUNT_UNTRACKED,
+            ),
+            (MANIKIN_COMMAND_CONFLICT, command_flags::CONFLICT),
             (
                 MANIKIN_DEVICE_WATCHDOG_ZERO_FORCE,
                 device_flags::WATCHDOG_ZERO_FORCE,

@@ -11,6 +11,7 @@
 //! purpose. Torques are rendered (reported) but the orientation is not simulated. No allocation,
 //! no clock: time is the number of steps taken.
 
+use engine::haptic::DeviceFrame;
 use nalgebra::Vector3;
 
 /// Longest communication delay the simulator holds, periods.
@@ -225,6 +226,12 @@ impl ExoSim {
         }
     }
 
+    /// Moves the hand, at rest so far in its intent's frame, into the world by `carrier` (call
+    /// once, before the first [`ExoSim::step_carried`]).
+    pub fn carry_to(&mut self, carrier: &DeviceFrame) {
+        (self.x, self.v) = self.carried((self.x, self.v), Some(carrier));
+    }
+
     /// The configuration (delay and hold clamped to their ranges).
     pub fn config(&self) -> &ExoSimConfig {
         &self.config
@@ -250,6 +257,20 @@ impl ExoSim {
     /// and rendered during the period while the operator's arm pulls towards the intent. A
     /// non-finite wrench renders as zero.
     pub fn step(&mut self, received: &[f64; 6]) -> ExoSample {
+        self.step_carried(received, None)
+    }
+
+    /// [`ExoSim::step`] for an operator whose shoulder is carried by a moving frame: the
+    /// intent's path is given in `carrier`'s frame (the trunk the mocap tracks), and the hand, its
+    /// mass and the arm's spring and damper live in the world. `received` is the wrench in the
+    /// world. The sample's position and velocity are the world's; a worn device reports them
+    /// relative to its base ([`DeviceFrame`]'s inverse), a grounded one in its fixed frame.
+    /// `None` is [`ExoSim::step`] (one fixed frame for everything).
+    pub fn step_carried(
+        &mut self,
+        received: &[f64; 6],
+        carrier: Option<&DeviceFrame>,
+    ) -> ExoSample {
         let c = self.config;
         let n = MAX_DELAY_PERIODS + 1;
         self.line[self.head] = if received.iter().all(|x| x.is_finite()) {
@@ -263,7 +284,7 @@ impl ExoSim {
             self.rendered = delayed;
         }
         let t = self.time_s();
-        let (xr, vr) = self.intent_at(t);
+        let (xr, vr) = self.carried(self.intent_at(t), carrier);
         let f = Vector3::new(self.rendered[0], self.rendered[1], self.rendered[2]);
         let a = (c.arm_stiffness * (xr - self.x) + c.arm_damping * (vr - self.v) + f) / c.mass_kg;
         self.v += a * c.period_s;
@@ -273,7 +294,27 @@ impl ExoSim {
             position: self.x,
             velocity: self.v,
             applied_wrench: self.rendered,
-            intent: self.intent_at(self.time_s()).0,
+            intent: self.carried(self.intent_at(self.time_s()), carrier).0,
+        }
+    }
+
+    /// The intent's position and velocity in the world when its path is carried by `carrier`.
+    fn carried(
+        &self,
+        (p, v): (Vector3<f64>, Vector3<f64>),
+        carrier: Option<&DeviceFrame>,
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        match carrier {
+            None => (p, v),
+            Some(f) => {
+                let pose =
+                    nalgebra::Isometry3::from_parts(p.into(), nalgebra::UnitQuaternion::identity());
+                let (w, tw) = f.to_world(
+                    &pose,
+                    &engine::math::Vec6::new(v.x, v.y, v.z, 0.0, 0.0, 0.0),
+                );
+                (w.translation.vector, Vector3::new(tw[0], tw[1], tw[2]))
+            }
         }
     }
 }

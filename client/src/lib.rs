@@ -16,6 +16,7 @@ pub mod motion;
 pub mod natnet;
 pub mod reader;
 pub mod retarget;
+pub mod scripted;
 pub mod signal;
 
 pub use device::{Command, CommandSource, DeviceLink, DeviceLinkConfig, Measurement};

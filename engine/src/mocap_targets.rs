@@ -9,10 +9,13 @@
 //!   minimum, [`LATENCY_WINDOW_NS`]), and samples the trajectory through the two newest
 //!   frames at `now - latency - T`, where `T = t_N - t_{N-1}`. A frame therefore arrives when the
 //!   render time is at (or just past) the previous one, and the target moves on without a jump:
-//!   positions and twists linearly, rotations along the geodesic `R_{N-1} exp(s log(R_{N-1}ᵀ R_N))`
+//!   positions linearly, rotations along the geodesic `R_{N-1} exp(s log(R_{N-1}ᵀ R_N))`
 //!   (SLERP). Receive jitter moves the render time, never the sampled trajectory.
+//!   The target's twist is the rate of that rendered path (`(x_N − x_{N−1})/T`, `R_{N−1}
+//!   log(R_{N−1}ᵀ R_N)/T`), not the frames' own twists, so the supplied power `W·ξ_t` the ledger
+//!   books at a tracked point is the work the rendered target does.
 //! - **Extrapolation** for at most one frame period when the next frame is late: from frame N
-//!   with its twist, the velocity fading linearly to zero over `T` (displacement
+//!   with the last segment's rate (the frame's own twist for a point new in it), the velocity fading linearly to zero over `T` (displacement
 //!   `v (s - s²/2T)`), so both the target pose and the target twist stay continuous.
 //! - **Hold** afterwards: the target stays where the extrapolation stopped, with zero twist.
 //! - **Fade**: when no frame has come for `timeout`, a weight level falls linearly to zero over
@@ -222,11 +225,14 @@ impl MocapTargets {
         let mut t = match (self.render(now_ns), self.prev.as_ref().and_then(find)) {
             (Some((past, period)), Some(a)) if past <= 0 => {
                 let s = 1.0 + past as f64 / period as f64;
-                interpolate(&a, &b, s.max(0.0))
+                interpolate(&a, &b, s.max(0.0), period as f64 * 1e-9)
             }
-            (Some((past, period)), _) => {
-                let s = past.max(0) as f64 * 1e-9;
-                extrapolate(&b, s, period as f64 * 1e-9)
+            (Some((past, period)), a) => {
+                let (s, period) = (past.max(0) as f64 * 1e-9, period as f64 * 1e-9);
+                // On from the last rendered segment at its rate (no jump of the twist), or from
+                // the frame's own twist when the point is new in it.
+                let rate = a.map_or(Vec6::from(b.twist), |a| segment_rate(&a, &b, period));
+                extrapolate(&b, &rate, s, period)
             }
             // A single frame (the first, or after a restart): held with zero twist, so that an
             // unknown velocity is not integrated.
@@ -241,25 +247,40 @@ impl MocapTargets {
     }
 }
 
-/// Frame `a` to frame `b` at `s` in `[0, 1]`: positions and twists linearly, rotations by SLERP.
-fn interpolate(a: &TrackedPoint, b: &TrackedPoint, s: f64) -> Target {
+/// Frame `a` to frame `b` at `s` in `[0, 1]`, `period` s apart: positions linearly, rotations
+/// by SLERP, and the twist of that same path ([`segment_rate`]), not the frames' own twists.
+fn interpolate(a: &TrackedPoint, b: &TrackedPoint, s: f64, period: f64) -> Target {
     let (pa, pb) = (pose_from_wire(&a.pose), pose_from_wire(&b.pose));
     let p = pa.translation.vector.lerp(&pb.translation.vector, s);
     // R_a exp(s log(R_aᵀ R_b)): the geodesic, exact near π through the exact log.
     let rel = so3_log(&(pa.rotation.inverse() * pb.rotation));
     let r = pa.rotation * so3_exp(&(rel * s));
-    let (ta, tb) = (Vec6::from(a.twist), Vec6::from(b.twist));
     Target {
         pose: Isometry3::from_parts(Translation3::from(p), r),
-        twist: ta.lerp(&tb, s),
+        twist: segment_rate(a, b, period),
         weight: a.weight + (b.weight - a.weight) * s,
     }
 }
 
-/// Frame `b` advanced by `s` seconds with its twist fading linearly to zero over `period`.
-fn extrapolate(b: &TrackedPoint, s: f64, period: f64) -> Target {
+/// The rate of the path [`interpolate`] renders from `a` to `b` over `period` s: `(x_b − x_a)/T`
+/// and, world-aligned, `R_a log(R_aᵀ R_b)/T` (the derivative of `R_a exp(s log(R_aᵀ R_b))` with
+/// `ṡ = 1/T`; the log is its own axis). The ledger's supplied power at a tracked point,
+/// `W·ξ_t`, is then the work of the target that is rendered: the body's motion as the
+/// manikin is given it.
+fn segment_rate(a: &TrackedPoint, b: &TrackedPoint, period: f64) -> Vec6 {
+    if !(period > 0.0) {
+        return Vec6::zeros();
+    }
+    let (pa, pb) = (pose_from_wire(&a.pose), pose_from_wire(&b.pose));
+    let v = (pb.translation.vector - pa.translation.vector) / period;
+    let w = pa.rotation * so3_log(&(pa.rotation.inverse() * pb.rotation)) / period;
+    Vec6::new(v.x, v.y, v.z, w.x, w.y, w.z)
+}
+
+/// Frame `b` advanced by `s` seconds with the twist `v` fading linearly to zero over `period`.
+fn extrapolate(b: &TrackedPoint, v: &Vec6, s: f64, period: f64) -> Target {
     let pb = pose_from_wire(&b.pose);
-    let v = Vec6::from(b.twist);
+    let v = *v;
     let (lin, ang) = (
         Vector3::new(v[0], v[1], v[2]),
         Vector3::new(v[3], v[4], v[5]),

@@ -7,7 +7,7 @@
 //! The haptic port (`engine::haptic::HapticPort`) is the one owner of the last device sample: the
 //! hand's target, its freshness, and the session and seq a command echoes all come from it.
 
-use engine::haptic::{coupling_wrench, EngageSlide, HapticPort, PortConfig};
+use engine::haptic::{coupling_wrench, DeviceFrame, EngageSlide, HapticPort, PortConfig};
 use engine::math::Vec6;
 use engine::mocap_targets::{MocapTargets, MocapTiming, Phase};
 use engine::step::{Controller, Feasibility, Target};
@@ -362,6 +362,13 @@ impl Tick {
             Some(h) => {
                 let pose = self.controller.point_pose(h);
                 hand_pose = pose_to_wire(&pose);
+                self.update_frame(now_ns);
+                // A hand that cannot follow the device (not a contact: that push is the task)
+                // is a conflict, felt as a bounded resistance.
+                self.port.set_conflict(matches!(
+                    self.controller.outputs().points[h].feasibility,
+                    Feasibility::OutOfReach | Feasibility::BlockedByJointLimit
+                ));
                 // An attach, a reattach or a return from a zero-force command: the coupling's
                 // target starts at the hand and slides to the device (soft engage).
                 if self.port.begin_engage(now_ns) {
@@ -449,10 +456,26 @@ impl Tick {
         Some(shaped)
     }
 
+    /// A worn device's frame at `now_ns`: its segment's mocap target, rendered at the same time
+    /// as the body's other targets (the mocap's latency estimate and one frame period late), so
+    /// the hand's target and the body agree in time; its tracking level is the stream's fade.
+    fn update_frame(&mut self, now_ns: u64) {
+        let Some(mount) = self.port.config().mount else {
+            return;
+        };
+        let level = self.mocap.level();
+        let frame = self
+            .mocap
+            .target(mount.segment, now_ns)
+            .map(|t| DeviceFrame::worn(&t.pose, &t.twist, &mount, level));
+        self.port.set_frame(frame);
+    }
+
     /// One step of the manikin at `now_ns`: targets from the newest valid inputs.
     fn step_once(&mut self, now_ns: u64) {
-        let hand_target = self.hand_target(now_ns);
         self.mocap.update(now_ns);
+        self.update_frame(now_ns);
+        let hand_target = self.hand_target(now_ns);
         for (i, t) in self.targets.iter_mut().enumerate() {
             *t = self
                 .mocap
@@ -468,6 +491,18 @@ impl Tick {
         if out.nonfinite {
             self.nonfinite_outputs += 1;
         }
+        // The second port of the two-port observer: what the tracked body put into the virtual
+        // side this step, at its control points (the hand is the haptic port's): the targets'
+        // work `W·ξ_t` and their weight ramps (a stream fading in or out).
+        let supplied: f64 = out
+            .ledger
+            .points
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| Some(*i) != self.hand)
+            .map(|(_, p)| p.supplied.step + p.weight_ramp.net.step)
+            .sum();
+        self.port.credit_supply(supplied);
         self.ticks += 1;
     }
 
@@ -540,14 +575,23 @@ mod tests {
     use super::*;
     use engine::model::anthropometry::{default_manikin, standing_configuration};
     use engine::step::StepConfig;
+    use nalgebra::Isometry3;
 
     fn tick() -> Tick {
         tick_with(PortConfig::default())
     }
 
     fn tick_with(port: PortConfig) -> Tick {
+        tick_damped(port, None)
+    }
+
+    /// [`tick_with`] with the joint damping's rate (1/s; `None`: the engine's).
+    fn tick_damped(port: PortConfig, rate: Option<f64>) -> Tick {
         let model = default_manikin(1.75, 75.0).unwrap();
         let mut config = StepConfig::default_for(&model);
+        if let Some(r) = rate {
+            config.joint_damping.rate_per_s = r;
+        }
         config.q0 = Some(standing_configuration(&model, 1.75));
         let c = Controller::new(model, config).unwrap();
         let timing = MocapTiming {
@@ -904,5 +948,238 @@ mod tests {
         // 5 m/s² x 1 ms = 0.4 N here, a tenth of the transparency budget.
         assert!(worst <= b[0] * worst_dv + 1e-9);
         assert!(worst <= b[0] * 5.0 * 1e-3, "{worst} N against {largest} N");
+    }
+
+    /// A portable exoskeleton worn on the pelvis while mocap carries the whole body forward at
+    /// 0.2 m/s (from 1 s) and sways and turns the pelvis and head (the feet glide along). The operator's hand (1.5 kg, arm 300 N/m, critically damped) holds still
+    /// relative to the trunk and renders each command for the next millisecond; the device
+    /// measures it relative to its base. The service knows the mount (`worn`), or takes the
+    /// device for a grounded one calibrated where the base stood at the start (the service
+    /// before the worn frame). Returns the largest and RMS felt force after the engage (2-6 s),
+    /// N, the commands flagged MOUNT_UNTRACKED and the lowest observer energy, J.
+    fn sway(worn: bool, tank_j: f64) -> (f64, f64, u64, f64) {
+        use engine::haptic::WornMount;
+        use nalgebra::{Translation3, UnitQuaternion, Vector3};
+        let mount = WornMount {
+            segment: point::PELVIS,
+            offset: Isometry3::identity(),
+        };
+        let mut port = PortConfig {
+            mount: worn.then_some(mount),
+            ..PortConfig::default()
+        };
+        port.passivity.supply_tank_j = tank_j;
+        // The service's joint damping (serve's --joint-damping-rate default).
+        let mut t = tick_damped(port, Some(0.3));
+        if !worn {
+            let i = t
+                .controller()
+                .point_names()
+                .iter()
+                .position(|n| n == "pelvis");
+            let pelvis0 = t.controller().point_pose(i.unwrap());
+            port.calibration = pelvis0;
+            t = tick_damped(port, Some(0.3));
+        }
+        let c = t.controller();
+        let pose_of = |name: &str| {
+            let i = c.point_names().iter().position(|n| n == name).unwrap();
+            c.point_pose(i)
+        };
+        let starts: Vec<(u32, Isometry3<f64>)> = ["pelvis", "head", "left_foot", "right_foot"]
+            .iter()
+            .map(|n| (point::id_of(n).unwrap(), pose_of(n)))
+            .collect();
+        let (pelvis0, hand0) = (pose_of("pelvis"), pose_of("right_hand"));
+        let w = 2.0 * std::f64::consts::PI * 0.5;
+        // The trunk's motion about the pelvis's start: 3 cm sideways, 0.1 rad of yaw, 0.5 Hz,
+        // on a glide forward (smoothly from rest at 1 s to 0.2 m/s at 2 s).
+        let about = Isometry3::from_parts(pelvis0.translation, Default::default());
+        let glide = |time: f64| {
+            let s = (time - 1.0).clamp(0.0, 1.0);
+            let ramp = 0.2 * (s * s * s - 0.5 * s * s * s * s);
+            Translation3::new(ramp + 0.2 * (time - 2.0).max(0.0), 0.0, 0.0)
+        };
+        let trunk = |time: f64| {
+            Isometry3::from_parts(glide(time), Default::default())
+                * about
+                * Isometry3::from_parts(
+                    Translation3::new(0.0, 0.03 * (w * time).sin(), 0.0),
+                    UnitQuaternion::from_scaled_axis(Vector3::z() * 0.1 * (w * time).sin()),
+                )
+                * about.inverse()
+        };
+        // The device's base frame in the world: strapped to the trunk's pelvis.
+        let base = |time: f64| trunk(time) * pelvis0;
+        let rel0 = base(0.0).inverse() * hand0;
+        let (k_arm, m, dt) = (300.0, 1.5, 1e-3);
+        let b_arm = 2.0 * (k_arm * m as f64).sqrt();
+        let (mut x, mut v) = (hand0.translation.vector, Vector3::zeros());
+        let (mut max_n, mut sum2, mut n, mut untracked) = (0.0f64, 0.0, 0u64, 0u64);
+        let mut applied = [0.0; 6];
+        let mut min_e = 0.0f64;
+        for k in 0..6000u64 {
+            let now = 1_000_000_000 + k * 1_000_000;
+            let time = k as f64 * 1e-3;
+            if k % 10 == 0 {
+                let mut f = MocapFrame {
+                    seq: k / 10 + 1,
+                    session: 9,
+                    source_time_ns: k * 1_000_000,
+                    count: starts.len() as u32,
+                    ..MocapFrame::default()
+                };
+                for (dst, (id, p0)) in f.points.iter_mut().zip(&starts) {
+                    let moved = if *id == point::PELVIS || *id == point::HEAD {
+                        trunk(time) * p0
+                    } else {
+                        Isometry3::from_parts(glide(time), Default::default()) * p0
+                    };
+                    *dst = shm_types::TrackedPoint {
+                        point: *id,
+                        reserved: 0,
+                        pose: pose_to_wire(&moved),
+                        twist: [0.0; 6],
+                        weight: 1.0,
+                    };
+                }
+                t.accept_mocap(&f, now);
+            }
+            // The device measures the hand in its base frame: position and relative velocity.
+            let b = base(time);
+            let (b_next, b_prev) = (base(time + 1e-6), base(time - 1e-6));
+            let vb = |p: &Vector3<f64>| {
+                ((b_next * nalgebra::Point3::from(b.inverse() * nalgebra::Point3::from(*p)))
+                    - (b_prev * nalgebra::Point3::from(b.inverse() * nalgebra::Point3::from(*p))))
+                    / 2e-6
+            };
+            let p_d = b.inverse() * nalgebra::Point3::from(x);
+            let v_d = b.rotation.inverse() * (v - vb(&x));
+            let s = DeviceState {
+                seq: k + 1,
+                timestamp_ns: now,
+                session: 42,
+                period_ns: 1_000_000,
+                pose: Pose {
+                    position_m: [p_d.x, p_d.y, p_d.z],
+                    rotation_xyzw: pose_to_wire(&rel0).rotation_xyzw,
+                },
+                twist: [v_d.x, v_d.y, v_d.z, 0.0, 0.0, 0.0],
+                applied_wrench: applied,
+                ..DeviceState::default()
+            };
+            assert!(t.accept_device(&s, now), "{k}: {:?}", t.port().fault());
+            let c = step(&mut t, now, false);
+            min_e = min_e.min(c.port_energy_j);
+            // The operator's hand over the next millisecond under the command, rendered in the
+            // world by the base's rotation; the arm pulls it to its place on the trunk.
+            applied = c.wrench;
+            let f = b.rotation * Vector3::new(c.wrench[0], c.wrench[1], c.wrench[2]);
+            let intent = (base(time + dt) * nalgebra::Point3::from(rel0.translation.vector)).coords;
+            let v_intent = vb(&intent);
+            v += (k_arm * (intent - x) + b_arm * (v_intent - v) + f) / m * dt;
+            x += v * dt;
+            untracked += u64::from(c.flags & command_flags::MOUNT_UNTRACKED != 0);
+            if k >= 2000 {
+                let f = f.norm();
+                max_n = max_n.max(f);
+                sum2 += f * f;
+                n += 1;
+            }
+        }
+        (max_n, (sum2 / n as f64).sqrt(), untracked, min_e)
+    }
+
+    #[test]
+    fn a_worn_device_feels_the_task_not_the_trunk_that_carries_it() {
+        let (worn_max, worn_rms, untracked, worn_e) = sway(true, 0.25);
+        let (fixed_max, fixed_rms, _, fixed_e) = sway(false, 0.25);
+        println!(
+            "trunk sway: worn frame {worn_rms:.3} N RMS ({worn_max:.3} N max, E min \
+             {worn_e:.4} J); fixed frame {fixed_rms:.3} N RMS ({fixed_max:.3} N max, E min \
+             {fixed_e:.4} J); {untracked} commands untracked"
+        );
+        // The hand moves with the trunk that carries the device: only the arm's own lag is felt.
+        assert!(worn_max < 1.5, "worn: {worn_max} N");
+        assert!(worn_e > -0.03, "worn: E {worn_e} J");
+        // In a fixed frame, every motion of the trunk reads as the hand held still against it.
+        assert!(fixed_rms > 5.0 * worn_rms, "{fixed_rms} vs {worn_rms}");
+        // No frame before the first mocap frame: the first commands were zero and flagged.
+        assert!(untracked > 0 && untracked < 400, "{untracked}");
+    }
+
+    #[test]
+    fn a_worn_device_renders_nothing_untracked_and_fades_out_when_its_segment_is_lost() {
+        use engine::haptic::WornMount;
+        let mount = WornMount {
+            segment: point::PELVIS,
+            offset: Isometry3::identity(),
+        };
+        let mut t = tick_with(PortConfig {
+            mount: Some(mount),
+            ..PortConfig::default()
+        });
+        let pelvis_index = t
+            .controller()
+            .point_names()
+            .iter()
+            .position(|n| n == "pelvis")
+            .unwrap();
+        let pelvis0 = t.controller().point_pose(pelvis_index);
+        let hand0 = t.controller().point_pose(t.hand().unwrap());
+        // The device holds the hand 2 cm forward of where it starts, relative to the pelvis.
+        let mut rel = pelvis0.inverse() * hand0;
+        rel.translation.vector.x += 0.02;
+        let mut forces = Vec::new();
+        let mut flags = Vec::new();
+        let mut levels = Vec::new();
+        let mut hand_x = Vec::new();
+        for k in 0..3000u64 {
+            let now = 1_000_000_000 + k * 1_000_000;
+            // Mocap from 0.2 s to 1.2 s only.
+            if (200..1200).contains(&k) && k % 10 == 0 {
+                let mut f = MocapFrame {
+                    seq: k / 10,
+                    session: 9,
+                    source_time_ns: k * 1_000_000,
+                    count: 1,
+                    ..MocapFrame::default()
+                };
+                f.points[0] = shm_types::TrackedPoint {
+                    point: point::PELVIS,
+                    reserved: 0,
+                    pose: pose_to_wire(&pelvis0),
+                    twist: [0.0; 6],
+                    weight: 1.0,
+                };
+                t.accept_mocap(&f, now);
+            }
+            let s = DeviceState {
+                pose: pose_to_wire(&rel),
+                ..device_state(&pose_to_wire(&rel), k, now)
+            };
+            t.accept_device(&s, now);
+            let c = step(&mut t, now, false);
+            forces.push((c.wrench[0].powi(2) + c.wrench[1].powi(2) + c.wrench[2].powi(2)).sqrt());
+            flags.push(c.flags);
+            levels.push(t.port().frame().level);
+            hand_x.push(t.controller().point_pose(t.hand().unwrap()).translation.x);
+        }
+        let untracked = |k: usize| flags[k] & command_flags::MOUNT_UNTRACKED != 0;
+        // Before the first frame: zero, flagged, and the hand left where it is.
+        assert!((0..200).all(|k| forces[k] == 0.0 && untracked(k)));
+        assert_eq!(hand_x[199], hand0.translation.x);
+        // Tracked: the hand is drawn to the device, 2 cm forward.
+        assert!(
+            !untracked(1100) && levels[1100] == 1.0,
+            "{:#x}",
+            flags[1100]
+        );
+        assert!((hand_x[1100] - hand0.translation.x - 0.02).abs() < 2e-3);
+        // Lost at 1.2 s: held for the 0.5 s timeout, then faded over 0.3 s, flagged; then zero.
+        assert!(!untracked(1650) && levels[1650] == 1.0);
+        assert!(untracked(1850) && levels[1850] > 0.0 && levels[1850] < levels[1750]);
+        assert!((2100..3000).all(|k| forces[k] == 0.0 && untracked(k) && levels[k] == 0.0));
+        assert!(forces.iter().all(|f| f.is_finite()));
     }
 }

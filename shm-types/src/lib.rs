@@ -277,6 +277,13 @@ pub mod command_flags {
     /// Zero wrench: the device state was finite but physically implausible (a speed, an applied
     /// wrench or a position beyond the haptic port's configured bounds).
     pub const DEVICE_IMPLAUSIBLE: u32 = 2048;
+    /// Zero wrench, or a wrench fading to zero: the device is worn on a tracked segment
+    /// (`serve --device-mount`) whose tracking is lost or has not begun, so the device frame is
+    /// not known (held, with the force faded out over the mocap fade).
+    pub const MOUNT_UNTRACKED: u32 = 4096;
+    /// The hand cannot follow the device (out of reach or at a joint limit): the coupling's force
+    /// on the operator is bounded smoothly below the device's limit (a felt, flagged resistance).
+    pub const CONFLICT: u32 = 8192;
 }
 
 /// Flags of [`TickInputs::flags`].

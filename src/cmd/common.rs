@@ -162,6 +162,12 @@ impl CalibrationArgs {
     }
 }
 
+/// `SEGMENT[:X,Y,Z,QW,QX,QY,QZ]`, a worn device's mount, of `serve --device-mount` and
+/// `device-sim --worn` (give both the same text); bad text is bad input naming the flag.
+pub fn mount_arg(flag: &str, text: &str) -> anyhow::Result<engine::haptic::WornMount> {
+    engine::haptic::parse_mount(text).map_err(|e| bad_input(format!("{flag} {text:?}: {e}")))
+}
+
 /// The Diagnostics of the service just started on `domain`'s instance, once its first one has
 /// arrived; an error naming the service's `log` when none has within `within`.
 pub fn wait_for_service(

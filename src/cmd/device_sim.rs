@@ -110,9 +110,137 @@ pub struct Args {
     /// hand is held upright, which the wrist's range allows only for small elbow flexion.
     #[arg(long)]
     pub free_wrist: bool,
+    /// The device is worn on the operator's body, its base strapped to the tracked point
+    /// SEGMENT (give `serve --device-mount` the same text): the operator's shoulder is carried
+    /// by that segment of the MocapFrame stream, the hand's path (--reach, --waypoint, circles,
+    /// holds) is relative to it, and the device reports the end effector in its moving base frame,
+    /// as a portable exoskeleton does.
+    #[arg(
+        long,
+        value_name = "SEGMENT[:X,Y,Z,QW,QX,QY,QZ]",
+        allow_hyphen_values = true
+    )]
+    pub worn: Option<String>,
+    /// A grounded device whose operator's shoulder is carried by the tracked point SEGMENT: a
+    /// person whose hand follows their body while the device stays put (it reports in its fixed
+    /// frame, --calibration).
+    #[arg(long, value_name = "SEGMENT", conflicts_with = "worn")]
+    pub ride: Option<String>,
+    /// The summary's `window` (felt force RMS, p99 and peak, passivity, flags) begins this long
+    /// after the start, s (leave out the engage and a mocap's attach).
+    #[arg(long, value_name = "S", default_value_t = 1.0)]
+    pub window_from_s: f64,
     /// Print nothing but the summary.
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// What the operator felt from `--window-from-s` on, over the periods whose command was timely:
+/// fresh, answering the state just published, not flagged stale. The others (a stalled process
+/// makes them) are left out of the force's figures and counted.
+#[derive(Default)]
+struct Window {
+    from_s: f64,
+    /// Felt force of each timely period, N.
+    forces: Vec<f64>,
+    /// Periods whose command was late (held, answering an older state, or stale).
+    late: u64,
+    /// Timely periods whose command was saturated, had passivity damping, was bounded by a
+    /// conflict, or faded for an untracked mount.
+    saturated: u64,
+    passivity: u64,
+    conflict: u64,
+    mount_untracked: u64,
+    /// Lowest observer energy E the commands carried, J.
+    min_energy_j: f64,
+}
+
+impl Window {
+    fn record(&mut self, t_s: f64, force_n: f64, timely: Option<&WrenchCommand>, late: bool) {
+        if t_s < self.from_s {
+            return;
+        }
+        let Some(c) = timely.filter(|_| !late) else {
+            self.late += 1;
+            return;
+        };
+        self.forces.push(force_n);
+        let has = |f: u32| u64::from(c.flags & f != 0);
+        self.saturated += has(command_flags::SATURATED);
+        self.passivity += has(command_flags::PASSIVITY_ACTIVE);
+        self.conflict += has(command_flags::CONFLICT);
+        self.mount_untracked += has(command_flags::MOUNT_UNTRACKED);
+        self.min_energy_j = self.min_energy_j.min(c.port_energy_j);
+    }
+
+    fn json(&self) -> serde_json::Value {
+        let n = self.forces.len();
+        let rms = if n > 0 {
+            (self.forces.iter().map(|f| f * f).sum::<f64>() / n as f64).sqrt()
+        } else {
+            0.0
+        };
+        let mut sorted = self.forces.clone();
+        sorted.sort_by(f64::total_cmp);
+        let pct = |q: f64| {
+            if n == 0 {
+                0.0
+            } else {
+                sorted[((q * (n - 1) as f64).round() as usize).min(n - 1)]
+            }
+        };
+        json!({
+            "from_s": self.from_s,
+            "timely_periods": n,
+            "late_periods": self.late,
+            "felt_rms_n": rms,
+            "felt_p99_n": pct(0.99),
+            "felt_max_n": pct(1.0),
+            "saturated_commands": self.saturated,
+            "passivity_active_commands": self.passivity,
+            "passivity_active_share": if n > 0 { self.passivity as f64 / n as f64 } else { 0.0 },
+            "conflict_commands": self.conflict,
+            "mount_untracked_commands": self.mount_untracked,
+            "min_port_energy_j": self.min_energy_j,
+        })
+    }
+}
+
+/// How the operator's body carries the hand's path: a tracked segment, followed from the
+/// MocapFrame stream as the service renders it.
+struct Carrier {
+    reader: client::Reader<shm_types::MocapFrame>,
+    targets: engine::mocap_targets::MocapTargets,
+    segment: u32,
+    /// The segment's pose at the manikin's initial configuration (before any frame).
+    start: nalgebra::Isometry3<f64>,
+    /// Worn: the mount's offset `T_seg,d` (the device frame moves with the segment). Ride: the
+    /// carrier's offset `T_seg0⁻¹ T_wd`, the device frame staying at the calibration.
+    offset: nalgebra::Isometry3<f64>,
+    worn: bool,
+    frames: u64,
+}
+
+impl Carrier {
+    /// The carrier's frame at `now` (ns): the segment's target rendered from the newest frames.
+    fn frame(&mut self, now: u64) -> engine::haptic::DeviceFrame {
+        while let Ok(Some(f)) = self.reader.oldest() {
+            if shm_types::validate::mocap_frame(&f).is_ok() {
+                self.targets.push(&f, now);
+                self.frames += 1;
+            }
+        }
+        self.targets.update(now);
+        let (pose, twist) = match self.targets.target(self.segment, now) {
+            Some(t) => (t.pose, t.twist),
+            None => (self.start, engine::math::Vec6::zeros()),
+        };
+        let mount = engine::haptic::WornMount {
+            segment: self.segment,
+            offset: self.offset,
+        };
+        engine::haptic::DeviceFrame::worn(&pose, &twist, &mount, 1.0)
+    }
 }
 
 /// The device timestamps of the states published lately, by seq (to put the commands' step
@@ -228,6 +356,27 @@ impl Felt {
     }
 }
 
+/// A world wrench the simulated device rendered, back in the device frame (what it reports).
+fn cmd_applied_in_device(w: &[f64; 6], df: &engine::haptic::DeviceFrame) -> [f64; 6] {
+    let d = df.wrench_to_device(&engine::math::Vec6::from_column_slice(w));
+    [d[0], d[1], d[2], d[3], d[4], d[5]]
+}
+
+/// A world position and velocity relative to the device frame `df` (its inverse map):
+/// `p_d = R⁻¹(x − o)`, `v_d = R⁻¹(v − v_o − ω_o × (x − o))`.
+fn relative_to(
+    df: &engine::haptic::DeviceFrame,
+    x: &Vector3<f64>,
+    v: &Vector3<f64>,
+) -> (Vector3<f64>, Vector3<f64>) {
+    let (o, rt) = (df.pose.translation.vector, df.pose.rotation.inverse());
+    let (vo, wo) = (
+        Vector3::new(df.twist[0], df.twist[1], df.twist[2]),
+        Vector3::new(df.twist[3], df.twist[4], df.twist[5]),
+    );
+    (rt * (x - o), rt * (v - vo - wo.cross(&(x - o))))
+}
+
 fn parse_xyz(text: &str) -> Option<Vector3<f64>> {
     let v: Vec<f64> = text
         .split(',')
@@ -296,15 +445,62 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         )));
     }
     let calibration = a.calibration.pose()?;
+    let worn = a
+        .worn
+        .as_deref()
+        .map(|m| super::common::mount_arg("--worn", m))
+        .transpose()?;
+    let ride = a
+        .ride
+        .as_deref()
+        .map(|m| super::common::mount_arg("--ride", m))
+        .transpose()?;
     let points = super::serve::initial_points(&a.manikin)?;
-    let hand = points
-        .iter()
-        .find(|(n, _)| n == "right_hand")
-        .map(|(_, p)| *p)
-        .context("the manikin has no right_hand control point for the exoskeleton")?;
+    let pose_of = |id: u32| {
+        let name = shm_types::point::name_of(id).unwrap_or("?");
+        points
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, p)| *p)
+            .with_context(|| format!("the manikin has no {name} control point"))
+    };
+    let hand = pose_of(shm_types::point::RIGHT_HAND)
+        .context("the exoskeleton is worn on the right hand")?;
+    // The device frame at the start: the calibration, or the worn mount on its segment as the
+    // manikin starts.
+    let device0 = match &worn {
+        Some(m) => pose_of(m.segment)? * m.offset,
+        None => calibration,
+    };
     // The device frame: T_d = T_wd⁻¹ · T_hand.
-    let start = calibration.inverse() * hand;
+    let start = device0.inverse() * hand;
     let domain = Domain::new(&a.prefix).map_err(|e| bad_input(e.to_string()))?;
+    let mut carrier = match worn.or(ride) {
+        Some(m) => {
+            let seg0 = pose_of(m.segment)?;
+            Some(Carrier {
+                reader: client::Reader::attach_buffered(
+                    &domain,
+                    shm_types::topology::MOCAP_FRAME,
+                    "manikin-device-sim-mocap",
+                    64,
+                )?,
+                targets: engine::mocap_targets::MocapTargets::new(
+                    engine::mocap_targets::MocapTiming::default(),
+                ),
+                segment: m.segment,
+                start: seg0,
+                offset: if worn.is_some() {
+                    m.offset
+                } else {
+                    seg0.inverse() * calibration
+                },
+                worn: worn.is_some(),
+                frames: 0,
+            })
+        }
+        None => None,
+    };
     client::signal::install_termination_handler();
     let period_ns = (1e9 / a.rate_hz).round() as u64;
     let attach_start = monotonic_ns();
@@ -361,7 +557,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         None => None,
     };
+    if let Some(c) = carrier.as_mut() {
+        let f = c.frame(monotonic_ns());
+        sim.carry_to(&f);
+    }
     let mut felt = Felt::default();
+    if !(a.window_from_s.is_finite() && a.window_from_s >= 0.0) {
+        return Err(bad_input(
+            "--window-from-s must be a non-negative number of seconds",
+        ));
+    }
+    let mut window = Window {
+        from_s: a.window_from_s,
+        forces: Vec::with_capacity(1 << 16),
+        ..Window::default()
+    };
     let mut answers = Answers::default();
     let mut stamps = vec![(0u64, 0u64); STAMP_RING];
     let mut newest_seq = 0u64;
@@ -419,8 +629,33 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             }
         }
         // The operator's hand under the rendered wrench (through the delay line and the hold).
-        let sample = sim.step(&cmd.wrench);
-        let (x, v) = (sample.position, sample.velocity);
+        let (sample, device_frame) = match carrier.as_mut() {
+            None => (sim.step(&cmd.wrench), None),
+            Some(c) => {
+                let cf = c.frame(now);
+                // The device's frame: the carrier's when worn, the calibration when grounded.
+                let df = if c.worn {
+                    cf
+                } else {
+                    engine::haptic::DeviceFrame::grounded(calibration)
+                };
+                let w = engine::math::Vec6::from_column_slice(&cmd.wrench);
+                let r = df.pose.rotation;
+                let (f, t) = (
+                    r * Vector3::new(w[0], w[1], w[2]),
+                    r * Vector3::new(w[3], w[4], w[5]),
+                );
+                let world = [f.x, f.y, f.z, t.x, t.y, t.z];
+                let mut s = sim.step_carried(&world, Some(&cf));
+                s.applied_wrench = cmd_applied_in_device(&s.applied_wrench, &df);
+                (s, Some(df))
+            }
+        };
+        // The end effector as the device measures it: in its frame (relative to its base).
+        let (x, v) = match &device_frame {
+            None => (sample.position, sample.velocity),
+            Some(df) => relative_to(df, &sample.position, &sample.velocity),
+        };
         x_end = x;
         felt.record(&sample.applied_wrench, cmd.command.as_ref());
         if let Some(w) = log.as_mut() {
@@ -447,8 +682,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 let [x, y, z, w] = c.hand_pose.rotation_xyzw;
                 let q = nalgebra::Quaternion::new(w, x, y, z);
                 if q.coords.iter().all(|v| v.is_finite()) && q.norm() > 0.5 {
-                    orientation =
-                        calibration.rotation.inverse() * nalgebra::UnitQuaternion::new_normalize(q);
+                    let r = device_frame.map_or(calibration.rotation, |f| f.pose.rotation);
+                    orientation = r.inverse() * nalgebra::UnitQuaternion::new_normalize(q);
                 }
             }
         }
@@ -518,6 +753,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "final_felt_force_n": felt.last_force_n,
             "final_position_m": [x_end.x, x_end.y, x_end.z],
         },
+        "window": window.json(),
+        "carrier": carrier.as_ref().map(|c| json!({
+            "segment": shm_types::point::name_of(c.segment),
+            "worn": c.worn,
+            "mocap_frames": c.frames,
+        })),
         "port": {
             "commands": felt.commands,
             "min_port_energy_j": felt.min_energy_j,

@@ -148,26 +148,11 @@ fn tracked(id: u32, p: Vector3<f64>, v: Vector3<f64>, base: &Isometry3<f64>) -> 
 /// The scripted frame at time `t` (s): targets around the initial poses.
 fn scripted(t: f64, starts: &[(u32, Isometry3<f64>)], out: &mut Vec<TrackedPoint>) {
     out.clear();
-    let two_pi = 2.0 * std::f64::consts::PI;
     for (id, base) in starts {
         let p0 = base.translation.vector;
         let (dp, dv) = match *id {
-            point::PELVIS | point::HEAD => {
-                let w = two_pi * 0.25;
-                let a = if *id == point::PELVIS { 0.01 } else { 0.015 };
-                (
-                    Vector3::new(0.0, a * (w * t).sin(), 0.0),
-                    Vector3::new(0.0, a * w * (w * t).cos(), 0.0),
-                )
-            }
-            point::LEFT_HAND => {
-                let w = two_pi * 0.2;
-                let r = 0.05;
-                (
-                    Vector3::new(0.0, r * (w * t).sin(), r * ((w * t).cos() - 1.0)),
-                    Vector3::new(0.0, r * w * (w * t).cos(), -r * w * (w * t).sin()),
-                )
-            }
+            point::PELVIS | point::HEAD => client::scripted::sway(t, *id == point::HEAD),
+            point::LEFT_HAND => client::scripted::lamp(t),
             _ => (Vector3::zeros(), Vector3::zeros()),
         };
         out.push(tracked(*id, p0 + dp, dv, base));

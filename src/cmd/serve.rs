@@ -124,6 +124,30 @@ pub struct Args {
     pub mocap_fade_ms: f64,
     #[command(flatten)]
     pub calibration: CalibrationArgs,
+    /// The device is worn on the operator's body (a portable exoskeleton, the paper's Fig. 2):
+    /// its base is strapped to the tracked point SEGMENT of the mocap stream (pelvis, head, ...)
+    /// and it measures the hand relative to that base, so its frame is `T_wd(t) = T_w,seg(t) ·
+    /// T_seg,d`, with `T_seg,d` given after the colon as `X,Y,Z,QW,QX,QY,QZ` (default identity).
+    /// The segment is rendered at the same time as the body's other targets; while its tracking
+    /// is lost the frame holds and the force fades out with the stream (flagged
+    /// MOUNT_UNTRACKED), and none is rendered before its first frame. Without it the device is
+    /// grounded at --calibration.
+    #[arg(
+        long,
+        value_name = "SEGMENT[:X,Y,Z,QW,QX,QY,QZ]",
+        allow_hyphen_values = true
+    )]
+    pub device_mount: Option<String>,
+    /// Capacity of the two-port observer's supply tank, J: the energy the tracked body supplied
+    /// to the virtual side may pay the haptic port's deficit up to this much (0: the one-port
+    /// observer, which damps the operator for what the tracked body did).
+    #[arg(long, value_name = "J", default_value_t = 0.25)]
+    pub supply_tank_j: f64,
+    /// The largest force the operator feels in a conflict (the hand out of reach or held by a
+    /// joint limit; not a contact's push), N: the coupling's force is bounded smoothly towards it
+    /// above two thirds of it (flagged CONFLICT).
+    #[arg(long, value_name = "N", default_value_t = 20.0)]
+    pub conflict_force_n: f64,
     /// Stop after this many seconds (default: run until SIGINT/SIGTERM); 0: check the model,
     /// scene and configuration files and the settings, then exit without attaching.
     #[arg(long, value_name = "S")]
@@ -471,10 +495,37 @@ pub fn configure(a: &Args) -> anyhow::Result<Configured> {
         )));
     }
     let calibration = a.calibration.pose()?;
+    let mount = a
+        .device_mount
+        .as_deref()
+        .map(|m| super::common::mount_arg("--device-mount", m))
+        .transpose()?;
+    if !(a.supply_tank_j.is_finite() && a.supply_tank_j >= 0.0) {
+        return Err(bad_input(format!(
+            "--supply-tank-j {}: must be a non-negative number of joules",
+            a.supply_tank_j
+        )));
+    }
+    if !(a.conflict_force_n.is_finite()
+        && a.conflict_force_n > 0.0
+        && a.conflict_force_n <= a.max_force_n)
+    {
+        return Err(bad_input(format!(
+            "--conflict-force-n {}: must be positive and at most --max-force-n ({})",
+            a.conflict_force_n, a.max_force_n
+        )));
+    }
     let mut haptic = PortConfig {
         calibration,
+        mount,
         ..PortConfig::default()
     };
+    haptic.passivity.supply_tank_j = a.supply_tank_j;
+    let torque_share = a.max_torque_nm / a.max_force_n.max(f64::MIN_POSITIVE);
+    haptic.conflict.ceiling_n = a.conflict_force_n;
+    haptic.conflict.knee_n = a.conflict_force_n * 2.0 / 3.0;
+    haptic.conflict.ceiling_nm = a.conflict_force_n * torque_share;
+    haptic.conflict.knee_nm = haptic.conflict.ceiling_nm * 2.0 / 3.0;
     haptic.limits.max_force_n = a.max_force_n;
     haptic.limits.max_torque_nm = a.max_torque_nm;
     haptic.limits.max_force_rate_n_per_s = a.max_force_rate;
@@ -537,6 +588,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         calibration,
     } = configure(&a)?;
     let step_json = step_settings_json(controller.config());
+    let config_mount = config.haptic.mount;
     if a.duration == Some(0.0) {
         // Everything is loaded and checked; nothing is attached.
         runloop::check_config(&config).map_err(|e| match e {
@@ -596,6 +648,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             h.insert(
                 "calibration".into(),
                 engine::haptic::format_calibration(&calibration).into(),
+            );
+            h.insert(
+                "device_mount".into(),
+                match &config_mount {
+                    Some(m) => engine::haptic::format_mount(m).into(),
+                    None => serde_json::Value::Null,
+                },
             );
         }
         o.insert("haptic".into(), h);

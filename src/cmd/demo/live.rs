@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use client::clock::monotonic_ns;
 use client::{Domain, Reader};
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::Isometry3;
 use serde_json::json;
 use shm_types::{point, topology, AvatarState, Diagnostics, WrenchCommand};
 
@@ -19,7 +19,8 @@ use crate::cmd::common::{wait_for_service, Children, ManikinArgs};
 
 /// The demo's mocap script, fed to the mocap bridge (`manikin mocap --live stdin`) as JSON lines at
 /// `MOCAP_HZ` until `stop`: the pelvis, head and feet held at their standing poses, the left hand
-/// (the lamp) in a slow 5 cm circle in the frontal plane, the right hand left to the exoskeleton.
+/// (the lamp) in a slow loop on the hanging arm's sphere (`client::scripted::lamp`), the right hand
+/// left to the exoskeleton.
 ///
 /// Why held, not the bridge's `--scripted` sway (pelvis ±1 cm, head ±1.5 cm at 0.25 Hz): with the
 /// hand pushed onto the table at the arm's full reach, the swaying trunk moves the shoulder and,
@@ -41,10 +42,7 @@ fn feed_mocap(
             let mut p = base.translation.vector;
             match name.as_str() {
                 "right_hand" => continue,
-                "left_hand" => {
-                    let a = 2.0 * std::f64::consts::PI * 0.2 * t;
-                    p += Vector3::new(0.0, 0.05 * a.sin(), 0.05 * (a.cos() - 1.0));
-                }
+                "left_hand" => p += client::scripted::lamp(t).0,
                 _ => {}
             }
             let q = base.rotation;

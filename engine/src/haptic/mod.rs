@@ -6,10 +6,35 @@
 //! Everything here is a pure function of its inputs: no clock (time arrives as `now_ns` and the
 //! device's period), no I/O, no allocation, so it is unit-tested without processes.
 //!
-//! **Frames.** The device measures its end effector in its own frame; the configured calibration
-//! `T_wd` (device frame to world) maps the pose (`T_wd · T_d`) and the twist (rotated by `R_wd`) to
-//! the hand's target. The wrench sent back is minus the coupling wrench on the hand, rotated back by
-//! `R_wdᵀ`: both are at the same physical point, so only the rotation matters.
+//! **Frames.** The device measures its end effector in its own frame; the device frame `T_wd`
+//! (device frame to world, [`DeviceFrame`]) maps the pose (`T_wd · T_d`) and the twist to the
+//! hand's target. A grounded device's frame is the configured calibration; a portable one, worn on
+//! a tracked segment ([`WornMount`], `serve --device-mount`), has `T_wd(t) = T_w,seg(t) · T_seg,d`
+//! with the segment's twist carried along (`v = v_seg + ω_seg × r + R v_rel`, see [`frame`]). The
+//! target is made from the sample and the frame *now*, so the hand's target moves with the body
+//! between two device samples. The wrench sent back is minus the coupling wrench on the hand,
+//! rotated back by `R_wdᵀ`: both are at the same physical point, so only the rotation matters.
+//! A worn device whose segment is untracked renders nothing (`MOUNT_UNTRACKED`); when the
+//! segment's tracking fades the force fades with it, and its return is a new soft engage.
+//!
+//! **Two ports** (Ryu, Kwon and Hannaford, "Stable teleoperation with time-domain passivity
+//! control", IEEE Trans. Robotics and Automation 20(2), 2004). The virtual side has two ports: the
+//! haptic one, and the tracked body, whose control points are driven by the operator's own motion
+//! (an active source, from the port's point of view). A one-port observer books the energy that
+//! the body's motion sends out through the hand as energy the port generated, and damps the
+//! operator for what the operator's own trunk did. The two-port observer adds the energy the
+//! tracked points supplied (the step's ledger, `Σ W·ξ_t` at every control point but the hand,
+//! [`PassivityObserver::credit_supply`]) to a supply tank, and a channel's deficit is paid from
+//! that tank before the controller sees it: the controller acts only on what the virtual side
+//! created. The tank holds at most [`PassivityConfig::supply_tank_j`] (what the body supplied long
+//! ago cannot mask a later active episode by more than that) and never goes below zero (the
+//! body absorbing energy never makes the port's observer stricter than the one-port's), and it
+//! is emptied at every new engagement. Without mocap the tank stays empty and the observer is the
+//! one-port's, bit for bit. Chosen over an energy-tank layer (Franken et al., "Bilateral
+//! telemanipulation with time delays: a two-layer approach combining passivity and
+//! transparency", IEEE T-RO 27(4), 2011) because it keeps the port's own observer, its caps and
+//! its per-channel α unchanged, and over the TDPN (Artigas et al., 2011) because the manikin's
+//! side is no network with a delay: its energy is booked exactly, step by step, by the ledger.
 //!
 //! **Sign convention of the observer.** The port is the device's end effector; `F = [f; τ]` is the
 //! wrench the device renders on the operator and `v = [v; ω]` the end effector's twist, both as the
@@ -80,6 +105,9 @@
 //! force was zeroed and the coupling released in between, so no energy is owed across the gap.
 //! The lifetime counters (lowest `E`, dissipation, activations, faults) are not reset.
 
+mod frame;
+pub use frame::{format_mount, parse_mount, DeviceFrame, MountError, WornMount};
+
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 
 use crate::wire::pose_from_wire;
@@ -130,6 +158,10 @@ pub struct PassivityConfig {
     /// Stiffness bounding the coupling's stored energy, `[K_f (N/m), K_τ (N·m/rad)]` (`inf`: none
     /// stored, the cap is `E_r`).
     pub storage_stiffness: [f64; 2],
+    /// Capacity of the two-port's supply tank, J: the energy the tracked body (the mocap's
+    /// control points) supplied to the virtual side, which may pay the port's deficit (see
+    /// [`PassivityObserver::credit_supply`]); 0 gives the one-port observer.
+    pub supply_tank_j: f64,
 }
 
 impl Default for PassivityConfig {
@@ -143,6 +175,7 @@ impl Default for PassivityConfig {
             max_damping_angular: 3.0,
             energy_reserve_j: 0.02,
             storage_stiffness: [2000.0, 60.0],
+            supply_tank_j: 0.25,
         }
     }
 }
@@ -210,6 +243,70 @@ impl Default for EngageConfig {
             max_torque_nm: 0.3,
         }
     }
+}
+
+/// The bounded resistance of a real conflict: while the hand cannot follow the device (out of
+/// reach, or held by a joint limit; not a contact, whose push is the task), the coupling's force
+/// on the operator `f` is shaped to `s(|f|) f/|f|`, with `s(x) = x` up to the knee and
+/// `k + (c − k) tanh((x − k)/(c − k))` above it (continuous with its first derivative, below `c`
+/// always), blended in and out over `ramp_s` so that a change of feasibility never jumps. The
+/// torque is shaped alike.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ConflictConfig {
+    /// Force below which nothing changes, N.
+    pub knee_n: f64,
+    /// Largest force felt in a conflict, N (`inf`: no bound).
+    pub ceiling_n: f64,
+    /// Torque below which nothing changes, N·m.
+    pub knee_nm: f64,
+    /// Largest torque felt in a conflict, N·m.
+    pub ceiling_nm: f64,
+    /// Time the bound takes to come in or go out, s.
+    pub ramp_s: f64,
+}
+
+impl Default for ConflictConfig {
+    fn default() -> Self {
+        ConflictConfig {
+            knee_n: 12.0,
+            ceiling_n: 20.0,
+            knee_nm: 1.2,
+            ceiling_nm: 2.0,
+            ramp_s: 0.1,
+        }
+    }
+}
+
+/// `s(x)` of [`ConflictConfig`]: `x` up to `knee`, then rising to `ceiling` with slope 1 at the
+/// knee.
+pub fn soft_bound(x: f64, knee: f64, ceiling: f64) -> f64 {
+    if x <= knee || ceiling.is_nan() || ceiling == f64::INFINITY {
+        return x;
+    }
+    let room = (ceiling - knee).max(0.0);
+    if room <= 0.0 {
+        return knee.max(0.0);
+    }
+    knee + room * ((x - knee) / room).tanh()
+}
+
+/// Shapes the force and torque of `w` by [`soft_bound`], blended by `level` in `0..=1` (0: not
+/// at all); returns whether it changed anything.
+pub fn conflict_bound(w: &mut Vec6, c: &ConflictConfig, level: f64) -> bool {
+    if level.is_nan() || level <= 0.0 {
+        return false;
+    }
+    let mut changed = false;
+    for (start, knee, ceiling) in [(0, c.knee_n, c.ceiling_n), (3, c.knee_nm, c.ceiling_nm)] {
+        let x = w.fixed_rows::<3>(start).norm();
+        let s = soft_bound(x, knee, ceiling);
+        if x > 0.0 && s < x {
+            let scale = 1.0 - level.min(1.0) * (1.0 - s / x);
+            w.fixed_rows_mut::<3>(start).scale_mut(scale);
+            changed = true;
+        }
+    }
+    changed
 }
 
 /// The engage ramp `σ(τ) = 3τ² − 2τ³` of `τ = t / ramp` in [0, 1] (smoothstep: starts and ends
@@ -384,8 +481,13 @@ impl EngageSlide {
 /// Everything the port is configured with.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PortConfig {
-    /// Device frame to world.
+    /// Device frame to world, for a grounded device (`mount` is `None`).
     pub calibration: Isometry3<f64>,
+    /// A device worn on a tracked segment: its frame moves with the segment
+    /// ([`HapticPort::set_frame`]); `None`: grounded at `calibration`.
+    pub mount: Option<WornMount>,
+    /// The bounded resistance of a real conflict.
+    pub conflict: ConflictConfig,
     /// Saturation and rate limits.
     pub limits: CommandLimits,
     /// Passivity observer and controller.
@@ -404,6 +506,8 @@ impl Default for PortConfig {
     fn default() -> Self {
         PortConfig {
             calibration: Isometry3::identity(),
+            mount: None,
+            conflict: ConflictConfig::default(),
             limits: CommandLimits::default(),
             passivity: PassivityConfig::default(),
             guard: GuardConfig::default(),
@@ -620,6 +724,11 @@ pub struct PassivityObserver {
     pub samples: u64,
     /// Times the energies were reset to zero for a new engagement (see the module's *Sessions*).
     pub resets: u64,
+    /// The two-port's supply tank: energy the tracked body supplied to the virtual side and
+    /// not yet spent on the port's deficit, J (in `0..=supply_tank_j`).
+    pub supply_j: f64,
+    /// Energy the supply tank has paid into the channels' deficits, over the port's life, J.
+    pub supply_paid_j: f64,
 }
 
 impl PassivityObserver {
@@ -672,6 +781,16 @@ impl PassivityObserver {
             store(3, kt) + config.energy_reserve_j,
         );
         self.capped_j += capped;
+        // The two-port: a deficit the tracked body's supply covers is no energy the virtual
+        // side created (module doc, *Two ports*).
+        for e in [&mut self.linear_j, &mut self.angular_j] {
+            if *e < 0.0 && self.supply_j > 0.0 {
+                let paid = (-*e).min(self.supply_j);
+                *e += paid;
+                self.supply_j -= paid;
+                self.supply_paid_j += paid;
+            }
+        }
         self.energy_j = self.linear_j + self.angular_j;
         self.min_energy_j = self.min_energy_j.min(self.energy_j);
         self.samples += 1;
@@ -684,7 +803,19 @@ impl PassivityObserver {
         self.energy_j = 0.0;
         self.linear_j = 0.0;
         self.angular_j = 0.0;
+        self.supply_j = 0.0;
         self.resets += 1;
+    }
+
+    /// The second port: `de` is the energy the tracked body supplied to the virtual side over
+    /// one step (the ledger's `supplied` at the mocap's control points, the haptic port's hand
+    /// excluded). It fills the supply tank, which a negative `de` (the body absorbing energy
+    /// from the virtual side) drains; the tank holds `0..=supply_tank_j`. A non-finite `de` is
+    /// ignored.
+    pub fn credit_supply(&mut self, de: f64, config: &PassivityConfig) {
+        if de.is_finite() {
+            self.supply_j = (self.supply_j + de).clamp(0.0, config.supply_tank_j.max(0.0));
+        }
     }
 }
 
@@ -778,9 +909,10 @@ struct Accepted {
     rx_ns: u64,
     /// Device frame.
     position: Vector3<f64>,
+    /// The measured pose, device frame.
+    pose_d: Isometry3<f64>,
+    /// The measured twist, device frame (relative to its base).
     twist: Vec6,
-    /// Target in the world.
-    target: Target,
 }
 
 /// Counters of the port, for Diagnostics.
@@ -802,6 +934,10 @@ pub struct PortStats {
     pub implausible: u64,
     /// Engage ramps begun (attach, reattach, return from a zero-force command).
     pub engages: u64,
+    /// Commands zeroed or faded because the worn device's segment was untracked.
+    pub mount_untracked: u64,
+    /// Commands whose force was bounded by a conflict ([`ConflictConfig`]).
+    pub conflicts: u64,
 }
 
 /// One command of the port: what to send and why.
@@ -846,6 +982,12 @@ pub struct HapticPort {
     /// When the current engage ramp began (an attach, a reattach or a return from a zero-force
     /// command), ns.
     engage_ns: Option<u64>,
+    /// The device frame now: the calibration, or the worn mount's segment ([`Self::set_frame`]).
+    frame: DeviceFrame,
+    /// Whether the hand cannot follow the device now ([`Self::set_conflict`]).
+    conflicted: bool,
+    /// The conflict bound's blend, `0..=1`.
+    conflict_level: f64,
 }
 
 impl HapticPort {
@@ -865,7 +1007,71 @@ impl HapticPort {
             last_command_ns: None,
             rendering: false,
             engage_ns: None,
+            frame: match config.mount {
+                None => DeviceFrame::grounded(config.calibration),
+                // Untracked until the segment's first pose.
+                Some(_) => DeviceFrame {
+                    level: 0.0,
+                    ..DeviceFrame::grounded(config.calibration)
+                },
+            },
+            conflicted: false,
+            conflict_level: 0.0,
         }
+    }
+
+    /// A worn device's frame now, from its segment's tracking (`None`: the segment is not in
+    /// the mocap stream, or none has come: the frame holds where it was, untrusted). A grounded
+    /// port ignores it.
+    pub fn set_frame(&mut self, frame: Option<DeviceFrame>) {
+        if self.config.mount.is_none() {
+            return;
+        }
+        match frame {
+            Some(f)
+                if f.pose.translation.vector.iter().all(|x| x.is_finite())
+                    && f.pose.rotation.coords.iter().all(|x| x.is_finite())
+                    && f.twist.iter().all(|x| x.is_finite()) =>
+            {
+                self.frame = f;
+            }
+            _ => {
+                self.frame.twist = Vec6::zeros();
+                self.frame.level = 0.0;
+            }
+        }
+    }
+
+    /// The device frame now.
+    pub fn frame(&self) -> &DeviceFrame {
+        &self.frame
+    }
+
+    /// Whether the hand cannot follow the device now (out of reach, or held by a joint limit):
+    /// the next commands bound the force ([`ConflictConfig`]).
+    pub fn set_conflict(&mut self, conflicted: bool) {
+        self.conflicted = conflicted;
+    }
+
+    /// The conflict bound's blend now, `0..=1`.
+    pub fn conflict_level(&self) -> f64 {
+        self.conflict_level
+    }
+
+    /// The hand's target from a sample: its pose and twist through the device frame now.
+    fn world_target(&self, a: &Accepted) -> Target {
+        let (pose, twist) = self.frame.to_world(&a.pose_d, &a.twist);
+        Target {
+            pose,
+            twist,
+            weight: 1.0,
+        }
+    }
+
+    /// The second port: the energy the tracked body supplied to the virtual side over one step
+    /// ([`PassivityObserver::credit_supply`]).
+    pub fn credit_supply(&mut self, de: f64) {
+        self.observer.credit_supply(de, &self.config.passivity);
     }
 
     /// The configuration.
@@ -876,20 +1082,27 @@ impl HapticPort {
     /// The hand's target from the last accepted state (calibrated into the world), with when it
     /// arrived.
     pub fn target(&self) -> Option<(Target, u64)> {
-        self.accepted.map(|a| (a.target, a.rx_ns))
+        self.accepted.map(|a| (self.world_target(&a), a.rx_ns))
     }
 
     /// The hand's target at `now_ns`: that of the last accepted state, unless the device has been
-    /// silent for [`GuardConfig::release_ns`] (then the hand is released).
+    /// silent for [`GuardConfig::release_ns`] or its frame is not known (then the hand is
+    /// released).
     pub fn hand_target(&self, now_ns: u64) -> Option<Target> {
+        // A worn device whose frame is not known (untracked, or faded out) has no target in the
+        // world: the hand is released until the frame returns, and then engages softly.
         self.accepted
-            .filter(|a| now_ns.saturating_sub(a.rx_ns) < self.config.guard.release_ns)
-            .map(|a| a.target)
+            .filter(|a| {
+                now_ns.saturating_sub(a.rx_ns) < self.config.guard.release_ns
+                    && self.frame.level > 0.0
+            })
+            .map(|a| self.world_target(&a))
     }
 
     /// Whether a command at `now_ns` would render the coupling: a trusted, fresh device state.
     pub fn renderable(&self, now_ns: u64) -> bool {
         self.fault.is_none()
+            && self.frame.level > 0.0
             && self.accepted.is_some_and(|a| {
                 now_ns.saturating_sub(a.timestamp_ns) <= self.config.guard.stale_ns
             })
@@ -1037,24 +1250,14 @@ impl HapticPort {
             .observe(&applied, &twist, dt, &self.last_coupling, pc);
         let e = [self.observer.linear_j, self.observer.angular_j];
         self.alpha = self.controller.alpha(e, &twist, dt, pc);
-        let cal = &self.config.calibration;
-        let pose = cal * pose_from_wire(&s.pose);
-        let r = cal.rotation;
-        let lin = r * twist.fixed_rows::<3>(0).into_owned();
-        let ang = r * twist.fixed_rows::<3>(3).into_owned();
-        let world_twist = Vec6::new(lin.x, lin.y, lin.z, ang.x, ang.y, ang.z);
         self.accepted = Some(Accepted {
             session: s.session,
             seq: s.seq,
             timestamp_ns: s.timestamp_ns,
             rx_ns: now_ns,
             position: Vector3::from(s.pose.position_m),
+            pose_d: pose_from_wire(&s.pose),
             twist,
-            target: Target {
-                pose,
-                twist: world_twist,
-                weight: 1.0,
-            },
         });
         Ok(())
     }
@@ -1097,12 +1300,29 @@ impl HapticPort {
         let Some(w) = hand_wrench.filter(|w| w.iter().all(|x| x.is_finite())) else {
             return zero(self, command_flags::NONFINITE_ZEROED);
         };
+        if self.frame.level <= 0.0 {
+            self.stats.mount_untracked += 1;
+            return zero(self, command_flags::MOUNT_UNTRACKED);
+        }
         let mut flags = 0;
-        let rt = self.config.calibration.rotation.inverse();
-        let f = rt * -w.fixed_rows::<3>(0).into_owned();
-        let t = rt * -w.fixed_rows::<3>(3).into_owned();
-        let mut out = Vec6::new(f.x, f.y, f.z, t.x, t.y, t.z);
+        let mut out = -self.frame.wrench_to_device(w);
         self.last_coupling = out;
+        // A real conflict: the bound comes in (goes out) over its ramp, on the commands' clock.
+        let c = self.config.conflict;
+        let step = if c.ramp_s > 0.0 {
+            (since_ns.min(100_000_000) as f64 * 1e-9) / c.ramp_s
+        } else {
+            1.0
+        };
+        self.conflict_level = if self.conflicted {
+            (self.conflict_level + step).min(1.0)
+        } else {
+            (self.conflict_level - step).max(0.0)
+        };
+        if conflict_bound(&mut out, &c, self.conflict_level) {
+            flags |= command_flags::CONFLICT;
+            self.stats.conflicts += 1;
+        }
         // The soft engage: the operator's side comes in with σ (the manikin's side slides, see
         // `EngageSlide`). A command that renders without `begin_engage` (a caller without the
         // slide) starts its ramp here.
@@ -1114,6 +1334,12 @@ impl HapticPort {
             self.rendering = true;
         }
         out *= self.engage_ramp(now_ns).0;
+        // A worn device whose segment's tracking fades: the force fades with it.
+        if self.frame.level < 1.0 {
+            out *= self.frame.level;
+            flags |= command_flags::MOUNT_UNTRACKED;
+            self.stats.mount_untracked += 1;
+        }
         let l = &self.config.limits;
         if saturate(&mut out, l.max_force_n, l.max_torque_nm) {
             flags |= command_flags::SATURATED;
