@@ -658,6 +658,19 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         };
         x_end = x;
         felt.record(&sample.applied_wrench, cmd.command.as_ref());
+        {
+            let f = &sample.applied_wrench;
+            let force = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
+            let c = cmd
+                .command
+                .as_ref()
+                .filter(|c| c.device_session == link.session());
+            let late = cmd.source != CommandSource::Fresh
+                || c.is_none_or(|c| {
+                    c.device_seq != newest_seq || c.flags & command_flags::DEVICE_STALE != 0
+                });
+            window.record(sim.time_s(), force, c, late);
+        }
         if let Some(w) = log.as_mut() {
             let c = cmd.command.unwrap_or_default();
             let f = sample.applied_wrench;
