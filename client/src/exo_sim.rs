@@ -257,7 +257,7 @@ impl ExoSim {
     /// and rendered during the period while the operator's arm pulls towards the intent. A
     /// non-finite wrench renders as zero.
     pub fn step(&mut self, received: &[f64; 6]) -> ExoSample {
-        self.step_carried(received, None)
+        self.step_carried(received, None, self.config.period_s)
     }
 
     /// [`ExoSim::step`] for an operator whose shoulder is carried by a moving frame: the
@@ -265,11 +265,14 @@ impl ExoSim {
     /// mass and the arm's spring and damper live in the world. `received` is the wrench in the
     /// world. The sample's position and velocity are the world's; a worn device reports them
     /// relative to its base ([`DeviceFrame`]'s inverse), a grounded one in its fixed frame.
-    /// `None` is [`ExoSim::step`] (one fixed frame for everything).
+    /// `None` is [`ExoSim::step`] (one fixed frame for everything). The hand is integrated over
+    /// `dt_s`, the time the carrier moved since the last period (a late period of the driver
+    /// lasts longer for the body that carries the arm, too).
     pub fn step_carried(
         &mut self,
         received: &[f64; 6],
         carrier: Option<&DeviceFrame>,
+        dt_s: f64,
     ) -> ExoSample {
         let c = self.config;
         let n = MAX_DELAY_PERIODS + 1;
@@ -287,8 +290,8 @@ impl ExoSim {
         let (xr, vr) = self.carried(self.intent_at(t), carrier);
         let f = Vector3::new(self.rendered[0], self.rendered[1], self.rendered[2]);
         let a = (c.arm_stiffness * (xr - self.x) + c.arm_damping * (vr - self.v) + f) / c.mass_kg;
-        self.v += a * c.period_s;
-        self.x += self.v * c.period_s;
+        self.v += a * dt_s;
+        self.x += self.v * dt_s;
         self.steps += 1;
         ExoSample {
             position: self.x,

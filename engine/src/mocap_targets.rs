@@ -9,13 +9,16 @@
 //!   minimum, [`LATENCY_WINDOW_NS`]), and samples the trajectory through the two newest
 //!   frames at `now - latency - T`, where `T = t_N - t_{N-1}`. A frame therefore arrives when the
 //!   render time is at (or just past) the previous one, and the target moves on without a jump:
-//!   positions linearly, rotations along the geodesic `R_{N-1} exp(s log(R_{N-1}ᵀ R_N))`
+//!   positions along the cubic Hermite curve through the two frames with their own velocities
+//!   (C¹ across frames), rotations along the geodesic `R_{N-1} exp(s log(R_{N-1}ᵀ R_N))`
 //!   (SLERP). Receive jitter moves the render time, never the sampled trajectory.
-//!   The target's twist is the rate of that rendered path (`(x_N − x_{N−1})/T`, `R_{N−1}
-//!   log(R_{N−1}ᵀ R_N)/T`), not the frames' own twists, so the supplied power `W·ξ_t` the ledger
-//!   books at a tracked point is the work the rendered target does.
+//!   The target's twist is the rate of that rendered path (the cubic's derivative, `R_{N−1}
+//!   log(R_{N−1}ᵀ R_N)/T`), so the supplied power `W·ξ_t` the ledger books at a tracked point is
+//!   the work the rendered target does. Linear interpolation with its piecewise-constant rate
+//!   would jump the target velocity at every frame (`B_c Δv`, up to 16 N at a worn device's hand
+//!   in a 30 Hz walk clip); the cubic's rate is continuous.
 //! - **Extrapolation** for at most one frame period when the next frame is late: from frame N
-//!   with the last segment's rate (the frame's own twist for a point new in it), the velocity fading linearly to zero over `T` (displacement
+//!   with the rendered path's rate there (the frame's own velocity, the geodesic's rotation rate), the velocity fading linearly to zero over `T` (displacement
 //!   `v (s - s²/2T)`), so both the target pose and the target twist stay continuous.
 //! - **Hold** afterwards: the target stays where the extrapolation stopped, with zero twist.
 //! - **Fade**: when no frame has come for `timeout`, a weight level falls linearly to zero over
@@ -142,6 +145,11 @@ impl MocapTargets {
         self.newest = Some((*frame, rx_ns));
     }
 
+    /// The timing (timeout and fade).
+    pub fn timing(&self) -> &MocapTiming {
+        &self.timing
+    }
+
     /// The newest frame, if any.
     pub fn newest(&self) -> Option<&MocapFrame> {
         self.newest.as_ref().map(|(f, _)| f)
@@ -229,9 +237,14 @@ impl MocapTargets {
             }
             (Some((past, period)), a) => {
                 let (s, period) = (past.max(0) as f64 * 1e-9, period as f64 * 1e-9);
-                // On from the last rendered segment at its rate (no jump of the twist), or from
-                // the frame's own twist when the point is new in it.
-                let rate = a.map_or(Vec6::from(b.twist), |a| segment_rate(&a, &b, period));
+                // On at the rate the rendered path had at frame N (no jump of the twist): the
+                // frame's own velocity (the cubic's end) and the last geodesic's rotation rate,
+                // or the frame's own twist when the point is new in it.
+                let own = Vec6::from(b.twist);
+                let rate = a.map_or(own, |a| {
+                    let w = segment_rate(&a, &b, period);
+                    Vec6::new(own[0], own[1], own[2], w[3], w[4], w[5])
+                });
                 extrapolate(&b, &rate, s, period)
             }
             // A single frame (the first, or after a restart): held with zero twist, so that an
@@ -247,26 +260,44 @@ impl MocapTargets {
     }
 }
 
-/// Frame `a` to frame `b` at `s` in `[0, 1]`, `period` s apart: positions linearly, rotations
-/// by SLERP, and the twist of that same path ([`segment_rate`]), not the frames' own twists.
+/// Frame `a` to frame `b` at `s` in `[0, 1]`, `period` s apart: positions along the cubic
+/// Hermite curve through both frames with their own velocities, rotations by SLERP, and the twist
+/// of that same path: `ṗ(s)` of the cubic (continuous across frames, equal to each frame's own
+/// velocity at it) and the geodesic's `R_a log(R_aᵀ R_b)/T` ([`segment_rate`]).
 fn interpolate(a: &TrackedPoint, b: &TrackedPoint, s: f64, period: f64) -> Target {
     let (pa, pb) = (pose_from_wire(&a.pose), pose_from_wire(&b.pose));
-    let p = pa.translation.vector.lerp(&pb.translation.vector, s);
     // R_a exp(s log(R_aᵀ R_b)): the geodesic, exact near π through the exact log.
     let rel = so3_log(&(pa.rotation.inverse() * pb.rotation));
     let r = pa.rotation * so3_exp(&(rel * s));
+    let (xa, xb) = (pa.translation.vector, pb.translation.vector);
+    let (va, vb) = (
+        Vector3::new(a.twist[0], a.twist[1], a.twist[2]),
+        Vector3::new(b.twist[0], b.twist[1], b.twist[2]),
+    );
+    let (s2, s3) = (s * s, s * s * s);
+    let t = period.max(0.0);
+    let p = xa * (2.0 * s3 - 3.0 * s2 + 1.0)
+        + va * (t * (s3 - 2.0 * s2 + s))
+        + xb * (3.0 * s2 - 2.0 * s3)
+        + vb * (t * (s3 - s2));
+    let v = if t > 0.0 {
+        (xb - xa) * ((6.0 * s - 6.0 * s2) / t)
+            + va * (3.0 * s2 - 4.0 * s + 1.0)
+            + vb * (3.0 * s2 - 2.0 * s)
+    } else {
+        Vector3::zeros()
+    };
+    let w = segment_rate(a, b, period);
     Target {
         pose: Isometry3::from_parts(Translation3::from(p), r),
-        twist: segment_rate(a, b, period),
+        twist: Vec6::new(v.x, v.y, v.z, w[3], w[4], w[5]),
         weight: a.weight + (b.weight - a.weight) * s,
     }
 }
 
-/// The rate of the path [`interpolate`] renders from `a` to `b` over `period` s: `(x_b − x_a)/T`
-/// and, world-aligned, `R_a log(R_aᵀ R_b)/T` (the derivative of `R_a exp(s log(R_aᵀ R_b))` with
-/// `ṡ = 1/T`; the log is its own axis). The ledger's supplied power at a tracked point,
-/// `W·ξ_t`, is then the work of the target that is rendered: the body's motion as the
-/// manikin is given it.
+/// The rate of the geodesic [`interpolate`] renders from `a` to `b` over `period` s, world-aligned,
+/// `R_a log(R_aᵀ R_b)/T` (the derivative of `R_a exp(s log(R_aᵀ R_b))` with `ṡ = 1/T`; the log is
+/// its own axis), in the angular half; the chord's `(x_b − x_a)/T` in the linear half.
 fn segment_rate(a: &TrackedPoint, b: &TrackedPoint, period: f64) -> Vec6 {
     if !(period > 0.0) {
         return Vec6::zeros();
@@ -296,6 +327,115 @@ fn extrapolate(b: &TrackedPoint, v: &Vec6, s: f64, period: f64) -> Target {
         pose: Isometry3::from_parts(Translation3::from(p), r),
         twist: v * fade,
         weight: b.weight,
+    }
+}
+
+/// Most control points an [`AttachSlide`] holds.
+pub const MAX_SLID_POINTS: usize = shm_types::MAX_CONTROL_POINTS;
+
+/// The mocap stream's soft attach. When the stream attaches or reattaches (its fade level rises
+/// from zero), the body may be far from the stream's first poses: a device moved it, or it stood
+/// elsewhere when the stream was lost. A weight ramp alone lets the stiff trunk and foot springs
+/// snap the body there within a fraction of the fade (0.45 kN for 15 cm at the trunk's 3 kN/m),
+/// and a hand held by the exoskeleton feels the jerk. So each point's target starts where the
+/// body's point is and slides to the stream: `x_t = x_s + λ o_i`, `R_t = exp(λ θ_i) R_s`, with the
+/// offsets `o_i = x_i − x_s`, `θ_i = log(R_i R_sᵀ)` frozen at the attach and one `λ` for every
+/// point (the posture slides as a whole), going from 1 to 0 no faster than [`ATTACH_SPEED_M_PER_S`]
+/// and [`ATTACH_RATE_RAD_PER_S`] allow for the largest offset, and not in less than the fade. The
+/// target's twist gets the slide's velocity `−λ' [o_i; θ_i]`. Pure and allocation-free.
+#[derive(Debug, Clone, Copy)]
+pub struct AttachSlide {
+    offsets: [(Vector3<f64>, Vector3<f64>); MAX_SLID_POINTS],
+    left: f64,
+    /// λ per second.
+    pace: f64,
+    last_ns: u64,
+    last_level: f64,
+    /// Attaches slid so far.
+    pub attaches: u64,
+}
+
+/// Fastest slide of a point's target at an attach, m/s.
+pub const ATTACH_SPEED_M_PER_S: f64 = 0.1;
+/// Fastest turn of a point's target at an attach, rad/s.
+pub const ATTACH_RATE_RAD_PER_S: f64 = 0.5;
+
+impl Default for AttachSlide {
+    fn default() -> Self {
+        AttachSlide {
+            offsets: [(Vector3::zeros(), Vector3::zeros()); MAX_SLID_POINTS],
+            left: 0.0,
+            pace: 0.0,
+            last_ns: 0,
+            last_level: 0.0,
+            attaches: 0,
+        }
+    }
+}
+
+impl AttachSlide {
+    /// Call once per step at `now_ns`, after [`MocapTargets::update`]: begins a slide when the
+    /// stream's level has just risen from zero, with `body(i)` the pose of point `i` now and
+    /// `target(i)` the stream's target for it (points without one do not slide), and advances it.
+    pub fn update(
+        &mut self,
+        now_ns: u64,
+        level: f64,
+        fade_ns: u64,
+        n: usize,
+        mut body: impl FnMut(usize) -> Isometry3<f64>,
+        mut target: impl FnMut(usize) -> Option<Target>,
+    ) {
+        let n = n.min(MAX_SLID_POINTS);
+        if self.last_level <= 0.0 && level > 0.0 {
+            let (mut far, mut turn) = (0.0f64, 0.0f64);
+            for i in 0..n {
+                self.offsets[i] = match target(i) {
+                    Some(t) => {
+                        let b = body(i);
+                        let o = b.translation.vector - t.pose.translation.vector;
+                        let th = so3_log(&(b.rotation * t.pose.rotation.inverse()));
+                        (o, th)
+                    }
+                    None => (Vector3::zeros(), Vector3::zeros()),
+                };
+                far = far.max(self.offsets[i].0.norm());
+                turn = turn.max(self.offsets[i].1.norm());
+            }
+            let fade_s = (fade_ns as f64 * 1e-9).max(1e-3);
+            let pace = (1.0 / fade_s)
+                .min(ATTACH_SPEED_M_PER_S / far.max(1e-12))
+                .min(ATTACH_RATE_RAD_PER_S / turn.max(1e-12));
+            if pace.is_finite() && pace > 0.0 && (far > 0.0 || turn > 0.0) {
+                self.left = 1.0;
+                self.pace = pace;
+                self.attaches += 1;
+            }
+            self.last_ns = now_ns;
+        }
+        self.last_level = level;
+        if self.left > 0.0 {
+            let dt = now_ns.saturating_sub(self.last_ns) as f64 * 1e-9;
+            self.left = (self.left - self.pace * dt).max(0.0);
+        }
+        self.last_ns = now_ns;
+    }
+
+    /// Point `i`'s target `t` as the slide renders it now.
+    pub fn shape(&self, i: usize, t: &mut Target) {
+        if self.left <= 0.0 || i >= MAX_SLID_POINTS {
+            return;
+        }
+        let (o, th) = self.offsets[i];
+        t.pose.translation.vector += o * self.left;
+        t.pose.rotation = so3_exp(&(th * self.left)) * t.pose.rotation;
+        let (v, w) = (o * self.pace, th * self.pace);
+        t.twist -= Vec6::new(v.x, v.y, v.z, w.x, w.y, w.z);
+    }
+
+    /// Whether a slide is under way.
+    pub fn sliding(&self) -> bool {
+        self.left > 0.0
     }
 }
 
@@ -374,6 +514,56 @@ mod tests {
     /// first read from a new publisher does) makes the latency 20 ms too small and the render
     /// time run ahead of the newest frame: held targets. The estimate forgets it within two
     /// windows; the former estimate (an all-time minimum creeping up 1 ms/s) held for ~20 s.
+    #[test]
+    fn the_target_twist_is_the_rate_of_the_rendered_path_and_does_not_jump_at_frames() {
+        let mut m = MocapTargets::new(timing());
+        let period = 10 * MS;
+        let path = |t: f64| {
+            (
+                Vector3::new(0.3 * (6.0 * t).sin(), 0.1 * t * t, 1.0),
+                Vector3::new(1.8 * (6.0 * t).cos(), 0.2 * t, 0.0),
+            )
+        };
+        let mut seq = 0;
+        let (mut last, mut max_jump, mut max_err) = (None::<Target>, 0.0f64, 0.0f64);
+        for k in 0..2000u64 {
+            let now = 1_000 * MS + k * MS;
+            while 1_000 * MS + seq * period + 2 * MS <= now {
+                let (p, v) = path((seq * period) as f64 * 1e-9);
+                let mut f = frame(seq, seq * period);
+                f.points[0].pose.position_m = [p.x, p.y, p.z];
+                f.points[0].twist[..3].copy_from_slice(v.as_slice());
+                m.push(&f, now);
+                seq += 1;
+            }
+            m.update(now);
+            let Some(t) = m.target(3, now) else { continue };
+            if m.phase(now) == Phase::Interpolating {
+                if let Some(l) = last {
+                    // The rate of the rendered path: its finite difference over the millisecond.
+                    let fd = (t.pose.translation.vector - l.pose.translation.vector) / 1e-3;
+                    let mid = (Vector3::new(t.twist[0], t.twist[1], t.twist[2])
+                        + Vector3::new(l.twist[0], l.twist[1], l.twist[2]))
+                        / 2.0;
+                    max_err = max_err.max((fd - mid).norm());
+                    max_jump = max_jump.max((t.twist - l.twist).fixed_rows::<3>(0).norm());
+                }
+                last = Some(t);
+            } else {
+                last = None;
+            }
+        }
+        // Linear interpolation would jump by |a| T = 0.108 m/s at every frame.
+        assert!(
+            max_jump < 0.03,
+            "largest change of the target velocity in 1 ms: {max_jump}"
+        );
+        assert!(
+            max_err < 1e-3,
+            "twist against the path's finite difference: {max_err}"
+        );
+    }
+
     #[test]
     fn a_frame_stamped_too_early_is_forgotten_within_two_windows() {
         let mut m = MocapTargets::new(timing());

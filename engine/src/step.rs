@@ -365,6 +365,18 @@ impl Controller {
         self.constraints.as_mut()
     }
 
+    /// What holds control point `i` back, from the multipliers of the last solve: a contact on
+    /// its chain, a joint limit of its chain, or neither (`OutOfReach`, also without
+    /// constraints). Unlike the point's `feasibility`, it does not wait for the point to be off
+    /// its target for a while: the haptic port uses it to tell a push on a surface from a hand
+    /// the body cannot follow.
+    pub fn point_blocking(&self, i: usize) -> Feasibility {
+        match self.constraints.as_ref() {
+            Some(cs) => cs.blocking(&self.model, self.points[i].jacobian.link),
+            None => Feasibility::OutOfReach,
+        }
+    }
+
     /// Pose of a control point's frame at the current configuration (for initial targets).
     pub fn point_pose(&self, i: usize) -> Pose {
         self.kin.link_poses[self.points[i].jacobian.link] * self.points[i].spec.offset

@@ -9,7 +9,7 @@
 
 use engine::haptic::{coupling_wrench, DeviceFrame, EngageSlide, HapticPort, PortConfig};
 use engine::math::Vec6;
-use engine::mocap_targets::{MocapTargets, MocapTiming, Phase};
+use engine::mocap_targets::{AttachSlide, MocapTargets, MocapTiming, Phase};
 use engine::step::{Controller, Feasibility, Target};
 use engine::wire::pose_to_wire;
 use shm_types::validate::{self, SequenceTracker};
@@ -188,6 +188,8 @@ pub struct Tick {
     port: HapticPort,
     /// The two newest mocap frames: targets between frames, hold and fade.
     mocap: MocapTargets,
+    /// The stream's soft attach: targets slide from the body to the stream.
+    attach: AttachSlide,
     device_seq: SequenceTracker,
     mocap_seq: SequenceTracker,
     /// Inputs refused by the wire validation or the sequence check, by reason.
@@ -246,6 +248,7 @@ impl Tick {
             hand,
             port: HapticPort::new(haptic),
             mocap: MocapTargets::new(mocap),
+            attach: AttachSlide::default(),
             device_seq: SequenceTracker::new(),
             mocap_seq: SequenceTracker::new(),
             rejected: RejectCounts::default(),
@@ -363,12 +366,12 @@ impl Tick {
                 let pose = self.controller.point_pose(h);
                 hand_pose = pose_to_wire(&pose);
                 self.update_frame(now_ns);
-                // A hand that cannot follow the device (not a contact: that push is the task)
-                // is a conflict, felt as a bounded resistance.
-                self.port.set_conflict(matches!(
-                    self.controller.outputs().points[h].feasibility,
-                    Feasibility::OutOfReach | Feasibility::BlockedByJointLimit
-                ));
+                // Unless a contact holds the hand (a push on a surface is the task), a coupling
+                // force beyond the conflict's knee is the body failing to follow the device (out
+                // of reach, at a joint limit, dragging the body): felt as a bounded resistance.
+                self.port.set_conflict(
+                    self.controller.point_blocking(h) != Feasibility::BlockedByContact,
+                );
                 // An attach, a reattach or a return from a zero-force command: the coupling's
                 // target starts at the hand and slides to the device (soft engage).
                 if self.port.begin_engage(now_ns) {
@@ -464,23 +467,40 @@ impl Tick {
             return;
         };
         let level = self.mocap.level();
-        let frame = self
-            .mocap
-            .target(mount.segment, now_ns)
-            .map(|t| DeviceFrame::worn(&t.pose, &t.twist, &mount, level));
+        // As the body is given it: through the stream's soft attach when the segment is one of
+        // the body's control points.
+        let slid = self.point_ids.iter().position(|&id| id == mount.segment);
+        let frame = self.mocap.target(mount.segment, now_ns).map(|mut t| {
+            if let Some(i) = slid {
+                self.attach.shape(i, &mut t);
+            }
+            DeviceFrame::worn(&t.pose, &t.twist, &mount, level)
+        });
         self.port.set_frame(frame);
     }
 
     /// One step of the manikin at `now_ns`: targets from the newest valid inputs.
     fn step_once(&mut self, now_ns: u64) {
         self.mocap.update(now_ns);
+        let (ids, hand, ctl, mocap) = (&self.point_ids, self.hand, &self.controller, &self.mocap);
+        self.attach.update(
+            now_ns,
+            mocap.level(),
+            mocap.timing().fade_ns,
+            ids.len(),
+            |i| ctl.point_pose(i),
+            |i| mocap.target(ids[i], now_ns).filter(|_| Some(i) != hand),
+        );
         self.update_frame(now_ns);
         let hand_target = self.hand_target(now_ns);
         for (i, t) in self.targets.iter_mut().enumerate() {
-            *t = self
-                .mocap
-                .target(self.point_ids[i], now_ns)
-                .unwrap_or_else(Target::off);
+            *t = match self.mocap.target(self.point_ids[i], now_ns) {
+                Some(mut m) => {
+                    self.attach.shape(i, &mut m);
+                    m
+                }
+                None => Target::off(),
+            };
             if Some(i) == self.hand {
                 if let Some(target) = hand_target {
                     *t = target;

@@ -98,7 +98,8 @@ pub struct Args {
     /// The device updates the rendered wrench once every N periods (sample-and-hold).
     #[arg(long, value_name = "N", default_value_t = 1)]
     pub hold_periods: usize,
-    /// Write every period as CSV (t_s, position, felt force, port energy, alpha, flags).
+    /// Write every period as CSV (t_s, position, felt force, port energy, alpha, flags, and the
+    /// seq of the newest mocap frame the command's service had).
     #[arg(long, value_name = "FILE")]
     pub log: Option<PathBuf>,
     /// Also write the JSON summary to this file.
@@ -551,7 +552,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let mut w = std::io::BufWriter::new(f);
             writeln!(
                 w,
-                "t_s,x_m,y_m,z_m,intent_z_m,felt_fx_n,felt_fy_n,felt_fz_n,port_energy_j,alpha,command_flags"
+                "t_s,x_m,y_m,z_m,intent_z_m,felt_fx_n,felt_fy_n,felt_fz_n,port_energy_j,alpha,command_flags,mocap_seq"
             )?;
             Some(w)
         }
@@ -562,6 +563,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         sim.carry_to(&f);
     }
     let mut felt = Felt::default();
+    let mut last_start_carried: Option<u64> = None;
     if !(a.window_from_s.is_finite() && a.window_from_s >= 0.0) {
         return Err(bad_input(
             "--window-from-s must be a non-negative number of seconds",
@@ -646,7 +648,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                     r * Vector3::new(w[3], w[4], w[5]),
                 );
                 let world = [f.x, f.y, f.z, t.x, t.y, t.z];
-                let mut s = sim.step_carried(&world, Some(&cf));
+                // The body moved for as long as this period really lasted.
+                let dt_s = last_start_carried.map_or(dt, |p: u64| {
+                    (now.saturating_sub(p) as f64 * 1e-9).clamp(0.25 * dt, 20.0 * dt)
+                });
+                last_start_carried = Some(now);
+                let mut s = sim.step_carried(&world, Some(&cf), dt_s);
                 s.applied_wrench = cmd_applied_in_device(&s.applied_wrench, &df);
                 (s, Some(df))
             }
@@ -676,7 +683,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let f = sample.applied_wrench;
             writeln!(
                 w,
-                "{:.4},{:.6},{:.6},{:.6},{:.6},{:.4},{:.4},{:.4},{:.6e},{:.3},{}",
+                "{:.4},{:.6},{:.6},{:.6},{:.6},{:.4},{:.4},{:.4},{:.6e},{:.3},{},{}",
                 sim.time_s(),
                 x.x,
                 x.y,
@@ -687,7 +694,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 f[2],
                 c.port_energy_j,
                 c.passivity_alpha,
-                c.flags
+                c.flags,
+                c.mocap_seq
             )?;
         }
         if a.free_wrist {

@@ -143,9 +143,10 @@ pub struct Args {
     /// observer, which damps the operator for what the tracked body did).
     #[arg(long, value_name = "J", default_value_t = 0.25)]
     pub supply_tank_j: f64,
-    /// The largest force the operator feels in a conflict (the hand out of reach or held by a
-    /// joint limit; not a contact's push), N: the coupling's force is bounded smoothly towards it
-    /// above two thirds of it (flagged CONFLICT).
+    /// The largest force the operator feels in a conflict (the body cannot follow the device: the
+    /// hand out of reach, held by a joint limit, or dragging the body; not a contact's push,
+    /// which is rendered whole), N: the coupling's force is bounded smoothly towards it above two
+    /// thirds of it (flagged CONFLICT).
     #[arg(long, value_name = "N", default_value_t = 20.0)]
     pub conflict_force_n: f64,
     /// Stop after this many seconds (default: run until SIGINT/SIGTERM); 0: check the model,

@@ -245,8 +245,9 @@ impl Default for EngageConfig {
     }
 }
 
-/// The bounded resistance of a real conflict: while the hand cannot follow the device (out of
-/// reach, or held by a joint limit; not a contact, whose push is the task), the coupling's force
+/// The bounded resistance of a real conflict: unless a contact holds the hand (a push on a
+/// surface is the task), a coupling force beyond the knee is the body failing to follow the
+/// device (out of reach, held by a joint limit, dragging the body along), and the coupling's force
 /// on the operator `f` is shaped to `s(|f|) f/|f|`, with `s(x) = x` up to the knee and
 /// `k + (c − k) tanh((x − k)/(c − k))` above it (continuous with its first derivative, below `c`
 /// always), blended in and out over `ramp_s` so that a change of feasibility never jumps. The
