@@ -79,16 +79,19 @@ fn a_soak_of_every_process_keeps_its_books() {
     assert!(s["recorder"]["samples"].as_u64().unwrap() > u("ticks"));
     assert!(u("viewer_frames") > 0, "the viewer streamed no frame");
     assert!(u("diagnostics_samples") as f64 >= SOAK_S * 0.5);
-    // E is reported, not bounded here: the mocap's sway moves the shoulder under the held hand,
-    // so the manikin does work on the operator (the device-only sessions of the fault campaign
-    // assert E >= -ε).
+    // The hand's work on the manikin and the observer's E are reported under their own names;
+    // E is not bounded here (tests/haptic_worn.rs bounds it for the worn device on a swaying
+    // operator; the device-only sessions of the fault campaign assert E >= -ε).
     for k in [
-        "port_energy_min_j",
-        "port_energy_max_j",
+        "hand_work_min_j",
+        "hand_work_max_j",
+        "observer_energy_sampled_min_j",
         "observer_energy_min_j",
     ] {
         assert!(s[k].as_f64().unwrap().is_finite(), "{k} = {}", s[k]);
     }
+    assert!(u("passivity_activations") <= u("commands") && u("commands") > 0);
+    assert_eq!(s["worn"], false);
     assert_eq!(
         s["files_left"],
         Value::Array(vec![]),

@@ -49,6 +49,12 @@
 // `ManikinWrenchCommand.flags`: zero wrench, a device state was physically implausible.
 #define MANIKIN_COMMAND_DEVICE_IMPLAUSIBLE 2048
 
+// `ManikinWrenchCommand.flags`: zero (or fading) wrench, the worn device's segment is untracked.
+#define MANIKIN_COMMAND_MOUNT_UNTRACKED 4096
+
+// `ManikinWrenchCommand.flags`: the hand cannot follow; the force is bounded below the limit.
+#define MANIKIN_COMMAND_CONFLICT 8192
+
 // `ManikinDeviceState.flags` (set by [`manikin_publish`]): the watchdog renders zero force.
 #define MANIKIN_DEVICE_WATCHDOG_ZERO_FORCE 1
 

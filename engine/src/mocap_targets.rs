@@ -334,7 +334,8 @@ fn extrapolate(b: &TrackedPoint, v: &Vec6, s: f64, period: f64) -> Target {
 pub const MAX_SLID_POINTS: usize = shm_types::MAX_CONTROL_POINTS;
 
 /// The mocap stream's soft attach. When the stream attaches or reattaches (its fade level rises
-/// from zero), the body may be far from the stream's first poses: a device moved it, or it stood
+/// from zero) while a device is coupled to the hand, the body may be far from the stream's first
+/// poses: a device moved it, or it stood
 /// elsewhere when the stream was lost. A weight ramp alone lets the stiff trunk and foot springs
 /// snap the body there within a fraction of the fade (0.45 kN for 15 cm at the trunk's 3 kN/m),
 /// and a hand held by the exoskeleton feels the jerk. So each point's target starts where the
@@ -375,19 +376,23 @@ impl Default for AttachSlide {
 
 impl AttachSlide {
     /// Call once per step at `now_ns`, after [`MocapTargets::update`]: begins a slide when the
-    /// stream's level has just risen from zero, with `body(i)` the pose of point `i` now and
-    /// `target(i)` the stream's target for it (points without one do not slide), and advances it.
+    /// stream's level has just risen from zero while a device is `engaged` (without one nobody
+    /// feels the body snap, and the stream attaches by its weight ramp alone), with `body(i)` the
+    /// pose of point `i` now and `target(i)` the stream's target for it (points without one do
+    /// not slide), and advances it.
+    #[allow(clippy::too_many_arguments)]
     pub fn update(
         &mut self,
         now_ns: u64,
         level: f64,
+        engaged: bool,
         fade_ns: u64,
         n: usize,
         mut body: impl FnMut(usize) -> Isometry3<f64>,
         mut target: impl FnMut(usize) -> Option<Target>,
     ) {
         let n = n.min(MAX_SLID_POINTS);
-        if self.last_level <= 0.0 && level > 0.0 {
+        if self.last_level <= 0.0 && level > 0.0 && engaged {
             let (mut far, mut turn) = (0.0f64, 0.0f64);
             for i in 0..n {
                 self.offsets[i] = match target(i) {

@@ -483,9 +483,11 @@ impl Tick {
     fn step_once(&mut self, now_ns: u64) {
         self.mocap.update(now_ns);
         let (ids, hand, ctl, mocap) = (&self.point_ids, self.hand, &self.controller, &self.mocap);
+        let engaged = self.port.hand_target(now_ns).is_some();
         self.attach.update(
             now_ns,
             mocap.level(),
+            engaged,
             mocap.timing().fade_ns,
             ids.len(),
             |i| ctl.point_pose(i),
@@ -1050,16 +1052,22 @@ mod tests {
                     ..MocapFrame::default()
                 };
                 for (dst, (id, p0)) in f.points.iter_mut().zip(&starts) {
-                    let moved = if *id == point::PELVIS || *id == point::HEAD {
-                        trunk(time) * p0
-                    } else {
-                        Isometry3::from_parts(glide(time), Default::default()) * p0
+                    let moved = |time: f64| {
+                        if *id == point::PELVIS || *id == point::HEAD {
+                            trunk(time) * p0
+                        } else {
+                            Isometry3::from_parts(glide(time), Default::default()) * p0
+                        }
                     };
+                    // The frame's twist, as every source fills it: the motion's velocity.
+                    let (a, b) = (moved(time - 1e-6), moved(time + 1e-6));
+                    let v = (b.translation.vector - a.translation.vector) / 2e-6;
+                    let w = (b.rotation * a.rotation.inverse()).scaled_axis() / 2e-6;
                     *dst = shm_types::TrackedPoint {
                         point: *id,
                         reserved: 0,
-                        pose: pose_to_wire(&moved),
-                        twist: [0.0; 6],
+                        pose: pose_to_wire(&moved(time)),
+                        twist: [v.x, v.y, v.z, w.x, w.y, w.z],
                         weight: 1.0,
                     };
                 }

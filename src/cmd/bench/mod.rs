@@ -116,6 +116,10 @@ pub struct Args {
     /// ticks, samples lost, the extremes of E).
     #[arg(long, value_name = "SECONDS")]
     pub soak: Option<f64>,
+    /// With --soak: the device worn on the pelvis (`serve --device-mount pelvis`, `device-sim
+    /// --worn pelvis --reach 0,0,0`) instead of grounded.
+    #[arg(long, requires = "soak")]
+    pub worn: bool,
     /// Skip the callgrind instruction counts even when valgrind is installed.
     #[arg(long)]
     pub no_callgrind: bool,
@@ -250,8 +254,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             .with_context(|| format!("creating the report folder {}", a.out.display()))?;
         let out = a.out.canonicalize().unwrap_or(a.out.clone());
         client::signal::install_termination_handler();
-        let command = format!("manikin bench --soak {secs} --out {}", a.out.display());
-        return soak::run_soak(&a.prefix, &out, secs, command);
+        let command = format!(
+            "manikin bench --soak {secs}{} --out {}",
+            if a.worn { " --worn" } else { "" },
+            a.out.display()
+        );
+        return soak::run_soak(&a.prefix, &out, secs, a.worn, command);
     }
     let plan = if a.quick {
         Plan {

@@ -65,11 +65,20 @@ pub(super) struct Soak {
     pub overruns: Option<u64>,
     pub nonfinite_outputs: Option<u64>,
     pub saturated_commands: Option<u64>,
-    /// Lowest and highest port energy E seen in the 1 Hz Diagnostics samples, J.
-    pub port_energy_min_j: f64,
-    pub port_energy_max_j: f64,
+    /// Whether the device was worn on the pelvis (`--worn`: `serve --device-mount pelvis`,
+    /// `device-sim --worn pelvis --reach 0,0,0`) or grounded (device-sim's default reach).
+    pub worn: bool,
+    /// Lowest and highest work the hand's coupling did on the manikin, `∫ W·V` at the hand
+    /// (the Diagnostics' `port_energy_j`), in the 1 Hz samples, J: not the observer's E.
+    pub hand_work_min_j: f64,
+    pub hand_work_max_j: f64,
+    /// Lowest passivity observer energy E in the 1 Hz samples, J.
+    pub observer_energy_sampled_min_j: f64,
     /// The passivity observer's own lowest E, tracked every tick by the service, J.
     pub observer_energy_min_j: Option<f64>,
+    /// Commands on which the passivity controller acted, and all commands.
+    pub passivity_activations: Option<u64>,
+    pub commands: Option<u64>,
     pub recorder: SoakRecorder,
     /// Frames the WebSocket client received from `view`.
     pub viewer_frames: u64,
@@ -133,7 +142,13 @@ fn code(s: Option<ExitStatus>) -> Option<i32> {
 }
 
 /// Runs the soak for `secs` under the instance root `root`, its files in `work`.
-pub(super) fn soak(root: &str, work: &Path, secs: f64, command: String) -> anyhow::Result<Soak> {
+pub(super) fn soak(
+    root: &str,
+    work: &Path,
+    secs: f64,
+    worn: bool,
+    command: String,
+) -> anyhow::Result<Soak> {
     let inst = Instance::new(root, "soak");
     let p = inst.prefix.clone();
     let mut children = Children::new(DROP_GRACE);
@@ -157,14 +172,22 @@ pub(super) fn soak(root: &str, work: &Path, secs: f64, command: String) -> anyho
         ("record", record_args),
         (
             "device-sim",
-            vec![
-                s("device-sim"),
-                s("--prefix"),
-                p.clone(),
-                s("--quiet"),
-                s("--summary"),
-                summary("device").display().to_string(),
-            ],
+            [
+                vec![
+                    s("device-sim"),
+                    s("--prefix"),
+                    p.clone(),
+                    s("--quiet"),
+                    s("--summary"),
+                    summary("device").display().to_string(),
+                ],
+                if worn {
+                    vec![s("--worn"), s("pelvis"), s("--reach"), s("0,0,0")]
+                } else {
+                    vec![]
+                },
+            ]
+            .concat(),
         ),
         (
             "mocap",
@@ -204,10 +227,15 @@ pub(super) fn soak(root: &str, work: &Path, secs: f64, command: String) -> anyho
         pids.push((name, pid));
     }
     std::thread::sleep(Duration::from_millis(1000));
+    let serve_args = if worn {
+        vec![s("--clock"), s("timer"), s("--device-mount"), s("pelvis")]
+    } else {
+        vec![s("--clock"), s("timer")]
+    };
     let serve_pid = start_service(
         &mut children,
         &p,
-        &[s("--clock"), s("timer")],
+        &serve_args,
         &summary("serve"),
         &log("serve"),
     )?;
@@ -218,6 +246,7 @@ pub(super) fn soak(root: &str, work: &Path, secs: f64, command: String) -> anyho
     let mut diagnostics = Reader::<Diagnostics>::diagnostics(&domain)?;
     let mut tracks: Vec<RssTrack> = pids.iter().map(|_| RssTrack::default()).collect();
     let (mut e_min, mut e_max, mut samples) = (f64::INFINITY, f64::NEG_INFINITY, 0u64);
+    let mut observer_min = f64::INFINITY;
     let t0 = Instant::now();
     let mut last_print = 0.0;
     let mut failed = None;
@@ -230,6 +259,7 @@ pub(super) fn soak(root: &str, work: &Path, secs: f64, command: String) -> anyho
             samples += 1;
             e_min = e_min.min(d.port_energy_j);
             e_max = e_max.max(d.port_energy_j);
+            observer_min = observer_min.min(d.passivity_energy_j);
         }
         if let Some(n) = children.any_exited() {
             failed = Some(n);
@@ -312,11 +342,18 @@ pub(super) fn soak(root: &str, work: &Path, secs: f64, command: String) -> anyho
         overruns: u(&serve, "overruns"),
         nonfinite_outputs: u(&serve, "nonfinite_outputs"),
         saturated_commands: u(&haptic, "saturated_commands"),
-        port_energy_min_j: if samples > 0 { e_min } else { f64::NAN },
-        port_energy_max_j: if samples > 0 { e_max } else { f64::NAN },
+        worn,
+        hand_work_min_j: if samples > 0 { e_min } else { f64::NAN },
+        hand_work_max_j: if samples > 0 { e_max } else { f64::NAN },
+        observer_energy_sampled_min_j: if samples > 0 { observer_min } else { f64::NAN },
         observer_energy_min_j: haptic
             .get("passivity_energy_min_j")
             .and_then(|x| x.as_f64()),
+        passivity_activations: u(&haptic, "passivity_activations"),
+        commands: serve
+            .get("clock_summary")
+            .and_then(|c| c.get("commands"))
+            .and_then(|x| x.as_u64()),
         recorder,
         viewer_frames,
         diagnostics_samples: samples,
@@ -343,7 +380,7 @@ pub(super) fn soak_markdown(s: &Soak) -> String {
         );
     }
     m += &format!(
-        "\n| figure | value |\n|---|---|\n| ticks (rate) | {} ({:.1} Hz) |\n| late ticks (> ¼ period) / overruns | {} / {} |\n| the loop's calls to the system allocator after start-up | {} |\n| allocations served by the loop's pool / pool exhausted / high water (B) | {} / {} / {} |\n| non-finite outputs / saturated commands | {} / {} |\n| port energy E, min / max over 1 Hz samples (J) | {:.4} / {:.4} |\n| passivity observer's lowest E, every tick (J) | {} |\n| recorder: samples / lost / MB | {} / {} / {:.0} |\n| viewer frames over the WebSocket | {} |\n",
+        "\n| figure | value |\n|---|---|\n| ticks (rate) | {} ({:.1} Hz) |\n| late ticks (> ¼ period) / overruns | {} / {} |\n| the loop's calls to the system allocator after start-up | {} |\n| allocations served by the loop's pool / pool exhausted / high water (B) | {} / {} / {} |\n| non-finite outputs / saturated commands | {} / {} |\n| device | {} |\n| the hand's work ∫W·V on the manikin, min / max over 1 Hz samples (J) | {:.4} / {:.4} |\n| passivity observer's E, lowest of the 1 Hz samples / lowest every tick (J) | {:.4} / {} |\n| passivity controller's activations / commands | {} / {} |\n| recorder: samples / lost / MB | {} / {} / {:.0} |\n| viewer frames over the WebSocket | {} |\n",
         opt(s.ticks),
         s.tick_rate_hz.unwrap_or(0.0),
         opt(s.late_ticks),
@@ -354,10 +391,18 @@ pub(super) fn soak_markdown(s: &Soak) -> String {
         opt(s.pool_high_water_bytes),
         opt(s.nonfinite_outputs),
         opt(s.saturated_commands),
-        s.port_energy_min_j,
-        s.port_energy_max_j,
+        if s.worn {
+            "worn on the pelvis"
+        } else {
+            "grounded"
+        },
+        s.hand_work_min_j,
+        s.hand_work_max_j,
+        s.observer_energy_sampled_min_j,
         s.observer_energy_min_j
             .map_or("?".to_string(), |e| format!("{e:.4}")),
+        opt(s.passivity_activations),
+        opt(s.commands),
         s.recorder.samples,
         s.recorder.lost,
         s.recorder.bytes as f64 / 1e6,
@@ -368,13 +413,19 @@ pub(super) fn soak_markdown(s: &Soak) -> String {
 
 /// `manikin bench --soak`: runs the soak, writes `soak.json` and `soak.md` into `out`, prints the
 /// one-line figures.
-pub(super) fn run_soak(root: &str, out: &Path, secs: f64, command: String) -> anyhow::Result<()> {
+pub(super) fn run_soak(
+    root: &str,
+    out: &Path,
+    secs: f64,
+    worn: bool,
+    command: String,
+) -> anyhow::Result<()> {
     let work = out.join("bench-runs");
     std::fs::create_dir_all(&work).with_context(|| format!("creating {}", work.display()))?;
     progress(&format!(
         "soak: serve, device-sim, looping mocap, watch, view and record for {secs:.0} s"
     ));
-    let s = soak(root, &work, secs, command)?;
+    let s = soak(root, &work, secs, worn, command)?;
     std::fs::write(out.join("soak.json"), serde_json::to_string_pretty(&s)?)
         .with_context(|| format!("writing {}", out.join("soak.json").display()))?;
     std::fs::write(out.join("soak.md"), soak_markdown(&s))
@@ -387,7 +438,7 @@ pub(super) fn run_soak(root: &str, out: &Path, secs: f64, command: String) -> an
             format!("{} {:+.2} MB", p.name, p.rss_kb.growth_kb / 1024.0)
         });
     eprintln!(
-        "soak: {:.0} s, {} processes, largest RSS growth {growth}, loop's system-allocator calls {}, pool allocations {} (exhausted {}), late ticks {}, overruns {}, recorder lost {} of {}, viewer frames {}, E min {:.4} J (observer {})",
+        "soak: {:.0} s, {} processes, largest RSS growth {growth}, loop's system-allocator calls {}, pool allocations {} (exhausted {}), late ticks {}, overruns {}, recorder lost {} of {}, viewer frames {}, hand's ∫W·V min {:.4} J, observer E min {} ({} α activations of {} commands)",
         s.seconds,
         s.processes.len(),
         s.loop_allocations.map_or("?".into(), |v| v.to_string()),
@@ -398,8 +449,10 @@ pub(super) fn run_soak(root: &str, out: &Path, secs: f64, command: String) -> an
         s.recorder.lost,
         s.recorder.samples,
         s.viewer_frames,
-        s.port_energy_min_j,
+        s.hand_work_min_j,
         s.observer_energy_min_j.map_or("?".into(), |e| format!("{e:.4} J")),
+        s.passivity_activations.map_or("?".into(), |v| v.to_string()),
+        s.commands.map_or("?".into(), |v| v.to_string()),
     );
     println!("{}", out.display());
     Ok(())

@@ -15,6 +15,7 @@ mod drill;
 mod live;
 mod push;
 mod transparency;
+mod worn;
 
 use std::path::{Path, PathBuf};
 
@@ -140,6 +141,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let push_section = push_report(&out, &push, &live.log)?;
     // Free-air felt force against hand speed, in-process (the service's tick and exo_sim).
     let transparency_section = transparency::write(&out, &embedded)?;
+    let worn_section = worn::write(&out, &embedded)?;
     let n = samples.len().max(1) as f64;
     let rms = (samples.iter().map(|s| s.1 * s.1).sum::<f64>() / n).sqrt();
     let max_err = samples.iter().map(|s| s.1).fold(0.0, f64::max);
@@ -164,8 +166,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "port": port,
         "push": push_section,
         "transparency": transparency_section,
+        "worn": worn_section,
         "exit_codes": { "serve": status(live.serve_status), "device-sim": status(live.device_status), "mocap": status(live.mocap_status) },
-        "files": ["report.json", "hand.csv", "hand_error.svg", "serve.json", "device.json", "device.csv", "port_energy.svg", "push.svg", "transparency.svg", "serve.log", "device-sim.log", "mocap.log", "session.mcap", "record.log"],
+        "files": ["report.json", "hand.csv", "hand_error.svg", "serve.json", "device.json", "device.csv", "port_energy.svg", "push.svg", "transparency.svg", "worn.svg", "serve.log", "device-sim.log", "mocap.log", "session.mcap", "record.log"],
     });
     let mut report = report;
     // The paper's drilling figures (Fig. 7), from the same step run in-process, guides off and on.
