@@ -13,8 +13,9 @@
 //!   down with nothing else tracked (the body follows the hand down); then the scripted stream
 //!   attaches and holds the pelvis at its standing height: the body slides back softly (≤ 5 N in
 //!   the first 100 ms after the attach), and the hand, now held 15 cm below where the hanging arm
-//!   reaches, is felt as a bounded, flagged resistance (CONFLICT, never saturated), with the hand
-//!   flagged infeasible for reach in the AvatarState.
+//!   reaches (the trunk leans to take up part of it), is felt as a bounded, flagged resistance
+//!   (CONFLICT, never saturated), with the hand flagged infeasible for reach in the AvatarState
+//!   as soon as the port bounds the force.
 
 #![allow(clippy::unwrap_used)] // tests: a panic is a failure report
 
@@ -258,6 +259,21 @@ fn mocap_attaching_mid_engagement_is_soft_and_a_real_conflict_is_bounded_and_fla
             .find(|p| p.point == point::RIGHT_HAND)
             .map_or(0, |p| p.flags)
     };
+    let hand_error = |a: &AvatarState| {
+        a.points[..a.point_count as usize]
+            .iter()
+            .find(|p| p.point == point::RIGHT_HAND)
+            .map_or(0.0, |p| p.error_m)
+    };
+    eprintln!(
+        "{} commands, {} avatar states read; the hand at the end: flags {:#x}, error {:.3} m; \
+         first bounded command at step {}",
+        s.commands.len(),
+        s.avatars.len(),
+        s.avatars.last().map_or(0, hand_flags),
+        s.avatars.last().map_or(0.0, hand_error),
+        bounded.step_index
+    );
     let infeasible = s
         .avatars
         .iter()

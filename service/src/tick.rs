@@ -558,7 +558,19 @@ impl Tick {
         a.point_count = out.points.len() as u32;
         for (i, (dst, p)) in a.points.iter_mut().zip(out.points.iter()).enumerate() {
             dst.point = self.point_ids[i];
-            dst.flags = point_state_flags(self.targets[i].weight, p.feasibility, held);
+            // The exoskeleton's hand is infeasible as soon as the body cannot follow the device
+            // with less than the conflict's knee (the port bounded the force), with what holds
+            // it back: it need not first be 3 cm off its target for 100 steps.
+            let feasibility = match p.feasibility {
+                Feasibility::Feasible if Some(i) == self.hand && self.port.conflict_bounded() => {
+                    match self.controller.point_blocking(i) {
+                        Feasibility::BlockedByJointLimit => Feasibility::BlockedByJointLimit,
+                        _ => Feasibility::OutOfReach,
+                    }
+                }
+                f => f,
+            };
+            dst.flags = point_state_flags(self.targets[i].weight, feasibility, held);
             dst.pose = pose_to_wire(&p.pose);
             dst.twist.copy_from_slice(p.twist.as_slice());
             dst.wrench.copy_from_slice(p.wrench.as_slice());

@@ -137,7 +137,7 @@ pub struct Args {
 }
 
 /// What the operator felt from `--window-from-s` on, over the periods whose command was timely:
-/// fresh, answering the state just published, not flagged stale. The others (a stalled process
+/// fresh, answering the state of this period or the last, not flagged stale. The others (a stalled process
 /// makes them) are left out of the force's figures and counted.
 #[derive(Default)]
 struct Window {
@@ -672,9 +672,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 .command
                 .as_ref()
                 .filter(|c| c.device_session == link.session());
+            // Late: no fresh command this period, or one answering a state two or more periods
+            // old (a service on its own timer answers the state of the last period or this
+            // one), or flagged stale.
             let late = cmd.source != CommandSource::Fresh
                 || c.is_none_or(|c| {
-                    c.device_seq != newest_seq || c.flags & command_flags::DEVICE_STALE != 0
+                    c.device_seq + 1 < newest_seq || c.flags & command_flags::DEVICE_STALE != 0
                 });
             window.record(sim.time_s(), force, c, late);
         }

@@ -989,6 +989,8 @@ pub struct HapticPort {
     conflicted: bool,
     /// The conflict bound's blend, `0..=1`.
     conflict_level: f64,
+    /// Whether the last command's force was bounded by a conflict.
+    conflict_bounded: bool,
 }
 
 impl HapticPort {
@@ -1018,6 +1020,7 @@ impl HapticPort {
             },
             conflicted: false,
             conflict_level: 0.0,
+            conflict_bounded: false,
         }
     }
 
@@ -1057,6 +1060,12 @@ impl HapticPort {
     /// The conflict bound's blend now, `0..=1`.
     pub fn conflict_level(&self) -> f64 {
         self.conflict_level
+    }
+
+    /// Whether the last command's force was bounded by a conflict (flagged `CONFLICT`): the body
+    /// could not follow the device with less than the conflict's knee.
+    pub fn conflict_bounded(&self) -> bool {
+        self.conflict_bounded
     }
 
     /// The hand's target from a sample: its pose and twist through the device frame now.
@@ -1277,6 +1286,7 @@ impl HapticPort {
         let rate_dt = (since_ns as f64 * 1e-9)
             .min(self.config.command_period_s)
             .max(self.config.guard.min_interval_ns as f64 * 1e-9);
+        self.conflict_bounded = false;
         let zero = |port: &mut HapticPort, flags: u32| {
             port.last_wrench = Vec6::zeros();
             port.rendering = false;
@@ -1323,6 +1333,7 @@ impl HapticPort {
         if conflict_bound(&mut out, &c, self.conflict_level) {
             flags |= command_flags::CONFLICT;
             self.stats.conflicts += 1;
+            self.conflict_bounded = true;
         }
         // The soft engage: the operator's side comes in with σ (the manikin's side slides, see
         // `EngageSlide`). A command that renders without `begin_engage` (a caller without the
