@@ -299,7 +299,7 @@ fn interpolate(a: &TrackedPoint, b: &TrackedPoint, s: f64, period: f64) -> Targe
 /// `R_a log(R_aᵀ R_b)/T` (the derivative of `R_a exp(s log(R_aᵀ R_b))` with `ṡ = 1/T`; the log is
 /// its own axis), in the angular half; the chord's `(x_b − x_a)/T` in the linear half.
 fn segment_rate(a: &TrackedPoint, b: &TrackedPoint, period: f64) -> Vec6 {
-    if !(period > 0.0) {
+    if period.is_nan() || period <= 0.0 {
         return Vec6::zeros();
     }
     let (pa, pb) = (pose_from_wire(&a.pose), pose_from_wire(&b.pose));

@@ -1046,8 +1046,8 @@ mod tests {
         // The device's base frame in the world: strapped to the trunk's pelvis.
         let base = |time: f64| trunk(time) * pelvis0;
         let rel0 = base(0.0).inverse() * hand0;
-        let (k_arm, m, dt) = (300.0, 1.5, 1e-3);
-        let b_arm = 2.0 * (k_arm * m as f64).sqrt();
+        let (k_arm, m, dt): (f64, f64, f64) = (300.0, 1.5, 1e-3);
+        let b_arm = 2.0 * (k_arm * m).sqrt();
         let (mut x, mut v) = (hand0.translation.vector, Vector3::zeros());
         let (mut max_n, mut sum2, mut n, mut untracked) = (0.0f64, 0.0, 0u64, 0u64);
         let mut applied = [0.0; 6];

@@ -211,7 +211,7 @@ pub(super) fn write(out: &Path, manikin: &ManikinArgs) -> anyhow::Result<Value> 
         let n = samples.len().max(1) as f64;
         let rms = (samples.iter().map(|s| s.0 * s.0).sum::<f64>() / n).sqrt();
         let peak = samples.iter().map(|s| s.0).fold(0.0, f64::max);
-        let mut bins = vec![None::<f64>; BINS];
+        let mut bins = [None::<f64>; BINS];
         for (f, v) in &samples {
             let b = ((v / BIN) as usize).min(BINS - 1);
             bins[b] = Some(bins[b].map_or(*f, |g| g.max(*f)));
