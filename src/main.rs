@@ -54,6 +54,10 @@ enum Command {
 }
 
 fn main() {
+    // iceoryx2 warns at every start that no config file was found and its defaults are used,
+    // which is this project's intent (every process sets its domain's config in code): errors
+    // only, unless IOX2_LOG_LEVEL asks for more.
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     let cli = Cli::parse();
     // The instance a process attached to: the last process of a domain to end removes what
     // iceoryx2 leaves of it (client::domain::release_if_last).

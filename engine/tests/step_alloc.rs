@@ -1,5 +1,5 @@
 //! The tick allocates nothing: a counting global allocator over 10,000 steps of the default manikin
-//! with 5 moving control points (STYLE.md habit 4). Counting is per thread, so the test harness's
+//! with 5 moving control points (CONTRIBUTING.md 4). Counting is per thread, so the test harness's
 //! own threads do not disturb it.
 
 #![allow(clippy::unwrap_used)] // a failed unwrap in a test is a failed test

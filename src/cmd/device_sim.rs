@@ -139,11 +139,14 @@ pub struct Args {
 /// What the operator felt from `--window-from-s` on, over the periods whose command was timely:
 /// fresh, answering the state of this period or the last, not flagged stale. The others (a stalled process
 /// makes them) are left out of the force's figures and counted.
-#[derive(Default)]
 struct Window {
     from_s: f64,
-    /// Felt force of each timely period, N.
-    forces: Vec<f64>,
+    /// Felt force of the timely periods, µN (3 significant figures; no memory growth).
+    forces: Histogram<u64>,
+    /// Their count, sum of squares (N²) and largest (N).
+    n: u64,
+    sum2: f64,
+    max_n: f64,
     /// Periods whose command was late (held, answering an older state, or stale).
     late: u64,
     /// Timely periods whose command was saturated, had passivity damping, was bounded by a
@@ -165,7 +168,11 @@ impl Window {
             self.late += 1;
             return;
         };
-        self.forces.push(force_n);
+        self.forces
+            .saturating_record((force_n * 1e6).round().max(1.0) as u64);
+        self.n += 1;
+        self.sum2 += force_n * force_n;
+        self.max_n = self.max_n.max(force_n);
         let has = |f: u32| u64::from(c.flags & f != 0);
         self.saturated += has(command_flags::SATURATED);
         self.passivity += has(command_flags::PASSIVITY_ACTIVE);
@@ -175,28 +182,19 @@ impl Window {
     }
 
     fn json(&self) -> serde_json::Value {
-        let n = self.forces.len();
+        let n = self.n;
         let rms = if n > 0 {
-            (self.forces.iter().map(|f| f * f).sum::<f64>() / n as f64).sqrt()
+            (self.sum2 / n as f64).sqrt()
         } else {
             0.0
-        };
-        let mut sorted = self.forces.clone();
-        sorted.sort_by(f64::total_cmp);
-        let pct = |q: f64| {
-            if n == 0 {
-                0.0
-            } else {
-                sorted[((q * (n - 1) as f64).round() as usize).min(n - 1)]
-            }
         };
         json!({
             "from_s": self.from_s,
             "timely_periods": n,
             "late_periods": self.late,
             "felt_rms_n": rms,
-            "felt_p99_n": pct(0.99),
-            "felt_max_n": pct(1.0),
+            "felt_p99_n": if n > 0 { self.forces.value_at_quantile(0.99) as f64 * 1e-6 } else { 0.0 },
+            "felt_max_n": self.max_n,
             "saturated_commands": self.saturated,
             "passivity_active_commands": self.passivity,
             "passivity_active_share": if n > 0 { self.passivity as f64 / n as f64 } else { 0.0 },
@@ -571,8 +569,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     let mut window = Window {
         from_s: a.window_from_s,
-        forces: Vec::with_capacity(1 << 16),
-        ..Window::default()
+        forces: Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3)?,
+        n: 0,
+        sum2: 0.0,
+        max_n: 0.0,
+        late: 0,
+        saturated: 0,
+        passivity: 0,
+        conflict: 0,
+        mount_untracked: 0,
+        min_energy_j: 0.0,
     };
     let mut answers = Answers::default();
     let mut stamps = vec![(0u64, 0u64); STAMP_RING];

@@ -10,6 +10,24 @@ pub struct Series<'a> {
     pub points: Vec<(f64, f64)>,
 }
 
+/// Writes a line plot of the named `curves` to `path` (SVG): [`line_plot`] of owned series.
+pub fn curves_plot(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    curves: &[(String, Vec<(f64, f64)>)],
+) -> anyhow::Result<()> {
+    let series: Vec<Series<'_>> = curves
+        .iter()
+        .map(|(n, p)| Series {
+            name: n,
+            points: p.clone(),
+        })
+        .collect();
+    line_plot(path, title, x_label, y_label, &series)
+}
+
 /// Writes a line plot of `series` to `path` (SVG).
 pub fn line_plot(
     path: &Path,

@@ -14,7 +14,7 @@ use service::tick::Tick;
 use shm_types::{DeviceState, Pose};
 
 use super::super::common::ManikinArgs;
-use super::super::plot::{line_plot, Series};
+use super::super::plot::curves_plot;
 use super::super::serve::{controller_with, ServeConfig, HAPTIC_JOINT_DAMPING_RATE};
 
 /// The run, s; the engage before it is not counted, s.
@@ -142,19 +142,12 @@ pub(super) fn write(out: &Path, manikin: &ManikinArgs) -> anyhow::Result<Value> 
     );
     section.insert("goal_n".into(), json!(3.0));
     section.insert("floor_n".into(), json!(5.0));
-    let series: Vec<Series<'_>> = curves
-        .iter()
-        .map(|(n, p)| Series {
-            name: n,
-            points: p.clone(),
-        })
-        .collect();
-    line_plot(
+    curves_plot(
         &out.join("transparency.svg"),
         "Free-air felt force against hand speed (device-sim's reach and circles, after the engage)",
         "hand speed, m/s (bin centre)",
         "largest felt force, N",
-        &series,
+        &curves,
     )?;
     Ok(Value::Object(section))
 }

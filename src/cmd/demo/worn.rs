@@ -21,7 +21,7 @@ use service::tick::Tick;
 use shm_types::{point, DeviceState, MocapFrame, Pose, TrackedPoint};
 
 use super::super::common::ManikinArgs;
-use super::super::plot::{line_plot, Series};
+use super::super::plot::curves_plot;
 use super::super::serve::{controller_with, ServeConfig, HAPTIC_JOINT_DAMPING_RATE};
 
 /// The run, s; the engage and the stream's attach before `FROM_S` are not counted, s.
@@ -243,19 +243,12 @@ pub(super) fn write(out: &Path, manikin: &ManikinArgs) -> anyhow::Result<Value> 
         "operator".into(),
         json!("sways 3 cm and turns 0.1 rad at 0.5 Hz, steps forward at 0.3 m/s from 2 s to 5 s, the hand held still relative to the pelvis"),
     );
-    let series: Vec<Series<'_>> = curves
-        .iter()
-        .map(|(n, p)| Series {
-            name: n,
-            points: p.clone(),
-        })
-        .collect();
-    line_plot(
+    curves_plot(
         &out.join("worn.svg"),
         "Felt force against trunk speed, exoskeleton worn on the pelvis",
         "trunk speed, m/s (bin centre)",
         "largest felt force, N",
-        &series,
+        &curves,
     )?;
     Ok(Value::Object(section))
 }
