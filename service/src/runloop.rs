@@ -425,17 +425,24 @@ impl<C: Clock> Loop<C> {
     /// deadline, or the device's timestamp), at most `max_steps`, and the avatar state if it
     /// stepped. `device_rejected` flags the command when this tick's device input was refused.
     fn tick(&mut self, woke_ns: u64, t_ns: u64, max_steps: u32, device_rejected: bool) {
-        let mut command = self.tick.command(woke_ns, device_rejected);
-        // The copperlist's clock half (`TickInputs`): what `advance` gets below.
-        (command.inputs.clock_ns, command.inputs.max_steps) = (t_ns, max_steps);
-        command.timestamp_ns = self.clock.now_ns();
-        if self.ports.publish_command(&command).is_err() {
-            self.port_errors += 1;
-        }
-        let published = self.clock.now_ns();
-        self.command_hist
-            .saturating_record(published.saturating_sub(woke_ns).max(1));
-        let steps = self.tick.advance(t_ns, woke_ns, max_steps);
+        let (ports, clock, hist, errors) = (
+            &mut self.ports,
+            &self.clock,
+            &mut self.command_hist,
+            &mut self.port_errors,
+        );
+        // The tick's order is the tick's own (`Tick::answer`): the command is published here,
+        // before the manikin steps.
+        let steps = self
+            .tick
+            .answer(woke_ns, t_ns, max_steps, device_rejected, |command| {
+                command.timestamp_ns = clock.now_ns();
+                if ports.publish_command(command).is_err() {
+                    *errors += 1;
+                }
+                let published = clock.now_ns();
+                hist.saturating_record(published.saturating_sub(woke_ns).max(1));
+            });
         if steps > 0 {
             let tick = &mut self.tick;
             if self
@@ -515,7 +522,7 @@ impl<C: Clock> Loop<C> {
             pool_exhausted: pool.exhausted.saturating_sub(self.pool_exhausted_at_start),
             pool_high_water_bytes: pool.high_water_bytes as u64,
             dead_nodes_cleaned: self.dead_nodes.load(Ordering::Relaxed),
-            device_seq: t.device_ids().0,
+            device_seq: t.device_ids().1,
             mocap_seq: t.mocap_seq(),
             port_energy_j: t.port_energy_j(),
             cpu_share,

@@ -288,11 +288,10 @@ impl Tick {
         self.hand
     }
 
-    /// Seq and session of the last accepted device state (0, 0 before any).
+    /// Session and seq of the last accepted device state (0, 0 before any), in the haptic port's
+    /// order.
     pub fn device_ids(&self) -> (u64, u64) {
-        self.port
-            .device_ids()
-            .map_or((0, 0), |(session, seq)| (seq, session))
+        self.port.device_ids().unwrap_or((0, 0))
     }
 
     /// Seq of the newest mocap frame (0 before any).
@@ -356,7 +355,7 @@ impl Tick {
     /// next step applies to the hand differs only by `B_c (v_new − v_last)`, the change of the
     /// hand's velocity over one step (the test `the_command_before_the_step_*` bounds it).
     pub fn command(&mut self, now_ns: u64, device_rejected: bool) -> WrenchCommand {
-        let (device_seq, device_session) = self.device_ids();
+        let (device_session, device_seq) = self.device_ids();
         let mocap_seq = self.mocap_seq();
         let step_index = self.controller.outputs().step_index;
         let (mut hand_pose, mut wrench, mut flags) =
@@ -423,6 +422,28 @@ impl Tick {
             reserved: 0,
             inputs,
         }
+    }
+
+    /// One tick once its inputs are handed in ([`Tick::accept_device`], [`Tick::accept_mocap`]):
+    /// the tick's order, written here only. First the command answering them at `now_ns`
+    /// ([`Tick::command`]) with the clock half of its copperlist (`inputs.clock_ns`,
+    /// `inputs.max_steps`), handed to `publish` before the manikin moves (the shell stamps and
+    /// publishes it; a replay compares it); then the steps the manikin's own clock owes at
+    /// `clock_ns` of the driving clock, at most `max_steps` ([`Tick::advance`]). Returns the
+    /// steps taken (the shell publishes an AvatarState when there were any). The service's loop,
+    /// `replay --mcap`, the Z-width bench and the demo's in-process sections all tick through it.
+    pub fn answer(
+        &mut self,
+        now_ns: u64,
+        clock_ns: u64,
+        max_steps: u32,
+        device_rejected: bool,
+        publish: impl FnOnce(&mut WrenchCommand),
+    ) -> u32 {
+        let mut command = self.command(now_ns, device_rejected);
+        (command.inputs.clock_ns, command.inputs.max_steps) = (clock_ns, max_steps);
+        publish(&mut command);
+        self.advance(clock_ns, now_ns, max_steps)
     }
 
     /// Steps the manikin as often as its own fixed clock (the step's `dt`) owes at time `t_ns`
@@ -548,7 +569,7 @@ impl Tick {
         a.timestamp_ns = tick_start_ns;
         a.session = self.session;
         a.step_index = out.step_index;
-        (a.device_seq, _) = self.device_ids();
+        (_, a.device_seq) = self.device_ids();
         a.mocap_seq = self.mocap_seq();
         a.flags = if out.nonfinite {
             shm_types::avatar_flags::NONFINITE
@@ -591,7 +612,7 @@ impl Tick {
         let mut c = WrenchCommand::zero(command_flags::SAFE_STOP);
         c.seq = self.command_seq;
         c.session = self.session;
-        (c.device_seq, c.device_session) = self.device_ids();
+        (c.device_session, c.device_seq) = self.device_ids();
         c.mocap_seq = self.mocap_seq();
         c.step_index = self.controller.outputs().step_index;
         c
@@ -652,8 +673,8 @@ mod tests {
 
     /// One 1 kHz tick as the loop does it: the command first, then the step it owes.
     fn step(t: &mut Tick, now: u64, rejected: bool) -> WrenchCommand {
-        let c = t.command(now, rejected);
-        t.advance(now, now, 1);
+        let mut c = WrenchCommand::default();
+        t.answer(now, now, 1, rejected, |made| c = *made);
         c
     }
 

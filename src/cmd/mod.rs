@@ -17,21 +17,10 @@ pub mod serve;
 pub mod view;
 pub mod watch;
 
-/// Marks an error as caused by bad input (file, argument, sample): exit status 2.
-#[derive(Debug)]
-pub struct BadInput;
-
-impl std::fmt::Display for BadInput {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("bad input")
-    }
-}
-
-impl std::error::Error for BadInput {}
-
-/// Exit status for an error: 2 when any cause in its chain is `BadInput`, 1 otherwise.
+/// Exit status for an error: 2 when any cause in its chain is bad input ([`BadInputError`],
+/// also under added context), 1 otherwise.
 pub fn exit_code(e: &anyhow::Error) -> i32 {
-    if e.chain().any(|c| c.is::<BadInput>()) || e.downcast_ref::<BadInputError>().is_some() {
+    if e.chain().any(|c| c.is::<BadInputError>()) {
         2
     } else {
         1

@@ -356,6 +356,7 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
             ));
             break;
         }
+        let mut stepped = 0;
         let made = if c.flags & command_flags::SAFE_STOP != 0 {
             tick.safe_stop()
         } else {
@@ -383,8 +384,9 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
                 };
                 tick.accept_mocap(m, i.now_ns);
             }
-            let mut made = tick.command(i.now_ns, rejected);
-            (made.inputs.clock_ns, made.inputs.max_steps) = (i.clock_ns, i.max_steps);
+            // The service's own order (`Tick::answer`): the command, then the steps.
+            let mut made = WrenchCommand::default();
+            stepped = tick.answer(i.now_ns, i.clock_ns, i.max_steps, rejected, |c| made = *c);
             made
         };
         report.ticks += 1;
@@ -403,7 +405,7 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
             continue;
         }
         let i = c.inputs;
-        if tick.advance(i.clock_ns, i.now_ns, i.max_steps) > 0 {
+        if stepped > 0 {
             // As the service's shell does: a default sample, filled in place.
             *avatar = AvatarState::default();
             tick.fill_avatar(&mut avatar, i.now_ns);

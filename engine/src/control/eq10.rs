@@ -2,7 +2,6 @@
 //! assembled on the support rows and solved by the tree factor (faer's dense Cholesky as oracle and
 //! fallback).
 
-#[allow(unused_imports)]
 use super::*;
 
 /// The eq. 10 solver: assembles `H = B_a + Σ JᵀB_cJ` and `Σ Jᵀ(K e + B_c v_d) + Γ_g`, factors H by

@@ -1,7 +1,6 @@
 //! The eq. 3 stage: prioritised external tasks, the second level acting through `Π₁B_a⁻¹J₂ᵀ`, its
 //! small system solved by a hand-written pivoted elimination (no allocation).
 
-#[allow(unused_imports)]
 use super::*;
 
 /// The prioritised external tasks of eq. 3 as an option of the tick: the control points named in

@@ -1,7 +1,6 @@
 //! The rest-posture stage (eq. 12-14): the rest potential's torque projected into the null space of
 //! the external tasks (the paper's eq. 14 projector, its `B_a⁻¹`-weighted form, or Moore-Penrose).
 
-#[allow(unused_imports)]
 use super::*;
 
 /// The projected rest-posture potential of eq. 12-14 inside the tick: `Γ_int = α Π₁ᵀ(-∇U)` with

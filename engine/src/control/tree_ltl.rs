@@ -2,7 +2,6 @@
 //! factorization of the joint-space inertia matrix for branched kinematic trees", IJRR 2005): no fill
 //! along the kinematic tree, assembled straight into the support rows.
 
-#[allow(unused_imports)]
 use super::*;
 
 /// Featherstone's `H = LᵀL` factorisation of a symmetric positive definite matrix with the sparsity

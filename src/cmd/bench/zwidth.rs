@@ -261,8 +261,7 @@ fn couple(
             ..DeviceState::default()
         };
         let accepted = tick.accept_device(&s, t);
-        wrench = tick.command(t, !accepted).wrench;
-        tick.advance(t, t, 2);
+        tick.answer(t, t, 2, !accepted, |c| wrench = c.wrench);
         each(k, &sample, &*tick);
     }
 }

@@ -89,8 +89,7 @@ fn run(manikin: &ManikinArgs, rate: f64, circle_m: f64) -> anyhow::Result<Vec<Op
             ..DeviceState::default()
         };
         let accepted = tick.accept_device(&s, t);
-        wrench = tick.command(t, !accepted).wrench;
-        tick.advance(t, t, 2);
+        tick.answer(t, t, 2, !accepted, |c| wrench = c.wrench);
         if k as f64 * 1e-3 >= FROM_S {
             let f = Vector3::from_column_slice(&sample.applied_wrench[..3]).norm();
             let b = ((v.norm() / BIN) as usize).min(BINS - 1);

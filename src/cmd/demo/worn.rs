@@ -192,8 +192,7 @@ fn run(manikin: &ManikinArgs, worn: bool) -> anyhow::Result<Vec<(f64, f64)>> {
             ..DeviceState::default()
         };
         let accepted = tick.accept_device(&s, now);
-        wrench = tick.command(now, !accepted).wrench;
-        tick.advance(now, now, 2);
+        tick.answer(now, now, 2, !accepted, |c| wrench = c.wrench);
         if t >= FROM_S {
             let felt = Vector3::new(d[0], d[1], d[2]).norm();
             out.push((felt, cf.twist.fixed_rows::<3>(0).norm()));
