@@ -60,6 +60,15 @@ fn seq_session(raw: &[u8]) -> (u64, u64) {
 
 /// Records `serve SERVE_ARGS` with device-sim and the BVH clip for TICKS ticks; returns the file.
 fn record_a_session(test: &str, serve_args: &[&str]) -> (PathBuf, serde_json::Value) {
+    record_with_device(test, serve_args, &["device-sim"])
+}
+
+/// [`record_a_session`] with device-sim's own arguments `device_args`.
+fn record_with_device(
+    test: &str,
+    serve_args: &[&str],
+    device_args: &[&str],
+) -> (PathBuf, serde_json::Value) {
     let dir = out_dir(test);
     let file = dir.join("run.mcap");
     let inst = Instance::new(test, Duration::from_secs(120));
@@ -82,7 +91,7 @@ fn record_a_session(test: &str, serve_args: &[&str]) -> (PathBuf, serde_json::Va
     args.extend_from_slice(serve_args);
     let serve = inst.spawn("serve", &args);
     let mocap = inst.spawn("mocap", &["mocap", "tests/data/mocapbank.bvh", "--loop"]);
-    let device = inst.spawn("device-sim", &["device-sim"]);
+    let device = inst.spawn("device-sim", device_args);
     let mut diag = Reader::<Diagnostics>::diagnostics(&inst.domain()).unwrap();
     diagnostics_until(
         &mut diag,
@@ -251,6 +260,30 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
 }
 
 /// A copy of the recording (rewritten with the mcap crate) in which the DeviceState consumed by
+
+/// A device worn on the pelvis of the clip's body (`serve --device-mount pelvis`, `device-sim
+/// --worn pelvis`): the frame from the mocap's segment, the stream's soft attach, the two-port's
+/// supply tank and the conflict bound all replay bit for bit from the recorded inputs.
+#[test]
+fn a_worn_device_session_replays_bit_for_bit() {
+    let _g = serial();
+    let (file, summary) = record_with_device(
+        "recworn",
+        &["--clock", "timer", "--device-mount", "pelvis"],
+        &["device-sim", "--worn", "pelvis", "--reach", "0,0,0"],
+    );
+    assert_eq!(summary["lost"], 0, "{summary:#}");
+    let report = file.parent().unwrap().join("replay.json");
+    let (code, _, err) = replay(&file, &report);
+    assert_eq!(code, Some(0), "{err}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(r["verdict"], "identical", "{r:#}");
+    assert!(r["commands_compared"].as_u64().unwrap() >= TICKS, "{r:#}");
+    assert!(r["avatars_compared"].as_u64().unwrap() >= TICKS, "{r:#}");
+    let _ = std::fs::remove_dir_all(file.parent().unwrap());
+}
+
 /// the 1000th tick that consumed one is 1 nm off; returns the file and that tick.
 fn perturb_one_consumed_device_state(bytes: &[u8], out: &Path) -> (PathBuf, u64) {
     // The ticks' copperlists: the device state each command's tick consumed.

@@ -236,3 +236,47 @@ impl PassivityController {
         [lin, ang]
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The supply tank pays a channel's deficit up to what it holds, holds at most its capacity,
+    /// never goes below zero, and a reset empties it: what the tracked body supplied long ago
+    /// masks at most `supply_tank_j` of later activity.
+    #[test]
+    fn the_supply_tank_pays_at_most_its_capacity() {
+        let config = PassivityConfig::default();
+        let mut o = PassivityObserver::default();
+        o.credit_supply(1.0, &config);
+        assert_eq!(o.supply_j, config.supply_tank_j);
+        // The device pushes 0.4 J into the operator's hand (f and v aligned: −f·v < 0).
+        let (f, v) = (
+            Vec6::new(40.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+            Vec6::new(0.01, 0.0, 0.0, 0.0, 0.0, 0.0),
+        );
+        let e = o.observe(&f, &v, 1.0, &Vec6::zeros(), &config);
+        assert!((e - (-0.4 + config.supply_tank_j)).abs() < 1e-12, "{e}");
+        assert_eq!(o.supply_j, 0.0);
+        assert!((o.supply_paid_j - config.supply_tank_j).abs() < 1e-12);
+        // The body absorbing energy drains the tank, never below zero.
+        o.credit_supply(0.1, &config);
+        o.credit_supply(-0.3, &config);
+        assert_eq!(o.supply_j, 0.0);
+        // A new engagement empties it; NaN is ignored.
+        o.credit_supply(0.2, &config);
+        o.credit_supply(f64::NAN, &config);
+        assert!((o.supply_j - 0.2).abs() < 1e-15);
+        o.reset();
+        assert_eq!(o.supply_j, 0.0);
+        // Without a tank the observer is the one-port's.
+        let one_port = PassivityConfig {
+            supply_tank_j: 0.0,
+            ..config
+        };
+        let mut p = PassivityObserver::default();
+        p.credit_supply(1.0, &one_port);
+        let e = p.observe(&f, &v, 1.0, &Vec6::zeros(), &one_port);
+        assert!((e + 0.4).abs() < 1e-12, "{e}");
+    }
+}
