@@ -259,8 +259,6 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
     refused(&dir.join("missing.mcap"), "cannot read");
 }
 
-/// A copy of the recording (rewritten with the mcap crate) in which the DeviceState consumed by
-
 /// A device worn on the pelvis of the clip's body (`serve --device-mount pelvis`, `device-sim
 /// --worn pelvis`): the frame from the mocap's segment, the stream's soft attach, the two-port's
 /// supply tank and the conflict bound all replay bit for bit from the recorded inputs.
@@ -284,6 +282,7 @@ fn a_worn_device_session_replays_bit_for_bit() {
     let _ = std::fs::remove_dir_all(file.parent().unwrap());
 }
 
+/// A copy of the recording (rewritten with the mcap crate) in which the DeviceState consumed by
 /// the 1000th tick that consumed one is 1 nm off; returns the file and that tick.
 fn perturb_one_consumed_device_state(bytes: &[u8], out: &Path) -> (PathBuf, u64) {
     // The ticks' copperlists: the device state each command's tick consumed.
