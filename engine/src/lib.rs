@@ -20,7 +20,6 @@ pub mod ledger;
 pub mod math;
 pub mod mocap_targets;
 pub mod model;
-pub mod projections;
 pub mod scenario;
 pub mod step;
 pub mod wire;

@@ -13,17 +13,19 @@
 
 #![allow(clippy::unwrap_used)] // a failed unwrap in a test is a failed test
 
+mod oracle;
+
 use engine::control::{joint_damping, JointDampingSpec};
 use engine::integrate::Rkmk4;
 use engine::kinematics::{Kinematics, PointJacobian};
 use engine::model::anthropometry::{default_manikin, standing_configuration};
 use engine::model::{JointKind, Model};
-use engine::projections::{
-    b_inv_times, min_symmetric_eigen, null_space_projector, prioritized_velocity, stack, Projector,
-};
 use faer::linalg::solvers::Solve;
 use faer::Mat;
 use nalgebra::Vector3;
+use oracle::projections::{
+    b_inv_times, min_symmetric_eigen, null_space_projector, prioritized_velocity, stack, Projector,
+};
 
 fn manikin() -> (Model, Vec<f64>, Mat<f64>) {
     let m = default_manikin(1.75, 75.0).unwrap();

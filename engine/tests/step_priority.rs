@@ -9,15 +9,17 @@
 
 #![allow(clippy::unwrap_used)] // a failed unwrap in a test is a failed test
 
+mod oracle;
+
 use engine::control::{ControlPointSpec, NullSpaceProjection, TaskPriority};
 use engine::kinematics::{Kinematics, PointJacobian};
 use engine::math::Vec6;
 use engine::model::anthropometry::{default_manikin, standing_configuration};
 use engine::model::Pose;
-use engine::projections::{prioritized_velocity, stack, Projector};
 use engine::step::{Controller, StepConfig, StepError, Target};
 use faer::Mat;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use oracle::projections::{prioritized_velocity, stack, Projector};
 
 fn check_against_dense(first: &[&str], projection: NullSpaceProjection) -> f64 {
     let m = default_manikin(1.75, 75.0).unwrap();

@@ -9,7 +9,7 @@
 use faer::linalg::solvers::Solve;
 use faer::{Mat, MatRef};
 
-use crate::kinematics::PointJacobian;
+use engine::kinematics::PointJacobian;
 
 /// The dense `6·k x nv` Jacobian of several points, rows `[v; ω]` per point.
 pub fn stack(jacobians: &[&PointJacobian], nv: usize) -> Mat<f64> {
