@@ -18,8 +18,10 @@
 mod support;
 
 #[allow(dead_code)] // not every counter is read here
-#[path = "support/alloc.rs"]
-mod alloc;
+use testkit as alloc;
+
+#[global_allocator]
+static GLOBAL: testkit::Counting = testkit::Counting;
 
 use std::path::Path;
 use std::process::{Command, Stdio};

@@ -7,8 +7,10 @@
 
 #![allow(clippy::unwrap_used)] // tests: a panic is a failure report
 
-#[path = "../../tests/support/alloc.rs"]
-mod alloc;
+use testkit as alloc;
+
+#[global_allocator]
+static GLOBAL: testkit::Counting = testkit::Counting;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;

@@ -12,8 +12,10 @@ use engine::model::anthropometry::{default_manikin, standing_configuration};
 use engine::step::{Controller, StepConfig, Target};
 use nalgebra::{Isometry3, Translation3, Vector3};
 
-#[path = "../../tests/support/alloc.rs"]
-mod alloc;
+use testkit as alloc;
+
+#[global_allocator]
+static GLOBAL: testkit::Counting = testkit::Counting;
 
 fn allocs() -> u64 {
     alloc::allocations()

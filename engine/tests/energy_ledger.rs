@@ -14,8 +14,10 @@ use engine::scenario::drilling::{DrillingScenario, LeanPath};
 use engine::step::{Controller, EnergyLedger, StepConfig, Target};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
-#[path = "../../tests/support/alloc.rs"]
-mod alloc;
+use testkit as alloc;
+
+#[global_allocator]
+static GLOBAL: testkit::Counting = testkit::Counting;
 
 /// Index of `right_hand` among the first five default points (pelvis, head, hands, left foot).
 const RIGHT_HAND: usize = 3;

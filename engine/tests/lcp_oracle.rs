@@ -8,8 +8,10 @@ use engine::contact::lcp::{LcpReport, LcpSettings, LcpSolver, LcpStatus};
 use proptest::prelude::*;
 
 // The counting allocator (per thread, so the tests running in parallel do not disturb a count).
-#[path = "../../tests/support/alloc.rs"]
-mod alloc;
+use testkit as alloc;
+
+#[global_allocator]
+static GLOBAL: testkit::Counting = testkit::Counting;
 
 // ---------------------------------------------------------------------------------------------
 

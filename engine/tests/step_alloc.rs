@@ -9,8 +9,10 @@ use engine::model::anthropometry::{default_manikin, standing_configuration};
 use engine::step::{Controller, StepConfig, Target};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
-#[path = "../../tests/support/alloc.rs"]
-mod alloc;
+use testkit as alloc;
+
+#[global_allocator]
+static GLOBAL: testkit::Counting = testkit::Counting;
 
 fn counts() -> (u64, u64) {
     (alloc::allocations(), alloc::bytes())

@@ -3,13 +3,15 @@
 //! thread, so the harness's other threads (tests run in parallel) cannot disturb a count: a test
 //! takes [`allocations`] before and after the code it checks, on its own thread.
 //!
-//! Included by path (`#[path = ".../tests/support/alloc.rs"] mod alloc;`) in the engine's tests
-//! and the root package's, so there is one copy.
+//! A test binary installs it with
+//! `#[global_allocator] static GLOBAL: testkit::Counting = testkit::Counting;`; the engine's, the C
+//! ABI's and the root package's tests share this one copy.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-struct Counting;
+/// The counting allocator: forwards to `System`, counts per thread.
+pub struct Counting;
 
 thread_local! {
     static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
@@ -45,16 +47,12 @@ unsafe impl GlobalAlloc for Counting {
     }
 }
 
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
 /// Allocation calls made so far on this thread.
 pub fn allocations() -> u64 {
     ALLOCATIONS.with(|c| c.get())
 }
 
 /// Bytes asked for so far on this thread.
-#[allow(dead_code)] // not every test binary weighs bytes
 pub fn bytes() -> u64 {
     BYTES.with(|c| c.get())
 }
