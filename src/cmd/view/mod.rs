@@ -1,5 +1,5 @@
 //! `manikin view`: a live 3-D view of a running service in the browser. Serves one page (three.js,
-//! vendored in `static/three/`, with a Canvas2D fallback) and a WebSocket at `/ws`. Each page gets
+//! vendored in `vendor/three/` (with its licence), with a Canvas2D fallback) and a WebSocket at `/ws`. Each page gets
 //! the manikin's skin and the scene once when it connects, then one frame each time it asks, which
 //! it does after drawing the last one: frames go at the page's frame rate, at most `--max-rate-hz`
 //! (60), from the newest AvatarState, never one message per tick. The viewer is its own process and
@@ -64,9 +64,9 @@ pub const MAX_RATE_HZ: f64 = 60.0;
 
 const INDEX_HTML: &str = include_str!("static/index.html");
 const VIEW_JS: &str = include_str!("static/view.js");
-const THREE_MODULE_JS: &str = include_str!("static/three/three.module.js");
-const THREE_CORE_JS: &str = include_str!("static/three/three.core.js");
-const THREE_LICENSE: &str = include_str!("static/three/LICENSE");
+const THREE_MODULE_JS: &str = include_str!("../../../vendor/three/three.module.js");
+const THREE_CORE_JS: &str = include_str!("../../../vendor/three/three.core.js");
+const THREE_LICENSE: &str = include_str!("../../../vendor/three/LICENSE");
 
 /// What every page connection shares.
 struct App {
