@@ -310,15 +310,16 @@ impl Tick {
                 self.device_seq.commit(s.session, s.seq);
                 // The haptic port's guard: stale, teleporting, second-publisher and physically
                 // implausible (finite but absurd) states are refused (the hand keeps its last
-                // target, the observer never sees them) and the command is zeroed.
-                self.port.accept(s, now_ns).is_ok()
+                // target, the observer never sees them) and the command is zeroed. The content
+                // was validated above, once.
+                self.port.accept_validated(s, now_ns).is_ok()
             }
             Err(why) => {
                 // Content the wire validation refuses also zeroes the force (flagged).
                 if why == validate::Rejection::NonFinite
                     || why == validate::Rejection::NonUnitQuaternion
                 {
-                    let _ = self.port.accept(s, now_ns);
+                    self.port.refuse_content();
                 }
                 self.rejected.count(why);
                 false

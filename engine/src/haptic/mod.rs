@@ -577,11 +577,18 @@ impl HapticPort {
         self.accepted.map(|a| (a.session, a.seq))
     }
 
-    /// The guard: whether `s`, arriving at `now_ns`, may be used. Does not change the port.
+    /// The guard: whether `s`, arriving at `now_ns`, may be used (its content validated first).
+    /// Does not change the port.
     pub fn check(&self, s: &DeviceState, now_ns: u64) -> Result<(), DeviceFault> {
         if validate::device_state(s).is_err() {
             return Err(DeviceFault::NonFinite);
         }
+        self.guard(s, now_ns)
+    }
+
+    /// The guard on a sample whose content the wire validation passed: plausible, fresh, of the
+    /// publisher in charge, no teleport.
+    fn guard(&self, s: &DeviceState, now_ns: u64) -> Result<(), DeviceFault> {
         if !self.plausible(s) {
             return Err(DeviceFault::Implausible);
         }
@@ -631,10 +638,36 @@ impl HapticPort {
             )
     }
 
-    /// Takes a device state that passed the content and sequence checks: applies the guard, and if
-    /// it passes, updates the target, the observer and the controller's α. Returns the verdict.
+    /// Takes a device state: validates its content ([`HapticPort::check`]), applies the guard,
+    /// and if it passes, updates the target, the observer and the controller's α. Returns the
+    /// verdict. A caller that has validated the sample already (the service's tick) calls
+    /// [`HapticPort::accept_validated`], so each sample is validated once.
     pub fn accept(&mut self, s: &DeviceState, now_ns: u64) -> Result<(), DeviceFault> {
         let verdict = self.check(s, now_ns);
+        self.take(s, now_ns, verdict)
+    }
+
+    /// [`HapticPort::accept`] for a sample whose content (`shm_types::validate::device_state`)
+    /// and sequence the caller checked.
+    pub fn accept_validated(&mut self, s: &DeviceState, now_ns: u64) -> Result<(), DeviceFault> {
+        let verdict = self.guard(s, now_ns);
+        self.take(s, now_ns, verdict)
+    }
+
+    /// A sample the caller's wire validation refused as not finite (or a non-unit quaternion):
+    /// the command is zeroed and flagged, as [`HapticPort::accept`] does for one.
+    pub fn refuse_content(&mut self) {
+        self.fault = Some(DeviceFault::NonFinite);
+        self.stats.nonfinite += 1;
+    }
+
+    /// The rest of an accept, once the guard's `verdict` is known.
+    fn take(
+        &mut self,
+        s: &DeviceState,
+        now_ns: u64,
+        verdict: Result<(), DeviceFault>,
+    ) -> Result<(), DeviceFault> {
         // Teleports are measured from the last sample of the same publisher, refused or not.
         // An implausible sample's position is no reference either (it may be 1e9 m away).
         if !matches!(
