@@ -137,7 +137,8 @@ pub struct Args {
 }
 
 /// What the operator felt from `--window-from-s` on, over the periods whose command was timely:
-/// fresh, answering the state of this period or the last, not flagged stale. The others (a stalled process
+/// fresh (or held for at most two periods), answering one of the last three states, not flagged
+/// stale. The others (a stalled process
 /// makes them) are left out of the force's figures and counted.
 struct Window {
     from_s: f64,
@@ -678,12 +679,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 .command
                 .as_ref()
                 .filter(|c| c.device_session == link.session());
-            // Late: no fresh command this period, or one answering a state two or more periods
-            // old (a service on its own timer answers the state of the last period or this
-            // one), or flagged stale.
-            let late = cmd.source != CommandSource::Fresh
+            // Late: no command to render (none yet, watchdog, safe stop), a held one older than
+            // two periods (a service on its own 1 kHz timer beside this 1 kHz clock leaves a
+            // period without a fresh command now and then, and the last one is rendered again:
+            // not a stall), one answering a state three or more periods old (such a service
+            // answers the state of this period or the last, and a held command is one period
+            // older), or one flagged stale.
+            let held_long = cmd.source == CommandSource::Held && cmd.age_ns > 2 * period_ns;
+            let late = !matches!(cmd.source, CommandSource::Fresh | CommandSource::Held)
+                || held_long
                 || c.is_none_or(|c| {
-                    c.device_seq + 1 < newest_seq || c.flags & command_flags::DEVICE_STALE != 0
+                    c.device_seq + 2 < newest_seq || c.flags & command_flags::DEVICE_STALE != 0
                 });
             window.record(sim.time_s(), force, c, late);
         }
