@@ -185,14 +185,14 @@ pub struct Args {
     /// the last three apply with --contacts or --scene).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Scene file (TOML, see README); implies --contacts.
+    /// Scene file (TOML, see docs/guide.md); implies --contacts.
     #[arg(long, value_name = "FILE")]
     pub scene: Option<std::path::PathBuf>,
 }
 
 /// B_a's rate in `serve` (1/s), for the haptic port's transparency: free-air felt force at
 /// 0.3 m/s along device-sim's reach and circle paths, 18-19 N with the engine's 10/s, 3.0-4.9 N
-/// with 1/s, 1.3-3.6 N with 0.3/s (README, "Transparency").
+/// with 1/s, 1.3-3.6 N with 0.3/s (docs/guide.md, "Transparency").
 pub const HAPTIC_JOINT_DAMPING_RATE: f64 = 0.3;
 
 /// The controller of a manikin at its initial configuration, with the default control points.

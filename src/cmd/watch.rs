@@ -33,7 +33,7 @@ fn pct(p: &Percentiles) -> Value {
     json!({ "p50": p.p50, "p99": p.p99, "p999": p.p999, "max": p.max })
 }
 
-/// Diagnostics as the JSON object of `watch --once --json` (keys listed in the README, "Output formats").
+/// Diagnostics as the JSON object of `watch --once --json` (keys listed in docs/guide.md, "Output formats").
 pub fn diagnostics_json(d: &Diagnostics) -> Value {
     json!({
         "seq": d.seq,

@@ -143,7 +143,7 @@ pub(super) struct ZWidth {
     pub literature: &'static str,
 }
 
-/// The literature the table is read against, as the README states it.
+/// The literature the table is read against, as docs/measurements.md states it.
 const LITERATURE: &str =
     "Colgate and Brown (1994) define the Z-width as the dynamic range of impedances \
 a display renders passively, with the sampled wall's condition b > KT/2 + |B| (b the device's \
