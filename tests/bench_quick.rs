@@ -68,14 +68,14 @@ fn quick_bench_writes_its_report() {
         let ins = &s["instructions_per_step"];
         assert!(ins.is_null() || ins.as_f64().is_some(), "step.{i}: {ins}");
     }
-    // Issue 19's table: free, then each case with its constraint stage and the former one.
+    // The step-cost table: free, then each case with its constraint stage and the former one.
     for (i, c) in [0, 0, 0, 16, 16, 64, 64].iter().enumerate() {
         assert_eq!(number(&report, &format!("step.{i}.contacts")), *c as f64);
     }
     let paths: Vec<&str> = steps.iter().map(|s| s["path"].as_str().unwrap()).collect();
     assert_eq!(
         paths,
-        ["issue 19", "issue 19", "former", "issue 19", "former", "issue 19", "former"]
+        ["current", "current", "former", "current", "former", "current", "former"]
     );
     assert_eq!(steps[1]["case"], "stage on, nothing near");
     assert_eq!(

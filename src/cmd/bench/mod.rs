@@ -125,7 +125,7 @@ pub struct Args {
     pub no_callgrind: bool,
     /// MuJoCo's step on the same manikin measured in this sitting: the JSON of
     /// `python3 benches/mujoco/step.py --manikin target/release/manikin`. The 16-contact goal then
-    /// compares with its Euler step with floor contacts instead of issue 19's 32 µs.
+    /// compares with its Euler step with floor contacts instead of 32 µs, another sitting's figure.
     #[arg(long, value_name = "FILE")]
     pub mujoco: Option<PathBuf>,
     #[arg(long, hide = true, value_enum)]
@@ -136,7 +136,7 @@ pub struct Args {
     pub steps: u64,
     #[arg(long, hide = true, default_value_t = 0)]
     pub contacts: usize,
-    /// With `--role steps`: the constraint stage before issue 19.
+    /// With `--role steps`: the constraint stage before the sparse rows (its former, dense path).
     #[arg(long, hide = true)]
     pub former: bool,
 }
@@ -763,8 +763,8 @@ fn step_goals(steps: &[report::StepCost], mujoco: Option<&MujocoStep>) -> Vec<Go
         ),
         None => (
             32.0,
-            "MuJoCo 4.0.1's Euler step with floor contacts on the same model (issue 19's figure, \
-             another sitting; --mujoco for this one's)"
+            "MuJoCo 4.0.1's Euler step with floor contacts on the same model (32 µs, another \
+             sitting's figure; --mujoco for this one's)"
                 .into(),
         ),
     };

@@ -93,7 +93,7 @@ pub(super) fn p50_or_zero(p: Option<ServicePercentiles>) -> f64 {
 pub(super) struct StepCost {
     /// "free step (no stage)", "stage on, nothing near", "N contacts".
     pub case: String,
-    /// "issue 19" or "former" (the constraint stage before issue 19, same run).
+    /// "current" or "former" (the constraint stage before the sparse rows, same run).
     pub path: &'static str,
     /// The contact capacity (0: free or clear).
     pub contacts: usize,

@@ -29,7 +29,7 @@ pub(super) enum StagePath {
 impl StagePath {
     pub(super) fn name(self) -> &'static str {
         match self {
-            StagePath::Current => "issue 19",
+            StagePath::Current => "current",
             StagePath::Former => "former",
         }
     }
