@@ -309,15 +309,7 @@ impl ExoSim {
     ) -> (Vector3<f64>, Vector3<f64>) {
         match carrier {
             None => (p, v),
-            Some(f) => {
-                let pose =
-                    nalgebra::Isometry3::from_parts(p.into(), nalgebra::UnitQuaternion::identity());
-                let (w, tw) = f.to_world(
-                    &pose,
-                    &engine::math::Vec6::new(v.x, v.y, v.z, 0.0, 0.0, 0.0),
-                );
-                (w.translation.vector, Vector3::new(tw[0], tw[1], tw[2]))
-            }
+            Some(f) => f.point_to_world(&p, &v),
         }
     }
 }

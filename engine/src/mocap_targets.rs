@@ -27,7 +27,7 @@
 //!
 //! The type reads no clock (the loop passes `now`), allocates nothing and is deterministic.
 
-use nalgebra::{Isometry3, Translation3, Vector3};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use shm_types::{MocapFrame, TrackedPoint};
 
 use crate::control::Target;
@@ -242,8 +242,9 @@ impl MocapTargets {
                 // or the frame's own twist when the point is new in it.
                 let own = Vec6::from(b.twist);
                 let rate = a.map_or(own, |a| {
-                    let w = segment_rate(&a, &b, period);
-                    Vec6::new(own[0], own[1], own[2], w[3], w[4], w[5])
+                    let (ra, rel) = geodesic(&a, &b);
+                    let w = geodesic_rate(&ra, &rel, period);
+                    Vec6::new(own[0], own[1], own[2], w.x, w.y, w.z)
                 });
                 extrapolate(&b, &rate, s, period)
             }
@@ -263,12 +264,13 @@ impl MocapTargets {
 /// Frame `a` to frame `b` at `s` in `[0, 1]`, `period` s apart: positions along the cubic
 /// Hermite curve through both frames with their own velocities, rotations by SLERP, and the twist
 /// of that same path: `ṗ(s)` of the cubic (continuous across frames, equal to each frame's own
-/// velocity at it) and the geodesic's `R_a log(R_aᵀ R_b)/T` ([`segment_rate`]).
+/// velocity at it) and the geodesic's `R_a log(R_aᵀ R_b)/T` ([`geodesic_rate`]).
 fn interpolate(a: &TrackedPoint, b: &TrackedPoint, s: f64, period: f64) -> Target {
     let (pa, pb) = (pose_from_wire(&a.pose), pose_from_wire(&b.pose));
     // R_a exp(s log(R_aᵀ R_b)): the geodesic, exact near π through the exact log.
     let rel = so3_log(&(pa.rotation.inverse() * pb.rotation));
     let r = pa.rotation * so3_exp(&(rel * s));
+    let w = geodesic_rate(&pa.rotation, &rel, period);
     let (xa, xb) = (pa.translation.vector, pb.translation.vector);
     let (va, vb) = (
         Vector3::new(a.twist[0], a.twist[1], a.twist[2]),
@@ -287,25 +289,30 @@ fn interpolate(a: &TrackedPoint, b: &TrackedPoint, s: f64, period: f64) -> Targe
     } else {
         Vector3::zeros()
     };
-    let w = segment_rate(a, b, period);
     Target {
         pose: Isometry3::from_parts(Translation3::from(p), r),
-        twist: Vec6::new(v.x, v.y, v.z, w[3], w[4], w[5]),
+        twist: Vec6::new(v.x, v.y, v.z, w.x, w.y, w.z),
         weight: a.weight + (b.weight - a.weight) * s,
     }
 }
 
-/// The rate of the geodesic [`interpolate`] renders from `a` to `b` over `period` s, world-aligned,
-/// `R_a log(R_aᵀ R_b)/T` (the derivative of `R_a exp(s log(R_aᵀ R_b))` with `ṡ = 1/T`; the log is
-/// its own axis), in the angular half; the chord's `(x_b − x_a)/T` in the linear half.
-fn segment_rate(a: &TrackedPoint, b: &TrackedPoint, period: f64) -> Vec6 {
+/// The geodesic from frame `a`'s rotation to `b`'s: `R_a` and `log(R_aᵀ R_b)` (exact near π).
+fn geodesic(a: &TrackedPoint, b: &TrackedPoint) -> (UnitQuaternion<f64>, Vector3<f64>) {
+    let (ra, rb) = (
+        pose_from_wire(&a.pose).rotation,
+        pose_from_wire(&b.pose).rotation,
+    );
+    (ra, so3_log(&(ra.inverse() * rb)))
+}
+
+/// The rate of the geodesic [`interpolate`] renders over `period` s from `R_a` along `rel =
+/// log(R_aᵀ R_b)`, world-aligned: `R_a rel / T` (the derivative of `R_a exp(s rel)` with `ṡ = 1/T`;
+/// `rel` is its own axis).
+fn geodesic_rate(ra: &UnitQuaternion<f64>, rel: &Vector3<f64>, period: f64) -> Vector3<f64> {
     if period.is_nan() || period <= 0.0 {
-        return Vec6::zeros();
+        return Vector3::zeros();
     }
-    let (pa, pb) = (pose_from_wire(&a.pose), pose_from_wire(&b.pose));
-    let v = (pb.translation.vector - pa.translation.vector) / period;
-    let w = pa.rotation * so3_log(&(pa.rotation.inverse() * pb.rotation)) / period;
-    Vec6::new(v.x, v.y, v.z, w.x, w.y, w.z)
+    ra * rel / period
 }
 
 /// Frame `b` advanced by `s` seconds with the twist `v` fading linearly to zero over `period`.
@@ -352,8 +359,6 @@ pub struct AttachSlide {
     pace: f64,
     last_ns: u64,
     last_level: f64,
-    /// Attaches slid so far.
-    pub attaches: u64,
 }
 
 /// Fastest slide of a point's target at an attach, m/s.
@@ -369,7 +374,6 @@ impl Default for AttachSlide {
             pace: 0.0,
             last_ns: 0,
             last_level: 0.0,
-            attaches: 0,
         }
     }
 }
@@ -414,7 +418,6 @@ impl AttachSlide {
             if pace.is_finite() && pace > 0.0 && (far > 0.0 || turn > 0.0) {
                 self.left = 1.0;
                 self.pace = pace;
-                self.attaches += 1;
             }
             self.last_ns = now_ns;
         }
@@ -436,11 +439,6 @@ impl AttachSlide {
         t.pose.rotation = so3_exp(&(th * self.left)) * t.pose.rotation;
         let (v, w) = (o * self.pace, th * self.pace);
         t.twist -= Vec6::new(v.x, v.y, v.z, w.x, w.y, w.z);
-    }
-
-    /// Whether a slide is under way.
-    pub fn sliding(&self) -> bool {
-        self.left > 0.0
     }
 }
 

@@ -356,27 +356,6 @@ impl Felt {
     }
 }
 
-/// A world wrench the simulated device rendered, back in the device frame (what it reports).
-fn cmd_applied_in_device(w: &[f64; 6], df: &engine::haptic::DeviceFrame) -> [f64; 6] {
-    let d = df.wrench_to_device(&engine::math::Vec6::from_column_slice(w));
-    [d[0], d[1], d[2], d[3], d[4], d[5]]
-}
-
-/// A world position and velocity relative to the device frame `df` (its inverse map):
-/// `p_d = R⁻¹(x − o)`, `v_d = R⁻¹(v − v_o − ω_o × (x − o))`.
-fn relative_to(
-    df: &engine::haptic::DeviceFrame,
-    x: &Vector3<f64>,
-    v: &Vector3<f64>,
-) -> (Vector3<f64>, Vector3<f64>) {
-    let (o, rt) = (df.pose.translation.vector, df.pose.rotation.inverse());
-    let (vo, wo) = (
-        Vector3::new(df.twist[0], df.twist[1], df.twist[2]),
-        Vector3::new(df.twist[3], df.twist[4], df.twist[5]),
-    );
-    (rt * (x - o), rt * (v - vo - wo.cross(&(x - o))))
-}
-
 fn parse_xyz(text: &str) -> Option<Vector3<f64>> {
     let v: Vec<f64> = text
         .split(',')
@@ -648,27 +627,25 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 } else {
                     engine::haptic::DeviceFrame::grounded(calibration)
                 };
-                let w = engine::math::Vec6::from_column_slice(&cmd.wrench);
-                let r = df.pose.rotation;
-                let (f, t) = (
-                    r * Vector3::new(w[0], w[1], w[2]),
-                    r * Vector3::new(w[3], w[4], w[5]),
-                );
-                let world = [f.x, f.y, f.z, t.x, t.y, t.z];
+                let world: [f64; 6] = df
+                    .wrench_to_world(&engine::math::Vec6::from_column_slice(&cmd.wrench))
+                    .into();
                 // The body moved for as long as this period really lasted.
                 let dt_s = last_start_carried.map_or(dt, |p: u64| {
                     (now.saturating_sub(p) as f64 * 1e-9).clamp(0.25 * dt, 20.0 * dt)
                 });
                 last_start_carried = Some(now);
                 let mut s = sim.step_carried(&world, Some(&cf), dt_s);
-                s.applied_wrench = cmd_applied_in_device(&s.applied_wrench, &df);
+                s.applied_wrench = df
+                    .wrench_to_device(&engine::math::Vec6::from_column_slice(&s.applied_wrench))
+                    .into();
                 (s, Some(df))
             }
         };
         // The end effector as the device measures it: in its frame (relative to its base).
         let (x, v) = match &device_frame {
             None => (sample.position, sample.velocity),
-            Some(df) => relative_to(df, &sample.position, &sample.velocity),
+            Some(df) => df.to_device(&sample.position, &sample.velocity),
         };
         x_end = x;
         felt.record(&sample.applied_wrench, cmd.command.as_ref());

@@ -125,17 +125,48 @@ impl DeviceFrame {
     /// A pose and twist measured in the device frame (`T_d`, `[v_r; ω_r]`), in the world.
     pub fn to_world(&self, pose_d: &Isometry3<f64>, twist_d: &Vec6) -> (Isometry3<f64>, Vec6) {
         let pose = self.pose * pose_d;
+        let (_, v) = self.point_to_world(&pose_d.translation.vector, &lin(twist_d));
         let r = self.pose.rotation;
-        let w = ang(&self.twist);
-        let arm = pose.translation.vector - self.pose.translation.vector;
-        let v = lin(&self.twist) + w.cross(&arm) + r * lin(twist_d);
-        (pose, join(v, w + r * ang(twist_d)))
+        (pose, join(v, ang(&self.twist) + r * ang(twist_d)))
+    }
+
+    /// A point at `p_d` moving with `v_d` in the device frame, in the world: `x = o + R p_d`,
+    /// `v = v_o + ω_o × (x − o) + R v_d` (the linear part of [`DeviceFrame::to_world`]).
+    pub fn point_to_world(
+        &self,
+        p_d: &Vector3<f64>,
+        v_d: &Vector3<f64>,
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        let r = self.pose.rotation;
+        let arm = r * p_d;
+        let x = self.pose.translation.vector + arm;
+        let v = lin(&self.twist) + ang(&self.twist).cross(&arm) + r * v_d;
+        (x, v)
     }
 
     /// A world-aligned wrench at the end effector, in the device frame.
     pub fn wrench_to_device(&self, w: &Vec6) -> Vec6 {
         let rt = self.pose.rotation.inverse();
         join(rt * lin(w), rt * ang(w))
+    }
+
+    /// A wrench in the device frame, world-aligned at the same point (the inverse of
+    /// [`DeviceFrame::wrench_to_device`]).
+    pub fn wrench_to_world(&self, w: &Vec6) -> Vec6 {
+        let r = self.pose.rotation;
+        join(r * lin(w), r * ang(w))
+    }
+
+    /// A point at `x` moving with `v` in the world, as the device measures it (the inverse of
+    /// [`DeviceFrame::to_world`]'s linear part): `p_d = R⁻¹(x − o)`, `v_d = R⁻¹(v − v_o − ω_o ×
+    /// (x − o))`.
+    pub fn to_device(&self, x: &Vector3<f64>, v: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+        let (o, rt) = (self.pose.translation.vector, self.pose.rotation.inverse());
+        let arm = x - o;
+        (
+            rt * arm,
+            rt * (v - lin(&self.twist) - ang(&self.twist).cross(&arm)),
+        )
     }
 }
 
@@ -192,6 +223,12 @@ mod tests {
         assert!((pose.translation.vector - world(t).translation.vector).norm() < 1e-12);
         let expected = twist_of(world, t);
         assert!((twist - expected).norm() < 1e-6, "{twist} vs {expected}");
+        // What the device measures of that motion is the relative one again.
+        let (p_d, v_d) = frame.to_device(&pose.translation.vector, &lin(&twist));
+        assert!((p_d - rel(t).translation.vector).norm() < 1e-12);
+        assert!((v_d - lin(&twist_of(rel, t))).norm() < 1e-9);
+        let w = Vec6::new(1.0, -2.0, 3.0, 0.1, 0.2, -0.3);
+        assert!((frame.wrench_to_world(&frame.wrench_to_device(&w)) - w).norm() < 1e-12);
         // Breaking the rule fails the check: drop the frame's ω × r term.
         let mut still = frame;
         still.twist = join(lin(&frame.twist), Vector3::zeros());

@@ -481,11 +481,6 @@ impl HapticPort {
         self.conflicted = conflicted;
     }
 
-    /// The conflict bound's blend now, `0..=1`.
-    pub fn conflict_level(&self) -> f64 {
-        self.conflict_level
-    }
-
     /// Whether the last command's force was bounded by a conflict (flagged `CONFLICT`): the body
     /// could not follow the device with less than the conflict's knee.
     pub fn conflict_bounded(&self) -> bool {

@@ -163,20 +163,10 @@ fn run(manikin: &ManikinArgs, worn: bool) -> anyhow::Result<Vec<(f64, f64)>> {
             tick.accept_mocap(&f, now);
         }
         let cf = frame(t);
-        let r = cf.pose.rotation;
-        let (fw, tw) = (
-            r * Vector3::new(wrench[0], wrench[1], wrench[2]),
-            r * Vector3::new(wrench[3], wrench[4], wrench[5]),
-        );
-        let sample = sim.step_carried(&[fw.x, fw.y, fw.z, tw.x, tw.y, tw.z], Some(&cf), 1e-3);
+        let world: [f64; 6] = cf.wrench_to_world(&Vec6::from_column_slice(&wrench)).into();
+        let sample = sim.step_carried(&world, Some(&cf), 1e-3);
         // What the device measures: the hand relative to its base.
-        let (o, rt) = (cf.pose.translation.vector, r.inverse());
-        let (vo, wo) = (
-            Vector3::new(cf.twist[0], cf.twist[1], cf.twist[2]),
-            Vector3::new(cf.twist[3], cf.twist[4], cf.twist[5]),
-        );
-        let x = rt * (sample.position - o);
-        let v = rt * (sample.velocity - vo - wo.cross(&(sample.position - o)));
+        let (x, v) = cf.to_device(&sample.position, &sample.velocity);
         let d = cf.wrench_to_device(&Vec6::from_column_slice(&sample.applied_wrench));
         let s = DeviceState {
             seq: k + 1,
