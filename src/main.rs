@@ -2,7 +2,7 @@
 //! Each subcommand lives in `cmd/`; errors reach here as `anyhow` and leave with status 2 (bad input)
 //! or 1 (failure at run time).
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Subcommand};
 
 mod cmd;
 
@@ -12,7 +12,7 @@ mod cmd;
 #[global_allocator]
 static GLOBAL: service::alloc_count::CountingAllocator = service::alloc_count::CountingAllocator;
 
-#[derive(Parser)]
+#[derive(clap::Parser)]
 #[command(
     name = "manikin",
     version,
@@ -58,11 +58,24 @@ fn main() {
     // which is this project's intent (every process sets its domain's config in code): errors
     // only, unless IOX2_LOG_LEVEL asks for more.
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
-    let cli = Cli::parse();
+    let matches = Cli::command().get_matches();
+    let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    // The flags given on serve's command line, which win over its --config file.
+    let given: Vec<String> = matches
+        .subcommand_matches("serve")
+        .map(|m| {
+            m.ids()
+                .filter(|id| {
+                    m.value_source(id.as_str()) == Some(clap::parser::ValueSource::CommandLine)
+                })
+                .map(|id| id.to_string())
+                .collect()
+        })
+        .unwrap_or_default();
     // The instance a process attached to: the last process of a domain to end removes what
     // iceoryx2 leaves of it (client::domain::release_if_last).
     let attached = match &cli.command {
-        Command::Serve(a) => Some(a.prefix.clone()),
+        Command::Serve(a) => Some(a.service.prefix.clone()),
         Command::DeviceSim(a) => Some(a.prefix.clone()),
         Command::Mocap(a) => Some(a.prefix.clone()),
         Command::Watch(a) => Some(a.prefix.clone()),
@@ -74,7 +87,7 @@ fn main() {
     let result = match cli.command {
         Command::Fk(a) => cmd::fk::run(a),
         Command::Model(a) => cmd::model::run(a),
-        Command::Serve(a) => cmd::serve::run(a),
+        Command::Serve(a) => cmd::serve::run(a, &given),
         Command::DeviceSim(a) => cmd::device_sim::run(a),
         Command::Mocap(a) => cmd::mocap::run(a),
         Command::Watch(a) => cmd::watch::run(a),

@@ -1,5 +1,6 @@
-//! `manikin serve --config FILE`: the step's settings from a JSON file, refused with what and
-//! where when wrong, and visible in the run's summary when right.
+//! `manikin serve --config FILE`: any of serve's settings from a JSON file (a flag on the command
+//! line wins), refused with the file, the line and the key when wrong, and visible in the run's
+//! summary when right.
 
 #![allow(clippy::unwrap_used)] // tests: a panic is a failure report
 
@@ -33,7 +34,7 @@ fn bad_configs_are_refused_and_a_good_one_sets_the_step() {
         (
             "unknown_key.json",
             r#"{"gravty": true}"#,
-            "unknown field `gravty`",
+            ":1: `gravty`: not a setting of serve (one of calibration,"
         ),
         ("bad_json.json", "{\n  \"gravity\": tru\n}", "line 3"),
         (
@@ -50,6 +51,16 @@ fn bad_configs_are_refused_and_a_good_one_sets_the_step() {
             "feasibility.json",
             r#"{"feasibility": {"error_m": 0, "error_rad": 0.3, "after_ms": 100}}"#,
             "`feasibility`: error_m and error_rad must be positive",
+        ),
+        (
+            "flag_key.json",
+            "{\n  \"rate_hz\": 500,\n  \"max_jump_m\": -0.1\n}",
+            ":3: `max_jump_m` (--max-jump-m): -0.1: must be a positive number",
+        ),
+        (
+            "flag_type.json",
+            r#"{"clock": "sundial"}"#,
+            ":1: `clock` (--clock): unknown variant `sundial`, expected `timer` or `device`",
         ),
     ] {
         let path = write(name, text);
@@ -112,6 +123,29 @@ fn bad_configs_are_refused_and_a_good_one_sets_the_step() {
             "B[{i}] {bl} vs {br}"
         );
     }
+    // Any flag's key in the file; the command line wins over it.
+    let flags = write(
+        "flags.json",
+        r#"{"max_force_n": 25, "rate_hz": 500, "engage_ramp_s": 0.25}"#,
+    );
+    let (code, out, err) = serve(
+        &prefix,
+        &[
+            "--config",
+            &flags,
+            "--max-force-n",
+            "30",
+            "--duration",
+            "0.3",
+        ],
+    );
+    assert_eq!(code, Some(0), "{err}");
+    let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let config = &summary["config"];
+    assert_eq!(config["max_force_n"], 30.0, "the flag wins: {config}");
+    assert_eq!(config["rate_hz"], 500.0, "the file sets: {config}");
+    assert_eq!(config["engage_ramp_s"], 0.25);
+    assert_eq!(summary["rate_hz"], 500.0, "the loop ran at the file's rate");
     let _ = std::fs::remove_dir_all(&dir);
     // iceoryx2 keeps one management segment per domain on purpose; remove it, refuse the rest.
     let left: Vec<_> = client::domain::instance_files(&prefix)

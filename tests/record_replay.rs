@@ -72,17 +72,7 @@ fn record_with_device(
     let dir = out_dir(test);
     let file = dir.join("run.mcap");
     let inst = Instance::new(test, Duration::from_secs(120));
-    let joined = serve_args.join(" ");
-    let rec = inst.spawn(
-        "record",
-        &[
-            "record",
-            "--out",
-            file.to_str().unwrap(),
-            "--serve-args",
-            &joined,
-        ],
-    );
+    let rec = inst.spawn("record", &["record", "--out", file.to_str().unwrap()]);
     // The file appears once the recorder is subscribed to every service.
     wait_for("the recorder's file", Duration::from_secs(20), || {
         std::fs::metadata(&file).ok().filter(|m| m.len() > 0)

@@ -189,6 +189,29 @@ impl Domain {
             })
     }
 
+    /// A subscriber to the service's configuration ([`topology::SERVICE_CONFIG`], history of one:
+    /// it receives the configuration of a service that started before it).
+    pub fn config_subscriber(
+        &self,
+        node: &Node<ipc::Service>,
+    ) -> Result<Subscriber<ipc::Service, shm_types::ServiceConfigText, ()>, AttachError> {
+        let (full, name) = self.service_name(topology::SERVICE_CONFIG)?;
+        let service = shm_types::ipc::settings::open_or_create_config_pubsub(node, &name)
+            .map_err(|e| AttachError::Service {
+                service: full.clone(),
+                detail: format!("{e:?}"),
+            })?;
+        service
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .map_err(|e| AttachError::Port {
+                port: "subscriber",
+                service: full,
+                detail: format!("{e:?}"),
+            })
+    }
+
     /// A notifier on the event service `leaf`.
     pub fn notifier(
         &self,

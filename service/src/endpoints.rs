@@ -19,7 +19,9 @@ use shm_types::ipc::settings::create_node;
 use shm_types::ipc::{
     domain_config, open_or_create_event, open_or_create_pubsub, DomainError, ExchangeError,
 };
-use shm_types::{topology, AvatarState, DeviceState, Diagnostics, MocapFrame, WrenchCommand};
+use shm_types::{
+    topology, AvatarState, DeviceState, Diagnostics, MocapFrame, ServiceConfigText, WrenchCommand,
+};
 
 /// Why the service's endpoints could not be opened.
 #[derive(Debug, thiserror::Error)]
@@ -82,6 +84,38 @@ pub fn domain_node(prefix: &str, name: &str) -> Result<Node<ipc::Service>, OpenE
         service: prefix.to_string(),
         detail,
     })
+}
+
+/// The publisher of the service's configuration ([`topology::SERVICE_CONFIG`]), held by the
+/// housekeeping thread, never the loop.
+pub struct ConfigPublisher {
+    publisher: Publisher<ipc::Service, ServiceConfigText, ()>,
+    _service: PubSubFactory<ipc::Service, ServiceConfigText, ()>,
+}
+
+impl ConfigPublisher {
+    /// Opens (or creates) the configuration service of `prefix` on `node` and its publisher.
+    pub fn open(node: &Node<ipc::Service>, prefix: &str) -> Result<ConfigPublisher, OpenError> {
+        let (full, sn) = name(prefix, topology::SERVICE_CONFIG)?;
+        let service = shm_types::ipc::settings::open_or_create_config_pubsub(node, &sn).map_err(
+            |e| OpenError::Iceoryx {
+                what: "service",
+                service: full.clone(),
+                detail: format!("{e:?}"),
+            },
+        )?;
+        Ok(ConfigPublisher {
+            publisher: publisher(&full, prefix, &service)?,
+            _service: service,
+        })
+    }
+
+    /// Publishes `text` (and keeps it as the service's history for readers that attach later).
+    pub fn publish(&self, text: &ServiceConfigText) -> Result<(), ExchangeError> {
+        let s = self.publisher.loan_uninit().map_err(ExchangeError::Loan)?;
+        s.write_payload(*text).send().map_err(ExchangeError::Send)?;
+        Ok(())
+    }
 }
 
 /// Removes the resources of dead nodes of crashed processes; returns how many were removed.

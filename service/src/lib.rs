@@ -4,6 +4,8 @@
 
 pub mod alloc_count;
 pub mod alloc_pool;
+pub mod config;
+pub mod diagnostics;
 pub mod endpoints;
 pub mod runloop;
 pub mod tick;

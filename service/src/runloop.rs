@@ -33,11 +33,11 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 
 use hdrhistogram::Histogram;
-use shm_types::{clock_mode, wake_mode, Diagnostics, Percentiles};
+use shm_types::{clock_mode, wake_mode, Diagnostics, Percentiles, ServiceConfigText};
 
 use crate::alloc_count::{count_allocations_on_this_thread, system_calls, use_pool_on_this_thread};
 use crate::alloc_pool::POOL;
-use crate::endpoints::{self, Endpoints, OpenError};
+use crate::endpoints::{self, ConfigPublisher, Endpoints, OpenError};
 use crate::tick::{RateGate, Tick, TooLarge, MIN_DEVICE_PERIOD_NS};
 use engine::haptic::PortConfig;
 use engine::mocap_targets::MocapTiming;
@@ -110,6 +110,9 @@ pub struct RunConfig {
     /// How long the mocap targets take to fade out after the timeout, or in at the first frame
     /// (their weight ramps, so the commanded force does not jump).
     pub mocap_fade: Duration,
+    /// The configuration's JSON the housekeeping thread publishes on
+    /// [`shm_types::topology::SERVICE_CONFIG`] (none: nothing published).
+    pub published_config: Option<String>,
 }
 
 impl Default for RunConfig {
@@ -130,6 +133,7 @@ impl Default for RunConfig {
             alloc_pool: true,
             mocap_timeout: Duration::from_millis(500),
             mocap_fade: Duration::from_millis(300),
+            published_config: None,
         }
     }
 }
@@ -364,6 +368,8 @@ struct Loop<C: Clock> {
     pooled: bool,
     last_diagnostics: Diagnostics,
     realtime: RealtimeReport,
+    /// The configuration's sample, for the housekeeping thread.
+    config_text: Option<Box<ServiceConfigText>>,
 }
 
 impl<C: Clock> Loop<C> {
@@ -384,7 +390,20 @@ impl<C: Clock> Loop<C> {
             fade_ns: config.mocap_fade.as_nanos() as u64,
         };
         let tick = Tick::new(controller, config.haptic, timing, session)?;
+        let config_text = match &config.published_config {
+            Some(json) => Some(Box::new(ServiceConfigText::new(session, json).ok_or_else(
+                || {
+                    RunError::Config(format!(
+                        "the configuration's JSON is {} bytes, more than the {} a sample holds",
+                        json.len(),
+                        shm_types::MAX_CONFIG_TEXT
+                    ))
+                },
+            )?)),
+            None => None,
+        };
         Ok(Loop {
+            config_text,
             clock,
             tick,
             step_hist: hist()?,
@@ -732,20 +751,27 @@ impl<C: Clock> Loop<C> {
     }
 }
 
+/// The housekeeping thread: removes dead nodes and publishes the configuration (`text`), at start
+/// and at every `interval`, off the loop's thread.
 fn housekeeping(
     prefix: String,
     interval: Duration,
+    text: Option<Box<ServiceConfigText>>,
     stop: Arc<AtomicBool>,
     cleaned: Arc<AtomicU64>,
 ) {
     let Ok(node) = endpoints::domain_node(&prefix, "manikin-service-housekeeping") else {
         return;
     };
+    let config = text.as_ref().and_then(|_| ConfigPublisher::open(&node, &prefix).ok());
     let mut next = monotonic_ns();
     while !stop.load(Ordering::Relaxed) {
         let now = monotonic_ns();
         if now >= next {
             next = now + interval.as_nanos() as u64;
+            if let (Some(p), Some(t)) = (&config, &text) {
+                let _ = p.publish(t);
+            }
             cleaned.fetch_add(endpoints::cleanup_dead_nodes(&node), Ordering::Relaxed);
         }
         std::thread::sleep(Duration::from_millis(20));
@@ -798,15 +824,16 @@ impl Prepared {
         let mut l = self.inner;
         let stop = Arc::new(AtomicBool::new(false));
         let keeper = {
-            let (prefix, interval, stop, cleaned) = (
+            let (prefix, interval, text, stop, cleaned) = (
                 l.config.prefix.clone(),
                 l.config.cleanup_interval,
+                l.config_text.take(),
                 stop.clone(),
                 l.dead_nodes.clone(),
             );
             std::thread::Builder::new()
                 .name("housekeeping".to_string())
-                .spawn(move || housekeeping(prefix, interval, stop, cleaned))
+                .spawn(move || housekeeping(prefix, interval, text, stop, cleaned))
                 .ok()
         };
         let end_ns = l

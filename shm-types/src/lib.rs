@@ -608,6 +608,55 @@ pub mod wake_mode {
     pub const HYBRID: u32 = 3;
 }
 
+/// Capacity of [`ServiceConfigText::bytes`].
+pub const MAX_CONFIG_TEXT: usize = 16 * 1024;
+
+/// The running service's configuration as JSON (`service::config::ServiceConfig`), published at
+/// start and again at every housekeeping interval on [`topology::SERVICE_CONFIG`], so that a
+/// recorder stores what the service runs with instead of what it was told.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(
+    feature = "ipc",
+    derive(ZeroCopySend),
+    type_name("manikin.ServiceConfigText.v1")
+)]
+pub struct ServiceConfigText {
+    /// The session of the publishing service (as every sample's `session`).
+    pub session: u64,
+    /// Bytes of `bytes` in use (at most [`MAX_CONFIG_TEXT`]).
+    pub len: u32,
+    /// Padding, zero.
+    pub reserved: u32,
+    /// UTF-8 JSON; bytes past `len` are zero.
+    pub bytes: [u8; MAX_CONFIG_TEXT],
+}
+
+impl ServiceConfigText {
+    /// The text `json` of session `session`; `None` when it does not fit.
+    pub fn new(session: u64, json: &str) -> Option<ServiceConfigText> {
+        let b = json.as_bytes();
+        if b.len() > MAX_CONFIG_TEXT {
+            return None;
+        }
+        let mut bytes = [0u8; MAX_CONFIG_TEXT];
+        bytes[..b.len()].copy_from_slice(b);
+        Some(ServiceConfigText {
+            session,
+            len: b.len() as u32,
+            reserved: 0,
+            bytes,
+        })
+    }
+
+    /// The JSON text; `None` when `len` is out of range or the bytes are not UTF-8 (a sample of
+    /// another writer).
+    pub fn text(&self) -> Option<&str> {
+        let b = self.bytes.get(..self.len as usize)?;
+        core::str::from_utf8(b).ok()
+    }
+}
+
 /// Health of the running service, published at 10 Hz.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq)]

@@ -17,6 +17,9 @@ pub const MOCAP_FRAME: &str = "mocap/frame";
 pub const AVATAR_STATE: &str = "avatar/state";
 /// Diagnostics: service → watchers.
 pub const DIAGNOSTICS: &str = "service/diagnostics";
+/// ServiceConfigText: service → recorders (history of one, republished at each housekeeping
+/// interval, so a late recorder still gets it).
+pub const SERVICE_CONFIG: &str = "service/config";
 /// An event service only a running manikin service holds: creating it is how a second instance is
 /// refused.
 pub const INSTANCE_LOCK: &str = "service/instance";

@@ -11,80 +11,14 @@ use client::motion::{Motion, PointMap, Pose};
 use client::retarget::{self, Retarget, RetargetConfig};
 use client::{Domain, Reader};
 use engine::control::ControlPointSpec;
-use engine::model::anthropometry;
-use engine::model::urdf::{load_urdf_file_with, LoadOptions};
 use engine::model::Model;
 use engine::step::Controller;
-use nalgebra::Isometry3;
 use serde_json::{json, Value};
 use shm_types::Diagnostics;
 
 use super::bad_input;
 
-/// Which manikin to load: a URDF file, or the embedded anthropometric one.
-#[derive(clap::Args, Debug, Clone)]
-pub struct ManikinArgs {
-    /// URDF file of the manikin; without it, the embedded anthropometric manikin.
-    #[arg(long, value_name = "FILE")]
-    pub urdf: Option<PathBuf>,
-    /// Multiply every length of the URDF by S on load (deepmimic_humanoid.urdf needs 0.25).
-    #[arg(long, value_name = "S", default_value_t = 1.0)]
-    pub urdf_scale: f64,
-    /// Give the URDF's root link a floating joint `root` (the embedded manikin always has one).
-    #[arg(long)]
-    pub floating: bool,
-    /// Stature of the embedded manikin, in metres.
-    #[arg(long, value_name = "M", default_value_t = 1.75)]
-    pub stature: f64,
-    /// Body mass of the embedded manikin, in kg.
-    #[arg(long, value_name = "KG", default_value_t = 75.0)]
-    pub mass: f64,
-}
-
-impl ManikinArgs {
-    /// The embedded manikin at the flags' defaults (1.75 m, 75 kg), as the processes load it
-    /// when given no manikin flags.
-    pub fn embedded() -> ManikinArgs {
-        ManikinArgs {
-            urdf: None,
-            urdf_scale: 1.0,
-            floating: false,
-            stature: 1.75,
-            mass: 75.0,
-        }
-    }
-
-    /// Loads the manikin; bad files and numbers are bad input (exit status 2).
-    pub fn load(&self) -> anyhow::Result<Model> {
-        match &self.urdf {
-            Some(path) => {
-                if !(self.urdf_scale.is_finite() && self.urdf_scale > 0.0) {
-                    return Err(bad_input(format!(
-                        "--urdf-scale {} must be a finite positive number",
-                        self.urdf_scale
-                    )));
-                }
-                let options = LoadOptions {
-                    scale: self.urdf_scale,
-                    floating_root: self.floating,
-                };
-                load_urdf_file_with(path, options).map_err(|e| bad_input(e.to_string()))
-            }
-            None => anthropometry::default_manikin(self.stature, self.mass)
-                .map_err(|e| bad_input(e.to_string()))
-                .context("building the embedded manikin"),
-        }
-    }
-
-    /// The configuration the manikin starts in: standing on z = 0 for the embedded one, neutral for
-    /// a URDF.
-    pub fn initial_q(&self, model: &Model) -> Vec<f64> {
-        match &self.urdf {
-            Some(_) => model.neutral(),
-            None => anthropometry::standing_configuration(model, self.stature),
-        }
-    }
-}
+pub use service::config::{CalibrationArgs, ManikinArgs};
 
 /// `--map`: a built-in joint map (deepmimic, mocapbank, mixamo, cmu) or a file of `point = joint`
 /// lines.
@@ -135,30 +69,6 @@ impl RetargetPoints {
         });
         let chains = retarget::chain_lengths(ctl.model(), poses, &self.links);
         Retarget::new(motion, start, stature, chains, skins, cfg)
-    }
-}
-
-/// `--calibration` of `serve` and `device-sim` (give both the same text).
-#[derive(clap::Args, Debug, Clone)]
-pub struct CalibrationArgs {
-    /// The calibration `T_wd`, device frame to world: the device frame's origin in the world (m)
-    /// and the unit quaternion of its rotation, scalar first. The service maps the device's pose
-    /// and twist into the world by it and rotates the wrench it sends back into the device frame;
-    /// device-sim starts the device at the manikin's right hand expressed in the device frame.
-    #[arg(
-        long,
-        value_name = "X,Y,Z,QW,QX,QY,QZ",
-        default_value = "0,0,0,1,0,0,0",
-        allow_hyphen_values = true
-    )]
-    pub calibration: String,
-}
-
-impl CalibrationArgs {
-    /// `T_wd`; bad text is bad input (exit status 2) saying which value is wrong and why.
-    pub fn pose(&self) -> anyhow::Result<Isometry3<f64>> {
-        engine::haptic::parse_calibration(&self.calibration)
-            .map_err(|e| bad_input(format!("--calibration {:?}: {e}", self.calibration)))
     }
 }
 

@@ -434,7 +434,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .as_deref()
         .map(|m| super::common::mount_arg("--ride", m))
         .transpose()?;
-    let points = super::serve::initial_points(&a.manikin)?;
+    let points = a.manikin.initial_points()?;
     let pose_of = |id: u32| {
         let name = shm_types::point::name_of(id).unwrap_or("?");
         points

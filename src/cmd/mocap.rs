@@ -255,7 +255,7 @@ fn paced(
 
 fn run_scripted(a: &Args) -> anyhow::Result<()> {
     // The exoskeleton drives the right hand; mocap drives the other points it knows.
-    let starts: Vec<(u32, Isometry3<f64>)> = super::serve::initial_points(&a.manikin)?
+    let starts: Vec<(u32, Isometry3<f64>)> = a.manikin.initial_points()?
         .into_iter()
         .filter_map(|(n, p)| point::id_of(&n).map(|id| (id, p)))
         .filter(|(id, _)| *id != point::RIGHT_HAND)

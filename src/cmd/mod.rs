@@ -20,7 +20,10 @@ pub mod watch;
 /// Exit status for an error: 2 when any cause in its chain is bad input ([`BadInputError`],
 /// also under added context), 1 otherwise.
 pub fn exit_code(e: &anyhow::Error) -> i32 {
-    if e.chain().any(|c| c.is::<BadInputError>()) {
+    if e
+        .chain()
+        .any(|c| c.is::<BadInputError>() || c.is::<service::config::ConfigError>())
+    {
         2
     } else {
         1

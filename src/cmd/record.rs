@@ -2,9 +2,10 @@
 //! (`cmd::recording` has the layout), with the service's configuration as metadata and its model,
 //! scene and step settings as attachments, and per channel the samples lost, counted from the seqs.
 //!
-//! The recorder cannot ask a running service how it was started, so it records what it is told:
-//! `--serve-args`, the arguments `serve` was (or will be) started with, and the files they name.
-//! `manikin replay --mcap` rebuilds the service's initial state from them.
+//! The service publishes its configuration (`service::config`, on `service/config`, kept as
+//! history and published again every second); the recorder stores the one it receives as metadata
+//! and attaches the model and scene files it names, and `manikin replay --mcap` rebuilds the
+//! service's initial state from them.
 //!
 //! Losing nothing: each subscriber buffers [`topology::RECORDER_BUFFER_SIZE`] samples (the
 //! latest-only readers keep one), and the recorder drains all five every 0.5 ms. A stalled
@@ -17,7 +18,6 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use clap::Parser;
 use client::Domain;
 use iceoryx2::node::Node;
 use iceoryx2::port::subscriber::Subscriber;
@@ -25,7 +25,10 @@ use iceoryx2::prelude::*;
 use serde::Serialize;
 use shm_types::ipc::clock::monotonic_ns;
 use shm_types::ipc::signal::{install_termination_handler, termination_requested};
-use shm_types::{topology, AvatarState, DeviceState, Diagnostics, MocapFrame, WrenchCommand};
+use service::config::ServiceConfig;
+use shm_types::{
+    topology, AvatarState, DeviceState, Diagnostics, MocapFrame, ServiceConfigText, WrenchCommand,
+};
 
 use super::bad_input;
 use super::recording::{self, Raw, Service};
@@ -42,39 +45,12 @@ pub struct Args {
     /// The instance to record.
     #[arg(long, value_name = "NAME", default_value = "manikin")]
     pub prefix: String,
-    /// The arguments `manikin serve` runs with, as one string split at whitespace (paths without
-    /// spaces), e.g. "--clock device --scene s.toml". Stored in the file, with the URDF, scene and
-    /// config files they name, so that `replay --mcap` starts from the service's initial state.
-    /// Default: serve's defaults.
-    #[arg(
-        long,
-        value_name = "ARGS",
-        allow_hyphen_values = true,
-        default_value = ""
-    )]
-    pub serve_args: String,
     /// Also write the JSON summary (samples and samples lost per channel) to this file.
     #[arg(long, value_name = "FILE")]
     pub summary: Option<PathBuf>,
     /// Print nothing but the summary.
     #[arg(long)]
     pub quiet: bool,
-}
-
-/// `serve`'s own parser, to check (and later replay) `--serve-args`.
-#[derive(Parser, Debug)]
-#[command(name = "serve")]
-pub struct ServeCli {
-    #[command(flatten)]
-    pub args: super::serve::Args,
-}
-
-/// Parses `--serve-args` text as `manikin serve` would (bad arguments are bad input).
-pub fn parse_serve_args(text: &str) -> anyhow::Result<super::serve::Args> {
-    let words = std::iter::once("serve").chain(text.split_whitespace());
-    ServeCli::try_parse_from(words)
-        .map(|c| c.args)
-        .map_err(|e| bad_input(format!("--serve-args {text:?}: {}", e.render())))
 }
 
 /// One channel's counts: samples, and samples lost by seq gaps, per publisher session.
@@ -246,6 +222,35 @@ fn attach_file<W: Write + Seek>(
     Ok(())
 }
 
+/// What the manikin of `c` is, in words (the recording's `model` metadata).
+fn model_description(c: &ServiceConfig) -> String {
+    match &c.manikin.urdf {
+        Some(p) => format!("URDF {} (attachment model.urdf)", p.display()),
+        None => format!(
+            "the embedded manikin, stature {} m, mass {} kg",
+            c.manikin.stature, c.manikin.mass
+        ),
+    }
+}
+
+/// Attaches the files the service's configuration `c` names (its URDF and its scene), read now.
+fn attach_configuration<W: Write + Seek>(
+    writer: &mut mcap::Writer<W>,
+    c: &ServiceConfigText,
+) -> anyhow::Result<()> {
+    let Some(text) = c.text() else {
+        return Ok(());
+    };
+    let c = ServiceConfig::from_json("the service's configuration", text)?;
+    if let Some(p) = &c.manikin.urdf {
+        attach_file(writer, "model.urdf", "application/xml", p)?;
+    }
+    if let Some(p) = &c.scene {
+        attach_file(writer, "scene.toml", "application/toml", p)?;
+    }
+    Ok(())
+}
+
 pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(d) = a.duration {
         if !(d.is_finite() && d > 0.0) {
@@ -254,7 +259,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             )));
         }
     }
-    let serve = parse_serve_args(&a.serve_args)?;
     let domain = Domain::new(&a.prefix).map_err(|e| bad_input(e.to_string()))?;
     let node = domain.node("manikin-record")?;
     let file = std::fs::File::create(&a.out)
@@ -304,55 +308,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         recording::diagnostics_json,
         |d| (d.session, d.seq, d.timestamp_ns),
     )?;
-    // What the service runs: its arguments, and the files they name.
-    let mut meta = BTreeMap::from([
-        ("prefix".to_string(), a.prefix.clone()),
-        ("serve_args".to_string(), a.serve_args.clone()),
-        (
-            "serve_args_given".to_string(),
-            (!a.serve_args.trim().is_empty()).to_string(),
-        ),
-        (
-            "model".to_string(),
-            match &serve.manikin.urdf {
-                Some(p) => format!("URDF {} (attachment model.urdf)", p.display()),
-                None => format!(
-                    "the embedded manikin, stature {} m, mass {} kg",
-                    serve.manikin.stature, serve.manikin.mass
-                ),
-            },
-        ),
-        (
-            "recorder_buffer_size".to_string(),
-            topology::RECORDER_BUFFER_SIZE.to_string(),
-        ),
-        (
-            "realtime_minus_monotonic_ns".to_string(),
-            realtime_offset_ns().to_string(),
-        ),
-        (
-            "clock".to_string(),
-            "log_time: the recorder's receive time, publish_time: the sample's timestamp_ns, \
-             both CLOCK_MONOTONIC ns"
-                .to_string(),
-        ),
-    ]);
-    if let Some(p) = &serve.manikin.urdf {
-        attach_file(&mut writer, "model.urdf", "application/xml", p)?;
-    }
-    if let Some(p) = &serve.scene {
-        attach_file(&mut writer, "scene.toml", "application/toml", p)?;
-        meta.insert("scene".to_string(), p.display().to_string());
-    } else if serve.contacts {
-        meta.insert("scene".to_string(), "the embedded workshop".to_string());
-    }
-    if let Some(p) = &serve.config {
-        attach_file(&mut writer, "config.json", "application/json", p)?;
-    }
-    writer.write_metadata(&mcap::records::Metadata {
-        name: recording::METADATA_NAME.to_string(),
-        metadata: meta,
-    })?;
+    let config_subscriber = domain.config_subscriber(&node)?;
+    let mut config: Option<ServiceConfigText> = None;
+    let mut config_sessions = 0u64;
     // The header and the channels are on disk: the recorder is subscribed.
     writer.flush()?;
     install_termination_handler();
@@ -372,6 +330,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             + command.drain(&mut writer)?
             + avatar.drain(&mut writer)?
             + diagnostics.drain(&mut writer)?;
+        while let Ok(Some(sample)) = config_subscriber.receive() {
+            let c: ServiceConfigText = *sample.payload();
+            if config.as_ref().is_none_or(|k| k.session != c.session) {
+                config_sessions += 1;
+            }
+            // The first session's configuration is the one the recording starts from.
+            if config.is_none() {
+                attach_configuration(&mut writer, &c)?;
+                config = Some(c);
+            }
+        }
         if stop {
             break;
         }
@@ -380,6 +349,42 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
     }
     let duration_s = (monotonic_ns() - start) as f64 * 1e-9;
+    let text = config.as_ref().and_then(|c| c.text()).map(str::to_string);
+    if text.is_none() {
+        eprintln!(
+            "manikin record: no service configuration arrived (no service ran on --prefix {}): \
+             `replay --mcap` cannot rebuild the service from this file",
+            a.prefix
+        );
+    }
+    let mut meta = BTreeMap::from([
+        ("prefix".to_string(), a.prefix.clone()),
+        (
+            "recorder_buffer_size".to_string(),
+            topology::RECORDER_BUFFER_SIZE.to_string(),
+        ),
+        (
+            "realtime_minus_monotonic_ns".to_string(),
+            realtime_offset_ns().to_string(),
+        ),
+        (
+            "clock".to_string(),
+            "log_time: the recorder's receive time, publish_time: the sample's timestamp_ns, \
+             both CLOCK_MONOTONIC ns"
+                .to_string(),
+        ),
+        ("config_sessions".to_string(), config_sessions.to_string()),
+    ]);
+    if let Some(t) = &text {
+        meta.insert("config".to_string(), t.clone());
+        if let Ok(c) = ServiceConfig::from_json("the service's configuration", t) {
+            meta.insert("model".to_string(), model_description(&c));
+        }
+    }
+    writer.write_metadata(&mcap::records::Metadata {
+        name: recording::METADATA_NAME.to_string(),
+        metadata: meta,
+    })?;
     let channels = BTreeMap::from([
         (Service::Mocap.name(), mocap.counts),
         (Service::Device.name(), device.counts),

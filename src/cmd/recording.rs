@@ -276,7 +276,7 @@ pub fn avatar_json(a: &AvatarState) -> Value {
 
 /// The JSON view of a Diagnostics (the same fields `manikin watch --json` prints).
 pub fn diagnostics_json(d: &Diagnostics) -> Value {
-    super::watch::diagnostics_json(d)
+    service::diagnostics::diagnostics_json(d)
 }
 
 /// A JSON schema (draft 2020-12) of the shape of `v`: objects with their properties, arrays of

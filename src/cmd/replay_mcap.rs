@@ -4,8 +4,9 @@
 //!
 //! Each recorded command carries its tick's copperlist (`shm_types::TickInputs`): the tick's
 //! `now`, the driving clock's time, the step limit, and the session and seq of the DeviceState
-//! and MocapFrame handed in. With the service's initial state (rebuilt from the recorded serve
-//! arguments and attached files, as `serve` builds it) each tick is then a pure function of the
+//! and MocapFrame handed in. With the service's initial state (rebuilt from the configuration the
+//! service published and the recording stores, with its attached files, by the same
+//! `ServiceConfig::build` as `serve`) each tick is then a pure function of the
 //! recording. What it cannot reproduce is said as such, not as a mismatch: a recording that
 //! starts mid-session (the service's first command is not in it), or an input or command the
 //! recorder lost.
@@ -14,6 +15,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
+use service::config::ServiceConfig;
 use service::tick::{Tick, MIN_DEVICE_PERIOD_NS};
 use shm_types::{
     command_flags, tick_input_flags, AvatarState, DeviceState, MocapFrame, Pose, WrenchCommand,
@@ -190,13 +192,10 @@ fn first_difference(
         })
 }
 
-/// The recorded serve arguments, with the attached files written to `dir` and named instead of
-/// the paths the service read (so the replay does not depend on files that may have changed).
-fn serve_args(
-    rec: &Recording,
-    dir: &Path,
-    notes: &mut Vec<String>,
-) -> anyhow::Result<super::serve::Args> {
+/// The service's configuration the recording stores, with the attached files written to `dir`
+/// and named instead of the paths the service read (so the replay does not depend on files that
+/// may have changed since).
+fn recorded_config(rec: &Recording, dir: &Path) -> anyhow::Result<ServiceConfig> {
     let meta = rec.metadata(recording::METADATA_NAME)?.ok_or_else(|| {
         bad_input(format!(
             "{}: no {:?} metadata: not a recording of `manikin record`",
@@ -204,16 +203,14 @@ fn serve_args(
             recording::METADATA_NAME
         ))
     })?;
-    let text = meta.get("serve_args").cloned().unwrap_or_default();
-    if meta.get("serve_args_given").map(String::as_str) != Some("true") {
-        notes.push(
-            "the recording was made without --serve-args: the service is assumed to have run \
-             with serve's defaults"
-                .to_string(),
-        );
-    }
-    let mut a = super::record::parse_serve_args(&text)
-        .map_err(|e| bad_input(format!("{}: the recorded serve arguments: {e}", rec.path)))?;
+    let text = meta.get("config").ok_or_else(|| {
+        bad_input(format!(
+            "{}: no service configuration in the recording (no service ran while it recorded, \
+             or an older recorder made it)",
+            rec.path
+        ))
+    })?;
+    let mut c = ServiceConfig::from_json(&format!("{}: the recorded configuration", rec.path), text)?;
     let attachments = rec.attachments()?;
     let put = |name: &str| -> anyhow::Result<Option<PathBuf>> {
         let Some((_, data)) = attachments.iter().find(|(n, _)| n == name) else {
@@ -226,29 +223,25 @@ fn serve_args(
     };
     let missing = |what: &str| {
         bad_input(format!(
-            "{}: the serve arguments name a {what} file but the recording has no attachment of it",
+            "{}: the configuration names a {what} file but the recording has no attachment of it",
             rec.path
         ))
     };
-    if a.manikin.urdf.is_some() {
-        a.manikin.urdf = Some(put("model.urdf")?.ok_or_else(|| missing("URDF"))?);
+    if c.manikin.urdf.is_some() {
+        c.manikin.urdf = Some(put("model.urdf")?.ok_or_else(|| missing("URDF"))?);
     }
-    if a.scene.is_some() {
-        a.scene = Some(put("scene.toml")?.ok_or_else(|| missing("scene"))?);
+    if c.scene.is_some() {
+        c.scene = Some(put("scene.toml")?.ok_or_else(|| missing("scene"))?);
     }
-    if a.config.is_some() {
-        a.config = Some(put("config.json")?.ok_or_else(|| missing("config"))?);
-    }
-    Ok(a)
+    Ok(c)
 }
 
 /// Replays `path`; the report says whether every recorded output was reproduced.
 pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
     let rec = Recording::open(path)?;
-    let mut notes = Vec::new();
+    let notes = Vec::new();
     let dir = std::env::temp_dir().join(format!("manikin-replay-{}", std::process::id()));
-    let args = serve_args(&rec, &dir, &mut notes);
-    let configured = args.and_then(|a| super::serve::configure(&a));
+    let configured = recorded_config(&rec, &dir).and_then(|c| Ok(c.build()?));
     let _ = std::fs::remove_dir_all(&dir);
     let configured = configured?;
     let samples = rec.raw_samples()?;
@@ -324,19 +317,19 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
         return Ok(report);
     }
     let timing = engine::mocap_targets::MocapTiming {
-        timeout_ns: configured.config.mocap_timeout.as_nanos() as u64,
-        fade_ns: configured.config.mocap_fade.as_nanos() as u64,
+        timeout_ns: configured.run.mocap_timeout.as_nanos() as u64,
+        fade_ns: configured.run.mocap_fade.as_nanos() as u64,
     };
     let mut tick = Tick::new(
         configured.controller,
-        configured.config.haptic,
+        configured.run.haptic,
         timing,
         session,
     )?;
-    if configured.config.clock == service::runloop::ClockMode::Device {
+    if configured.run.clock == service::runloop::ClockMode::Device {
         tick.set_clock_reanchor_ns(
             configured
-                .config
+                .run
                 .haptic
                 .guard
                 .stale_ns

@@ -91,6 +91,27 @@ pub fn open_or_create_pubsub<T: Debug + ZeroCopySend + Copy + 'static>(
         .open_or_create()
 }
 
+/// Opens or creates the configuration service `sn` ([`topology::SERVICE_CONFIG`]): as
+/// [`open_or_create_pubsub`], with a history of one sample for readers that attach later.
+pub fn open_or_create_config_pubsub(
+    node: &Node<ipc::Service>,
+    sn: &ServiceName,
+) -> Result<
+    PubSubFactory<ipc::Service, crate::ServiceConfigText, ()>,
+    iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError,
+> {
+    node.service_builder(sn)
+        .publish_subscribe::<crate::ServiceConfigText>()
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .subscriber_max_borrowed_samples(1)
+        .max_publishers(topology::MAX_PUBLISHERS)
+        .max_subscribers(topology::MAX_SUBSCRIBERS)
+        .max_nodes(topology::MAX_NODES)
+        .open_or_create()
+}
+
 /// Opens or creates the event service `sn` with the instance's settings (see
 /// [`open_or_create_pubsub`]).
 pub fn open_or_create_event(

@@ -28,7 +28,7 @@ use service::tick::Tick;
 use shm_types::{DeviceState, Pose};
 
 use crate::cmd::common::ManikinArgs;
-use crate::cmd::serve::{controller_with, PointScales, ServeConfig, HAPTIC_JOINT_DAMPING_RATE};
+use service::config::{PointScales, StepSettings, HAPTIC_JOINT_DAMPING_RATE};
 
 /// Tolerance on the observed energy, J (the passivity tests' ε).
 pub(super) const EPS_J: f64 = 0.03;
@@ -162,7 +162,7 @@ fn tick_for(
     controller_on: bool,
 ) -> anyhow::Result<(Tick, Isometry3<f64>)> {
     // Where the standing hand is, for the wall (the same manikin, no scene).
-    let probe = controller_with(manikin, None, &ServeConfig::default(), "")?;
+    let probe = manikin.controller()?;
     let hand = probe
         .point_names()
         .iter()
@@ -186,10 +186,10 @@ fn tick_for(
     });
     // Serve's B_a rate for the haptic port; self-collision off: the wall is the scene's only
     // contact (joint limits stay on).
-    let mut file = ServeConfig {
+    let mut file = StepSettings {
         self_collision: Some(false),
         joint_damping_rate: Some(HAPTIC_JOINT_DAMPING_RATE),
-        ..ServeConfig::default()
+        ..StepSettings::default()
     };
     file.points.insert(
         "right_hand".into(),
@@ -198,7 +198,7 @@ fn tick_for(
             damping_scale: 1.0,
         },
     );
-    let c = controller_with(manikin, scene, &file, "")?;
+    let c = file.controller(manikin, scene)?;
     let mut port = PortConfig::default();
     let spec = &c.config().control_points[hand];
     port.passivity.storage_stiffness = [spec.stiffness[0], spec.stiffness[3]];

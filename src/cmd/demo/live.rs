@@ -147,8 +147,8 @@ pub(super) fn session(
     let log_of = |name: &str| out.join(format!("{name}.log"));
     let stop_mocap = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     // The recorder first, so that session.mcap holds the service from its first tick and
-    // `manikin replay --mcap` reproduces it bit for bit. It is told the arguments that shape the
-    // tick (the summary's path is not one).
+    // `manikin replay --mcap` reproduces it bit for bit (from the configuration the service
+    // publishes).
     let session_mcap = out.join("session.mcap");
     let record_args = vec![
         s("record"),
@@ -156,8 +156,6 @@ pub(super) fn session(
         p.clone(),
         s("--out"),
         session_mcap.display().to_string(),
-        s("--serve-args"),
-        format!("--clock {} --wake {} --contacts", a.clock, a.wake),
     ];
     children.spawn("record", &record_args, &log_of("record"), Stdio::null())?;
     wait_for_recorder(&session_mcap, &log_of("record"))?;
@@ -200,7 +198,7 @@ pub(super) fn session(
     // The scripted mocap first: the held body is in place when the operator starts lifting.
     let mocap = children.spawn("mocap", &mocap_args, &log_of("mocap"), Stdio::piped())?;
     let feeder = mocap.stdin.take().map(|stdin| {
-        let starts = super::super::serve::initial_points(embedded);
+        let starts = embedded.initial_points();
         let stop = stop_mocap.clone();
         std::thread::spawn(move || {
             if let Ok(starts) = starts {
@@ -286,7 +284,7 @@ pub(super) fn session(
                     "\r\x1b[2K[{:>4.1}/{:.0} s] {}",
                     (now - t0) as f64 * 1e-9,
                     a.duration,
-                    super::super::watch::status_line(d, None)
+                    service::diagnostics::status_line(d, None)
                 );
             }
         }

@@ -161,7 +161,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "max_coupling_force_n": max_force,
         },
         "service": read_json(&out.join("serve.json")),
-        "service_last_live_diagnostics": live.last_diag.map(|d| super::watch::diagnostics_json(&d)),
+        "service_last_live_diagnostics": live.last_diag.map(|d| service::diagnostics::diagnostics_json(&d)),
         "device": read_json(&out.join("device.json")),
         "port": port,
         "push": push_section,

@@ -65,7 +65,7 @@ pub(super) fn operator_s(device_seq: u64) -> f64 {
 
 impl TablePush {
     pub(super) fn plan(manikin: &ManikinArgs) -> anyhow::Result<TablePush> {
-        let c = crate::cmd::serve::controller(manikin)?;
+        let c = manikin.controller()?;
         let hand_i = c
             .point_names()
             .iter()

@@ -15,7 +15,7 @@ use shm_types::{DeviceState, Pose};
 
 use super::super::common::ManikinArgs;
 use super::super::plot::curves_plot;
-use super::super::serve::{controller_with, ServeConfig, HAPTIC_JOINT_DAMPING_RATE};
+use service::config::{StepSettings, HAPTIC_JOINT_DAMPING_RATE};
 
 /// The run, s; the engage before it is not counted, s.
 const RUN_S: f64 = 5.0;
@@ -28,11 +28,11 @@ const ENGINE_RATE: f64 = 10.0;
 
 /// Largest felt force per speed bin (None: no sample) of one run.
 fn run(manikin: &ManikinArgs, rate: f64, circle_m: f64) -> anyhow::Result<Vec<Option<f64>>> {
-    let file = ServeConfig {
+    let file = StepSettings {
         joint_damping_rate: Some(rate),
-        ..ServeConfig::default()
+        ..StepSettings::default()
     };
-    let c = controller_with(manikin, None, &file, "")?;
+    let c = file.controller(manikin, None)?;
     let hand = c
         .point_names()
         .iter()

@@ -22,7 +22,7 @@ use shm_types::{point, DeviceState, MocapFrame, Pose, TrackedPoint};
 
 use super::super::common::ManikinArgs;
 use super::super::plot::curves_plot;
-use super::super::serve::{controller_with, ServeConfig, HAPTIC_JOINT_DAMPING_RATE};
+use service::config::{StepSettings, HAPTIC_JOINT_DAMPING_RATE};
 
 /// The run, s; the engage and the stream's attach before `FROM_S` are not counted, s.
 const RUN_S: f64 = 8.0;
@@ -70,11 +70,11 @@ fn twist_of(f: impl Fn(f64) -> Isometry3<f64>, t: f64) -> Vec6 {
 /// One run: `(felt force, trunk speed)` of each period after `FROM_S`.
 fn run(manikin: &ManikinArgs, worn: bool) -> anyhow::Result<Vec<(f64, f64)>> {
     // serve's joint damping (its --joint-damping-rate default), not the engine's.
-    let file = ServeConfig {
+    let file = StepSettings {
         joint_damping_rate: Some(HAPTIC_JOINT_DAMPING_RATE),
-        ..ServeConfig::default()
+        ..StepSettings::default()
     };
-    let c = controller_with(manikin, None, &file, "")?;
+    let c = file.controller(manikin, None)?;
     let index = |name: &str| {
         c.point_names()
             .iter()
