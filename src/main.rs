@@ -5,6 +5,9 @@
 use clap::{CommandFactory, FromArgMatches, Subcommand};
 
 mod cmd;
+mod common;
+mod errors;
+mod plot;
 
 // The process's allocator for every subcommand: it forwards to the system allocator and counts
 // only the calls made on threads that asked for it (the service's loop thread, reported as

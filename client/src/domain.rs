@@ -196,10 +196,12 @@ impl Domain {
         node: &Node<ipc::Service>,
     ) -> Result<Subscriber<ipc::Service, shm_types::ServiceConfigText, ()>, AttachError> {
         let (full, name) = self.service_name(topology::SERVICE_CONFIG)?;
-        let service = shm_types::ipc::settings::open_or_create_config_pubsub(node, &name)
-            .map_err(|e| AttachError::Service {
-                service: full.clone(),
-                detail: format!("{e:?}"),
+        let service =
+            shm_types::ipc::settings::open_or_create_config_pubsub(node, &name).map_err(|e| {
+                AttachError::Service {
+                    service: full.clone(),
+                    detail: format!("{e:?}"),
+                }
             })?;
         service
             .subscriber_builder()

@@ -385,6 +385,15 @@ impl Controller {
     /// Advances the manikin by `dt`. `targets[i]` drives control point `i`; missing targets count as
     /// off; non-finite ones are refused (point off for this step) and counted.
     pub fn step(&mut self, targets: &[Target]) -> &StepOutputs {
+        let rejected = self.take_targets(targets);
+        let failed = !self.integrate();
+        self.report_points(failed);
+        self.finish_step(failed, rejected);
+        &self.outputs
+    }
+
+    /// This step's targets: a missing or invalid one is off. Returns how many were invalid.
+    fn take_targets(&mut self, targets: &[Target]) -> u32 {
         let mut rejected = 0;
         for (i, slot) in self.targets.iter_mut().enumerate() {
             *slot = match targets.get(i) {
@@ -396,6 +405,13 @@ impl Controller {
                 None => Target::off(),
             };
         }
+        rejected
+    }
+
+    /// One RKMK4 step of eq. 10 on the group, each stage's velocity with its constraints (the LCP)
+    /// and its ledger entry; a stage that fails, or a non-finite `q`, leaves `q` as it was. Returns
+    /// whether the step succeeded.
+    fn integrate(&mut self) -> bool {
         let Controller {
             model,
             kin,
@@ -515,6 +531,24 @@ impl Controller {
             q.copy_from_slice(q_prev);
         }
         outputs.ledger.end_step(!failed);
+        !failed
+    }
+
+    /// Per control point: its pose, twist and wrench at the step's start, power and energy by the
+    /// RK quadrature, its error, and whether it is infeasible (off target for long enough, with the
+    /// reason the constraint stage gives).
+    fn report_points(&mut self, failed: bool) {
+        let Controller {
+            model,
+            points,
+            targets,
+            stage_states,
+            outputs,
+            config,
+            constraints,
+            ..
+        } = self;
+        let dt = config.dt;
         for (i, out) in outputs.points.iter_mut().enumerate() {
             let s0 = &stage_states[0][i];
             let p = |s: usize| stage_states[s][i].wrench.dot(&stage_states[s][i].twist);
@@ -559,6 +593,18 @@ impl Controller {
                 out.off_target_steps = 0;
             }
         }
+    }
+
+    /// The step's report (constraints, flags, index) and the forward pass at the new `q`.
+    fn finish_step(&mut self, failed: bool, rejected: u32) {
+        let Controller {
+            model,
+            kin,
+            q,
+            outputs,
+            constraints,
+            ..
+        } = self;
         outputs.constraints = match constraints.as_mut() {
             Some(cs) => *cs.report(),
             None => ConstraintReport::default(),
@@ -567,6 +613,5 @@ impl Controller {
         outputs.rejected_targets = rejected;
         outputs.step_index += 1;
         kin.forward(model, q);
-        &self.outputs
     }
 }

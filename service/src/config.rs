@@ -153,9 +153,8 @@ impl ManikinArgs {
                 };
                 load_urdf_file_with(path, options).map_err(|e| refuse("urdf", e.to_string()))
             }
-            None => anthropometry::default_manikin(self.stature, self.mass).map_err(|e| {
-                refuse("stature", format!("building the embedded manikin: {e}"))
-            }),
+            None => anthropometry::default_manikin(self.stature, self.mass)
+                .map_err(|e| refuse("stature", format!("building the embedded manikin: {e}"))),
         }
     }
 
@@ -311,13 +310,14 @@ impl StepSettings {
         Ok(())
     }
 
-    /// The controller of `manikin` with these settings, and `scene` for the constraint stage.
+    /// The controller of `manikin` with these settings, and `scene` for the constraint stage. The
+    /// settings are taken as given (a file's are checked by [`Self::validate`] first; the Z-width
+    /// bench scales the hand's stiffness beyond a file's range on purpose).
     pub fn controller(
         &self,
         manikin: &ManikinArgs,
         scene: Option<Scene>,
     ) -> Result<Controller, ConfigError> {
-        self.validate()?;
         let model = manikin.load()?;
         let mut config = StepConfig::default_for(&model);
         let names: Vec<String> = config
@@ -598,7 +598,11 @@ impl ServiceConfig {
             at(&field_of_message(&message), e.line(), message)
         })?;
         let Value::Object(entries) = parsed else {
-            return Err(at("(syntax)", 1, "must be a JSON object of settings".into()));
+            return Err(at(
+                "(syntax)",
+                1,
+                "must be a JSON object of settings".into(),
+            ));
         };
         let keys = Self::keys();
         let mut merged = match serde_json::to_value(flags) {
@@ -653,7 +657,10 @@ impl ServiceConfig {
         if !(self.rate_hz.is_finite() && self.rate_hz > 0.0 && self.rate_hz <= 20_000.0) {
             return Err(refuse(
                 "rate_hz",
-                format!("{} is out of range: give a rate in (0, 20000] Hz", self.rate_hz),
+                format!(
+                    "{} is out of range: give a rate in (0, 20000] Hz",
+                    self.rate_hz
+                ),
             ));
         }
         self.step.validate()?;
@@ -671,7 +678,10 @@ impl ServiceConfig {
         for (key, v) in [
             ("max_force_rate", self.max_force_rate),
             ("max_device_damping", self.max_device_damping),
-            ("max_device_angular_damping", self.max_device_angular_damping),
+            (
+                "max_device_angular_damping",
+                self.max_device_angular_damping,
+            ),
             ("max_device_speed", self.max_device_speed),
             ("max_device_angular_speed", self.max_device_angular_speed),
             ("device_wrench_margin", self.device_wrench_margin),
@@ -705,7 +715,10 @@ impl ServiceConfig {
         if !(self.engage_ramp_s.is_finite() && (0.0..=60.0).contains(&self.engage_ramp_s)) {
             return Err(refuse(
                 "engage_ramp_s",
-                format!("{}: must be a number of seconds in [0, 60]", self.engage_ramp_s),
+                format!(
+                    "{}: must be a number of seconds in [0, 60]",
+                    self.engage_ramp_s
+                ),
             ));
         }
         if !(self.conflict_force_n.is_finite()
@@ -881,7 +894,11 @@ mod tests {
         assert!(e.to_string().contains("not a setting"), "{e}");
         let e = bad("{\"max_jump_m\": -1}");
         assert_eq!(e.key, "max_jump_m");
-        assert!(e.to_string().starts_with("f.json:1: `max_jump_m` (--max-jump-m)"), "{e}");
+        assert!(
+            e.to_string()
+                .starts_with("f.json:1: `max_jump_m` (--max-jump-m)"),
+            "{e}"
+        );
         let e = bad("{\"points\": {\"left_foot\": {\"stiffness_scale\": 1e9}}}");
         assert_eq!(e.key, "points.left_foot");
         let e = bad("{\"conflict_force_n\": 50}");

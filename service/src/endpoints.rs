@@ -97,13 +97,14 @@ impl ConfigPublisher {
     /// Opens (or creates) the configuration service of `prefix` on `node` and its publisher.
     pub fn open(node: &Node<ipc::Service>, prefix: &str) -> Result<ConfigPublisher, OpenError> {
         let (full, sn) = name(prefix, topology::SERVICE_CONFIG)?;
-        let service = shm_types::ipc::settings::open_or_create_config_pubsub(node, &sn).map_err(
-            |e| OpenError::Iceoryx {
-                what: "service",
-                service: full.clone(),
-                detail: format!("{e:?}"),
-            },
-        )?;
+        let service =
+            shm_types::ipc::settings::open_or_create_config_pubsub(node, &sn).map_err(|e| {
+                OpenError::Iceoryx {
+                    what: "service",
+                    service: full.clone(),
+                    detail: format!("{e:?}"),
+                }
+            })?;
         Ok(ConfigPublisher {
             publisher: publisher(&full, prefix, &service)?,
             _service: service,

@@ -763,7 +763,9 @@ fn housekeeping(
     let Ok(node) = endpoints::domain_node(&prefix, "manikin-service-housekeeping") else {
         return;
     };
-    let config = text.as_ref().and_then(|_| ConfigPublisher::open(&node, &prefix).ok());
+    let config = text
+        .as_ref()
+        .and_then(|_| ConfigPublisher::open(&node, &prefix).ok());
     let mut next = monotonic_ns();
     while !stop.load(Ordering::Relaxed) {
         let now = monotonic_ns();

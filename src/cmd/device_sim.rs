@@ -25,7 +25,7 @@ use serde_json::json;
 use shm_types::{command_flags, Pose, WrenchCommand};
 
 use super::bad_input;
-use super::common::{CalibrationArgs, ManikinArgs};
+use crate::common::{CalibrationArgs, ManikinArgs};
 
 /// `--wait-reply`.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -427,12 +427,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let worn = a
         .worn
         .as_deref()
-        .map(|m| super::common::mount_arg("--worn", m))
+        .map(|m| crate::common::mount_arg("--worn", m))
         .transpose()?;
     let ride = a
         .ride
         .as_deref()
-        .map(|m| super::common::mount_arg("--ride", m))
+        .map(|m| crate::common::mount_arg("--ride", m))
         .transpose()?;
     let points = a.manikin.initial_points()?;
     let pose_of = |id: u32| {

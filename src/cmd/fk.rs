@@ -9,7 +9,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 use serde_json::{json, Map, Value};
 
 use super::bad_input;
-use super::common::ManikinArgs;
+use crate::common::ManikinArgs;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {

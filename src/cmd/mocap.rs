@@ -32,7 +32,7 @@ use nalgebra::{Isometry3, Vector3};
 use shm_types::{point, topology, AvatarState, TrackedPoint};
 
 use super::bad_input;
-use super::common::{point_map_arg, ManikinArgs, RetargetPoints};
+use crate::common::{point_map_arg, ManikinArgs, RetargetPoints};
 
 const LIVE_HELP: &str = "\
 LIVE INPUT (--live stdin | --live udp:PORT | --live natnet:SERVER[:PORT])
@@ -255,7 +255,9 @@ fn paced(
 
 fn run_scripted(a: &Args) -> anyhow::Result<()> {
     // The exoskeleton drives the right hand; mocap drives the other points it knows.
-    let starts: Vec<(u32, Isometry3<f64>)> = a.manikin.initial_points()?
+    let starts: Vec<(u32, Isometry3<f64>)> = a
+        .manikin
+        .initial_points()?
         .into_iter()
         .filter_map(|(n, p)| point::id_of(&n).map(|id| (id, p)))
         .filter(|(id, _)| *id != point::RIGHT_HAND)

@@ -10,7 +10,7 @@ use engine::model::urdf;
 use engine::model::Model;
 
 use crate::cmd::bad_input;
-use crate::cmd::common::ManikinArgs;
+use crate::common::ManikinArgs;
 
 #[derive(clap::Args)]
 #[command(

@@ -29,7 +29,7 @@ use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 
 use super::bad_input;
-use super::common::{energy_ledger_json, point_map_arg, ManikinArgs, RetargetPoints};
+use crate::common::{energy_ledger_json, point_map_arg, ManikinArgs, RetargetPoints};
 
 /// The motion replayed without `--motion`: DeepMimic's walk (pybullet 3.2.7, zlib licence).
 const DEFAULT_MOTION: &str = include_str!("../../tests/data/deepmimic/humanoid3d_walk.txt");
@@ -290,7 +290,7 @@ struct PointStats {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(path) = &a.mcap {
-        return super::replay_mcap::run(path, a.report.as_deref());
+        return mcap_run(path, a.report.as_deref());
     }
     let (rcfg, feas_cfg, fc) = read_config(&a)?;
     let units_s = a
@@ -632,4 +632,45 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     println!("output_sha256: {sha_hex}");
     Ok(())
+}
+
+/// `replay --mcap`: prints (or writes) the report; exit status 0 when identical, 1 when a tick
+/// differs, 2 when the file is bad or cannot be replayed.
+fn mcap_run(path: &std::path::Path, out: Option<&std::path::Path>) -> anyhow::Result<()> {
+    let report = recording::replay::replay(path)?;
+    let text = serde_json::to_string_pretty(&report)?;
+    match out {
+        Some(p) => std::fs::write(p, &text)
+            .map_err(|e| anyhow::anyhow!("writing the report {}: {e}", p.display()))?,
+        None => println!("{text}"),
+    }
+    match report.verdict {
+        "identical" => {
+            eprintln!(
+                "manikin replay --mcap: {} ticks, {} commands and {} avatar states identical bit for bit ({:.2} s of recording replayed in {:.2} s)",
+                report.ticks, report.commands_compared, report.avatars_compared, report.recorded_s, report.replay_s
+            );
+            Ok(())
+        }
+        "different" => {
+            let d = report.first_difference.as_ref();
+            Err(anyhow::anyhow!(
+                "{}: tick {} differs: {} seq {} field {}: recorded {} (bits {:#018x}), replayed {} (bits {:#018x})",
+                report.file,
+                d.map_or(0, |d| d.tick),
+                d.map_or("", |d| d.message),
+                d.map_or(0, |d| d.seq),
+                d.map_or("", |d| d.field.as_str()),
+                d.map_or("", |d| d.recorded.as_str()),
+                d.map_or(0, |d| d.recorded_bits),
+                d.map_or("", |d| d.replayed.as_str()),
+                d.map_or(0, |d| d.replayed_bits),
+            ))
+        }
+        _ => Err(bad_input(format!(
+            "{}: cannot be replayed: {}",
+            report.file,
+            report.reason.as_deref().unwrap_or("unknown")
+        ))),
+    }
 }

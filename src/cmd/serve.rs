@@ -42,7 +42,10 @@ pub fn configuration(a: &Args, given: &[String]) -> anyhow::Result<(ServiceConfi
         return Ok((a.service.clone(), built));
     };
     let text = std::fs::read_to_string(path).map_err(|e| {
-        bad_input(format!("cannot read the configuration {}: {e}", path.display()))
+        bad_input(format!(
+            "cannot read the configuration {}: {e}",
+            path.display()
+        ))
     })?;
     let file = path.display().to_string();
     let c = ServiceConfig::with_file(

@@ -438,7 +438,6 @@ impl ConstraintStage {
         dt: f64,
     ) -> bool {
         self.collision.generate(&kin.link_poses);
-        let nv = self.nv;
         self.kinds.clear();
         self.chains.clear();
         let mut rep = ConstraintReport {
@@ -448,10 +447,42 @@ impl ConstraintStage {
             stage_fallbacks: self.report.stage_fallbacks,
             ..Default::default()
         };
+        self.contact_rows(model, kin, dt, &mut rep);
+        if self.config.joint_limits {
+            self.limit_rows(model, q, dt);
+        }
+        let m = self.row_supports(solver, &mut rep);
+        self.stage_rows.clear();
+        self.take_free(solver, nu, given);
+        if m == 0 {
+            self.limit_lambda.fill(0.0);
+            self.report = rep;
+            self.no_correction(self.tree(solver), nu);
+            return false;
+        }
+        let changed = self.apply_lcp(solver, m, nu, &mut rep);
+        self.report = rep;
+        changed
+    }
+
+    /// The bias of a row of gap `g` for a step of `dt` (module doc, "Rest and push-out").
+    fn bias_of(&self, dt: f64) -> impl Fn(f64) -> f64 + Copy {
         let (rest, push_out) = (self.config.rest_gap, self.config.push_out_gap);
         let vmax = self.config.max_recovery_speed.abs();
-        let bias = |g: f64| push_out_bias(g, rest, push_out, vmax, dt);
-        // Contact rows.
+        move |g: f64| push_out_bias(g, rest, push_out, vmax, dt)
+    }
+
+    /// One row per contact of the collision pass: `n = -(normal)ᵀ J_point` (plus the other link's
+    /// `J` for a self contact), its bias and warm start; rows that are not finite are skipped.
+    fn contact_rows(
+        &mut self,
+        model: &Model,
+        kin: &Kinematics,
+        dt: f64,
+        rep: &mut ConstraintReport,
+    ) {
+        let nv = self.nv;
+        let bias = self.bias_of(dt);
         for k in 0..self.collision.contacts().len() {
             if self.kinds.len() >= self.capacity {
                 break;
@@ -488,79 +519,88 @@ impl ConstraintStage {
             self.kinds.push(RowKind::Contact(k));
             self.chains.push(chain);
         }
-        // Joint-limit rows.
-        if self.config.joint_limits {
-            let margin = self.config.limit_margin;
-            for (ji, j) in model.joints.iter().enumerate() {
-                let v = j.v_index;
-                match (j.kind, j.limits) {
-                    (kind, JointLimits::Scalar { lower, upper }) if kind.is_scalar() => {
-                        let x = q[j.q_index];
-                        if x - lower < margin && lower.is_finite() {
-                            self.push_limit(ji, 0, x - lower, &[(v, 1.0)], bias);
-                        }
-                        if upper - x < margin && upper.is_finite() {
-                            self.push_limit(ji, 1, upper - x, &[(v, -1.0)], bias);
-                        }
+    }
+
+    /// One row per joint limit within `limit_margin`: scalar bounds, the spherical swing cone and
+    /// twist bounds.
+    fn limit_rows(&mut self, model: &Model, q: &[f64], dt: f64) {
+        let bias = self.bias_of(dt);
+        let margin = self.config.limit_margin;
+        for (ji, j) in model.joints.iter().enumerate() {
+            let v = j.v_index;
+            match (j.kind, j.limits) {
+                (kind, JointLimits::Scalar { lower, upper }) if kind.is_scalar() => {
+                    let x = q[j.q_index];
+                    if x - lower < margin && lower.is_finite() {
+                        self.push_limit(ji, 0, x - lower, &[(v, 1.0)], bias);
                     }
-                    (JointKind::Spherical, JointLimits::Spherical(s)) => {
-                        let rq = quat_at(q, j.q_index);
-                        let an = s.twist_axis.norm();
-                        if an < 1e-12 {
-                            continue;
-                        }
-                        let a = s.twist_axis / an;
-                        // Swing: angle between a and Rᵀa.
-                        let b = rq.inverse() * a;
-                        let axb = a.cross(&b);
-                        let sin = axb.norm();
-                        let theta = sin.atan2(a.dot(&b));
-                        if s.swing_max_rad - theta < margin && sin > 1e-9 {
-                            let u = axb / sin;
+                    if upper - x < margin && upper.is_finite() {
+                        self.push_limit(ji, 1, upper - x, &[(v, -1.0)], bias);
+                    }
+                }
+                (JointKind::Spherical, JointLimits::Spherical(s)) => {
+                    let rq = quat_at(q, j.q_index);
+                    let an = s.twist_axis.norm();
+                    if an < 1e-12 {
+                        continue;
+                    }
+                    let a = s.twist_axis / an;
+                    // Swing: angle between a and Rᵀa.
+                    let b = rq.inverse() * a;
+                    let axb = a.cross(&b);
+                    let sin = axb.norm();
+                    let theta = sin.atan2(a.dot(&b));
+                    if s.swing_max_rad - theta < margin && sin > 1e-9 {
+                        let u = axb / sin;
+                        self.push_limit(
+                            ji,
+                            2,
+                            s.swing_max_rad - theta,
+                            &[(v, u.x), (v + 1, u.y), (v + 2, u.z)],
+                            bias,
+                        );
+                    }
+                    // Twist: ψ = 2 atan2(v·a, w), with w >= 0.
+                    let qq = rq.quaternion();
+                    let (w, vv) = if qq.w < 0.0 {
+                        (-qq.w, -qq.imag())
+                    } else {
+                        (qq.w, qq.imag())
+                    };
+                    let sa = vv.dot(&a);
+                    let d2 = w * w + sa * sa;
+                    if d2 > 1e-9 {
+                        let psi = 2.0 * sa.atan2(w);
+                        let grad: Vector3<f64> = (w * (w * a + a.cross(&vv)) + sa * vv) / d2;
+                        if psi - s.twist_lower_rad < margin {
                             self.push_limit(
                                 ji,
-                                2,
-                                s.swing_max_rad - theta,
-                                &[(v, u.x), (v + 1, u.y), (v + 2, u.z)],
+                                3,
+                                psi - s.twist_lower_rad,
+                                &[(v, grad.x), (v + 1, grad.y), (v + 2, grad.z)],
                                 bias,
                             );
                         }
-                        // Twist: ψ = 2 atan2(v·a, w), with w >= 0.
-                        let qq = rq.quaternion();
-                        let (w, vv) = if qq.w < 0.0 {
-                            (-qq.w, -qq.imag())
-                        } else {
-                            (qq.w, qq.imag())
-                        };
-                        let sa = vv.dot(&a);
-                        let d2 = w * w + sa * sa;
-                        if d2 > 1e-9 {
-                            let psi = 2.0 * sa.atan2(w);
-                            let grad: Vector3<f64> = (w * (w * a + a.cross(&vv)) + sa * vv) / d2;
-                            if psi - s.twist_lower_rad < margin {
-                                self.push_limit(
-                                    ji,
-                                    3,
-                                    psi - s.twist_lower_rad,
-                                    &[(v, grad.x), (v + 1, grad.y), (v + 2, grad.z)],
-                                    bias,
-                                );
-                            }
-                            if s.twist_upper_rad - psi < margin {
-                                self.push_limit(
-                                    ji,
-                                    4,
-                                    s.twist_upper_rad - psi,
-                                    &[(v, -grad.x), (v + 1, -grad.y), (v + 2, -grad.z)],
-                                    bias,
-                                );
-                            }
+                        if s.twist_upper_rad - psi < margin {
+                            self.push_limit(
+                                ji,
+                                4,
+                                s.twist_upper_rad - psi,
+                                &[(v, -grad.x), (v + 1, -grad.y), (v + 2, -grad.z)],
+                                bias,
+                            );
                         }
                     }
-                    _ => {}
                 }
+                _ => {}
             }
         }
+    }
+
+    /// Each row's bias kept for the stages, its support (the union of its chains' velocity indices)
+    /// with the tree factor, and the row counts. Returns the number of rows.
+    fn row_supports(&mut self, solver: &Eq10Solver, rep: &mut ConstraintReport) -> usize {
+        let nv = self.nv;
         let m = self.kinds.len();
         self.bias[..m].copy_from_slice(&self.q[..m]);
         if let Some(tree) = self.tree(solver) {
@@ -576,15 +616,19 @@ impl ConstraintStage {
             .iter()
             .filter(|k| matches!(k, RowKind::Limit(..)))
             .count();
-        self.stage_rows.clear();
-        self.take_free(solver, nu, given);
-        if m == 0 {
-            self.limit_lambda.fill(0.0);
-            self.report = rep;
-            self.no_correction(self.tree(solver), nu);
-            return false;
-        }
-        // The warm active set alone when it solves the whole LCP (issue 19), else every row.
+        m
+    }
+
+    /// The LCP of the `m` rows: the warm active set alone when it solves the whole LCP, else every
+    /// row; only a solved answer is applied (module doc, "Fallback"), `ν` corrected with it, and the
+    /// rows stages 1-3 solve again listed. Returns whether a multiplier was applied.
+    fn apply_lcp(
+        &mut self,
+        solver: &mut Eq10Solver,
+        m: usize,
+        nu: &mut [f64],
+        rep: &mut ConstraintReport,
+    ) -> bool {
         let warm = self.solve_warm_set(solver, m, false, nu);
         let formed = warm.is_some();
         let report = match warm {
@@ -644,7 +688,6 @@ impl ConstraintStage {
                 self.stage_rows.push(r);
             }
         }
-        self.report = rep;
         changed
     }
 

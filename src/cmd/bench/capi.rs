@@ -53,7 +53,8 @@ pub(super) fn c_driver_round_trip(
         Stdio::null(),
     )?;
     // The device holds still where the manikin's right hand stands (device frame = world).
-    let hand = crate::cmd::common::ManikinArgs::embedded().initial_points()?
+    let hand = crate::common::ManikinArgs::embedded()
+        .initial_points()?
         .into_iter()
         .find(|(n, _)| n == "right_hand")
         .map(|(_, p)| p)

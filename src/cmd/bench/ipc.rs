@@ -20,7 +20,7 @@ use super::{
     hist, ratio, s, Children, Instance, PongMode, DROP_GRACE, PERIOD_NS, PING, PONG, SIGINT_GRACE,
     SPIN_US, STOP_FLAG,
 };
-use crate::cmd::common::wait_for_service;
+use crate::common::wait_for_service;
 
 /// Starts `serve` and waits for its first Diagnostics.
 pub(super) fn start_service(

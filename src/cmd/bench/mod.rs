@@ -37,7 +37,7 @@ mod system;
 mod zwidth;
 
 use std::io::Write as _;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context};
@@ -45,12 +45,14 @@ use client::domain::remove_instance_files;
 use hdrhistogram::Histogram;
 
 use super::bad_input;
-use super::common::Children;
+use crate::common::Children;
+use bridge::BridgeLatency;
 use ipc::{ping_pong, role_pong, round_trip};
 use jitter::{bare_loop, service_jitter};
+use overload::OverloadRun;
 use report::{
-    machine_summary, markdown, ContactRow, DofRow, Goal, Ipc, Jitter, Memory, Percentiles, Report,
-    Scaling,
+    machine_summary, markdown, ContactRow, DofRow, Goal, Ipc, Jitter, Memory, MemoryRun,
+    Percentiles, Report, Scaling, StepCost,
 };
 use step::{
     case_controller, default_controller, have_valgrind, instructions_per_step, loglog_slope,
@@ -225,6 +227,85 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         Some(Role::Steps) => return role_steps(a.steps, a.contacts, a.former),
         None => {}
     }
+    check_args(&a)?;
+    let mujoco = match &a.mujoco {
+        Some(path) => Some(MujocoStep::read(path)?),
+        None => None,
+    };
+    if let Some(secs) = a.soak {
+        return soak_only(&a, secs);
+    }
+    let plan = plan_of(&a);
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("creating the report folder {}", a.out.display()))?;
+    let out = a.out.canonicalize().unwrap_or(a.out.clone());
+    client::signal::install_termination_handler();
+    let exe = exe()?;
+    let work = out.join("bench-runs");
+    std::fs::create_dir_all(&work).with_context(|| format!("creating {}", work.display()))?;
+    let started = Instant::now();
+    let command = format!(
+        "manikin bench{}{} --out {}",
+        if a.quick { " --quick" } else { "" },
+        a.jitter_s
+            .map_or(String::new(), |j| format!(" --jitter-s {j}")),
+        a.out.display()
+    );
+    progress(&format!("{command}: writing to {}", out.display()));
+    let valgrind = !a.no_callgrind && have_valgrind();
+    let (steps, contact_scaling) = measure_steps(&plan, &exe, &work, valgrind)?;
+    let mut memory_runs = Vec::new();
+    let ipc = measure_ipc(&a.prefix, &plan, &work, &mut memory_runs)?;
+    let jitter = measure_jitter(&a.prefix, &plan, &work, &mut memory_runs)?;
+    let scaling = measure_scaling(&plan, contact_scaling)?;
+    let memory = memory_of(memory_runs, &steps);
+    progress("6/8 Z-width: free air and the stiffest passive wall, 0/1/2/5 ms, controller off/on");
+    let zwidth = zwidth::zwidth(
+        &crate::common::ManikinArgs::embedded(),
+        if plan.quick { 5 } else { 8 },
+    )?;
+    let overload_runs = measure_overload(&a.prefix, &plan, &work)?;
+    if client::signal::termination_requested() {
+        anyhow::bail!("interrupted");
+    }
+    progress(&format!(
+        "8/8 MocapFrame through two zenoh bridges beside the local path, {:.0} s",
+        plan.bridge_s
+    ));
+    let bridge = bridge::bridge_latency(&a.prefix, &work, plan.bridge_s)?;
+    let goals = goals_of(
+        &steps,
+        mujoco.as_ref(),
+        &ipc,
+        &jitter,
+        &overload_runs,
+        &bridge,
+        &memory,
+    );
+    let report = Report {
+        command,
+        quick: plan.quick,
+        machine: machine_summary(),
+        elapsed_s: started.elapsed().as_secs_f64(),
+        step: steps,
+        ipc,
+        jitter,
+        scaling,
+        memory,
+        zwidth,
+        overload: overload_runs,
+        bridge,
+        goals,
+        valgrind,
+    };
+    write_report(&out, &report)?;
+    progress(&format!("done in {:.0} s", started.elapsed().as_secs_f64()));
+    println!("{}", out.display());
+    Ok(())
+}
+
+/// The flags' values that no parser checks.
+fn check_args(a: &Args) -> anyhow::Result<()> {
     if a.prefix.len() > 30 {
         return Err(bad_input(format!(
             "--prefix {:?} is longer than 30 characters (each run appends its pid and a tag)",
@@ -240,28 +321,31 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             )));
         }
     }
-    let mujoco = match &a.mujoco {
-        Some(path) => Some(MujocoStep::read(path)?),
-        None => None,
-    };
-    if let Some(secs) = a.soak {
-        if !(secs.is_finite() && secs > 0.0 && secs <= 86_400.0) {
-            return Err(bad_input(format!(
-                "--soak {secs} must be a number of seconds in (0, 86400]"
-            )));
-        }
-        std::fs::create_dir_all(&a.out)
-            .with_context(|| format!("creating the report folder {}", a.out.display()))?;
-        let out = a.out.canonicalize().unwrap_or(a.out.clone());
-        client::signal::install_termination_handler();
-        let command = format!(
-            "manikin bench --soak {secs}{} --out {}",
-            if a.worn { " --worn" } else { "" },
-            a.out.display()
-        );
-        return soak::run_soak(&a.prefix, &out, secs, a.worn, command);
+    Ok(())
+}
+
+/// `bench --soak S` alone: every process of a session watched from outside.
+fn soak_only(a: &Args, secs: f64) -> anyhow::Result<()> {
+    if !(secs.is_finite() && secs > 0.0 && secs <= 86_400.0) {
+        return Err(bad_input(format!(
+            "--soak {secs} must be a number of seconds in (0, 86400]"
+        )));
     }
-    let plan = if a.quick {
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("creating the report folder {}", a.out.display()))?;
+    let out = a.out.canonicalize().unwrap_or(a.out.clone());
+    client::signal::install_termination_handler();
+    let command = format!(
+        "manikin bench --soak {secs}{} --out {}",
+        if a.worn { " --worn" } else { "" },
+        a.out.display()
+    );
+    soak::run_soak(&a.prefix, &out, secs, a.worn, command)
+}
+
+/// How long each measurement runs: `--quick` (CI) or the full run.
+fn plan_of(a: &Args) -> Plan {
+    if a.quick {
         Plan {
             quick: true,
             step_samples: 1_000,
@@ -286,26 +370,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
 
             bridge_s: 10.0,
         }
-    };
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("creating the report folder {}", a.out.display()))?;
-    let out = a.out.canonicalize().unwrap_or(a.out.clone());
-    client::signal::install_termination_handler();
-    let exe = exe()?;
-    let work = out.join("bench-runs");
-    std::fs::create_dir_all(&work).with_context(|| format!("creating {}", work.display()))?;
-    let started = Instant::now();
-    let command = format!(
-        "manikin bench{}{} --out {}",
-        if a.quick { " --quick" } else { "" },
-        a.jitter_s
-            .map_or(String::new(), |j| format!(" --jitter-s {j}")),
-        a.out.display()
-    );
-    progress(&format!("{command}: writing to {}", out.display()));
+    }
+}
 
-    // 1. Step cost.
-    let valgrind = !a.no_callgrind && have_valgrind();
+/// Section 1, the step's cost per case, with callgrind's instruction counts; returns the rows and the
+/// contact rows for the scaling.
+fn measure_steps(
+    plan: &Plan,
+    exe: &Path,
+    work: &Path,
+    valgrind: bool,
+) -> anyhow::Result<(Vec<StepCost>, Vec<StepCost>)> {
     let mut steps = Vec::new();
     let mut contact_scaling = Vec::new();
     let cases = [
@@ -336,8 +411,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 plan.callgrind_steps
             ));
             row.instructions_per_step = instructions_per_step(
-                &exe,
-                &work,
+                exe,
+                work,
                 plan.callgrind_steps,
                 case.code(),
                 path == StagePath::Former,
@@ -351,14 +426,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             anyhow::bail!("interrupted");
         }
     }
+    Ok((steps, contact_scaling))
+}
 
-    // 2. IPC floor and round trips.
+/// Section 2, the raw iceoryx2 floor, the device round trip per wake strategy, and the C driver's.
+fn measure_ipc(
+    prefix: &str,
+    plan: &Plan,
+    work: &Path,
+    memory_runs: &mut Vec<MemoryRun>,
+) -> anyhow::Result<Ipc> {
     progress(&format!(
         "2/8 raw iceoryx2 ping-pong, poll / poll-notify / event in turns, {:.0} s each",
         plan.floor_s
     ));
-    let floors = ping_pong(&a.prefix, &work, plan.floor_s)?;
-    let mut memory_runs = Vec::new();
+    let floors = ping_pong(prefix, work, plan.floor_s)?;
     let mut trips = Vec::new();
     for wake in ["block", "poll", "spin-window", "hybrid"] {
         if client::signal::termination_requested() {
@@ -369,12 +451,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             plan.round_trip_s
         ));
         trips.push(round_trip(
-            &a.prefix,
-            &work,
+            prefix,
+            work,
             wake,
             plan.round_trip_s,
             &floors,
-            &mut memory_runs,
+            memory_runs,
         )?);
     }
 
@@ -382,9 +464,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "2/8 C driver round trip (the C ABI), --wake block, {:.0} s",
         plan.round_trip_s
     ));
-    let c_driver = capi::c_driver_round_trip(&a.prefix, &work, "block", plan.round_trip_s, &trips)?;
+    let c_driver = capi::c_driver_round_trip(prefix, work, "block", plan.round_trip_s, &trips)?;
+    Ok(Ipc {
+        floor: floors,
+        round_trip: trips,
+        c_driver,
+    })
+}
 
-    // 3. Jitter.
+/// Section 3, the bare 1 kHz loop and the service's timer lateness, unpinned and pinned.
+fn measure_jitter(
+    prefix: &str,
+    plan: &Plan,
+    work: &Path,
+    memory_runs: &mut Vec<MemoryRun>,
+) -> anyhow::Result<Jitter> {
     let mut bare = Vec::new();
     let mut services = Vec::new();
     for pinned in [false, true] {
@@ -402,15 +496,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "3/8 service --clock timer with device-sim, mocap and a 60 Hz viewer, {tag}, {:.0} s",
             plan.jitter_s
         ));
-        let v = service_jitter(
-            &a.prefix,
-            &work,
-            pinned,
-            true,
-            plan.jitter_s,
-            &b,
-            &mut memory_runs,
-        )?;
+        let v = service_jitter(prefix, work, pinned, true, plan.jitter_s, &b, memory_runs)?;
         if !pinned {
             // The same run without the loop's allocation pool: issue 20's "before", whose
             // iceoryx2 blocks come from the system allocator (its tick percentiles and calls go
@@ -419,21 +505,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 "3/8 the same, unpinned, serve --no-alloc-pool, {:.0} s",
                 plan.jitter_s
             ));
-            service_jitter(
-                &a.prefix,
-                &work,
-                false,
-                false,
-                plan.jitter_s,
-                &b,
-                &mut memory_runs,
-            )?;
+            service_jitter(prefix, work, false, false, plan.jitter_s, &b, memory_runs)?;
         }
         bare.push(b);
         services.push(v);
     }
+    Ok(Jitter {
+        bare,
+        service: services,
+        period_us: PERIOD_NS as f64 / 1000.0,
+        spin_us: SPIN_US,
+    })
+}
 
-    // 4. Scaling.
+/// Section 4, the step's cost against the degrees of freedom and the contacts.
+fn measure_scaling(plan: &Plan, mut contact_scaling: Vec<StepCost>) -> anyhow::Result<Scaling> {
     let mut dof_rows = Vec::new();
     let mut dof_points = Vec::new();
     for (branches, depth) in [(2usize, 3usize), (3, 3), (4, 4), (5, 5), (5, 7), (6, 8)] {
@@ -471,7 +557,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .iter()
         .map(|r| (r.contacts_mean, r.time_us.p50))
         .collect();
-    let scaling = Scaling {
+    Ok(Scaling {
         dof: dof_rows,
         dof_exponent: loglog_slope(&dof_points),
         contacts: contact_scaling
@@ -485,9 +571,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             .collect(),
         contacts_exponent: loglog_slope(&contact_points),
         note: "dof: synthetic trees (floating root + chains of revolute joints, 5 control points, no contacts); contacts: the default manikin, exponent fitted on the contacts found",
-    };
+    })
+}
 
-    // 5. Memory and allocations.
+/// Section 5, memory and allocations over the service runs and the step cases.
+fn memory_of(memory_runs: Vec<MemoryRun>, steps: &[StepCost]) -> Memory {
     let max_growth = memory_runs
         .iter()
         .map(|r| r.service_rss.growth_kb)
@@ -498,43 +586,41 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .map(|r| r.allocations.unwrap_or(0) as f64)
         .sum();
     let step_allocs: f64 = steps.iter().map(|s| s.allocations as f64).sum();
-    let memory = Memory {
+    Memory {
         runs: memory_runs,
         service_rss_max_growth_kb: max_growth,
         service_loop_allocations_total: loop_allocs,
         step_allocations_total: step_allocs,
         note: "loop allocations: calls of the service's loop thread to the system allocator after start-up (allocations, reallocations, frees; iceoryx2's included), summed over the runs with the pool; pool allocations: those its fixed pool served instead. RSS sampled from /proc/PID/statm.",
-    };
+    }
+}
 
-    // 6. Z-width.
-    progress("6/8 Z-width: free air and the stiffest passive wall, 0/1/2/5 ms, controller off/on");
-    let zwidth = zwidth::zwidth(
-        &crate::cmd::common::ManikinArgs::embedded(),
-        if plan.quick { 5 } else { 8 },
-    )?;
-
-    // 7. Overload.
+/// Section 7, the loop beside busy processes, without and with SCHED_FIFO.
+fn measure_overload(prefix: &str, plan: &Plan, work: &Path) -> anyhow::Result<Vec<OverloadRun>> {
     let mut overload_runs = Vec::new();
     for fifo in [false, true] {
         if client::signal::termination_requested() {
             anyhow::bail!("interrupted");
         }
-        overload_runs.push(overload::overload(&a.prefix, &work, plan.overload_s, fifo)?);
+        overload_runs.push(overload::overload(prefix, work, plan.overload_s, fifo)?);
     }
+    Ok(overload_runs)
+}
 
-    // 8. Mocap across hosts.
-    if client::signal::termination_requested() {
-        anyhow::bail!("interrupted");
-    }
-    progress(&format!(
-        "8/8 MocapFrame through two zenoh bridges beside the local path, {:.0} s",
-        plan.bridge_s
-    ));
-    let bridge = bridge::bridge_latency(&a.prefix, &work, plan.bridge_s)?;
-
-    // Goals.
-    let mut goals = step_goals(&steps, mujoco.as_ref());
-    for t in &trips {
+/// The goals of the report, each measured against its bound.
+fn goals_of(
+    steps: &[StepCost],
+    mujoco: Option<&MujocoStep>,
+    ipc: &Ipc,
+    jitter: &Jitter,
+    overload_runs: &[OverloadRun],
+    bridge: &BridgeLatency,
+    memory: &Memory,
+) -> Vec<Goal> {
+    let (trips, services, bare) = (&ipc.round_trip, &jitter.service, &jitter.bare);
+    let loop_allocs = memory.service_loop_allocations_total;
+    let mut goals = step_goals(steps, mujoco);
+    for t in trips {
         goals.push(Goal::new(
             format!(
                 "round trip − raw {} round trip, p50, --wake {}",
@@ -570,7 +656,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "process CPU time (/proc/PID/stat) minus 1000 ticks/s × tick p50".into(),
         ));
     }
-    for (v, b) in services.iter().zip(&bare) {
+    for (v, b) in services.iter().zip(bare) {
         goals.push(Goal::new(
             format!(
                 "timer lateness p99 vs bare loop, {}",
@@ -616,42 +702,19 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "",
         "sum over the service runs with the pool".into(),
     ));
+    goals
+}
 
-    let report = Report {
-        command,
-        quick: plan.quick,
-        machine: machine_summary(),
-        elapsed_s: started.elapsed().as_secs_f64(),
-        step: steps,
-        ipc: Ipc {
-            floor: floors,
-            round_trip: trips,
-            c_driver,
-        },
-        jitter: Jitter {
-            bare,
-            service: services,
-            period_us: PERIOD_NS as f64 / 1000.0,
-            spin_us: SPIN_US,
-        },
-        scaling,
-        memory,
-        zwidth,
-        overload: overload_runs,
-        bridge,
-        goals,
-        valgrind,
-    };
+/// `bench.json` and `bench.md` into `out`.
+fn write_report(out: &Path, report: &Report) -> anyhow::Result<()> {
     std::fs::write(
         out.join("bench.json"),
-        serde_json::to_string_pretty(&report)?,
+        serde_json::to_string_pretty(report)?,
     )
     .with_context(|| format!("writing {}", out.join("bench.json").display()))?;
-    std::fs::write(out.join("bench.md"), markdown(&report))
+    std::fs::write(out.join("bench.md"), markdown(report))
         .with_context(|| format!("writing {}", out.join("bench.md").display()))?;
     let _ = std::io::stderr().flush();
-    progress(&format!("done in {:.0} s", started.elapsed().as_secs_f64()));
-    println!("{}", out.display());
     Ok(())
 }
 

@@ -13,7 +13,7 @@
 //! feels is `K_c` (eq. 9's stiffness at the hand) with `B_c`, and `K_c` is what the sweep varies.
 //!
 //! A wall is *rendered* when the run's observed energy stays `E ≥ −ε` (Hannaford and Ryu's
-//! observer, `ε` = 0.03 J as in `tests/haptic_passivity.rs`), no step goes non-finite, and the
+//! observer, `ε` = 0.03 J as in `tests/it/haptic_passivity.rs`), no step goes non-finite, and the
 //! contact settles: the felt force along the push varies by at most 1 N peak to peak over the last
 //! 0.5 s (a growing or sustained oscillation does not). The stiffest rendered wall is found by
 //! bisection on log K_c between 250 N/m and 256 000 N/m.
@@ -27,7 +27,7 @@ use serde::Serialize;
 use service::tick::Tick;
 use shm_types::{DeviceState, Pose};
 
-use crate::cmd::common::ManikinArgs;
+use crate::common::ManikinArgs;
 use service::config::{PointScales, StepSettings, HAPTIC_JOINT_DAMPING_RATE};
 
 /// Tolerance on the observed energy, J (the passivity tests' ε).

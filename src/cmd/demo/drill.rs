@@ -10,8 +10,8 @@ use engine::scenario::drilling::{
 };
 use serde_json::{json, Value};
 
-use crate::cmd::common::{energy_ledger_json, ManikinArgs};
-use crate::cmd::plot::{line_plot, panels_plot, Panel, Series};
+use crate::common::{energy_ledger_json, ManikinArgs};
+use crate::plot::{line_plot, panels_plot, Panel, Series};
 
 /// `energy_ledger.svg`: the guided run's cumulative ledger totals over time, the passive terms
 /// (supplied, stored, dissipated) above and the non-passive elements' injected energy below.

@@ -15,7 +15,7 @@ use shm_types::{point, topology, AvatarState, Diagnostics, WrenchCommand};
 
 use super::push::{operator_s, since, PushLog, TablePush};
 use super::Args;
-use crate::cmd::common::{wait_for_service, Children, ManikinArgs};
+use crate::common::{wait_for_service, Children, ManikinArgs};
 
 /// The demo's mocap script, fed to the mocap bridge (`manikin mocap --live stdin`) as JSON lines at
 /// `MOCAP_HZ` until `stop`: the pelvis, head and feet held at their standing poses, the left hand

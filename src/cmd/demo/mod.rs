@@ -24,7 +24,7 @@ use client::Domain;
 use serde_json::{json, Value};
 
 use super::bad_input;
-use super::plot::{panels_plot, Panel, Series};
+use crate::plot::{panels_plot, Panel, Series};
 use push::{port_plots, push_report, TablePush};
 
 #[derive(clap::Args, Debug, Clone)]
@@ -130,7 +130,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .with_context(|| format!("creating the report folder {}", a.out.display()))?;
     let out = a.out.canonicalize().unwrap_or(a.out.clone());
     // The embedded manikin, as the three processes load it by default.
-    let embedded = super::common::ManikinArgs::embedded();
+    let embedded = crate::common::ManikinArgs::embedded();
     let push = TablePush::plan(&embedded)?;
     client::signal::install_termination_handler();
     let live = live::session(&a, &out, domain, &push, &embedded)?;

@@ -13,15 +13,15 @@ use serde_json::{json, Value};
 use shm_types::{AvatarState, WrenchCommand};
 
 use super::read_json;
-use crate::cmd::common::ManikinArgs;
-use crate::cmd::plot::{panels_plot, Panel, Series as PlotSeries};
+use crate::common::ManikinArgs;
+use crate::plot::{panels_plot, Panel, Series as PlotSeries};
 /// The operator's push onto the workshop table (issue 5): `device-sim`'s path, as offsets from the
 /// standing right hand in the device frame (the demo's calibration is the identity, so the world's),
 /// and what the live session's hand is measured against.
 ///
 /// The standing arm hangs straight (a singular pose) and the workshop table (top z = 0.75 m, from
 /// x = 0.35 m) is ahead of and below the hanging hand's reach: the hand cannot be pushed straight
-/// down onto it without the held body giving way. So the operator, as in `tests/haptic_e2e.rs`,
+/// down onto it without the held body giving way. So the operator, as in `tests/it/haptic_e2e.rs`,
 /// first lifts the hand forward (the elbow bends), pauses for the lagging hand, moves it over the
 /// table, then reaches down to `INTENT_ABOVE_TOP_M` over the top, well under where the hand's frame
 /// (the wrist) rests once the hand's skin lies on the top; the operator's wrist yields

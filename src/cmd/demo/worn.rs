@@ -20,8 +20,8 @@ use serde_json::{json, Value};
 use service::tick::Tick;
 use shm_types::{point, DeviceState, MocapFrame, Pose, TrackedPoint};
 
-use super::super::common::ManikinArgs;
-use super::super::plot::curves_plot;
+use crate::common::ManikinArgs;
+use crate::plot::curves_plot;
 use service::config::{StepSettings, HAPTIC_JOINT_DAMPING_RATE};
 
 /// The run, s; the engage and the stream's attach before `FROM_S` are not counted, s.

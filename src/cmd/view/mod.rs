@@ -27,7 +27,7 @@ use client::Domain;
 use nalgebra::Isometry3;
 
 use super::bad_input;
-use super::common::{CalibrationArgs, ManikinArgs};
+use crate::common::{CalibrationArgs, ManikinArgs};
 use stream::Shared;
 
 #[derive(clap::Args, Debug, Clone)]

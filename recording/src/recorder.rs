@@ -1,0 +1,429 @@
+//! The recorder of `manikin record`: every sample of an instance's five services into an MCAP file
+//! ([`crate::layout`] has the layout), with the service's configuration as metadata and its model,
+//! scene and step settings as attachments, and per channel the samples lost, counted from the seqs.
+//!
+//! The service publishes its configuration (`service::config`, on `service/config`, kept as
+//! history and published again every second); the recorder stores the one it receives as metadata
+//! and attaches the model and scene files it names, and `manikin replay --mcap` rebuilds the
+//! service's initial state from them.
+//!
+//! Losing nothing: each subscriber buffers [`topology::RECORDER_BUFFER_SIZE`] samples (the
+//! latest-only readers keep one), and the recorder drains all five every 0.5 ms. A stalled
+//! recorder never slows the service (safe overflow drops the oldest sample); what it lost shows
+//! as seq gaps, counted per channel and reported on exit.
+
+use std::collections::BTreeMap;
+use std::io::{BufWriter, Seek, Write};
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use client::Domain;
+use iceoryx2::node::Node;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use serde::Serialize;
+use service::config::ServiceConfig;
+use shm_types::ipc::clock::monotonic_ns;
+use shm_types::ipc::signal::termination_requested;
+use shm_types::{
+    topology, AvatarState, DeviceState, Diagnostics, MocapFrame, ServiceConfigText, WrenchCommand,
+};
+
+use crate::layout::{self as recording, Raw, Service};
+use crate::refused as bad_input;
+
+/// What to record.
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// The MCAP file to write (replaced if it exists). It appears once the recorder is
+    /// subscribed to every service.
+    pub out: PathBuf,
+    /// Stop after this many seconds (None: at SIGINT/SIGTERM).
+    pub duration: Option<f64>,
+    /// The instance to record.
+    pub prefix: String,
+    /// Print nothing on standard error but losses.
+    pub quiet: bool,
+}
+
+/// One channel's counts: samples, and samples lost by seq gaps, per publisher session.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct ChannelCounts {
+    /// Samples recorded.
+    pub samples: u64,
+    /// Samples missing between recorded ones (seq gaps within a session).
+    pub lost: u64,
+    /// Publisher sessions seen.
+    pub sessions: u64,
+    /// The first seq of the first session (1: recorded from the publisher's start).
+    pub first_seq: u64,
+    /// Bytes of the raw messages.
+    pub raw_bytes: u64,
+    #[serde(skip)]
+    last: Option<(u64, u64)>,
+}
+
+impl ChannelCounts {
+    fn count(&mut self, session: u64, seq: u64, raw_len: usize) {
+        self.samples += 1;
+        self.raw_bytes += raw_len as u64;
+        match self.last {
+            Some((s, last)) if s == session => {
+                self.lost += seq.saturating_sub(last).saturating_sub(1);
+            }
+            _ => {
+                self.sessions += 1;
+                if self.first_seq == 0 {
+                    self.first_seq = seq;
+                }
+            }
+        }
+        self.last = Some((session, seq));
+    }
+}
+
+/// What `record` reports on exit.
+#[derive(Clone, Debug, Serialize)]
+pub struct RecordSummary {
+    /// The file written.
+    pub out: String,
+    /// Seconds recorded.
+    pub duration_s: f64,
+    /// Its size, bytes.
+    pub bytes: u64,
+    /// Samples lost on all channels (seq gaps).
+    pub lost: u64,
+    /// Per channel.
+    pub channels: BTreeMap<&'static str, ChannelCounts>,
+}
+
+struct Channel<T: Raw + core::fmt::Debug + ZeroCopySend + 'static> {
+    service: Service,
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    raw_id: u16,
+    view_id: u16,
+    view: fn(&T) -> serde_json::Value,
+    ids: fn(&T) -> (u64, u64, u64),
+    counts: ChannelCounts,
+}
+
+impl<T: Raw + core::fmt::Debug + ZeroCopySend + 'static> Channel<T> {
+    fn open<W: Write + Seek>(
+        domain: &Domain,
+        node: &Node<ipc::Service>,
+        writer: &mut mcap::Writer<W>,
+        service: Service,
+        view: fn(&T) -> serde_json::Value,
+        ids: fn(&T) -> (u64, u64, u64),
+    ) -> anyhow::Result<Channel<T>> {
+        let subscriber = domain.subscriber_with_buffer::<T>(
+            node,
+            service.leaf(),
+            topology::RECORDER_BUFFER_SIZE,
+        )?;
+        let meta = BTreeMap::from([(
+            "iceoryx2_service".to_string(),
+            domain.service_name_string(service.leaf()),
+        )]);
+        let raw_schema = writer.add_schema(
+            service.type_name(),
+            recording::RAW_SCHEMA_ENCODING,
+            recording::raw_schema_text(service).as_bytes(),
+        )?;
+        let raw_id = writer.add_channel(
+            raw_schema,
+            &service.raw_topic(),
+            recording::RAW_ENCODING,
+            &meta,
+        )?;
+        let view_schema = writer.add_schema(
+            service.type_name(),
+            "jsonschema",
+            recording::view_schema(service).to_string().as_bytes(),
+        )?;
+        let view_id = writer.add_channel(view_schema, &service.view_topic(), "json", &meta)?;
+        Ok(Channel {
+            service,
+            subscriber,
+            raw_id,
+            view_id,
+            view,
+            ids,
+            counts: ChannelCounts::default(),
+        })
+    }
+
+    /// Writes every waiting sample; returns how many.
+    fn drain<W: Write + Seek>(&mut self, writer: &mut mcap::Writer<W>) -> anyhow::Result<usize> {
+        let mut n = 0;
+        loop {
+            let sample = match self.subscriber.receive() {
+                Ok(Some(s)) => s,
+                Ok(None) => return Ok(n),
+                Err(e) => anyhow::bail!("receiving on {}: {e:?}", self.service.leaf()),
+            };
+            let log_time = monotonic_ns();
+            let v: T = *sample.payload();
+            drop(sample);
+            let (session, seq, timestamp) = (self.ids)(&v);
+            let raw = recording::to_raw(&v);
+            self.counts.count(session, seq, raw.len());
+            let header = mcap::records::MessageHeader {
+                channel_id: self.raw_id,
+                sequence: seq as u32,
+                log_time,
+                publish_time: timestamp,
+            };
+            writer.write_to_known_channel(&header, raw)?;
+            let view = serde_json::to_vec(&(self.view)(&v))?;
+            writer.write_to_known_channel(
+                &mcap::records::MessageHeader {
+                    channel_id: self.view_id,
+                    ..header
+                },
+                &view,
+            )?;
+            n += 1;
+        }
+    }
+}
+
+/// `CLOCK_REALTIME − CLOCK_MONOTONIC` now, ns: add it to a log time for the wall-clock time.
+fn realtime_offset_ns() -> i128 {
+    let wall = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as i128);
+    wall - monotonic_ns() as i128
+}
+
+fn attach_file<W: Write + Seek>(
+    writer: &mut mcap::Writer<W>,
+    name: &str,
+    media_type: &str,
+    path: &std::path::Path,
+) -> anyhow::Result<()> {
+    let data = std::fs::read(path)
+        .map_err(|e| bad_input(format!("cannot read {} to attach it: {e}", path.display())))?;
+    let now = monotonic_ns();
+    writer.attach(&mcap::Attachment {
+        log_time: now,
+        create_time: now,
+        name: name.to_string(),
+        media_type: media_type.to_string(),
+        data: std::borrow::Cow::Owned(data),
+    })?;
+    Ok(())
+}
+
+/// What the manikin of `c` is, in words (the recording's `model` metadata).
+fn model_description(c: &ServiceConfig) -> String {
+    match &c.manikin.urdf {
+        Some(p) => format!("URDF {} (attachment model.urdf)", p.display()),
+        None => format!(
+            "the embedded manikin, stature {} m, mass {} kg",
+            c.manikin.stature, c.manikin.mass
+        ),
+    }
+}
+
+/// Attaches the files the service's configuration `c` names (its URDF and its scene), read now.
+fn attach_configuration<W: Write + Seek>(
+    writer: &mut mcap::Writer<W>,
+    c: &ServiceConfigText,
+) -> anyhow::Result<()> {
+    let Some(text) = c.text() else {
+        return Ok(());
+    };
+    let c = ServiceConfig::from_json("the service's configuration", text)?;
+    if let Some(p) = &c.manikin.urdf {
+        attach_file(writer, "model.urdf", "application/xml", p)?;
+    }
+    if let Some(p) = &c.scene {
+        attach_file(writer, "scene.toml", "application/toml", p)?;
+    }
+    Ok(())
+}
+
+/// Records until SIGINT/SIGTERM (install the termination handler first, as `record` does) or
+/// `a.duration`; returns what was recorded and lost.
+pub fn record(a: &Options) -> anyhow::Result<RecordSummary> {
+    if let Some(d) = a.duration {
+        if !(d.is_finite() && d > 0.0) {
+            return Err(bad_input(format!(
+                "--duration {d} must be a positive number of seconds"
+            )));
+        }
+    }
+    let domain = Domain::new(&a.prefix).map_err(|e| bad_input(e.to_string()))?;
+    let node = domain.node("manikin-record")?;
+    let file = std::fs::File::create(&a.out)
+        .map_err(|e| bad_input(format!("cannot create {}: {e}", a.out.display())))?;
+    let mut writer = mcap::WriteOptions::new()
+        .compression(None)
+        .library(concat!("manikin record ", env!("CARGO_PKG_VERSION")))
+        .create(BufWriter::with_capacity(1 << 20, file))
+        .context("starting the MCAP file")?;
+    let mut mocap = Channel::<MocapFrame>::open(
+        &domain,
+        &node,
+        &mut writer,
+        Service::Mocap,
+        recording::mocap_json,
+        |f| (f.session, f.seq, f.timestamp_ns),
+    )?;
+    let mut device = Channel::<DeviceState>::open(
+        &domain,
+        &node,
+        &mut writer,
+        Service::Device,
+        recording::device_json,
+        |s| (s.session, s.seq, s.timestamp_ns),
+    )?;
+    let mut command = Channel::<WrenchCommand>::open(
+        &domain,
+        &node,
+        &mut writer,
+        Service::Command,
+        recording::command_json,
+        |c| (c.session, c.seq, c.timestamp_ns),
+    )?;
+    let mut avatar = Channel::<AvatarState>::open(
+        &domain,
+        &node,
+        &mut writer,
+        Service::Avatar,
+        recording::avatar_json,
+        |a| (a.session, a.seq, a.timestamp_ns),
+    )?;
+    let mut diagnostics = Channel::<Diagnostics>::open(
+        &domain,
+        &node,
+        &mut writer,
+        Service::Diagnostics,
+        recording::diagnostics_json,
+        |d| (d.session, d.seq, d.timestamp_ns),
+    )?;
+    let config_subscriber = domain.config_subscriber(&node)?;
+    let mut config: Option<ServiceConfigText> = None;
+    let mut config_sessions = 0u64;
+    // The header and the channels are on disk: the recorder is subscribed.
+    writer.flush()?;
+    if !a.quiet {
+        eprintln!(
+            "manikin record: recording --prefix {} into {}; SIGINT or SIGTERM stops",
+            a.prefix,
+            a.out.display()
+        );
+    }
+    let start = monotonic_ns();
+    let end = a.duration.map(|d| start + (d * 1e9) as u64);
+    loop {
+        let stop = termination_requested() || end.is_some_and(|e| monotonic_ns() >= e);
+        let n = mocap.drain(&mut writer)?
+            + device.drain(&mut writer)?
+            + command.drain(&mut writer)?
+            + avatar.drain(&mut writer)?
+            + diagnostics.drain(&mut writer)?;
+        while let Ok(Some(sample)) = config_subscriber.receive() {
+            let c: ServiceConfigText = *sample.payload();
+            if config.as_ref().is_none_or(|k| k.session != c.session) {
+                config_sessions += 1;
+            }
+            // The first session's configuration is the one the recording starts from.
+            if config.is_none() {
+                attach_configuration(&mut writer, &c)?;
+                config = Some(c);
+            }
+        }
+        if stop {
+            break;
+        }
+        if n == 0 {
+            std::thread::sleep(Duration::from_micros(500));
+        }
+    }
+    let duration_s = (monotonic_ns() - start) as f64 * 1e-9;
+    let text = config.as_ref().and_then(|c| c.text()).map(str::to_string);
+    if text.is_none() {
+        eprintln!(
+            "manikin record: no service configuration arrived (no service ran on --prefix {}): \
+             `replay --mcap` cannot rebuild the service from this file",
+            a.prefix
+        );
+    }
+    let mut meta = BTreeMap::from([
+        ("prefix".to_string(), a.prefix.clone()),
+        (
+            "recorder_buffer_size".to_string(),
+            topology::RECORDER_BUFFER_SIZE.to_string(),
+        ),
+        (
+            "realtime_minus_monotonic_ns".to_string(),
+            realtime_offset_ns().to_string(),
+        ),
+        (
+            "clock".to_string(),
+            "log_time: the recorder's receive time, publish_time: the sample's timestamp_ns, \
+             both CLOCK_MONOTONIC ns"
+                .to_string(),
+        ),
+        ("config_sessions".to_string(), config_sessions.to_string()),
+    ]);
+    if let Some(t) = &text {
+        meta.insert("config".to_string(), t.clone());
+        if let Ok(c) = ServiceConfig::from_json("the service's configuration", t) {
+            meta.insert("model".to_string(), model_description(&c));
+        }
+    }
+    writer.write_metadata(&mcap::records::Metadata {
+        name: recording::METADATA_NAME.to_string(),
+        metadata: meta,
+    })?;
+    let channels = BTreeMap::from([
+        (Service::Mocap.name(), mocap.counts),
+        (Service::Device.name(), device.counts),
+        (Service::Command.name(), command.counts),
+        (Service::Avatar.name(), avatar.counts),
+        (Service::Diagnostics.name(), diagnostics.counts),
+    ]);
+    let lost: u64 = channels.values().map(|c| c.lost).sum();
+    writer.write_metadata(&mcap::records::Metadata {
+        name: recording::METADATA_COUNTS.to_string(),
+        metadata: channels
+            .iter()
+            .map(|(k, c)| {
+                (
+                    k.to_string(),
+                    format!(
+                        "samples {} lost {} sessions {} first_seq {}",
+                        c.samples, c.lost, c.sessions, c.first_seq
+                    ),
+                )
+            })
+            .collect(),
+    })?;
+    writer.finish().context("finishing the MCAP file")?;
+    drop(writer);
+    let bytes = std::fs::metadata(&a.out).map_or(0, |m| m.len());
+    let summary = RecordSummary {
+        out: a.out.display().to_string(),
+        duration_s,
+        bytes,
+        lost,
+        channels,
+    };
+    if lost > 0 {
+        eprintln!(
+            "manikin record: LOST {lost} samples (seq gaps): {}",
+            summary
+                .channels
+                .iter()
+                .filter(|(_, c)| c.lost > 0)
+                .map(|(k, c)| format!("{k} {}", c.lost))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    Ok(summary)
+}

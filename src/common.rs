@@ -1,0 +1,281 @@
+//! What several commands share: the arguments and loading of a manikin, `--map` and the
+//! retargeting set-up of `mocap` and `replay`, `--calibration` of `serve` and `device-sim`, and the
+//! guard of the child processes that `demo` and `bench` start.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use client::motion::{Motion, PointMap, Pose};
+use client::retarget::{self, Retarget, RetargetConfig};
+use client::{Domain, Reader};
+use engine::control::ControlPointSpec;
+use engine::model::Model;
+use engine::step::Controller;
+use serde_json::{json, Value};
+use shm_types::Diagnostics;
+
+use crate::errors::bad_input;
+
+pub use service::config::{CalibrationArgs, ManikinArgs};
+
+/// `--map`: a built-in joint map (deepmimic, mocapbank, mixamo, cmu) or a file of `point = joint`
+/// lines.
+pub fn point_map_arg(m: &str) -> anyhow::Result<PointMap> {
+    match PointMap::builtin(m) {
+        Some(b) => Ok(b),
+        None => PointMap::read(Path::new(m)).map_err(|e| bad_input(format!("--map: {e}"))),
+    }
+}
+
+/// The control points a retargeted motion drives on a manikin (`client::retarget::control_points`)
+/// and their links: what `mocap` and `replay` build their controller and their [`Retarget`] from.
+pub struct RetargetPoints {
+    /// The control points, in the controller's order.
+    pub specs: Vec<ControlPointSpec>,
+    /// Per point of `client::motion::POINTS`, its index among `specs` (`None`: the manikin has no
+    /// such link).
+    pub index: [Option<usize>; 6],
+    /// Per point of `POINTS`, the index of its link in the model.
+    pub links: [Option<usize>; 6],
+}
+
+impl RetargetPoints {
+    /// The points of `model` with the gains of `cfg`.
+    pub fn of(model: &Model, cfg: &RetargetConfig) -> RetargetPoints {
+        let (specs, index) = retarget::control_points(model, cfg);
+        let links =
+            std::array::from_fn(|i| index[i].and_then(|k| model.link_index(&specs[k].link)));
+        RetargetPoints {
+            specs,
+            index,
+            links,
+        }
+    }
+
+    /// The retargeting of `motion` onto the manikin of `ctl` (built with these points) as it
+    /// stands now: the points' start poses, the manikin's stature, its chain lengths from the
+    /// pelvis, and the points' links with their offsets (for the floor).
+    pub fn retarget(&self, ctl: &Controller, motion: &Motion, cfg: RetargetConfig) -> Retarget {
+        let poses = &ctl.outputs().link_poses;
+        let start: [Option<Pose>; 6] =
+            std::array::from_fn(|i| self.index[i].map(|k| ctl.point_pose(k)));
+        let stature = retarget::highest_skin_z(ctl.model(), poses);
+        let skins = std::array::from_fn(|i| {
+            self.links[i]
+                .zip(self.index[i])
+                .map(|(l, k)| (ctl.model().links[l].clone(), self.specs[k].offset))
+        });
+        let chains = retarget::chain_lengths(ctl.model(), poses, &self.links);
+        Retarget::new(motion, start, stature, chains, skins, cfg)
+    }
+}
+
+/// `SEGMENT[:X,Y,Z,QW,QX,QY,QZ]`, a worn device's mount, of `serve --device-mount` and
+/// `device-sim --worn` (give both the same text); bad text is bad input naming the flag.
+pub fn mount_arg(flag: &str, text: &str) -> anyhow::Result<engine::haptic::WornMount> {
+    engine::haptic::parse_mount(text).map_err(|e| bad_input(format!("{flag} {text:?}: {e}")))
+}
+
+/// The Diagnostics of the service just started on `domain`'s instance, once its first one has
+/// arrived; an error naming the service's `log` when none has within `within`.
+pub fn wait_for_service(
+    domain: &Domain,
+    within: Duration,
+    log: &Path,
+) -> anyhow::Result<Reader<Diagnostics>> {
+    let mut diag = Reader::<Diagnostics>::diagnostics(domain)?;
+    if diag
+        .wait_latest(within, Duration::from_millis(10))?
+        .is_none()
+    {
+        anyhow::bail!(
+            "the service did not start within {} s; see {}",
+            within.as_secs(),
+            log.display()
+        );
+    }
+    Ok(diag)
+}
+
+/// The running manikin binary, to start helper processes with: `/proc/self/exe` still names it
+/// when a rebuild has replaced the file on disk meanwhile (then `current_exe` is a deleted path,
+/// and the processes would not start, or would start another build).
+pub fn manikin_exe() -> anyhow::Result<PathBuf> {
+    let proc_exe = PathBuf::from("/proc/self/exe");
+    if proc_exe.exists() {
+        Ok(proc_exe)
+    } else {
+        std::env::current_exe().context("finding the manikin binary to start the processes")
+    }
+}
+
+/// Named child processes of this binary. Each is stopped with SIGINT, then SIGKILL after a grace
+/// period: by [`Children::stop`], or, for those still running, when the guard is dropped (on an
+/// error, say).
+pub struct Children {
+    list: Vec<(String, Child)>,
+    grace_on_drop: Duration,
+}
+
+impl Children {
+    /// No children yet; on drop the running ones get SIGINT and `grace_on_drop` to end.
+    pub fn new(grace_on_drop: Duration) -> Children {
+        Children {
+            list: Vec::new(),
+            grace_on_drop,
+        }
+    }
+
+    /// Starts `manikin ARGS` as `name`, its standard error into the file `log`, its standard
+    /// output discarded.
+    pub fn spawn(
+        &mut self,
+        name: &str,
+        args: &[String],
+        log: &Path,
+        stdin: Stdio,
+    ) -> anyhow::Result<&mut Child> {
+        let stderr = std::fs::File::create(log)
+            .with_context(|| format!("creating the log {}", log.display()))?;
+        let child = Command::new(manikin_exe()?)
+            .args(args)
+            .stdin(stdin)
+            .stdout(Stdio::null())
+            .stderr(stderr)
+            .spawn()
+            .with_context(|| format!("starting `manikin {}`", args.join(" ")))?;
+        let i = self.list.len();
+        self.list.push((name.to_string(), child));
+        Ok(&mut self.list[i].1)
+    }
+
+    /// Whether `name` is still running.
+    pub fn running(&mut self, name: &str) -> bool {
+        self.list
+            .iter_mut()
+            .find(|(n, _)| n == name)
+            .is_some_and(|(_, c)| matches!(c.try_wait(), Ok(None)))
+    }
+
+    /// The name of a child that has ended, if any has.
+    pub fn any_exited(&mut self) -> Option<String> {
+        self.list
+            .iter_mut()
+            .find_map(|(n, c)| matches!(c.try_wait(), Ok(Some(_))).then(|| n.clone()))
+    }
+
+    /// Stops `name`: waits up to `ends_within` for it to end by itself, then sends SIGINT and waits
+    /// up to `grace`, then SIGKILL. Its exit status (`None`: not a child, or not known).
+    pub fn stop(
+        &mut self,
+        name: &str,
+        ends_within: Duration,
+        grace: Duration,
+    ) -> Option<ExitStatus> {
+        let i = self.list.iter().position(|(n, _)| n == name)?;
+        let (_, mut child) = self.list.remove(i);
+        if let Some(s) = wait_for(&mut child, ends_within) {
+            return Some(s);
+        }
+        interrupt(&child);
+        if let Some(s) = wait_for(&mut child, grace) {
+            return Some(s);
+        }
+        let _ = child.kill();
+        child.wait().ok()
+    }
+}
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        for (_, c) in &mut self.list {
+            if matches!(c.try_wait(), Ok(None)) {
+                interrupt(c);
+            }
+        }
+        let end = Instant::now() + self.grace_on_drop;
+        for (_, c) in &mut self.list {
+            while matches!(c.try_wait(), Ok(None)) && Instant::now() < end {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// Waits up to `d` for `child` to end; its status if it did.
+fn wait_for(child: &mut Child, d: Duration) -> Option<ExitStatus> {
+    let end = Instant::now() + d;
+    loop {
+        if let Ok(Some(s)) = child.try_wait() {
+            return Some(s);
+        }
+        if Instant::now() > end {
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// SIGINT to a child.
+fn interrupt(child: &Child) {
+    // SAFETY: kill(2) on the pid of a child this process spawned and has not reaped (a reaped child
+    // is removed from `Children` first), so the pid names no other process.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+}
+
+/// A report's `energy_ledger` (`engine::ledger`): the run's totals per term and per element, in J: the
+/// `energy_ledger` of `manikin replay` and `manikin demo`. `names` are the control points' names
+/// in the order of `l.points`; `worst_step` the worst step's |residual| relative to its largest
+/// term. Sign convention: `injected` is what a non-passive element (contacts, rest posture) put into the
+/// system, so `supplied + injected = stored + dissipated + residual`.
+pub fn energy_ledger_json(
+    l: &engine::step::EnergyLedger,
+    names: &[String],
+    worst_step: f64,
+) -> Value {
+    let injected = |e: &engine::step::Injected| json!({"injected_j": e.net.total, "created_j": e.created.total, "absorbed_j": e.absorbed.total});
+    let points: serde_json::Map<String, Value> = names
+        .iter()
+        .zip(&l.points)
+        .map(|(n, p)| {
+            (
+                n.clone(),
+                json!({
+                    "supplied_j": p.supplied.total,
+                    "spring_stored_j": p.spring_stored.total,
+                    "damper_dissipated_j": p.damper_dissipated.total,
+                    "spring_potential_start_j": p.spring_potential_start_j,
+                    "spring_potential_j": p.spring_potential_j,
+                }),
+            )
+        })
+        .collect();
+    let scale = [
+        l.supplied.total,
+        l.injected.total,
+        l.stored.total,
+        l.dissipated.total,
+    ]
+    .iter()
+    .fold(0.0f64, |m, x| m.max(x.abs()));
+    json!({
+        "supplied_j": l.supplied.total,
+        "injected_j": l.injected.total,
+        "stored_j": l.stored.total,
+        "dissipated_j": l.dissipated.total,
+        "residual_j": l.residual.total,
+        "residual_relative": if scale > 0.0 { l.residual.total.abs() / scale } else { 0.0 },
+        "max_step_residual_relative": worst_step,
+        "covers_priority": l.covers_priority,
+        "control_points": points,
+        "joint_damping": {"dissipated_j": l.joint_damping_dissipated.total},
+        "gravity": {"stored_j": l.gravity_stored.total},
+        "contacts": injected(&l.contacts),
+        "weight_ramps": injected(&l.weight_ramps),
+        "rest_posture": injected(&l.rest_posture),
+    })
+}

@@ -1,0 +1,259 @@
+//! Multi-process tests of failures: a driver killed and restarted, a service killed under a
+//! running driver, and the clean state of the domain after the last process ends.
+
+#![allow(clippy::unwrap_used)] // tests: a panic is a failure report
+
+use std::time::Duration;
+
+use crate::support::{diagnostics_until, serial, wait_for, Instance, BOUND};
+use client::Reader;
+use shm_types::{device_flags, DeviceState, Diagnostics, WrenchCommand};
+
+const START: Duration = Duration::from_secs(20);
+/// DeviceStates read after the watchdog tripped, in which zero force must hold.
+const HOLD_STATES: u64 = 50;
+
+/// A driver killed (SIGKILL) leaves the service ticking; a restarted driver is taken at once: the
+/// service answers its session and refuses none of its states as a second publisher, and the
+/// driver renders the reply.
+#[test]
+fn a_killed_driver_leaves_the_service_running_and_a_restarted_one_reattaches() {
+    let _g = serial();
+    let inst = Instance::new("reattach", Duration::from_secs(90));
+    let serve = inst.spawn("serve", &["serve", "--cleanup-interval-ms", "200"]);
+    let domain = inst.domain();
+    let mut diag = Reader::<Diagnostics>::diagnostics(&domain).unwrap();
+    let mut states = Reader::<DeviceState>::device_state(&domain).unwrap();
+    let mut commands = Reader::<WrenchCommand>::wrench_command(&domain).unwrap();
+    diagnostics_until(&mut diag, "the service running", START, |_| true);
+    let first = inst.spawn("device-sim", &["device-sim"]);
+    let d = diagnostics_until(&mut diag, "the first driver connected", START, |d| {
+        d.device_connected == 1
+    });
+    let ticks_before = d.ticks;
+    let first_session = wait_for("a state of the first driver", BOUND, || {
+        states.latest().unwrap()
+    })
+    .session;
+
+    inst.signal(first, libc::SIGKILL);
+    let _ = inst.finish(first, BOUND);
+    let d = diagnostics_until(
+        &mut diag,
+        "the service noticing the driver is gone",
+        BOUND,
+        |d| d.device_connected == 0,
+    );
+    assert!(
+        inst.running(serve),
+        "the service must survive its driver's SIGKILL"
+    );
+    assert!(d.ticks > ticks_before, "the loop must keep ticking");
+    let before = d.device_seq;
+    let second_publisher_before = d.device_second_publisher;
+
+    let second = inst.spawn("device-sim", &["device-sim"]);
+    diagnostics_until(&mut diag, "the restarted driver connected", START, |d| {
+        d.device_connected == 1 && d.device_seq != before
+    });
+    // The service answers the restarted driver's session ...
+    let session = wait_for("a state of the restarted driver", BOUND, || {
+        states
+            .latest()
+            .unwrap()
+            .filter(|s| s.session != first_session)
+    })
+    .session;
+    let reply = wait_for("a command answering the restarted driver", BOUND, || {
+        commands
+            .latest()
+            .unwrap()
+            .filter(|c| c.device_session == session && c.device_seq > 0)
+    });
+    // ... and the driver renders it (or a newer one): its state reports the command it took.
+    wait_for(
+        "a state of the restarted driver rendering the reply",
+        BOUND,
+        || {
+            states.latest().unwrap().filter(|s| {
+                s.session == session
+                    && s.command_seq >= reply.seq
+                    && s.flags & device_flags::WATCHDOG_ZERO_FORCE == 0
+            })
+        },
+    );
+    // Once the old driver is gone (not connected: no state for the device timeout, 100 ms, which
+    // is also the handover time), the new session is taken: none of its states is refused as a
+    // second publisher's.
+    let d = diagnostics_until(&mut diag, "a Diagnostics after the reply", BOUND, |d| {
+        d.step_index > reply.step_index
+    });
+    assert_eq!(
+        d.device_second_publisher, second_publisher_before,
+        "the service refused the restarted driver as a second publisher"
+    );
+    let (status, out, err) = inst.stop(second);
+    assert!(status.success(), "{err}");
+    let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(
+        summary["attach_to_first_reply_ms"].as_f64().is_some(),
+        "the restarted driver saw no reply of its own session: {summary}"
+    );
+    assert!(summary["fresh_commands"].as_u64().unwrap() > 0);
+    assert!(inst.running(serve));
+}
+
+/// The service SIGKILLed under a running driver: the driver's watchdog renders zero force once
+/// the last command is 3 periods old on its own clock, and holds it.
+#[test]
+fn killing_the_service_makes_the_driver_watchdog_command_zero_force_within_3_periods() {
+    let _g = serial();
+    let inst = Instance::new("watchdog", Duration::from_secs(90));
+    let serve = inst.spawn("serve", &["serve"]);
+    let domain = inst.domain();
+    let mut diag = Reader::<Diagnostics>::diagnostics(&domain).unwrap();
+    diagnostics_until(&mut diag, "the service running", START, |_| true);
+    let driver = inst.spawn("device-sim", &["device-sim"]);
+    diagnostics_until(&mut diag, "the driver connected", START, |d| {
+        d.device_connected == 1
+    });
+    let mut states = Reader::<DeviceState>::device_state(&domain).unwrap();
+    // The driver is rendering the service's commands.
+    wait_for("a state rendering a fresh command", BOUND, || {
+        states
+            .latest()
+            .unwrap()
+            .filter(|s| s.command_seq > 0 && s.flags & device_flags::WATCHDOG_ZERO_FORCE == 0)
+    });
+
+    inst.signal(serve, libc::SIGKILL);
+    let _ = inst.finish(serve, BOUND);
+    let s = wait_for("the watchdog tripping", BOUND, || {
+        states
+            .latest()
+            .unwrap()
+            .filter(|s| s.flags & device_flags::WATCHDOG_ZERO_FORCE != 0)
+    });
+    assert_eq!(
+        s.applied_wrench, [0.0; 6],
+        "the watchdog must render zero force"
+    );
+    // Zero force holds while no command arrives: in every state the driver publishes over the
+    // next HOLD_STATES periods.
+    let mut last = s;
+    while last.seq < s.seq + HOLD_STATES {
+        last = wait_for("a newer state of the driver", BOUND, || {
+            states.latest().unwrap()
+        });
+        assert_eq!(last.session, s.session);
+        assert_ne!(
+            last.flags & device_flags::WATCHDOG_ZERO_FORCE,
+            0,
+            "zero force must hold while no command arrives (state {})",
+            last.seq
+        );
+        assert_eq!(last.applied_wrench, [0.0; 6], "state {}", last.seq);
+        assert_eq!(last.command_seq, s.command_seq, "no command arrived");
+    }
+    drop(states);
+    drop(diag);
+
+    let (status, out, err) = inst.stop(driver);
+    assert!(status.success(), "{err}");
+    let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let period = summary["period_ns"].as_u64().unwrap();
+    let interval = summary["max_period_interval_ns"].as_u64().unwrap();
+    let ages: Vec<u64> = summary["watchdog_trip_ages_ns"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    assert!(!ages.is_empty(), "the watchdog never tripped: {summary}");
+    eprintln!(
+        "watchdog trip ages {ages:?} ns; period {period} ns; longest interval between periods \
+         {interval} ns; driver overruns {}, lateness {}",
+        summary["overruns"], summary["lateness_us"]
+    );
+    // On the driver's own clock (the start of each period): a command is rendered while younger
+    // than 3 periods, so a trip is never earlier, and happens at the first period after that, so
+    // its age is less than 3 periods plus the interval to that period, at most the longest the
+    // driver reports (a stall of the driver lengthens it; the rule itself is unit-tested in
+    // `client::device`). The last trip is the one after the kill.
+    for &age in &ages {
+        assert!(
+            age >= 3 * period,
+            "tripped after {age} ns, before 3 periods"
+        );
+        assert!(
+            age < 3 * period + interval,
+            "tripped after {age} ns: later than the first period past 3 periods \
+             (longest interval between periods {interval} ns)"
+        );
+    }
+}
+
+#[test]
+fn after_the_last_process_ends_no_service_and_no_segment_of_the_domain_is_left() {
+    let _g = serial();
+    let inst = Instance::new("leftovers", Duration::from_secs(90));
+    let serve = inst.spawn("serve", &["serve", "--cleanup-interval-ms", "200"]);
+    let domain = inst.domain();
+    {
+        let mut diag = Reader::<Diagnostics>::diagnostics(&domain).unwrap();
+        diagnostics_until(&mut diag, "the service running", START, |_| true);
+        let driver = inst.spawn("device-sim", &["device-sim"]);
+        let mocap = inst.spawn("mocap", &["mocap"]);
+        diagnostics_until(&mut diag, "both inputs connected", START, |d| {
+            d.device_connected == 1 && d.mocap_connected == 1
+        });
+        // A crash: the service removes the dead node.
+        inst.signal(mocap, libc::SIGKILL);
+        let _ = inst.finish(mocap, BOUND);
+        diagnostics_until(&mut diag, "the dead mocap node removed", BOUND, |d| {
+            d.dead_nodes_cleaned >= 1
+        });
+        let watch = inst.spawn("watch", &["watch", "--once", "--json"]);
+        let (status, out, err) = inst.finish(watch, BOUND);
+        assert!(status.success(), "{err}");
+        let snapshot: serde_json::Value = serde_json::from_str(&out).unwrap();
+        for key in [
+            "tick_rate_hz",
+            "ticks",
+            "overruns",
+            "step_time_us",
+            "lateness_us",
+            "rejected_inputs",
+            "device_connected",
+            "mocap_connected",
+            "port_energy_j",
+            "allocations_since_start",
+        ] {
+            assert!(
+                snapshot.get(key).is_some(),
+                "watch --once --json lacks {key}: {out}"
+            );
+        }
+        for key in ["p50", "p99", "p999", "max"] {
+            assert!(
+                snapshot["step_time_us"].get(key).is_some()
+                    && snapshot["lateness_us"].get(key).is_some()
+            );
+        }
+        assert_eq!(
+            snapshot["allocations_since_start"], 0,
+            "the loop thread reached the system allocator (iceoryx2 included)"
+        );
+        let (status, _, err) = inst.stop(serve);
+        assert!(status.success(), "{err}");
+        let (status, _, err) = inst.stop(driver);
+        assert!(status.success(), "{err}");
+    }
+    let services = domain.list_services();
+    assert!(
+        services.is_empty(),
+        "services left in the domain: {services:?}"
+    );
+    let files = inst.leftover_files();
+    assert!(files.is_empty(), "files left: {files:?}");
+}

@@ -1,0 +1,319 @@
+//! `manikin record` and `manikin replay --mcap` with real processes: the recorder, the service,
+//! device-sim and a mocap clip for about 3 s of the service's own ticks; the file read back with
+//! the `mcap` crate (channels, schemas, counts, no seq gaps); the replay bit for bit; a perturbed
+//! copy of the recording that the replay must catch; truncated and corrupted files refused with
+//! exit status 2. Nothing is asserted against wall time: waits are bounded, and the bounds assert
+//! nothing.
+
+#![allow(clippy::unwrap_used)] // tests: a panic is a failure report
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use crate::support::{diagnostics_until, serial, wait_for, Instance};
+use client::Reader;
+use shm_types::{tick_input_flags, Diagnostics};
+
+/// Ticks of the service to record (3 s at 1 kHz).
+const TICKS: u64 = 3000;
+
+const RAW: [(&str, &str); 5] = [
+    ("/manikin/raw/mocap_frame", "manikin.MocapFrame.v1"),
+    ("/manikin/raw/device_state", "manikin.DeviceState.v1"),
+    ("/manikin/raw/wrench_command", "manikin.WrenchCommand.v3"),
+    ("/manikin/raw/avatar_state", "manikin.AvatarState.v1"),
+    ("/manikin/raw/diagnostics", "manikin.Diagnostics.v3"),
+];
+
+fn out_dir(test: &str) -> PathBuf {
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(test);
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn replay(file: &Path, report: &Path) -> (Option<i32>, String, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_manikin"))
+        .args(["replay", "--mcap"])
+        .arg(file)
+        .arg("--report")
+        .arg(report)
+        .output()
+        .unwrap();
+    (
+        o.status.code(),
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// The seq and session of a raw sample: every wire type starts with `seq`, `timestamp_ns`,
+/// `session` (u64 each).
+fn seq_session(raw: &[u8]) -> (u64, u64) {
+    let word = |i: usize| u64::from_le_bytes(raw[8 * i..8 * i + 8].try_into().unwrap());
+    (word(0), word(2))
+}
+
+/// Records `serve SERVE_ARGS` with device-sim and the BVH clip for TICKS ticks; returns the file.
+fn record_a_session(test: &str, serve_args: &[&str]) -> (PathBuf, serde_json::Value) {
+    record_with_device(test, serve_args, &["device-sim"])
+}
+
+/// [`record_a_session`] with device-sim's own arguments `device_args`.
+fn record_with_device(
+    test: &str,
+    serve_args: &[&str],
+    device_args: &[&str],
+) -> (PathBuf, serde_json::Value) {
+    let dir = out_dir(test);
+    let file = dir.join("run.mcap");
+    let inst = Instance::new(test, Duration::from_secs(120));
+    let rec = inst.spawn("record", &["record", "--out", file.to_str().unwrap()]);
+    // The file appears once the recorder is subscribed to every service.
+    wait_for("the recorder's file", Duration::from_secs(20), || {
+        std::fs::metadata(&file).ok().filter(|m| m.len() > 0)
+    });
+    let mut args = vec!["serve"];
+    args.extend_from_slice(serve_args);
+    let serve = inst.spawn("serve", &args);
+    let mocap = inst.spawn("mocap", &["mocap", "tests/data/mocapbank.bvh", "--loop"]);
+    let device = inst.spawn("device-sim", device_args);
+    let mut diag = Reader::<Diagnostics>::diagnostics(&inst.domain()).unwrap();
+    diagnostics_until(
+        &mut diag,
+        "3 s of ticks with device and mocap input",
+        Duration::from_secs(60),
+        |d| d.ticks >= TICKS && d.device_seq > 0 && d.mocap_seq > 0,
+    );
+    drop(diag);
+    let (st, _, err) = inst.stop(serve);
+    assert!(st.success(), "serve: {err}");
+    let _ = inst.stop(device);
+    let _ = inst.stop(mocap);
+    let (st, out, err) = inst.stop(rec);
+    assert!(st.success(), "record: {err}");
+    let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
+    (file, summary)
+}
+
+#[test]
+fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
+    let _g = serial();
+    let (file, summary) = record_a_session("recrep", &["--clock", "timer"]);
+    let dir = file.parent().unwrap().to_path_buf();
+
+    // The recorder lost nothing, on every channel, and recorded the service from its start.
+    assert_eq!(summary["lost"], 0, "{summary:#}");
+    for (name, c) in summary["channels"].as_object().unwrap() {
+        assert!(c["samples"].as_u64().unwrap() > 0, "{name}: {c}");
+        assert_eq!(c["lost"], 0, "{name}: {c}");
+    }
+    for name in ["wrench_command", "avatar_state", "diagnostics"] {
+        assert_eq!(summary["channels"][name]["first_seq"], 1, "{name}");
+    }
+
+    // Read back with the mcap crate: the channels and their schemas, counts, no seq gaps.
+    let bytes = std::fs::read(&file).unwrap();
+    let mcap_summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let mut topics = BTreeMap::new();
+    for c in mcap_summary.channels.values() {
+        let schema = c.schema.as_ref().unwrap();
+        topics.insert(
+            c.topic.clone(),
+            (
+                c.message_encoding.clone(),
+                schema.name.clone(),
+                schema.encoding.clone(),
+            ),
+        );
+    }
+    for (topic, type_name) in RAW {
+        let (enc, schema, _) = &topics[topic];
+        assert_eq!(
+            (enc.as_str(), schema.as_str()),
+            ("manikin-repr-c", type_name)
+        );
+        let view = topic.replace("/raw", "");
+        let (enc, schema, schema_enc) = &topics[&view];
+        assert_eq!(
+            (enc.as_str(), schema.as_str(), schema_enc.as_str()),
+            ("json", type_name, "jsonschema"),
+            "{view}"
+        );
+    }
+    assert_eq!(topics.len(), 10, "{topics:?}");
+    let mut seqs: BTreeMap<String, Vec<(u64, u64)>> = BTreeMap::new();
+    let mut view_counts: BTreeMap<String, u64> = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.message_encoding == "json" {
+            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            assert!(v["seq"].as_u64().is_some(), "{}", m.channel.topic);
+            *view_counts.entry(m.channel.topic.clone()).or_default() += 1;
+            continue;
+        }
+        let (seq, session) = seq_session(&m.data);
+        assert_eq!(m.sequence, seq as u32);
+        assert!(m.log_time >= m.publish_time || m.channel.topic.ends_with("mocap_frame"));
+        seqs.entry(m.channel.topic.clone())
+            .or_default()
+            .push((session, seq));
+    }
+    for (topic, _) in RAW {
+        let s = &seqs[topic];
+        let name = topic.rsplit('/').next().unwrap();
+        assert_eq!(
+            s.len() as u64,
+            summary["channels"][name]["samples"].as_u64().unwrap(),
+            "{topic}"
+        );
+        assert_eq!(view_counts[&topic.replace("/raw", "")], s.len() as u64);
+        let sessions: BTreeSet<u64> = s.iter().map(|x| x.0).collect();
+        assert_eq!(sessions.len(), 1, "{topic}: one publisher session");
+        for w in s.windows(2) {
+            assert_eq!(w[1].1, w[0].1 + 1, "{topic}: a seq gap");
+        }
+    }
+    assert!(seqs["/manikin/raw/avatar_state"].len() as u64 >= TICKS);
+
+    // The replay reproduces every command and avatar state bit for bit.
+    let report = dir.join("replay.json");
+    let (code, _, err) = replay(&file, &report);
+    assert_eq!(code, Some(0), "{err}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(r["verdict"], "identical", "{r:#}");
+    assert_eq!(
+        r["commands_compared"],
+        seqs["/manikin/raw/wrench_command"].len() as u64
+    );
+    assert_eq!(
+        r["avatars_compared"],
+        seqs["/manikin/raw/avatar_state"].len() as u64
+    );
+    assert_eq!(r["avatars_missing"], 0);
+
+    // Broken on purpose: one recorded device state that a tick consumed, moved by 1 nm. The
+    // replay must name the first tick that consumed it.
+    let (perturbed, tick) = perturb_one_consumed_device_state(&bytes, &dir.join("perturbed.mcap"));
+    let (code, _, err) = replay(&perturbed, &dir.join("perturbed.json"));
+    assert_eq!(code, Some(1), "{err}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("perturbed.json")).unwrap())
+            .unwrap();
+    assert_eq!(r["verdict"], "different", "{r:#}");
+    let d = &r["first_difference"];
+    assert!(d["tick"].as_u64().unwrap() >= tick, "{d}");
+    assert!(err.contains("differs"), "{err}");
+
+    // Bad files: exit 2 with a message naming the file and what is wrong, never a panic.
+    let refused = |path: &Path, what: &str| {
+        let (code, _, err) = replay(path, &dir.join("bad.json"));
+        assert_eq!(code, Some(2), "{}: {err}", path.display());
+        assert!(
+            err.contains(&path.display().to_string()) && err.contains(what),
+            "{}: {err}",
+            path.display()
+        );
+        assert!(!err.contains("panicked"), "{err}");
+    };
+    let truncated = dir.join("truncated.mcap");
+    for cut in [0, 5, 100, bytes.len() / 3, bytes.len() / 2, bytes.len() - 1] {
+        std::fs::write(&truncated, &bytes[..cut]).unwrap();
+        refused(
+            &truncated,
+            if cut < 8 {
+                "not an MCAP file"
+            } else {
+                "truncated"
+            },
+        );
+    }
+    let corrupt = dir.join("corrupt.mcap");
+    for at in [bytes.len() / 4, bytes.len() / 2, 3 * bytes.len() / 4] {
+        let mut b = bytes.clone();
+        b[at] ^= 0x5a;
+        std::fs::write(&corrupt, &b).unwrap();
+        let (code, _, err) = replay(&corrupt, &dir.join("bad.json"));
+        assert_eq!(code, Some(2), "byte {at} flipped: {err}");
+        assert!(err.contains(&corrupt.display().to_string()), "{err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+    let garbage = dir.join("garbage.mcap");
+    std::fs::write(&garbage, b"not a recording at all").unwrap();
+    refused(&garbage, "not an MCAP file");
+    refused(&dir.join("missing.mcap"), "cannot read");
+}
+
+/// A device worn on the pelvis of the clip's body (`serve --device-mount pelvis`, `device-sim
+/// --worn pelvis`): the frame from the mocap's segment, the stream's soft attach, the two-port's
+/// supply tank and the conflict bound all replay bit for bit from the recorded inputs.
+#[test]
+fn a_worn_device_session_replays_bit_for_bit() {
+    let _g = serial();
+    let (file, summary) = record_with_device(
+        "recworn",
+        &["--clock", "timer", "--device-mount", "pelvis"],
+        &["device-sim", "--worn", "pelvis", "--reach", "0,0,0"],
+    );
+    assert_eq!(summary["lost"], 0, "{summary:#}");
+    let report = file.parent().unwrap().join("replay.json");
+    let (code, _, err) = replay(&file, &report);
+    assert_eq!(code, Some(0), "{err}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(r["verdict"], "identical", "{r:#}");
+    assert!(r["commands_compared"].as_u64().unwrap() >= TICKS, "{r:#}");
+    assert!(r["avatars_compared"].as_u64().unwrap() >= TICKS, "{r:#}");
+    let _ = std::fs::remove_dir_all(file.parent().unwrap());
+}
+
+/// A copy of the recording (rewritten with the mcap crate) in which the DeviceState consumed by
+/// the 1000th tick that consumed one is 1 nm off; returns the file and that tick.
+fn perturb_one_consumed_device_state(bytes: &[u8], out: &Path) -> (PathBuf, u64) {
+    // The ticks' copperlists: the device state each command's tick consumed.
+    let mut consumed = Vec::new();
+    for m in mcap::MessageStream::new(bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic == "/manikin/raw/wrench_command" {
+            let c: &[u8] = &m.data;
+            let word = |i: usize| u64::from_le_bytes(c[8 * i..8 * i + 8].try_into().unwrap());
+            let inputs = core::mem::offset_of!(shm_types::WrenchCommand, inputs) / 8;
+            let flags = u32::from_le_bytes(c[8 * inputs + 52..8 * inputs + 56].try_into().unwrap());
+            if flags & tick_input_flags::DEVICE != 0 {
+                // (command seq, device session, device seq)
+                consumed.push((word(0), word(inputs + 2), word(inputs + 3)));
+            }
+        }
+    }
+    let (tick, session, seq) = consumed[1000.min(consumed.len() - 1)];
+    let summary = mcap::Summary::read(bytes).unwrap().unwrap();
+    let mut w = mcap::WriteOptions::new()
+        .compression(None)
+        .create(std::io::BufWriter::new(std::fs::File::create(out).unwrap()))
+        .unwrap();
+    for index in &summary.metadata_indexes {
+        w.write_metadata(&mcap::read::metadata(bytes, index).unwrap())
+            .unwrap();
+    }
+    for index in &summary.attachment_indexes {
+        w.attach(&mcap::read::attachment(bytes, index).unwrap())
+            .unwrap();
+    }
+    let pose_x = core::mem::offset_of!(shm_types::DeviceState, pose);
+    for m in mcap::MessageStream::new(bytes).unwrap() {
+        let mut m = m.unwrap();
+        if m.channel.topic == "/manikin/raw/device_state" && seq_session(&m.data) == (seq, session)
+        {
+            let mut d = m.data.into_owned();
+            let x = f64::from_le_bytes(d[pose_x..pose_x + 8].try_into().unwrap()) + 1e-9;
+            d[pose_x..pose_x + 8].copy_from_slice(&x.to_le_bytes());
+            m.data = d.into();
+        }
+        w.write(&m).unwrap();
+    }
+    w.finish().unwrap();
+    (out.to_path_buf(), tick)
+}
