@@ -7,8 +7,8 @@
 //! The haptic port (`engine::haptic::HapticPort`) is the one owner of the last device sample: the
 //! hand's target, its freshness, and the session and seq a command echoes all come from it.
 
-use engine::haptic::{coupling_wrench, DeviceFrame, EngageSlide, HapticPort, PortConfig};
-use engine::math::Vec6;
+use engine::haptic::{DeviceFrame, HandCoupling, HapticPort, PortConfig};
+
 use engine::mocap_targets::{AttachSlide, MocapTargets, MocapTiming, Phase};
 use engine::step::{Controller, Feasibility, Target};
 use engine::wire::pose_to_wire;
@@ -49,8 +49,6 @@ pub fn point_state_flags(weight: f64, feasibility: Feasibility, held: bool) -> u
         Feasibility::OutOfReach => point_flags::INFEASIBLE | point_flags::REASON_REACH,
     }
 }
-
-const ZERO6: Vec6 = Vec6::new(0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
 
 /// The manikin's own fixed clock: it steps every `dt` of the clock that drives it, whatever rate
 /// that clock is sampled at. Step `k` (from 0) of an anchoring covers `anchor + k·dt` rounded to
@@ -203,8 +201,6 @@ pub struct Tick {
     pub commands: u64,
     /// The manikin's own fixed clock.
     clock: SimClock,
-    /// The soft engage's slide of the hand's target (from the hand to the device).
-    slide: Option<EngageSlide>,
     /// Steps whose outputs were not finite (the step held its state).
     pub nonfinite_outputs: u64,
     /// The samples handed in since the last command (its copperlist; see [`TickInputs`]).
@@ -257,7 +253,6 @@ impl Tick {
             avatar_seq: 0,
             ticks: 0,
             commands: 0,
-            slide: None,
             clock: SimClock::new(
                 (controller.config().dt * 1e9).round().max(1.0) as u64,
                 u64::MAX,
@@ -374,25 +369,15 @@ impl Tick {
                 );
                 // An attach, a reattach or a return from a zero-force command: the coupling's
                 // target starts at the hand and slides to the device (soft engage).
-                if self.port.begin_engage(now_ns) {
-                    self.slide = self
-                        .port
-                        .hand_target(now_ns)
-                        .map(|target| EngageSlide::begin(now_ns, &pose, &target));
-                }
-                let target = self.hand_target(now_ns);
                 let out = self.controller.outputs();
                 let spec = &self.controller.config().control_points[h];
-                let w = target.map_or(ZERO6, |target| {
-                    coupling_wrench(
-                        &spec.stiffness,
-                        &spec.coupling_damping,
-                        &target,
-                        &pose,
-                        &out.points[h].twist,
-                    )
-                });
-                let pc = self.port.command((!out.nonfinite).then_some(&w), now_ns);
+                let hand = HandCoupling {
+                    pose,
+                    twist: out.points[h].twist,
+                    stiffness: spec.stiffness,
+                    damping: spec.coupling_damping,
+                };
+                let pc = self.port.answer(now_ns, &hand, !out.nonfinite);
                 (wrench, flags) = (pc.wrench, pc.flags);
                 pc
             }
@@ -459,26 +444,19 @@ impl Tick {
         n
     }
 
-    /// The hand's target at `now_ns`: the device's, through the soft engage's slide (which ends
-    /// here once the hand has come to the device).
+    /// The hand's target at `now_ns`: the device's, through the soft engage's slide (the port's,
+    /// with the hand point's gains).
     fn hand_target(&mut self, now_ns: u64) -> Option<Target> {
-        let target = self.port.hand_target(now_ns)?;
-        let (Some(slide), Some(h)) = (self.slide.as_mut(), self.hand) else {
-            return Some(target);
+        let Some(h) = self.hand else {
+            return self.port.hand_target(now_ns);
         };
         let spec = &self.controller.config().control_points[h];
-        let (shaped, over) = slide.shape(
-            &target,
-            &self.controller.point_pose(h),
+        self.port.coupling_target(
             now_ns,
-            &self.port.config().engage,
+            &self.controller.point_pose(h),
             [spec.stiffness[0], spec.stiffness[3]],
             [spec.coupling_damping[0], spec.coupling_damping[3]],
-        );
-        if over {
-            self.slide = None;
-        }
-        Some(shaped)
+        )
     }
 
     /// A worn device's frame at `now_ns`: its segment's mocap target, rendered at the same time
@@ -984,7 +962,7 @@ mod tests {
                 continue;
             }
             // Felt: minus the coupling wrench (identity calibration).
-            let felt = Vec6::from_column_slice(&c.wrench);
+            let felt = engine::math::Vec6::from_column_slice(&c.wrench);
             let predicted = -(p.wrench + b.component_mul(&(p.twist - v_last)));
             let miss = (felt - predicted).norm();
             assert!(miss < 1e-9 * (1.0 + p.wrench.norm()), "{k}: {miss}");

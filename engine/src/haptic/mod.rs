@@ -298,6 +298,20 @@ pub fn rate_limit(w: &mut Vec6, prev: &Vec6, max_df: f64, max_dt: f64) -> bool {
     limited
 }
 
+/// The manikin's hand as the haptic port couples it: its pose and twist (world, as the last step
+/// left them) and its control point's gains (eq. 9).
+#[derive(Clone, Copy, Debug)]
+pub struct HandCoupling {
+    /// The hand's pose.
+    pub pose: Isometry3<f64>,
+    /// Its twist `[v; ω]`.
+    pub twist: Vec6,
+    /// The point's stiffness K.
+    pub stiffness: Vec6,
+    /// Its coupling damping B_c.
+    pub damping: Vec6,
+}
+
 /// Eq. 9 at the manikin's current state, the port's local coupling model: `W = w K (x_d − x) +
 /// w B_c (v_d − v)` (world-aligned at the point, the error's rotation part `log(R_d Rᵀ)`, as the
 /// step's eq. 9), from the point's pose `pose` and twist `twist` now and its `target` (weight `w`).
@@ -407,6 +421,8 @@ pub struct HapticPort {
     /// When the current engage ramp began (an attach, a reattach or a return from a zero-force
     /// command), ns.
     engage_ns: Option<u64>,
+    /// The soft engage's slide of the hand's target (from the hand to the device), while it lasts.
+    slide: Option<EngageSlide>,
     /// The device frame now: the calibration, or the worn mount's segment ([`Self::set_frame`]).
     frame: DeviceFrame,
     /// Whether the hand cannot follow the device now ([`Self::set_conflict`]).
@@ -434,6 +450,7 @@ impl HapticPort {
             last_command_ns: None,
             rendering: false,
             engage_ns: None,
+            slide: None,
             frame: match config.mount {
                 None => DeviceFrame::grounded(config.calibration),
                 // Untracked until the segment's first pose.
@@ -537,18 +554,50 @@ impl HapticPort {
             })
     }
 
-    /// Call before making the command at `now_ns`: begins an engage ramp when the coupling
-    /// renders again after a command that did not (the first, after a fault, a stale device, a
-    /// release or a failed step). Returns whether one began now; the caller then freezes its
-    /// [`EngageSlide`].
-    pub fn begin_engage(&mut self, now_ns: u64) -> bool {
+    /// Call before making the command at `now_ns`, with the hand at `hand`: begins an engage when
+    /// the coupling renders again after a command that did not (the first, after a fault, a stale
+    /// device, a release or a failed step): the felt force's ramp, and the slide of the hand's
+    /// target from the hand to the device ([`EngageSlide`]). Returns whether one began now.
+    pub fn begin_engage(&mut self, now_ns: u64, hand: &Isometry3<f64>) -> bool {
         if !self.rendering && self.renderable(now_ns) {
             self.engage_ns = Some(now_ns);
             self.stats.engages += 1;
+            self.slide = self
+                .hand_target(now_ns)
+                .map(|target| EngageSlide::begin(now_ns, hand, &target));
             true
         } else {
             false
         }
+    }
+
+    /// The hand's target at `now_ns` as the coupling sees it, for a hand at `hand` coupled with
+    /// stiffness `stiffness` (N/m, N·m/rad) and damping `damping` (N·s/m, N·m·s/rad): the device's
+    /// ([`Self::hand_target`]) through the engage's slide, which advances here and ends once the
+    /// hand has come to the device.
+    pub fn coupling_target(
+        &mut self,
+        now_ns: u64,
+        hand: &Isometry3<f64>,
+        stiffness: [f64; 2],
+        damping: [f64; 2],
+    ) -> Option<Target> {
+        let target = self.hand_target(now_ns)?;
+        let Some(slide) = self.slide.as_mut() else {
+            return Some(target);
+        };
+        let (shaped, over) = slide.shape(
+            &target,
+            hand,
+            now_ns,
+            &self.config.engage,
+            stiffness,
+            damping,
+        );
+        if over {
+            self.slide = None;
+        }
+        Some(shaped)
     }
 
     /// The engage ramp's `(σ, σ')` at `now_ns` (`(1, 0)` outside a ramp).
@@ -722,6 +771,29 @@ impl HapticPort {
             twist,
         });
         Ok(())
+    }
+
+    /// The command answering the device at `now_ns` for the manikin's hand `hand` (as the last
+    /// step left it; `None`: the step failed), in one call: the engage if one is due
+    /// ([`Self::begin_engage`]), the hand's target through its slide ([`Self::coupling_target`]),
+    /// eq. 9's coupling wrench there ([`coupling_wrench`]), then [`Self::command`] (guard,
+    /// saturation, rate limit, the conflict bound, the engage's ramp and the passivity controller).
+    pub fn answer(&mut self, now_ns: u64, hand: &HandCoupling, step_ok: bool) -> PortCommand {
+        self.begin_engage(now_ns, &hand.pose);
+        let stiffness = [hand.stiffness[0], hand.stiffness[3]];
+        let damping = [hand.damping[0], hand.damping[3]];
+        let w = self
+            .coupling_target(now_ns, &hand.pose, stiffness, damping)
+            .map_or(Vec6::zeros(), |target| {
+                coupling_wrench(
+                    &hand.stiffness,
+                    &hand.damping,
+                    &target,
+                    &hand.pose,
+                    &hand.twist,
+                )
+            });
+        self.command(step_ok.then_some(&w), now_ns)
     }
 
     /// The command for this tick: `hand_wrench` is the coupling wrench on the manikin's hand
