@@ -46,11 +46,34 @@ pub struct CollisionConfig {
     /// Capsules and spheres against each other by the exact closest points of their segments
     /// ([`segment_closest_points`]), and against boxes by the closest points of a segment and a
     /// box ([`segment_box_closest_points`]), instead of GJK (issue 19; GJK/EPA still decide when
-    /// the cores touch); false: GJK for every pair, as before.
+    /// the cores touch); false: GJK for every pair, the former path (feature `oracle`).
+    #[cfg(feature = "oracle")]
     pub analytic_pairs: bool,
     /// The broad phase's world-aligned boxes after the bounding spheres, and no floor query for a
-    /// shape whose box is above the margin (issue 19); false: spheres only, as before.
+    /// shape whose box is above the margin; false: spheres only, the former path (feature
+    /// `oracle`).
+    #[cfg(feature = "oracle")]
     pub box_bounds: bool,
+}
+
+impl CollisionConfig {
+    /// Whether capsule and sphere pairs take their closest points (always, but for the `oracle`
+    /// feature's former path).
+    fn analytic(&self) -> bool {
+        #[cfg(feature = "oracle")]
+        return self.analytic_pairs;
+        #[cfg(not(feature = "oracle"))]
+        true
+    }
+
+    /// Whether the broad phase uses world boxes (always, but for the `oracle` feature's former
+    /// path).
+    fn boxes(&self) -> bool {
+        #[cfg(feature = "oracle")]
+        return self.box_bounds;
+        #[cfg(not(feature = "oracle"))]
+        true
+    }
 }
 
 impl Default for CollisionConfig {
@@ -61,7 +84,9 @@ impl Default for CollisionConfig {
             derived_radius: 0.04,
             self_collision: true,
             ignored_pairs: Vec::new(),
+            #[cfg(feature = "oracle")]
             analytic_pairs: true,
+            #[cfg(feature = "oracle")]
             box_bounds: true,
         }
     }
@@ -548,7 +573,7 @@ impl Collision {
         for i in 0..nb {
             let boxed = matches!(self.body[i].core, Core::Cuboid(_));
             // Nothing of the shape within the margin of the floor: no floor query.
-            let boxes = self.config.box_bounds;
+            let boxes = self.config.boxes();
             let above = |s: &Shape, z: f64| boxes && s.world_center.z - s.world_half.z - z > margin;
             if let Some(z) = self.floor.filter(|&z| !above(&self.body[i], z)) {
                 if boxed {
@@ -618,7 +643,7 @@ impl Collision {
         }
         for p in 0..self.self_pairs.len() {
             let (i, j) = (self.self_pairs[p].0 as usize, self.self_pairs[p].1 as usize);
-            if !self.body[i].near(&self.body[j], margin, self.config.box_bounds) {
+            if !self.body[i].near(&self.body[j], margin, self.config.boxes()) {
                 continue;
             }
             let (li, lj) = (
@@ -796,7 +821,7 @@ impl Collision {
     fn pair_hit(&mut self, i: usize, j: usize, scene: bool, margin: f64) -> Option<Hit> {
         let a = &self.body[i];
         let b = if scene { &self.scene[j] } else { &self.body[j] };
-        if self.config.analytic_pairs {
+        if self.config.analytic() {
             if let Some(h) = analytic_closest(a, b) {
                 return (h.dist <= margin).then_some(h);
             }

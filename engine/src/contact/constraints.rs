@@ -102,9 +102,10 @@ pub struct ConstraintConfig {
     pub max_recovery_speed: f64,
     /// Pivot budget, tolerance and warm start of the LCP solve.
     pub lcp: LcpSettings,
-    /// Build `N A Nᵀ` from the tree factor along each row's chains (issue 19); false: one dense
-    /// solve of `nv` per row, as before (the oracle, and the bench's "before"). Only with eq. 10's
-    /// tree factor; the dense factor always takes the dense path.
+    /// Build `N A Nᵀ` from the tree factor along each row's chains; false: one dense solve of
+    /// `nv` per row, the former path (feature `oracle`: the oracle, and the bench's "former").
+    /// Only with eq. 10's tree factor; the dense factor always takes the dense path.
+    #[cfg(feature = "oracle")]
     pub sparse_rows: bool,
     /// A control point whose position error exceeds this (m) ...
     pub infeasible_error_m: f64,
@@ -115,6 +116,15 @@ pub struct ConstraintConfig {
 }
 
 impl ConstraintConfig {
+    /// Whether the rows are built along their chains (always, but for the `oracle` feature's
+    /// former dense path).
+    pub(crate) fn sparse(&self) -> bool {
+        #[cfg(feature = "oracle")]
+        return self.sparse_rows;
+        #[cfg(not(feature = "oracle"))]
+        true
+    }
+
     /// The default workshop scene, 64 contacts, joint limits on.
     pub fn default_workshop() -> ConstraintConfig {
         ConstraintConfig::with_scene(Scene::default_workshop())
@@ -134,8 +144,10 @@ impl ConstraintConfig {
                 max_iterations: 200,
                 tolerance: 1e-9,
                 warm_start: true,
+                #[cfg(feature = "oracle")]
                 active_set_shortcut: true,
             },
+            #[cfg(feature = "oracle")]
             sparse_rows: true,
             infeasible_error_m: DEFAULT_INFEASIBILITY.0,
             infeasible_error_rad: DEFAULT_INFEASIBILITY.1,
@@ -710,7 +722,7 @@ impl ConstraintStage {
 
     /// The tree factor the sparse rows are built from, when they are on and eq. 10 has one.
     fn tree<'a>(&self, solver: &'a Eq10Solver) -> Option<&'a TreeLtl> {
-        solver.tree_factor().filter(|_| self.config.sparse_rows)
+        solver.tree_factor().filter(|_| self.config.sparse())
     }
 
     /// The LCP on the warm active set alone (issue 19): of the `m` candidate rows (every row at
@@ -731,7 +743,7 @@ impl ConstraintStage {
         stage: bool,
         nu: &mut [f64],
     ) -> Option<LcpReport> {
-        if !(self.config.lcp.warm_start && self.config.lcp.active_set_shortcut) {
+        if !(self.config.lcp.warm_start && self.config.lcp.shortcut()) {
             return None;
         }
         let tree = self.tree(solver)?;

@@ -67,8 +67,21 @@ pub struct LcpSettings {
     /// Start from the support of the incoming `z` (`z_i > 0`). When false, `z` is ignored on input.
     pub warm_start: bool,
     /// With a warm start, first try the incoming active set by one small factorisation
-    /// ([`LcpSolver::solve`]'s shortcut, issue 19); false pivots it into the basis as before.
+    /// ([`LcpSolver::solve`]'s shortcut); false pivots it into the basis, the former path
+    /// (feature `oracle`).
+    #[cfg(feature = "oracle")]
     pub active_set_shortcut: bool,
+}
+
+impl LcpSettings {
+    /// Whether a warm start first tries its active set (always, but for the `oracle` feature's
+    /// former path).
+    pub(crate) fn shortcut(&self) -> bool {
+        #[cfg(feature = "oracle")]
+        return self.active_set_shortcut;
+        #[cfg(not(feature = "oracle"))]
+        true
+    }
 }
 
 impl Default for LcpSettings {
@@ -77,6 +90,7 @@ impl Default for LcpSettings {
             max_iterations: 1000,
             tolerance: 1e-9,
             warm_start: true,
+            #[cfg(feature = "oracle")]
             active_set_shortcut: true,
         }
     }
@@ -265,7 +279,7 @@ impl LcpSolver {
 
         // The warm start's active set still holds (most steps of a resting contact): solved by
         // one small factorisation, no pivot.
-        if settings.warm_start && settings.active_set_shortcut {
+        if settings.warm_start && settings.shortcut() {
             if let Some(report) = self.warm_active_set(m, q, z, w, alpha, tolerance) {
                 return report;
             }
