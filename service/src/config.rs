@@ -24,9 +24,9 @@ use serde_json::Value;
 
 use crate::runloop::{ClockMode, RunConfig, WakeStrategy};
 
-/// B_a's rate in `serve` (1/s), for the haptic port's transparency: free-air felt force at
-/// 0.3 m/s along device-sim's reach and circle paths, 18-19 N with the engine's 10/s, 3.0-4.9 N
-/// with 1/s, 1.3-3.6 N with 0.3/s (docs/guide.md, "Transparency").
+/// B_a's rate in `serve` (1/s), for the haptic port's transparency: the hand the operator moves in
+/// free air is this much lighter than with the engine's 10/s (the felt forces per rate are in
+/// docs/guide.md, "Transparency", measured by `tests/it/haptic_transparency.rs`).
 pub const HAPTIC_JOINT_DAMPING_RATE: f64 = 0.3;
 
 /// Why a configuration was refused: which key, where it came from, and what is wrong.

@@ -373,7 +373,9 @@ fn pct_us(h: &Histogram<u64>) -> serde_json::Value {
     json!({ "count": h.len(), "p50": us(0.5), "p99": us(0.99), "p999": us(0.999), "max": h.max() as f64 / 1000.0 })
 }
 
-pub fn run(a: Args) -> anyhow::Result<()> {
+/// The flags' values that no parser checks: returns the `--reach` offset, the delay in periods and
+/// the waypoints.
+fn checked(a: &Args) -> anyhow::Result<(Vector3<f64>, usize, Vec<Vector3<f64>>)> {
     if !(a.rate_hz.is_finite() && a.rate_hz > 0.0 && a.rate_hz <= 20_000.0) {
         return Err(bad_input(format!(
             "--rate-hz {} must be in (0, 20000]",
@@ -423,6 +425,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             client::exo_sim::MAX_WAYPOINTS
         )));
     }
+    Ok((reach, delay_periods, waypoints))
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let (reach, delay_periods, waypoints) = checked(&a)?;
     let calibration = a.calibration.pose()?;
     let worn = a
         .worn

@@ -288,11 +288,9 @@ struct PointStats {
     max_rad: f64,
 }
 
-pub fn run(a: Args) -> anyhow::Result<()> {
-    if let Some(path) = &a.mcap {
-        return mcap_run(path, a.report.as_deref());
-    }
-    let (rcfg, feas_cfg, fc) = read_config(&a)?;
+/// The motion to replay: the file (or the embedded walk) in its units, mapped onto the manikin's
+/// points, looped `--cycles` times.
+fn load_motion(a: &Args, fc: &FileConfig) -> anyhow::Result<Motion> {
     let units_s = a
         .units
         .clone()
@@ -322,30 +320,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         return Err(bad_input(format!("--cycles {cycles} must be 1 to 10000")));
     }
     motion.set_cycles(cycles);
+    Ok(motion)
+}
 
-    let model = a.manikin.load()?;
-    let points = RetargetPoints::of(&model, &rcfg);
-    if [PELVIS, LEFT_FOOT, RIGHT_FOOT]
-        .iter()
-        .any(|&i| points.index[i].is_none())
-    {
-        return Err(bad_input(format!(
-            "the manikin `{}` has no pelvis or feet links the replay knows ({}); its links are {}",
-            model.name,
-            POINTS
-                .iter()
-                .enumerate()
-                .map(|(i, _)| retarget::manikin_link_candidates(i).join("/"))
-                .collect::<Vec<_>>()
-                .join(", "),
-            model
-                .links
-                .iter()
-                .map(|l| l.name.as_str())
-                .collect::<Vec<_>>()
-                .join(", ")
-        )));
-    }
+/// The replay's controller: the manikin standing (a URDF stood on its feet), the retargeted points,
+/// and the floor (or `--scene`) with the replay's rest gap; returns it with its step.
+fn replay_controller(
+    a: &Args,
+    model: Model,
+    points: &RetargetPoints,
+) -> anyhow::Result<(Controller, f64)> {
     let q0 = match &a.manikin.urdf {
         None => a.manikin.initial_q(&model),
         Some(_) => stand_urdf(&model, &points.links)?,
@@ -374,7 +358,41 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     config.control_points = points.specs.clone();
     config.q0 = Some(q0);
     let dt = config.dt;
-    let mut ctl = Controller::new(model, config).map_err(|e| bad_input(e.to_string()))?;
+    let ctl = Controller::new(model, config).map_err(|e| bad_input(e.to_string()))?;
+    Ok((ctl, dt))
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    if let Some(path) = &a.mcap {
+        return mcap_run(path, a.report.as_deref());
+    }
+    let (rcfg, feas_cfg, fc) = read_config(&a)?;
+    let motion = load_motion(&a, &fc)?;
+
+    let model = a.manikin.load()?;
+    let points = RetargetPoints::of(&model, &rcfg);
+    if [PELVIS, LEFT_FOOT, RIGHT_FOOT]
+        .iter()
+        .any(|&i| points.index[i].is_none())
+    {
+        return Err(bad_input(format!(
+            "the manikin `{}` has no pelvis or feet links the replay knows ({}); its links are {}",
+            model.name,
+            POINTS
+                .iter()
+                .enumerate()
+                .map(|(i, _)| retarget::manikin_link_candidates(i).join("/"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            model
+                .links
+                .iter()
+                .map(|l| l.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )));
+    }
+    let (mut ctl, dt) = replay_controller(&a, model, &points)?;
     let rt = points.retarget(&ctl, &motion, rcfg.clone());
     let RetargetPoints {
         specs,

@@ -40,6 +40,30 @@ fn all_finite(v: &Value, path: &str) {
     }
 }
 
+/// A Markdown report's keys: its bold section titles and the header row of each table.
+fn table_keys(md: &str) -> Vec<String> {
+    let lines: Vec<&str> = md.lines().collect();
+    let mut keys = Vec::new();
+    for (i, l) in lines.iter().enumerate() {
+        if l.starts_with("**") {
+            keys.push(l.split("**").nth(1).unwrap_or("").to_string());
+        }
+        if lines.get(i + 1).is_some_and(|n| n.starts_with("|---")) {
+            keys.push(l.to_string());
+        }
+    }
+    keys
+}
+
+/// The first cell of each body row of the Markdown tables in `md`.
+fn row_keys(md: &str) -> Vec<String> {
+    md.lines()
+        .filter(|l| l.starts_with("| ") && !l.starts_with("|---"))
+        .skip(1)
+        .map(|l| l.split('|').nth(1).unwrap_or("").trim().to_string())
+        .collect()
+}
+
 #[test]
 fn quick_bench_writes_its_report() {
     let dir = std::env::temp_dir().join(format!("manikin-bench-quick-{}", std::process::id()));
@@ -178,6 +202,28 @@ fn quick_bench_writes_its_report() {
             && md.contains("**Mocap across hosts**"),
         "{md}"
     );
+
+    // The published tables (docs/generated/bench.md, the README's headline) have the keys this
+    // bench writes: the same section titles and table headers, and the same headline rows.
+    let published = std::fs::read_to_string("docs/generated/bench.md").unwrap();
+    assert_eq!(
+        table_keys(&published),
+        table_keys(&md),
+        "docs/generated/bench.md no longer has the keys `manikin bench` writes: run \
+         scripts/refresh-figures"
+    );
+    let headline = std::fs::read_to_string(dir.join("headline.md")).unwrap();
+    let readme = std::fs::read_to_string("README.md").unwrap();
+    let (a, b) = (
+        readme.find("<!-- headline:begin -->").unwrap(),
+        readme.find("<!-- headline:end -->").unwrap(),
+    );
+    assert_eq!(
+        row_keys(&readme[a..b]),
+        row_keys(&headline),
+        "README.md's headline table no longer has the bench's rows: run scripts/refresh-figures"
+    );
+    assert!(row_keys(&headline).len() >= 7, "{headline}");
 
     let left: Vec<String> = std::fs::read_dir("/dev/shm")
         .unwrap()

@@ -51,8 +51,8 @@ use ipc::{ping_pong, role_pong, round_trip};
 use jitter::{bare_loop, service_jitter};
 use overload::OverloadRun;
 use report::{
-    machine_summary, markdown, ContactRow, DofRow, Goal, Ipc, Jitter, Memory, MemoryRun,
-    Percentiles, Report, Scaling, StepCost,
+    headline, machine_summary, markdown, ContactRow, DofRow, Goal, Ipc, Jitter, Memory, MemoryRun,
+    Percentiles, Report, Scaling, Stamp, StepCost,
 };
 use step::{
     case_controller, default_controller, have_valgrind, instructions_per_step, loglog_slope,
@@ -284,6 +284,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     );
     let report = Report {
         command,
+        stamp: Stamp::now(),
         quick: plan.quick,
         machine: machine_summary(),
         elapsed_s: started.elapsed().as_secs_f64(),
@@ -714,6 +715,8 @@ fn write_report(out: &Path, report: &Report) -> anyhow::Result<()> {
     .with_context(|| format!("writing {}", out.join("bench.json").display()))?;
     std::fs::write(out.join("bench.md"), markdown(report))
         .with_context(|| format!("writing {}", out.join("bench.md").display()))?;
+    std::fs::write(out.join("headline.md"), headline(report))
+        .with_context(|| format!("writing {}", out.join("headline.md").display()))?;
     let _ = std::io::stderr().flush();
     Ok(())
 }
