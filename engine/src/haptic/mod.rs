@@ -105,9 +105,11 @@
 //! force was zeroed and the coupling released in between, so no energy is owed across the gap.
 //! The lifetime counters (lowest `E`, dissipation, activations, faults) are not reset.
 
+mod accept;
 mod calibration;
 mod conflict;
 mod engage;
+mod engaging;
 mod frame;
 mod passivity;
 pub use calibration::{
@@ -554,63 +556,6 @@ impl HapticPort {
             })
     }
 
-    /// Call before making the command at `now_ns`, with the hand at `hand`: begins an engage when
-    /// the coupling renders again after a command that did not (the first, after a fault, a stale
-    /// device, a release or a failed step): the felt force's ramp, and the slide of the hand's
-    /// target from the hand to the device ([`EngageSlide`]). Returns whether one began now.
-    pub fn begin_engage(&mut self, now_ns: u64, hand: &Isometry3<f64>) -> bool {
-        if !self.rendering && self.renderable(now_ns) {
-            self.engage_ns = Some(now_ns);
-            self.stats.engages += 1;
-            self.slide = self
-                .hand_target(now_ns)
-                .map(|target| EngageSlide::begin(now_ns, hand, &target));
-            true
-        } else {
-            false
-        }
-    }
-
-    /// The hand's target at `now_ns` as the coupling sees it, for a hand at `hand` coupled with
-    /// stiffness `stiffness` (N/m, N·m/rad) and damping `damping` (N·s/m, N·m·s/rad): the device's
-    /// ([`Self::hand_target`]) through the engage's slide, which advances here and ends once the
-    /// hand has come to the device.
-    pub fn coupling_target(
-        &mut self,
-        now_ns: u64,
-        hand: &Isometry3<f64>,
-        stiffness: [f64; 2],
-        damping: [f64; 2],
-    ) -> Option<Target> {
-        let target = self.hand_target(now_ns)?;
-        let Some(slide) = self.slide.as_mut() else {
-            return Some(target);
-        };
-        let (shaped, over) = slide.shape(
-            &target,
-            hand,
-            now_ns,
-            &self.config.engage,
-            stiffness,
-            damping,
-        );
-        if over {
-            self.slide = None;
-        }
-        Some(shaped)
-    }
-
-    /// The engage ramp's `(σ, σ')` at `now_ns` (`(1, 0)` outside a ramp).
-    pub fn engage_ramp(&self, now_ns: u64) -> (f64, f64) {
-        match self.engage_ns {
-            Some(t) => engage_ramp(
-                now_ns.saturating_sub(t) as f64 * 1e-9,
-                self.config.engage.ramp_s,
-            ),
-            None => (1.0, 0.0),
-        }
-    }
-
     /// The fault of the last received state, if it was refused.
     pub fn fault(&self) -> Option<DeviceFault> {
         self.fault
@@ -619,158 +564,6 @@ impl HapticPort {
     /// Session and seq of the last accepted state.
     pub fn device_ids(&self) -> Option<(u64, u64)> {
         self.accepted.map(|a| (a.session, a.seq))
-    }
-
-    /// The guard: whether `s`, arriving at `now_ns`, may be used (its content validated first).
-    /// Does not change the port.
-    pub fn check(&self, s: &DeviceState, now_ns: u64) -> Result<(), DeviceFault> {
-        if validate::device_state(s).is_err() {
-            return Err(DeviceFault::NonFinite);
-        }
-        self.guard(s, now_ns)
-    }
-
-    /// The guard on a sample whose content the wire validation passed: plausible, fresh, of the
-    /// publisher in charge, no teleport.
-    fn guard(&self, s: &DeviceState, now_ns: u64) -> Result<(), DeviceFault> {
-        if !self.plausible(s) {
-            return Err(DeviceFault::Implausible);
-        }
-        let g = &self.config.guard;
-        // Too old, or from the future by as much (one monotonic clock on one machine: a state
-        // stamped ahead of the service's clock is not of now either).
-        if now_ns.abs_diff(s.timestamp_ns) > g.stale_ns {
-            return Err(DeviceFault::Stale);
-        }
-        if let Some(a) = &self.accepted {
-            if s.session != a.session && now_ns.saturating_sub(a.rx_ns) < g.release_ns {
-                return Err(DeviceFault::SecondPublisher);
-            }
-        }
-        if let Some((session, seq, p)) = self.last_raw {
-            if session == s.session && s.seq > seq {
-                let gap = (s.seq - seq).min(1000) as f64;
-                let x = Vector3::from(s.pose.position_m);
-                if (x - p).norm() > g.max_jump_m * gap {
-                    return Err(DeviceFault::Teleport);
-                }
-            }
-        }
-        Ok(())
-    }
-
-    /// Whether the finite sample `s` is physically possible: speeds, applied wrench and position
-    /// within the bounds of [`GuardConfig`] (a NaN bound or value fails).
-    fn plausible(&self, s: &DeviceState) -> bool {
-        let g = &self.config.guard;
-        let l = &self.config.limits;
-        let norm = |x: &[f64]| Vector3::from_column_slice(x).norm();
-        let within = |x: f64, max: f64| x <= max;
-        // A declared period shorter than the shortest interval the port measures, or longer
-        // than a state may be old, is no device's.
-        (g.min_interval_ns..=g.stale_ns.max(g.min_interval_ns)).contains(&s.period_ns)
-            && within(norm(&s.pose.position_m), g.workspace_radius_m)
-            && within(norm(&s.twist[..3]), g.max_speed_m_per_s)
-            && within(norm(&s.twist[3..]), g.max_angular_speed_rad_per_s)
-            && within(
-                norm(&s.applied_wrench[..3]),
-                g.wrench_margin * l.max_force_n,
-            )
-            && within(
-                norm(&s.applied_wrench[3..]),
-                g.wrench_margin * l.max_torque_nm,
-            )
-    }
-
-    /// Takes a device state: validates its content ([`HapticPort::check`]), applies the guard,
-    /// and if it passes, updates the target, the observer and the controller's α. Returns the
-    /// verdict. A caller that has validated the sample already (the service's tick) calls
-    /// [`HapticPort::accept_validated`], so each sample is validated once.
-    pub fn accept(&mut self, s: &DeviceState, now_ns: u64) -> Result<(), DeviceFault> {
-        let verdict = self.check(s, now_ns);
-        self.take(s, now_ns, verdict)
-    }
-
-    /// [`HapticPort::accept`] for a sample whose content (`shm_types::validate::device_state`)
-    /// and sequence the caller checked.
-    pub fn accept_validated(&mut self, s: &DeviceState, now_ns: u64) -> Result<(), DeviceFault> {
-        let verdict = self.guard(s, now_ns);
-        self.take(s, now_ns, verdict)
-    }
-
-    /// A sample the caller's wire validation refused as not finite (or a non-unit quaternion):
-    /// the command is zeroed and flagged, as [`HapticPort::accept`] does for one.
-    pub fn refuse_content(&mut self) {
-        self.fault = Some(DeviceFault::NonFinite);
-        self.stats.nonfinite += 1;
-    }
-
-    /// The rest of an accept, once the guard's `verdict` is known.
-    fn take(
-        &mut self,
-        s: &DeviceState,
-        now_ns: u64,
-        verdict: Result<(), DeviceFault>,
-    ) -> Result<(), DeviceFault> {
-        // Teleports are measured from the last sample of the same publisher, refused or not.
-        // An implausible sample's position is no reference either (it may be 1e9 m away).
-        if !matches!(
-            verdict,
-            Err(DeviceFault::SecondPublisher | DeviceFault::NonFinite | DeviceFault::Implausible)
-        ) && s.pose.position_m.iter().all(|x| x.is_finite())
-        {
-            self.last_raw = Some((s.session, s.seq, Vector3::from(s.pose.position_m)));
-        }
-        if let Err(f) = verdict {
-            self.fault = Some(f);
-            let c = match f {
-                DeviceFault::NonFinite => &mut self.stats.nonfinite,
-                DeviceFault::Stale => &mut self.stats.stale,
-                DeviceFault::Teleport => &mut self.stats.teleports,
-                DeviceFault::SecondPublisher => &mut self.stats.second_publisher,
-                DeviceFault::Implausible => &mut self.stats.implausible,
-            };
-            *c += 1;
-            return Err(f);
-        }
-        self.fault = None;
-        let g = &self.config.guard;
-        // A new engagement (first sample, new session after a release or handover, or the same
-        // session back after a release): its energy starts at zero.
-        let previous = self
-            .accepted
-            .filter(|a| now_ns.saturating_sub(a.rx_ns) < g.release_ns);
-        if previous.is_none() {
-            self.observer.reset();
-            self.alpha = [0.0; 2];
-        }
-        // The sample interval, the same in E and in α: between the device timestamps of this
-        // and the previous accepted sample (the declared period for the first), bounded.
-        let interval_ns = match previous {
-            Some(a) if a.session == s.session => s.timestamp_ns.saturating_sub(a.timestamp_ns),
-            _ => s.period_ns,
-        };
-        let dt = interval_ns
-            .max(g.min_interval_ns)
-            .min(g.stale_ns.max(g.min_interval_ns)) as f64
-            * 1e-9;
-        let twist = Vec6::from_column_slice(&s.twist);
-        let applied = Vec6::from_column_slice(&s.applied_wrench);
-        let pc = &self.config.passivity;
-        self.observer
-            .observe(&applied, &twist, dt, &self.last_coupling, pc);
-        let e = [self.observer.linear_j, self.observer.angular_j];
-        self.alpha = self.controller.alpha(e, &twist, dt, pc);
-        self.accepted = Some(Accepted {
-            session: s.session,
-            seq: s.seq,
-            timestamp_ns: s.timestamp_ns,
-            rx_ns: now_ns,
-            position: Vector3::from(s.pose.position_m),
-            pose_d: pose_from_wire(&s.pose),
-            twist,
-        });
-        Ok(())
     }
 
     /// The command answering the device at `now_ns` for the manikin's hand `hand` (as the last

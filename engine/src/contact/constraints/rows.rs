@@ -1,0 +1,193 @@
+//! The rows of the step's LCP: one per contact of the collision pass and one per joint limit within
+//! its margin, each with its bias and warm start, and their supports along the tree.
+
+use super::*;
+
+impl ConstraintStage {
+    /// The bias of a row of gap `g` for a step of `dt` (module doc, "Rest and push-out").
+    pub(super) fn bias_of(&self, dt: f64) -> impl Fn(f64) -> f64 + Copy {
+        let (rest, push_out) = (self.config.rest_gap, self.config.push_out_gap);
+        let vmax = self.config.max_recovery_speed.abs();
+        move |g: f64| push_out_bias(g, rest, push_out, vmax, dt)
+    }
+
+    /// One row per contact of the collision pass: `n = -(normal)ᵀ J_point` (plus the other link's
+    /// `J` for a self contact), its bias and warm start; rows that are not finite are skipped.
+    pub(super) fn contact_rows(
+        &mut self,
+        model: &Model,
+        kin: &Kinematics,
+        dt: f64,
+        rep: &mut ConstraintReport,
+    ) {
+        let nv = self.nv;
+        let bias = self.bias_of(dt);
+        for k in 0..self.collision.contacts().len() {
+            if self.kinds.len() >= self.capacity {
+                break;
+            }
+            let c = self.collision.contacts()[k];
+            let r = self.kinds.len();
+            let row = &mut self.n[r * nv..(r + 1) * nv];
+            row.fill(0.0);
+            let jac = &mut self.jacs[c.link];
+            kin.point_jacobian(model, &c.point, jac);
+            for (col, &i) in jac.cols.iter().zip(&jac.v_indices) {
+                row[i] -= c.normal.x * col[0] + c.normal.y * col[1] + c.normal.z * col[2];
+            }
+            let mut chain = (jac.v_indices.last().copied(), None);
+            if let ContactOther::Link(o) = c.other {
+                let jac = &mut self.jacs[o];
+                kin.point_jacobian(model, &c.other_point, jac);
+                for (col, &i) in jac.cols.iter().zip(&jac.v_indices) {
+                    row[i] += c.normal.x * col[0] + c.normal.y * col[1] + c.normal.z * col[2];
+                }
+                chain.1 = jac.v_indices.last().copied();
+            }
+            if !row.iter().all(|x| x.is_finite()) || !c.gap.is_finite() {
+                continue;
+            }
+            match c.other {
+                ContactOther::Link(_) => {
+                    rep.self_penetration_m = rep.self_penetration_m.max(-c.gap)
+                }
+                _ => rep.scene_penetration_m = rep.scene_penetration_m.max(-c.gap),
+            }
+            self.q[r] = bias(c.gap);
+            self.z[r] = c.lambda.max(0.0);
+            self.kinds.push(RowKind::Contact(k));
+            self.chains.push(chain);
+        }
+    }
+
+    /// One row per joint limit within `limit_margin`: scalar bounds, the spherical swing cone and
+    /// twist bounds.
+    pub(super) fn limit_rows(&mut self, model: &Model, q: &[f64], dt: f64) {
+        let bias = self.bias_of(dt);
+        let margin = self.config.limit_margin;
+        for (ji, j) in model.joints.iter().enumerate() {
+            let v = j.v_index;
+            match (j.kind, j.limits) {
+                (kind, JointLimits::Scalar { lower, upper }) if kind.is_scalar() => {
+                    let x = q[j.q_index];
+                    if x - lower < margin && lower.is_finite() {
+                        self.push_limit(ji, 0, x - lower, &[(v, 1.0)], bias);
+                    }
+                    if upper - x < margin && upper.is_finite() {
+                        self.push_limit(ji, 1, upper - x, &[(v, -1.0)], bias);
+                    }
+                }
+                (JointKind::Spherical, JointLimits::Spherical(s)) => {
+                    let rq = quat_at(q, j.q_index);
+                    let an = s.twist_axis.norm();
+                    if an < 1e-12 {
+                        continue;
+                    }
+                    let a = s.twist_axis / an;
+                    // Swing: angle between a and Rᵀa.
+                    let b = rq.inverse() * a;
+                    let axb = a.cross(&b);
+                    let sin = axb.norm();
+                    let theta = sin.atan2(a.dot(&b));
+                    if s.swing_max_rad - theta < margin && sin > 1e-9 {
+                        let u = axb / sin;
+                        self.push_limit(
+                            ji,
+                            2,
+                            s.swing_max_rad - theta,
+                            &[(v, u.x), (v + 1, u.y), (v + 2, u.z)],
+                            bias,
+                        );
+                    }
+                    // Twist: ψ = 2 atan2(v·a, w), with w >= 0.
+                    let qq = rq.quaternion();
+                    let (w, vv) = if qq.w < 0.0 {
+                        (-qq.w, -qq.imag())
+                    } else {
+                        (qq.w, qq.imag())
+                    };
+                    let sa = vv.dot(&a);
+                    let d2 = w * w + sa * sa;
+                    if d2 > 1e-9 {
+                        let psi = 2.0 * sa.atan2(w);
+                        let grad: Vector3<f64> = (w * (w * a + a.cross(&vv)) + sa * vv) / d2;
+                        if psi - s.twist_lower_rad < margin {
+                            self.push_limit(
+                                ji,
+                                3,
+                                psi - s.twist_lower_rad,
+                                &[(v, grad.x), (v + 1, grad.y), (v + 2, grad.z)],
+                                bias,
+                            );
+                        }
+                        if s.twist_upper_rad - psi < margin {
+                            self.push_limit(
+                                ji,
+                                4,
+                                s.twist_upper_rad - psi,
+                                &[(v, -grad.x), (v + 1, -grad.y), (v + 2, -grad.z)],
+                                bias,
+                            );
+                        }
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+
+    /// Each row's bias kept for the stages, its support (the union of its chains' velocity indices)
+    /// with the tree factor, and the row counts. Returns the number of rows.
+    pub(super) fn row_supports(
+        &mut self,
+        solver: &Eq10Solver,
+        rep: &mut ConstraintReport,
+    ) -> usize {
+        let nv = self.nv;
+        let m = self.kinds.len();
+        self.bias[..m].copy_from_slice(&self.q[..m]);
+        if let Some(tree) = self.tree(solver) {
+            for r in 0..m {
+                let (a, b) = self.chains[r];
+                let out = &mut self.support[r * nv..(r + 1) * nv];
+                self.support_len[r] = tree.chain_union(a, b, out);
+            }
+        }
+        rep.rows = m;
+        rep.limit_rows = self
+            .kinds
+            .iter()
+            .filter(|k| matches!(k, RowKind::Limit(..)))
+            .count();
+        m
+    }
+
+    pub(super) fn push_limit(
+        &mut self,
+        joint: usize,
+        kind: u8,
+        gap: f64,
+        entries: &[(usize, f64)],
+        bias: impl Fn(f64) -> f64,
+    ) {
+        if self.kinds.len() >= self.capacity || !gap.is_finite() {
+            return;
+        }
+        let nv = self.nv;
+        let r = self.kinds.len();
+        let row = &mut self.n[r * nv..(r + 1) * nv];
+        row.fill(0.0);
+        for &(i, x) in entries {
+            row[i] = x;
+        }
+        if !row.iter().all(|x| x.is_finite()) {
+            return;
+        }
+        // Limits have no rest gap: a joint may sit exactly at its limit.
+        self.q[r] = bias(gap + self.config.rest_gap);
+        self.z[r] = self.limit_lambda[5 * joint + kind as usize];
+        self.kinds.push(RowKind::Limit(joint, kind));
+        // The entries are one joint's dofs: the chain of the last one holds them all.
+        self.chains.push((entries.iter().map(|e| e.0).max(), None));
+    }
+}

@@ -1,0 +1,228 @@
+//! The bench's goals, each measured against its bound, and the MuJoCo step they compare with.
+
+use super::bad_input;
+use super::bridge::BridgeLatency;
+use super::overload::OverloadRun;
+use super::report::{self, Goal, Ipc, Jitter, Memory, StepCost};
+use super::step::{StagePath, StepCase};
+
+/// The goals of the report, each measured against its bound.
+pub(super) fn goals_of(
+    steps: &[StepCost],
+    mujoco: Option<&MujocoStep>,
+    ipc: &Ipc,
+    jitter: &Jitter,
+    overload_runs: &[OverloadRun],
+    bridge: &BridgeLatency,
+    memory: &Memory,
+) -> Vec<Goal> {
+    let (trips, services, bare) = (&ipc.round_trip, &jitter.service, &jitter.bare);
+    let loop_allocs = memory.service_loop_allocations_total;
+    let mut goals = step_goals(steps, mujoco);
+    for t in trips {
+        goals.push(Goal::new(
+            format!(
+                "round trip − raw {} round trip, p50, --wake {}",
+                t.raw_mode, t.wake
+            ),
+            t.minus_raw_p50_us,
+            5.0,
+            "µs",
+            format!(
+                "p50 {:.1} µs against the raw {:.1} µs (same run)",
+                t.p50(),
+                t.raw_round_trip_us.p50
+            ),
+        ));
+        if t.wake == "block" {
+            goals.push(Goal::new(
+                format!("round trip p99 vs raw {} p99, --wake block", t.raw_mode),
+                t.ratio_p99_vs_raw_p99,
+                2.0,
+                "×",
+                format!(
+                    "p99 {:.1} µs against the raw {:.1} µs",
+                    t.round_trip_us.map_or(0.0, |p| p.p99),
+                    t.raw_round_trip_us.p99
+                ),
+            ));
+        }
+        goals.push(Goal::new(
+            format!("service CPU outside its steps, --wake {}", t.wake),
+            t.service_cpu_share_outside_steps,
+            0.25,
+            "core",
+            "process CPU time (/proc/PID/stat) minus 1000 ticks/s × tick p50".into(),
+        ));
+    }
+    for (v, b) in services.iter().zip(bare) {
+        goals.push(Goal::new(
+            format!(
+                "timer lateness p99 vs bare loop, {}",
+                if v.pinned { "pinned" } else { "unpinned" }
+            ),
+            v.ratio_p99_vs_bare,
+            1.2,
+            "×",
+            format!(
+                "service p99 {:.1} µs, bare p99 {:.1} µs",
+                v.lateness_us.map_or(0.0, |p| p.p99),
+                b.lateness_us.p99
+            ),
+        ));
+    }
+    for r in overload_runs.iter().filter(|r| r.fifo_granted) {
+        goals.push(Goal::new(
+            "tick rate error under overload, SCHED_FIFO".into(),
+            r.rate_error_pct.map_or(100.0, f64::abs),
+            1.0,
+            "%",
+            format!(
+                "{} busy processes, {:.1} Hz",
+                r.busy_processes,
+                r.tick_rate_hz.unwrap_or(0.0)
+            ),
+        ));
+    }
+    goals.push(Goal::new(
+        "MocapFrame latency added by two zenoh bridges, p99".into(),
+        bridge.added_p99_us,
+        2000.0,
+        "µs",
+        format!(
+            "bridged p99 {:.0} µs against the local {:.1} µs; a quarter of a 120 Hz frame period",
+            bridge.bridged_us.p99, bridge.local_us.p99
+        ),
+    ));
+    goals.push(Goal::new(
+        "calls to the system allocator from the service loop after start-up".into(),
+        loop_allocs,
+        0.0,
+        "",
+        "sum over the service runs with the pool".into(),
+    ));
+    goals
+}
+
+/// MuJoCo's Euler step with floor contacts on the same manikin, from `benches/mujoco/step.py`'s JSON.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct MujocoStep {
+    /// Its p50 per step (µs).
+    pub p50_us: f64,
+    /// Where it came from, for the report.
+    pub source: String,
+}
+
+impl MujocoStep {
+    pub(super) fn read(path: &std::path::Path) -> anyhow::Result<MujocoStep> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| bad_input(format!("--mujoco {}: {e}", path.display())))?;
+        MujocoStep::parse(&text)
+            .map(|p50_us| MujocoStep {
+                p50_us,
+                source: path.display().to_string(),
+            })
+            .map_err(|e| bad_input(format!("--mujoco {}: {e}", path.display())))
+    }
+
+    /// The p50 (µs) of the case with integrator `euler`, contacts `on` and no widened pair gap.
+    pub(super) fn parse(text: &str) -> Result<f64, String> {
+        let v: serde_json::Value = serde_json::from_str(text)
+            .map_err(|e| format!("not JSON at line {}, column {}: {e}", e.line(), e.column()))?;
+        let cases = v
+            .get("cases")
+            .and_then(|c| c.as_array())
+            .ok_or("no `cases` array (is it the output of benches/mujoco/step.py?)")?;
+        let case = cases
+            .iter()
+            .find(|c| {
+                c.get("integrator").and_then(|x| x.as_str()) == Some("euler")
+                    && c.get("contacts").and_then(|x| x.as_str()) == Some("on")
+                    && c.get("pair_gap_m").and_then(|x| x.as_f64()) == Some(0.0)
+            })
+            .ok_or("no case with integrator \"euler\", contacts \"on\" and pair_gap_m 0")?;
+        let p50 = case
+            .pointer("/time_us_per_step/p50")
+            .and_then(|x| x.as_f64())
+            .ok_or("the Euler case has no time_us_per_step.p50")?;
+        if !(p50.is_finite() && p50 > 0.0) {
+            return Err(format!("the Euler case's p50 {p50} is not a positive time"));
+        }
+        Ok(p50)
+    }
+}
+
+/// Issue 19's goals from the step-cost rows of this run: instructions with 16 and 64 contacts
+/// against the free step's, the stage's fixed cost with nothing near (time above the free step's,
+/// p50), and the 16-contact step against MuJoCo's Euler step with floor contacts on the same model:
+/// `mujoco`'s, measured in this sitting, or else the issue's 32 µs (another sitting's).
+fn step_goals(steps: &[report::StepCost], mujoco: Option<&MujocoStep>) -> Vec<Goal> {
+    let row = |case: StepCase, path: StagePath| {
+        steps
+            .iter()
+            .find(|r| r.case == case.label() && r.path == path.name())
+    };
+    let free = row(StepCase::Free, StagePath::Current);
+    let free_ins = free.and_then(|r| r.instructions_per_step);
+    let free_p50 = free.map_or(f64::NAN, |r| r.time_us.p50);
+    let mut goals = Vec::new();
+    for (n, limit) in [(16usize, 1.5), (64, 3.0)] {
+        let now = row(StepCase::Contacts(n), StagePath::Current);
+        let before = row(StepCase::Contacts(n), StagePath::Former);
+        let ratio = |r: Option<&report::StepCost>| match (
+            r.and_then(|r| r.instructions_per_step),
+            free_ins,
+        ) {
+            (Some(a), Some(f)) if f > 0.0 => a / f,
+            _ => f64::NAN,
+        };
+        // Without callgrind (or with --quick, which counts the free step only) there is nothing
+        // to judge.
+        if ratio(now).is_finite() {
+            goals.push(Goal::new(
+                format!("instructions per step, {n} contacts / free step"),
+                ratio(now),
+                limit,
+                "×",
+                format!(
+                    "callgrind; the former stage in the same run: {:.2}×",
+                    ratio(before)
+                ),
+            ));
+        }
+    }
+    let clear = |path| row(StepCase::Clear, path).map_or(f64::NAN, |r| r.time_us.p50 - free_p50);
+    goals.push(Goal::new(
+        "stage on, nothing near: p50 above the free step's".into(),
+        clear(StagePath::Current),
+        2.0,
+        "µs",
+        format!(
+            "the former stage in the same run: {:.1} µs",
+            clear(StagePath::Former)
+        ),
+    ));
+    let (limit, note) = match mujoco {
+        Some(m) => (
+            m.p50_us,
+            format!(
+                "MuJoCo's Euler step with floor contacts on the same manikin, this sitting ({})",
+                m.source
+            ),
+        ),
+        None => (
+            32.0,
+            "MuJoCo 4.0.1's Euler step with floor contacts on the same model (32 µs, another \
+             sitting's figure; --mujoco for this one's)"
+                .into(),
+        ),
+    };
+    goals.push(Goal::new(
+        "step p50 with 16 contacts".into(),
+        row(StepCase::Contacts(16), StagePath::Current).map_or(f64::NAN, |r| r.time_us.p50),
+        limit,
+        "µs",
+        note,
+    ));
+    goals
+}
