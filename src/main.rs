@@ -47,7 +47,8 @@ enum Command {
     /// Carry MocapFrame, AvatarState and Diagnostics to and from other hosts over zenoh (never the
     /// device services).
     Bridge(cmd::bridge::Args),
-    /// Record every sample of an instance's five services into an MCAP file.
+    /// Record every sample of an instance's five services, and the service's configuration, into
+    /// an MCAP file.
     Record(cmd::record::Args),
     /// Offline, faster than real time: the control step over a motion file, then a JSON report;
     /// `--mcap FILE` replays a recording tick by tick and checks it bit for bit.

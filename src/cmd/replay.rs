@@ -362,6 +362,8 @@ fn replay_controller(
     Ok((ctl, dt))
 }
 
+// Long (CONTRIBUTING.md 17): one loop over the replay's steps with its accumulators (errors,
+// penetration, energy, foot skate, feasibility), then its report; they become a struct next.
 pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(path) = &a.mcap {
         return mcap_run(path, a.report.as_deref());

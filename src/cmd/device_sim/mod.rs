@@ -212,6 +212,8 @@ fn checked(a: &Args) -> anyhow::Result<(Vector3<f64>, usize, Vec<Vector3<f64>>)>
     Ok((reach, delay_periods, waypoints))
 }
 
+// Long (CONTRIBUTING.md 17): one loop over the device's periods with a dozen accumulators; it
+// shortens once the rest of its books move into a struct, as `books` began.
 pub fn run(a: Args) -> anyhow::Result<()> {
     let (reach, delay_periods, waypoints) = checked(&a)?;
     let calibration = a.calibration.pose()?;
