@@ -178,15 +178,7 @@ impl Domain {
     ) -> Result<Subscriber<ipc::Service, T, ()>, AttachError> {
         let (full, name) = self.service_name(leaf)?;
         let service = open_pubsub::<T>(node, &full, &name)?;
-        service
-            .subscriber_builder()
-            .buffer_size(buffer)
-            .create()
-            .map_err(|e| AttachError::Port {
-                port: "subscriber",
-                service: full,
-                detail: format!("{e:?}"),
-            })
+        subscriber_of(&service, full, buffer)
     }
 
     /// A subscriber to the service's configuration ([`topology::SERVICE_CONFIG`], history of one:
@@ -203,15 +195,7 @@ impl Domain {
                     detail: format!("{e:?}"),
                 }
             })?;
-        service
-            .subscriber_builder()
-            .buffer_size(1)
-            .create()
-            .map_err(|e| AttachError::Port {
-                port: "subscriber",
-                service: full,
-                detail: format!("{e:?}"),
-            })
+        subscriber_of(&service, full, 1)
     }
 
     /// A notifier on the event service `leaf`.
@@ -250,6 +234,23 @@ impl Domain {
                 detail: format!("{e:?}"),
             })
     }
+}
+
+/// A subscriber of `service` (named `full`, for errors) buffering `buffer` samples.
+fn subscriber_of<T: Debug + ZeroCopySend + Copy + 'static>(
+    service: &iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+    full: String,
+    buffer: usize,
+) -> Result<Subscriber<ipc::Service, T, ()>, AttachError> {
+    service
+        .subscriber_builder()
+        .buffer_size(buffer)
+        .create()
+        .map_err(|e| AttachError::Port {
+            port: "subscriber",
+            service: full,
+            detail: format!("{e:?}"),
+        })
 }
 
 fn open_pubsub<T: Debug + ZeroCopySend + Copy + 'static>(

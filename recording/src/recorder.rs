@@ -197,14 +197,23 @@ fn realtime_offset_ns() -> i128 {
     wall - monotonic_ns() as i128
 }
 
+/// Attaches the file at `path` as `name`; a file that cannot be read is a problem to report (the
+/// recording goes on), a write that fails is an error.
 fn attach_file<W: Write + Seek>(
     writer: &mut mcap::Writer<W>,
     name: &str,
     media_type: &str,
     path: &std::path::Path,
-) -> anyhow::Result<()> {
-    let data = std::fs::read(path)
-        .map_err(|e| bad_input(format!("cannot read {} to attach it: {e}", path.display())))?;
+) -> anyhow::Result<Option<String>> {
+    let data = match std::fs::read(path) {
+        Ok(d) => d,
+        Err(e) => {
+            return Ok(Some(format!(
+                "cannot read {} to attach it: {e}",
+                path.display()
+            )))
+        }
+    };
     let now = monotonic_ns();
     writer.attach(&mcap::Attachment {
         log_time: now,
@@ -213,7 +222,7 @@ fn attach_file<W: Write + Seek>(
         media_type: media_type.to_string(),
         data: std::borrow::Cow::Owned(data),
     })?;
-    Ok(())
+    Ok(None)
 }
 
 /// What the manikin of `c` is, in words (the recording's `model` metadata).
@@ -227,22 +236,50 @@ fn model_description(c: &ServiceConfig) -> String {
     }
 }
 
-/// Attaches the files the service's configuration `c` names (its URDF and its scene), read now.
-fn attach_configuration<W: Write + Seek>(
+/// The first configuration the recorder received: its JSON, the manikin it names, and what could
+/// not be stored with it.
+struct Recorded {
+    text: Option<String>,
+    model: Option<String>,
+    problems: Vec<String>,
+}
+
+/// Reads the service's configuration `c` once and attaches the files it names (its URDF and its
+/// scene), read now. What cannot be parsed or read is said on standard error and kept for the
+/// metadata: the recording goes on.
+fn first_configuration<W: Write + Seek>(
     writer: &mut mcap::Writer<W>,
     c: &ServiceConfigText,
-) -> anyhow::Result<()> {
-    let Some(text) = c.text() else {
-        return Ok(());
+) -> anyhow::Result<Recorded> {
+    let mut r = Recorded {
+        text: c.text().map(str::to_string),
+        model: None,
+        problems: Vec::new(),
     };
-    let c = ServiceConfig::from_json("the service's configuration", text)?;
-    if let Some(p) = &c.manikin.urdf {
-        attach_file(writer, "model.urdf", "application/xml", p)?;
+    match r.text.as_deref() {
+        None => r
+            .problems
+            .push("the configuration sample is not UTF-8 text".to_string()),
+        Some(text) => match ServiceConfig::from_json("the service's configuration", text) {
+            Err(e) => r.problems.push(e.to_string()),
+            Ok(c) => {
+                r.model = Some(model_description(&c));
+                let files = [
+                    (c.manikin.urdf.as_ref(), "model.urdf", "application/xml"),
+                    (c.scene.as_ref(), "scene.toml", "application/toml"),
+                ];
+                for (path, name, media) in files {
+                    if let Some(p) = path {
+                        r.problems.extend(attach_file(writer, name, media, p)?);
+                    }
+                }
+            }
+        },
     }
-    if let Some(p) = &c.scene {
-        attach_file(writer, "scene.toml", "application/toml", p)?;
+    for p in &r.problems {
+        eprintln!("manikin record: {p}");
     }
-    Ok(())
+    Ok(r)
 }
 
 /// Records until SIGINT/SIGTERM (install the termination handler first, as `record` does) or
@@ -305,8 +342,8 @@ pub fn record(a: &Options) -> anyhow::Result<RecordSummary> {
         |d| (d.session, d.seq, d.timestamp_ns),
     )?;
     let config_subscriber = domain.config_subscriber(&node)?;
-    let mut config: Option<ServiceConfigText> = None;
-    let mut config_sessions = 0u64;
+    let mut config: Option<Recorded> = None;
+    let (mut config_sessions, mut last_session) = (0u64, None);
     // The header and the channels are on disk: the recorder is subscribed.
     writer.flush()?;
     if !a.quiet {
@@ -327,13 +364,14 @@ pub fn record(a: &Options) -> anyhow::Result<RecordSummary> {
             + diagnostics.drain(&mut writer)?;
         while let Ok(Some(sample)) = config_subscriber.receive() {
             let c: ServiceConfigText = *sample.payload();
-            if config.as_ref().is_none_or(|k| k.session != c.session) {
+            // Each session publishes again every housekeeping interval: counted once.
+            if last_session != Some(c.session) {
                 config_sessions += 1;
+                last_session = Some(c.session);
             }
             // The first session's configuration is the one the recording starts from.
             if config.is_none() {
-                attach_configuration(&mut writer, &c)?;
-                config = Some(c);
+                config = Some(first_configuration(&mut writer, &c)?);
             }
         }
         if stop {
@@ -344,8 +382,7 @@ pub fn record(a: &Options) -> anyhow::Result<RecordSummary> {
         }
     }
     let duration_s = (monotonic_ns() - start) as f64 * 1e-9;
-    let text = config.as_ref().and_then(|c| c.text()).map(str::to_string);
-    if text.is_none() {
+    if config.is_none() {
         eprintln!(
             "manikin record: no service configuration arrived (no service ran on --prefix {}): \
              `replay --mcap` cannot rebuild the service from this file",
@@ -370,10 +407,11 @@ pub fn record(a: &Options) -> anyhow::Result<RecordSummary> {
         ),
         ("config_sessions".to_string(), config_sessions.to_string()),
     ]);
-    if let Some(t) = &text {
-        meta.insert("config".to_string(), t.clone());
-        if let Ok(c) = ServiceConfig::from_json("the service's configuration", t) {
-            meta.insert("model".to_string(), model_description(&c));
+    if let Some(r) = config {
+        meta.extend(r.text.map(|t| ("config".to_string(), t)));
+        meta.extend(r.model.map(|m| ("model".to_string(), m)));
+        if !r.problems.is_empty() {
+            meta.insert("config_problems".to_string(), r.problems.join("; "));
         }
     }
     writer.write_metadata(&mcap::records::Metadata {

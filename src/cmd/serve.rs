@@ -71,11 +71,8 @@ pub fn run(a: Args, given: &[String]) -> anyhow::Result<()> {
     let step_json = diagnostics::step_settings_json(controller.config());
     let config_mount = config.haptic.mount;
     if service.duration == Some(0.0) {
-        // Everything is loaded and checked; nothing is attached.
-        runloop::check_config(&config).map_err(|e| match e {
-            runloop::RunError::Config(m) => bad_input(m),
-            other => anyhow::Error::new(other),
-        })?;
+        // Everything is loaded and checked (`ServiceConfig::build` validated every value); nothing
+        // is attached.
         if !a.quiet {
             eprintln!("manikin serve: --duration 0: the model, files and settings are valid");
         }

@@ -76,21 +76,16 @@ fn origin_prefix(file: &Option<String>, line: &usize) -> String {
     }
 }
 
-/// The keys only a file sets (no flag).
-const FILE_ONLY: [&str; 5] = [
-    "points",
-    "gravity",
-    "joint_limits",
-    "self_collision",
-    "feasibility",
-];
-
-/// ` (--the-flag)` for a key that is a flag.
+/// ` (--the-flag)` for a key that is one of serve's flags (not for the keys only a file sets).
 fn flag_suffix(key: &str) -> String {
-    if FILE_ONLY.contains(&key) || !ServiceConfig::keys().iter().any(|k| k == key) {
-        String::new()
-    } else {
+    use clap::CommandFactory;
+    if Defaults::command()
+        .get_arguments()
+        .any(|a| a.get_id() == key)
+    {
         format!(" (--{})", key.replace('_', "-"))
+    } else {
+        String::new()
     }
 }
 

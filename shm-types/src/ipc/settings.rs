@@ -71,45 +71,53 @@ pub fn create_node(config: &Config, name: &str) -> Result<Node<ipc::Service>, St
         .map_err(|e| format!("{e:?} (can this user write /dev/shm and /tmp/iceoryx2?)"))
 }
 
-/// Opens or creates the publish-subscribe service `sn` with the instance's settings.
-pub fn open_or_create_pubsub<T: Debug + ZeroCopySend + Copy + 'static>(
+/// The error of opening or creating a publish-subscribe service.
+pub type PubSubError =
+    iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
+
+/// Opens or creates the publish-subscribe service `sn` with the instance's settings and the given
+/// history and subscriber sizes (the one place they are all written).
+fn pubsub_with<T: Debug + ZeroCopySend + Copy + 'static>(
     node: &Node<ipc::Service>,
     sn: &ServiceName,
-) -> Result<
-    PubSubFactory<ipc::Service, T, ()>,
-    iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError,
-> {
+    history: usize,
+    max_buffer: usize,
+    max_borrowed: usize,
+) -> Result<PubSubFactory<ipc::Service, T, ()>, PubSubError> {
     node.service_builder(sn)
         .publish_subscribe::<T>()
         .enable_safe_overflow(true)
-        .history_size(topology::HISTORY_SIZE)
-        .subscriber_max_buffer_size(topology::SUBSCRIBER_MAX_BUFFER_SIZE)
-        .subscriber_max_borrowed_samples(topology::SUBSCRIBER_MAX_BORROWED_SAMPLES)
+        .history_size(history)
+        .subscriber_max_buffer_size(max_buffer)
+        .subscriber_max_borrowed_samples(max_borrowed)
         .max_publishers(topology::MAX_PUBLISHERS)
         .max_subscribers(topology::MAX_SUBSCRIBERS)
         .max_nodes(topology::MAX_NODES)
         .open_or_create()
 }
 
+/// Opens or creates the publish-subscribe service `sn` with the instance's settings.
+pub fn open_or_create_pubsub<T: Debug + ZeroCopySend + Copy + 'static>(
+    node: &Node<ipc::Service>,
+    sn: &ServiceName,
+) -> Result<PubSubFactory<ipc::Service, T, ()>, PubSubError> {
+    pubsub_with(
+        node,
+        sn,
+        topology::HISTORY_SIZE,
+        topology::SUBSCRIBER_MAX_BUFFER_SIZE,
+        topology::SUBSCRIBER_MAX_BORROWED_SAMPLES,
+    )
+}
+
 /// Opens or creates the configuration service `sn` ([`topology::SERVICE_CONFIG`]): as
-/// [`open_or_create_pubsub`], with a history of one sample for readers that attach later.
+/// [`open_or_create_pubsub`], with a history of one sample for readers that attach later, each
+/// holding one.
 pub fn open_or_create_config_pubsub(
     node: &Node<ipc::Service>,
     sn: &ServiceName,
-) -> Result<
-    PubSubFactory<ipc::Service, crate::ServiceConfigText, ()>,
-    iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError,
-> {
-    node.service_builder(sn)
-        .publish_subscribe::<crate::ServiceConfigText>()
-        .enable_safe_overflow(true)
-        .history_size(1)
-        .subscriber_max_buffer_size(1)
-        .subscriber_max_borrowed_samples(1)
-        .max_publishers(topology::MAX_PUBLISHERS)
-        .max_subscribers(topology::MAX_SUBSCRIBERS)
-        .max_nodes(topology::MAX_NODES)
-        .open_or_create()
+) -> Result<PubSubFactory<ipc::Service, crate::ServiceConfigText, ()>, PubSubError> {
+    pubsub_with(node, sn, 1, 1, 1)
 }
 
 /// Opens or creates the event service `sn` with the instance's settings (see
