@@ -7,7 +7,7 @@ sitting. Prints one line per run and the medians with their ratio to the run wit
     cargo build && python3 benches/view_cost.py [--bin target/debug/manikin] [--duration 20] [--rounds 3]
 
 Needs chromium and chromedriver (apt-get install chromium chromium-driver). Not a test: a
-benchmark (figures go in docs/guide.md, never in an assertion).
+benchmark (figures go in docs/guide/view.md, never in an assertion).
 """
 
 import argparse

@@ -30,6 +30,9 @@
 //!
 //! and the ledger's manikin and non-passive terms:
 //! - **joint damping dissipated** `νᵀB_aν ≥ 0` (eq. 2);
+//! - **friction dissipated** `−ν·f_t`, the friction rows' share of `f_c` (`f_t = Dᵀλ_d`): by
+//!   complementarity `λ_d·(Dν + β) = 0` it is `β Σ λ_d = β μ λ_n ≥ 0` at each stage's solution,
+//!   so Coulomb friction only dissipates (`constraints`' module doc, "Friction");
 //! - **gravity stored** `−ν·Γ_g`, the rate of the potential `−Σ m g·c` (relative to the start: a
 //!   floating root has no lower bound). `Γ_g` is evaluated at each stage by the function eq. 10's
 //!   solver uses (`control::add_gravity_torque`); its independent check is the test that gravity's
@@ -45,7 +48,7 @@
 //! Sign convention: `injected` is the energy an element put INTO the system (`ν·Γ_int`, `ν·f_c`);
 //! `created ≥ 0`, `absorbed ≥ 0` and `injected = created − absorbed`. Then
 //! `residual = supplied + injected − Δstored − dissipated` with `supplied = Σ_i W·ξ_t`,
-//! `Δstored = Σ_i spring + gravity`, `dissipated = Σ_i damper + νᵀB_aν`, and the residual is the
+//! `Δstored = Σ_i spring + gravity`, `dissipated = Σ_i damper + νᵀB_aν + friction`, and the residual is the
 //! eq. 10 solve's rounding, `ν·(rhs − Hν_free)`.
 //!
 //! # Not covered
@@ -143,8 +146,12 @@ pub struct EnergyLedger {
     pub joint_damping_dissipated: Energy,
     /// `∫ −ν·Γ_g`: gravity's potential, relative to the start.
     pub gravity_stored: Energy,
-    /// `∫ ν·f_c` with `f_c = Nᵀλ`: the constraint stage (contacts, self-collision, joint limits).
+    /// `∫ ν·f_c` with `f_c = Nᵀλ`: the constraint stage (contacts, self-collision, joint limits),
+    /// but for the friction rows.
     pub contacts: Injected,
+    /// `∫ −ν·f_t` with `f_t = Dᵀλ_d` the friction rows' force: dissipated by Coulomb friction
+    /// (`β Σ λ_d ≥ 0` at each stage's solution, `constraints`' module doc, "Friction").
+    pub friction_dissipated: Energy,
     /// `∫ ν·Γ_int`: the projected rest posture of eq. 12-14.
     pub rest_posture: Injected,
     /// `Σ_i weight_ramp`: the control points' weight ramps.
@@ -153,7 +160,7 @@ pub struct EnergyLedger {
     pub supplied: Energy,
     /// `Σ_i spring_stored + gravity_stored`.
     pub stored: Energy,
-    /// `Σ_i damper_dissipated + joint_damping_dissipated`.
+    /// `Σ_i damper_dissipated + joint_damping_dissipated + friction_dissipated`.
     pub dissipated: Energy,
     /// `contacts.net + rest_posture.net + weight_ramps.net`.
     pub injected: Energy,
@@ -188,6 +195,7 @@ impl EnergyLedger {
         }
         for e in [
             &mut self.joint_damping_dissipated,
+            &mut self.friction_dissipated,
             &mut self.gravity_stored,
             &mut self.contacts.net,
             &mut self.contacts.created,
@@ -223,12 +231,14 @@ impl EnergyLedger {
             damper += p.damper_dissipated.step;
         }
         self.joint_damping_dissipated.commit(ok);
+        self.friction_dissipated.commit(ok);
         self.gravity_stored.commit(ok);
         self.contacts.commit(ok);
         self.rest_posture.commit(ok);
         self.weight_ramps.commit(ok);
         for e in [
             &self.joint_damping_dissipated,
+            &self.friction_dissipated,
             &self.gravity_stored,
             &self.contacts.net,
             &self.contacts.created,
@@ -243,7 +253,8 @@ impl EnergyLedger {
         }
         self.supplied.step = supplied;
         self.stored.step = spring + self.gravity_stored.step;
-        self.dissipated.step = damper + self.joint_damping_dissipated.step;
+        self.dissipated.step =
+            damper + self.joint_damping_dissipated.step + self.friction_dissipated.step;
         self.injected.step =
             self.contacts.net.step + self.rest_posture.net.step + self.weight_ramps.net.step;
         self.residual.step =
@@ -283,7 +294,7 @@ pub(crate) struct Stage<'a> {
     pub nu: &'a [f64],
     /// `ν · f_c`, the constraint forces' power at this stage ([`crate::contact::constraints::ConstraintStage::power`]), when the
     /// stage's ν was corrected.
-    pub contact_power: Option<f64>,
+    pub contact_power: Option<crate::contact::constraints::ConstraintPower>,
     pub internal: Option<&'a [f64]>,
     pub joint_damping: &'a [f64],
     pub gravity: Option<Vector3<f64>>,
@@ -354,7 +365,8 @@ impl LedgerScratch {
         }
         ledger.joint_damping_dissipated.add(h * ba);
         if let Some(p) = s.contact_power {
-            ledger.contacts.add(h * p);
+            ledger.contacts.add(h * p.contacts);
+            ledger.friction_dissipated.add(-h * p.friction);
         }
         if let Some(g) = s.gravity {
             self.gravity_torque(s.model, s.kin, &g);

@@ -1,6 +1,6 @@
 //! The service's reports as JSON: a Diagnostics snapshot (`watch --once --json`), the warnings a
 //! human should see, the control points of an AvatarState, a one-line status, and `serve`'s
-//! summary at exit (keys listed in docs/guide.md, "Output formats").
+//! summary at exit (keys listed in docs/guide/commands.md, "Output formats").
 
 use engine::step::StepConfig;
 use nalgebra::Isometry3;
@@ -13,7 +13,7 @@ fn pct(p: &Percentiles) -> Value {
     json!({ "p50": p.p50, "p99": p.p99, "p999": p.p999, "max": p.max })
 }
 
-/// Diagnostics as the JSON object of `watch --once --json` (keys listed in docs/guide.md, "Output formats").
+/// Diagnostics as the JSON object of `watch --once --json` (keys listed in docs/guide/commands.md, "Output formats").
 pub fn diagnostics_json(d: &Diagnostics) -> Value {
     json!({
         "seq": d.seq,

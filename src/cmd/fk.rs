@@ -1,4 +1,4 @@
-//! `manikin fk`: forward kinematics and Jacobians at given joint values, as JSON (docs/guide.md, "Output formats").
+//! `manikin fk`: forward kinematics and Jacobians at given joint values, as JSON (docs/guide/commands.md, "Output formats").
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;

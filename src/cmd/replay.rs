@@ -1,5 +1,5 @@
 //! `manikin replay`: offline and faster than real time, the same `Controller::step` as the service's
-//! loop over a motion file (BVH or DeepMimic clip) at 1 kHz, then the JSON report of docs/guide.md's "Output formats".
+//! loop over a motion file (BVH or DeepMimic clip) at 1 kHz, then the JSON report of docs/guide/commands.md's "Output formats".
 //!
 //! The manikin starts standing on the floor (a URDF is turned Z up and put on `z = 0`), the targets
 //! blend from its start poses to the motion's first frame over the lead-in, then follow the
@@ -72,7 +72,7 @@ pub struct Args {
     /// Where to write the JSON report (default: standard output).
     #[arg(long, value_name = "OUT.json")]
     pub report: Option<PathBuf>,
-    /// Scene file (TOML, see docs/guide.md) whose shapes the manikin collides with. Default: the floor only
+    /// Scene file (TOML, see docs/guide/commands.md) whose shapes the manikin collides with. Default: the floor only
     /// (a replayed walk would otherwise walk into the workshop's table).
     #[arg(long, value_name = "FILE")]
     pub scene: Option<PathBuf>,
@@ -350,7 +350,7 @@ fn replay_controller(
         // keeps the skins within 2 mm of the floor over the shipped clips.
         constraints.rest_gap = 1.5e-3;
         // Replays are about following the actor: the floor always, joint limits and self-collision
-        // on request (they make the manikin refuse parts of the shipped clips, see docs/guide.md).
+        // on request (they make the manikin refuse parts of the shipped clips, see docs/guide/manikin-and-mocap.md).
         constraints.joint_limits = a.joint_limits;
         constraints.collision.self_collision = a.self_collision;
         config.constraints = Some(constraints);

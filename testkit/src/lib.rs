@@ -6,6 +6,10 @@
 //! A test binary installs it with
 //! `#[global_allocator] static GLOBAL: testkit::Counting = testkit::Counting;`; the engine's, the C
 //! ABI's and the root package's tests share this one copy.
+//!
+//! [`figures`]: the figures the docs quote, published by the tests that measure them.
+
+pub mod figures;
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;

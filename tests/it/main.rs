@@ -17,6 +17,7 @@ mod cli_calibration;
 mod cli_fk_model;
 mod cli_serve_config;
 mod demo_report;
+mod docs_figures;
 mod fault_files;
 mod fault_kill_loops;
 mod fault_overload;

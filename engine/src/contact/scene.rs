@@ -8,11 +8,13 @@
 //! name = "workshop"                 # optional
 //! [floor]                           # optional: no floor when absent
 //! height = 0.0
+//! friction = 0.8                    # optional: Coulomb μ of a skin on it (sole on floor)
 //! [[box]]                           # any number
 //! name = "table_top"
 //! center = [0.6, 0.0, 0.73]
 //! rpy = [0.0, 0.0, 0.0]             # optional, roll-pitch-yaw as in URDF
 //! half_extents = [0.25, 0.6, 0.02]  # each > 0
+//! friction = 0.6                    # optional: μ of a skin on it (hand on table); boxes, convexes
 //! [[convex]]                        # any number: the convex hull of `points` (frame of center/rpy)
 //! name = "wedge"
 //! center = [0.0, 1.0, 0.0]
@@ -23,7 +25,9 @@
 //! normal = [-1.0, 0.0, 0.0]         # optional
 //! ```
 //!
-//! Unknown fields are refused. Every error names the file, the line and the field.
+//! Unknown fields are refused. Every error names the file, the line and the field. `friction` is
+//! the Coulomb coefficient μ between the manikin's skin and that body, in `[0, 5]`: defaults
+//! [`FLOOR_FRICTION`] (a shoe sole on a floor) and [`BODY_FRICTION`] (a hand on a table).
 
 use crate::file_error::{field_of_message, line_of, FileError};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -35,6 +39,15 @@ use crate::model::Pose;
 /// The embedded default workshop scene (`engine/src/contact/default_scene.toml`).
 pub const DEFAULT_SCENE_TOML: &str = include_str!("default_scene.toml");
 
+/// μ of the floor when the file gives none: a rubber shoe sole on a dry floor (0.6-1.0 in
+/// slip-resistance tables; 0.8 taken).
+pub const FLOOR_FRICTION: f64 = 0.8;
+/// μ of a box or convex mesh when the file gives none: skin (a hand, a forearm) on wood or
+/// painted metal (0.4-0.8; 0.6 taken).
+pub const BODY_FRICTION: f64 = 0.6;
+/// The largest μ a file may give.
+pub const MAX_FRICTION: f64 = 5.0;
+
 /// A box of the scene.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SceneBox {
@@ -44,6 +57,8 @@ pub struct SceneBox {
     pub pose: Pose,
     /// Half side lengths along the box's own axes (m, each > 0).
     pub half_extents: Vector3<f64>,
+    /// Coulomb μ between the manikin's skin and the box.
+    pub friction: f64,
 }
 
 /// A convex mesh of the scene: the convex hull of `points`, given in the frame `pose`.
@@ -55,6 +70,8 @@ pub struct SceneConvex {
     pub pose: Pose,
     /// The hull's points in the frame `pose` (m; at least 4).
     pub points: Vec<Vector3<f64>>,
+    /// Coulomb μ between the manikin's skin and the mesh.
+    pub friction: f64,
 }
 
 /// A named point of the scene (a task target such as the drilling point).
@@ -75,6 +92,8 @@ pub struct Scene {
     pub name: String,
     /// Height of the floor plane z = h (solid below), if there is a floor.
     pub floor_height: Option<f64>,
+    /// Coulomb μ between the manikin's skin and the floor.
+    pub floor_friction: f64,
     /// The boxes, in file order (`ContactOther::Scene` indices come first from these).
     pub boxes: Vec<SceneBox>,
     /// The convex meshes, in file order (indexed after the boxes in `ContactOther::Scene`).
@@ -100,6 +119,7 @@ struct RawScene {
 #[serde(deny_unknown_fields)]
 struct RawFloor {
     height: Spanned<f64>,
+    friction: Option<Spanned<f64>>,
 }
 
 #[derive(Deserialize)]
@@ -109,6 +129,7 @@ struct RawBox {
     center: Spanned<[f64; 3]>,
     rpy: Option<Spanned<[f64; 3]>>,
     half_extents: Spanned<[f64; 3]>,
+    friction: Option<Spanned<f64>>,
 }
 
 #[derive(Deserialize)]
@@ -118,6 +139,7 @@ struct RawConvex {
     center: Option<Spanned<[f64; 3]>>,
     rpy: Option<Spanned<[f64; 3]>>,
     points: Spanned<Vec<[f64; 3]>>,
+    friction: Option<Spanned<f64>>,
 }
 
 #[derive(Deserialize)]
@@ -142,6 +164,7 @@ impl Scene {
         Scene {
             name: "empty".into(),
             floor_height: None,
+            floor_friction: FLOOR_FRICTION,
             boxes: vec![],
             convexes: vec![],
             targets: vec![],
@@ -199,6 +222,21 @@ impl Scene {
             };
             Ok(Isometry3::from_parts(Translation3::from(t), rot))
         };
+        let friction = |f: Option<&Spanned<f64>>, default: f64, field: String| match f {
+            None => Ok(default),
+            Some(f) => {
+                let mu = *f.get_ref();
+                if (0.0..=MAX_FRICTION).contains(&mu) {
+                    Ok(mu)
+                } else {
+                    Err(err(f.span(), field, "friction (Coulomb μ) must be within [0, 5]"))
+                }
+            }
+        };
+        let floor_friction = match &raw.floor {
+            Some(f) => friction(f.friction.as_ref(), FLOOR_FRICTION, "floor.friction".into())?,
+            None => FLOOR_FRICTION,
+        };
         let floor_height = match &raw.floor {
             Some(f) => {
                 let h = *f.height.get_ref();
@@ -228,6 +266,7 @@ impl Scene {
                 name: b.name.clone().unwrap_or_else(|| at.clone()),
                 pose: pose(Some(&b.center), b.rpy.as_ref(), &at)?,
                 half_extents: he,
+                friction: friction(b.friction.as_ref(), BODY_FRICTION, format!("{at}.friction"))?,
             });
         }
         let mut convexes = Vec::with_capacity(raw.convexes.len());
@@ -245,6 +284,7 @@ impl Scene {
                 name: c.name.clone().unwrap_or_else(|| at.clone()),
                 pose: pose(c.center.as_ref(), c.rpy.as_ref(), &at)?,
                 points: pts.iter().map(|p| Vector3::new(p[0], p[1], p[2])).collect(),
+                friction: friction(c.friction.as_ref(), BODY_FRICTION, format!("{at}.friction"))?,
             });
         }
         let mut targets = Vec::with_capacity(raw.targets.len());
@@ -273,10 +313,26 @@ impl Scene {
         Ok(Scene {
             name: raw.name.unwrap_or_else(|| "scene".into()),
             floor_height,
+            floor_friction,
             boxes,
             convexes,
             targets,
         })
+    }
+
+    /// Coulomb μ between the manikin's skin and `other` (0 for another link: self-contacts are
+    /// frictionless, module doc of `constraints`).
+    pub fn friction(&self, other: crate::contact::collision::ContactOther) -> f64 {
+        use crate::contact::collision::ContactOther;
+        match other {
+            ContactOther::Floor => self.floor_friction,
+            ContactOther::Scene(i) if i < self.boxes.len() => self.boxes[i].friction,
+            ContactOther::Scene(i) => self
+                .convexes
+                .get(i - self.boxes.len())
+                .map_or(0.0, |c| c.friction),
+            ContactOther::Link(_) => 0.0,
+        }
     }
 
     /// The target named `name`.
@@ -321,5 +377,22 @@ mod tests {
         let e = Scene::from_toml_str("[floor]\nheight = \"low\"\n", "f.toml").unwrap_err();
         assert_eq!(e.line, 2, "{e}");
         assert!(e.to_string().starts_with("f.toml:2:"), "{e}");
+        let e = Scene::from_toml_str("[floor]\nheight = 0\nfriction = -0.1\n", "f.toml").unwrap_err();
+        assert_eq!((e.line, e.field.as_str()), (3, "floor.friction"), "{e}");
+    }
+
+    #[test]
+    fn friction_per_body_with_defaults() {
+        let s = Scene::from_toml_str(
+            "[floor]\nheight = 0\n[[box]]\ncenter = [0, 0, 1]\nhalf_extents = [1, 1, 1]\n\
+             [[box]]\ncenter = [0, 0, 3]\nhalf_extents = [1, 1, 1]\nfriction = 0.25\n",
+            "f.toml",
+        )
+        .unwrap();
+        use crate::contact::collision::ContactOther;
+        assert_eq!(s.friction(ContactOther::Floor), FLOOR_FRICTION);
+        assert_eq!(s.friction(ContactOther::Scene(0)), BODY_FRICTION);
+        assert_eq!(s.friction(ContactOther::Scene(1)), 0.25);
+        assert_eq!(s.friction(ContactOther::Link(3)), 0.0);
     }
 }

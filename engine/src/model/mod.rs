@@ -520,7 +520,7 @@ impl Model {
         q
     }
 
-    /// Names of the velocity entries (the Jacobian's columns), as `manikin fk`'s `joint_order` (docs/guide.md, "Output formats").
+    /// Names of the velocity entries (the Jacobian's columns), as `manikin fk`'s `joint_order` (docs/guide/commands.md, "Output formats").
     pub fn velocity_names(&self) -> Vec<String> {
         let mut names = Vec::with_capacity(self.nv);
         for j in &self.joints {

@@ -32,7 +32,7 @@ use crate::runloop::{ClockMode, RunConfig, WakeStrategy};
 
 /// B_a's rate in `serve` (1/s), for the haptic port's transparency: the hand the operator moves in
 /// free air is this much lighter than with the engine's 10/s (the felt forces per rate are in
-/// docs/guide.md, "Transparency", measured by `tests/it/haptic_transparency.rs`).
+/// docs/guide/haptic-port.md, "Transparency", measured by `tests/it/haptic_transparency.rs`).
 pub const HAPTIC_JOINT_DAMPING_RATE: f64 = 0.3;
 
 /// Why a configuration was refused: which key, where it came from, and what is wrong.
@@ -264,7 +264,7 @@ pub struct ServiceConfig {
     /// Run the contact and joint-limit stage (LCP) in the embedded workshop scene, or in --scene.
     #[arg(long)]
     pub contacts: bool,
-    /// Scene file (TOML, see docs/guide.md); implies --contacts.
+    /// Scene file (TOML, see docs/guide/commands.md); implies --contacts.
     #[arg(long, value_name = "FILE")]
     pub scene: Option<PathBuf>,
 }

@@ -1,4 +1,4 @@
-//! The report: `bench.json` as typed records (the keys are docs/measurements.md's and `tests/it/bench_quick.rs`'s),
+//! The report: `bench.json` as typed records (the keys are docs/guide/benchmarks.md's and `tests/it/bench_quick.rs`'s),
 //! the goals, the machine's summary, `bench.md`, and what the benchmark reads back from the
 //! summaries of the `serve` and `device-sim` processes it starts.
 

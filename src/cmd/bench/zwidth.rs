@@ -143,7 +143,7 @@ pub(super) struct ZWidth {
     pub literature: &'static str,
 }
 
-/// The literature the table is read against, as docs/measurements.md states it.
+/// The literature the table is read against, as docs/guide/benchmarks.md states it.
 const LITERATURE: &str =
     "Colgate and Brown (1994) define the Z-width as the dynamic range of impedances \
 a display renders passively, with the sampled wall's condition b > KT/2 + |B| (b the device's \
@@ -175,10 +175,12 @@ fn tick_for(
         Scene {
             name: "zwidth".into(),
             floor_height: None,
+            floor_friction: engine::contact::scene::FLOOR_FRICTION,
             boxes: vec![SceneBox {
                 name: "wall".into(),
                 pose: Isometry3::translation(h.x + WALL_AHEAD_M + half.x, h.y, h.z),
                 half_extents: half,
+                friction: engine::contact::scene::BODY_FRICTION,
             }],
             convexes: vec![],
             targets: vec![],

@@ -130,6 +130,15 @@ pub struct Contact {
     pub gap: f64,
     /// The constraint's multiplier, from the last solve (and the warm start of the next).
     pub lambda: f64,
+    /// The friction multipliers along the contact's four tangent directions `t₁, −t₁, t₂, −t₂`
+    /// (`tangents`), from the last solve (N): the friction force on `link` is
+    /// `t₁ (f₀ − f₁) + t₂ (f₂ − f₃)`. Zero for a frictionless contact.
+    pub friction: [f64; 4],
+    /// The sliding speed `β` of the contact's friction cone in the last solve (m/s; `constraints`'
+    /// module doc, "Friction"): positive while the contact slides.
+    pub slide: f64,
+    /// The tangent directions `t₁, t₂` of the last solve (world, unit).
+    pub tangents: [Vector3<f64>; 2],
 }
 
 /// Skin and scene shapes, the self-collision pairs and the narrow-phase workspace.
@@ -475,13 +484,16 @@ impl Collision {
                 }
             }
         }
-        // Warm start: carry λ by pair id, then move the new contacts to the front.
+        // Warm start: carry λ (and the friction's multipliers) by pair id, then move the new
+        // contacts to the front.
         for n in prev_len..prev_len + found {
             let pair = self.contacts[n].pair;
-            self.contacts[n].lambda = self.contacts[..prev_len]
-                .iter()
-                .find(|c| c.pair == pair)
-                .map_or(0.0, |c| c.lambda);
+            if let Some(old) = self.contacts[..prev_len].iter().find(|c| c.pair == pair) {
+                let (lambda, friction, slide, tangents) =
+                    (old.lambda, old.friction, old.slide, old.tangents);
+                let c = &mut self.contacts[n];
+                (c.lambda, c.friction, c.slide, c.tangents) = (lambda, friction, slide, tangents);
+            }
         }
         self.contacts.drain(..prev_len);
     }
@@ -509,6 +521,9 @@ impl Collision {
             normal: h.n,
             gap: h.dist,
             lambda: 0.0,
+            friction: [0.0; 4],
+            slide: 0.0,
+            tangents: [Vector3::zeros(); 2],
         };
         if *found < cap {
             if self.contacts.len() < self.contacts.capacity() {

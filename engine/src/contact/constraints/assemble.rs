@@ -69,27 +69,45 @@ impl ConstraintStage {
         let tolerance = self.config.lcp.tolerance.abs();
         for i in 0..m {
             let r = candidate(self, i);
-            let row = &self.n[r * nv..(r + 1) * nv];
-            let mut w = self.bias[r];
-            for &v in &self.support[r * nv..r * nv + self.support_len[r]] {
-                let v = v as usize;
-                w += row[v] * nu[v];
-            }
-            let l = warm(self, r);
-            if !(l > 0.0 && l.is_finite()) {
-                // Off S: λ_r = 0, so its slack must hold (and NaN never does).
-                if w.is_nan() || w < -tolerance {
-                    return None;
-                }
-                report.min_w = report.min_w.min(w);
-            }
             self.lambda_row[r] = 0.0;
-            self.w_row[r] = w;
         }
         for j in 0..k {
             let r = self.solved[j];
             self.lambda_row[r] = self.zs[j];
             self.w_row[r] = self.ws[j];
+        }
+        for i in 0..m {
+            let r = candidate(self, i);
+            let l = warm(self, r);
+            if l > 0.0 && l.is_finite() {
+                continue;
+            }
+            // Off S: λ_r = 0, so its slack must hold (and NaN never does).
+            let w = match self.kinds[r] {
+                // The cone: `μ λ_n − Σ_d λ_d`.
+                RowKind::Slide { normal, .. } => {
+                    let pushed: f64 = self.lambda_row[normal + 1..normal + 5].iter().sum();
+                    self.mu[r] * self.lambda_row[normal] - pushed
+                }
+                kind => {
+                    let row = &self.n[r * nv..(r + 1) * nv];
+                    let mut w = self.bias[r];
+                    for &v in &self.support[r * nv..r * nv + self.support_len[r]] {
+                        let v = v as usize;
+                        w += row[v] * nu[v];
+                    }
+                    // A direction's slack is its velocity plus the cone's slide `β`.
+                    if let RowKind::Friction { normal, .. } = kind {
+                        w += self.lambda_row[normal + 5];
+                    }
+                    w
+                }
+            };
+            if w.is_nan() || w < -tolerance {
+                return None;
+            }
+            report.min_w = report.min_w.min(w);
+            self.w_row[r] = w;
         }
         Some(report)
     }
@@ -137,6 +155,7 @@ impl ConstraintStage {
                 self.m[c * m + j] = s;
             }
         }
+        self.couple_friction(m);
     }
 
     /// `M` and `q` with the dense factor: `A Nᵀ` one column at a time (faer's multi-column
@@ -167,6 +186,60 @@ impl ConstraintStage {
             }
             self.q[j] = s;
         }
+        self.couple_friction(m);
+    }
+
+    /// The friction cones' entries of the `m`-row LCP being assembled (module doc, "Friction"):
+    /// a direction's slack gains the cone's slide `β` (`M_dβ = 1`), and the slide's row is the
+    /// cone `μ λ_n − Σ_d λ_d` (`M_βn = μ`, `M_βd = −1`; its `y` is zero, so the rest of its row and
+    /// column is already 0). Rows of a cone missing from `solved` are 0 in this LCP.
+    fn couple_friction(&mut self, m: usize) {
+        if !self.solved[..m]
+            .iter()
+            .any(|&r| matches!(self.kinds[r], RowKind::Slide { .. } | RowKind::Friction { .. }))
+        {
+            return;
+        }
+        for j in 0..m {
+            self.position[self.solved[j]] = j;
+        }
+        for j in 0..m {
+            let r = self.solved[j];
+            match self.kinds[r] {
+                RowKind::Friction { normal, .. } => {
+                    let p = self.position[normal + 5];
+                    if p != NOT_SOLVED {
+                        self.m[j * m + p] = 1.0;
+                    }
+                }
+                RowKind::Slide { normal, .. } => {
+                    let p = self.position[normal];
+                    if p != NOT_SOLVED {
+                        self.m[j * m + p] = self.mu[r];
+                    }
+                    for d in 1..5 {
+                        let p = self.position[normal + d];
+                        if p != NOT_SOLVED {
+                            self.m[j * m + p] = -1.0;
+                        }
+                    }
+                }
+                _ => {}
+            }
+        }
+        for j in 0..m {
+            self.position[self.solved[j]] = NOT_SOLVED;
+        }
+    }
+
+    /// The answer of the LCP on the `k` rows of `solved` (in `z`, `w`) by row, into `lambda_row`
+    /// and `w_row`.
+    pub(super) fn scatter(&mut self, k: usize) {
+        for j in 0..k {
+            let r = self.solved[j];
+            self.lambda_row[r] = self.z[j];
+            self.w_row[r] = self.w[j];
+        }
     }
 
     /// `ν = ν_free + A Nᵀ λ` into `nu` for the multipliers `lam[..m]` of the `m` rows last solved
@@ -186,10 +259,11 @@ impl ConstraintStage {
         nu.copy_from_slice(if tree.is_some() { &self.u } else { &self.free });
         for j in 0..m {
             let l = self.lam[j];
-            if !positive(l) {
+            let r = self.solved_row(j);
+            // The cone's slide is a speed, not a force.
+            if !positive(l) || matches!(self.kinds[r], RowKind::Slide { .. }) {
                 continue;
             }
-            let r = self.solved_row(j);
             self.applied.push(r);
             self.applied_lambda.push(l);
             match tree {

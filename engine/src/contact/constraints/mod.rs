@@ -58,6 +58,35 @@
 //! the same operations as eq. 10's solve. Eq. 3's velocity (the task priority) is given solved;
 //! the stage takes `u = L ν_free` from it.
 //!
+//! Friction (Coulomb, polyhedral cone; D. E. Stewart and J. C. Trinkle, IJNME 39, 1996, in M.
+//! Anitescu and F. A. Potra's LCP form, Nonlinear Dynamics 14, 1997). A scene contact whose body
+//! has `μ > 0` ([`Scene::friction`]) adds four rows `d_i = t_iᵀ J_a` along `t₁, −t₁, t₂, −t₂`
+//! ([`rows::tangents`]: the velocity of the skin point along the force the row pushes it with)
+//! and one variable `β ≥ 0` (the sliding speed), so the LCP becomes
+//!
+//! `w_n = n ν + b ⟂ λ_n`, `w_i = d_i ν + β ⟂ λ_i`, `w_β = μ λ_n − Σ_i λ_i ⟂ β`,
+//!
+//! with `ν = H⁻¹(r + nᵀλ_n + Σ d_iᵀλ_i)`: not symmetric (the `β` row and column), which Lemke's
+//! method takes as it is. A sticking contact has `β = 0` and its tangential velocity 0 while
+//! `Σ λ_i ≤ μ λ_n`; a sliding one has `β > 0`, the force `Σ λ_i = μ λ_n` on the cone's edge
+//! opposing the slip. The cone is the square pyramid with its vertices on the axes: along `±t₁`,
+//! `±t₂` it holds `μ λ_n` exactly, and in a direction at θ from an axis `μ λ_n/(|cos θ| + |sin θ|)`,
+//! down to `μ λ_n/√2` on the diagonals (a 29 % smaller cone there). The pyramid turns with the
+//! contact: `t₁` is the direction of the contact's friction force in the last step (a fixed basis
+//! from the normal when it had none), so the force of a sliding or loaded contact sits on a vertex,
+//! where the cone is exact; the error is then that of the force's turn in one step.
+//!
+//! Energy: `λ_i w_i = 0` gives the friction rows' power `Σ λ_i d_i ν = −β Σ λ_i = −β μ λ_n ≤ 0`,
+//! at every RKMK stage, where each stage's velocity solves the rows: friction only dissipates, and
+//! the ledger books it as **friction dissipated** ([`ConstraintPower::friction`]), apart from the
+//! contacts' injected term. Self-contacts are frictionless (a tracked forearm slides past the
+//! torso instead of dragging it), and so is a contact whose five rows would overflow the
+//! capacity. Warm start: each contact carries its four `λ_i` and `β` from step to step by its
+//! pair, as `λ_n`; the warm active set is solved alone as before (an LU factor where the block is
+//! not symmetric). An LCP with friction that is not solved is solved again without the friction
+//! rows and that answer applied ([`ConstraintReport::friction_fallbacks`]), so the contacts still
+//! hold in that step.
+//!
 //! Fallback: only an LCP answer with [`LcpStatus::Solved`] is applied. Any other status (the pivot
 //! budget ran out, a ray, an inaccurate polish, non-finite data, too many rows) and a solved answer
 //! whose correction is not finite apply **no correction**: `Δν = 0`, `ν = ν_free`, every multiplier
@@ -92,6 +121,9 @@ pub struct ConstraintConfig {
     pub collision: CollisionConfig,
     /// Joint limits as constraint rows.
     pub joint_limits: bool,
+    /// Coulomb friction at the scene's contacts (module doc, "Friction"), with each body's μ
+    /// from the scene file. Self-contacts are frictionless.
+    pub friction: bool,
     /// A limit row is added when the joint is closer than this to its limit (rad, or m for
     /// prismatic joints).
     pub limit_margin: f64,
@@ -139,6 +171,7 @@ impl ConstraintConfig {
             scene,
             collision: CollisionConfig::default(),
             joint_limits: true,
+            friction: true,
             limit_margin: 0.05,
             rest_gap: 5e-4,
             push_out_gap: 2.5e-4,
@@ -177,6 +210,9 @@ pub enum Feasibility {
     OutOfReach,
 }
 
+/// `ConstraintStage::position` of a row outside the LCP being assembled.
+const NOT_SOLVED: usize = usize::MAX;
+
 /// A row whose stage-0 slack `w` is below this (m/s or rad/s) is solved again at RKMK stages 1-3
 /// even when its multiplier is 0 ([`ConstraintStage::solve_stage`]).
 pub const STAGE_ROW_SLACK: f64 = 1e-3;
@@ -201,6 +237,15 @@ pub fn push_out_bias(
     }
 }
 
+/// The constraint forces' power at one RKMK stage ([`ConstraintStage::power`], W).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ConstraintPower {
+    /// Contacts' normal rows, self-contacts and joint limits: `Σ λ_r n_r ν`.
+    pub contacts: f64,
+    /// The friction rows: `Σ λ_d d ν` (`≤ 0`: friction only dissipates).
+    pub friction: f64,
+}
+
 /// What the constraint stage did in one step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ConstraintReport {
@@ -214,6 +259,15 @@ pub struct ConstraintReport {
     pub limit_rows: usize,
     /// Rows with λ > 0.
     pub active_rows: usize,
+    /// Contacts with friction rows (their μ > 0 and friction on).
+    pub friction_contacts: usize,
+    /// Of those, the ones pressed (λ > 0) and sliding (the cone's `β > 0`) ...
+    pub sliding: usize,
+    /// ... and the ones pressed and sticking (`β = 0`).
+    pub sticking: usize,
+    /// Steps whose LCP with friction was not solved, so that the frictionless LCP of the same
+    /// rows was solved and applied instead, since the stage was built.
+    pub friction_fallbacks: u64,
     /// How the LCP ended (`None`: no rows, nothing solved).
     pub status: Option<LcpStatus>,
     /// Pivots of the LCP solve (warm-start pivots included).
@@ -246,6 +300,10 @@ impl Default for ConstraintReport {
             overflow: 0,
             limit_rows: 0,
             active_rows: 0,
+            friction_contacts: 0,
+            sliding: 0,
+            sticking: 0,
+            friction_fallbacks: 0,
             status: None,
             iterations: 0,
             complementarity: 0.0,
@@ -260,10 +318,14 @@ impl Default for ConstraintReport {
     }
 }
 
-/// What a row stands for.
+/// What a row stands for. A contact with friction is six rows in a row: its normal, its four
+/// tangent directions (`Friction`, `dir` 0..4: `t₁, −t₁, t₂, −t₂`) and its cone's sliding speed
+/// `β` (`Slide`, no velocity row: its `n` is zero), each naming the contact and the normal's row.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum RowKind {
     Contact(usize),
+    Friction { contact: usize, normal: usize, dir: u8 },
+    Slide { contact: usize, normal: usize },
     /// Joint index, and 0 lower / 1 upper / 2 swing / 3 twist lower / 4 twist upper.
     Limit(usize, u8),
 }
@@ -293,6 +355,10 @@ pub struct ConstraintStage {
     q: Vec<f64>,
     z: Vec<f64>,
     w: Vec<f64>,
+    /// The Coulomb μ of each `Slide` row's contact (0 for other rows).
+    mu: Vec<f64>,
+    /// Where each row sits in `solved` during an assembly (`NOT_SOLVED` when it does not).
+    position: Vec<usize>,
     /// Multipliers of the joint-limit rows of the last step, by (joint, kind): `5 * joints`.
     limit_lambda: Vec<f64>,
     jacs: Vec<PointJacobian>,
@@ -342,7 +408,9 @@ impl ConstraintStage {
         } else {
             0
         };
-        let capacity = config.collision.capacity + limit_rows;
+        // A contact with friction takes six rows (normal, four directions, the cone's slide).
+        let per_contact = if config.friction { 6 } else { 1 };
+        let capacity = per_contact * config.collision.capacity + limit_rows;
         let nv = model.nv;
         ConstraintStage {
             collision,
@@ -360,6 +428,8 @@ impl ConstraintStage {
             q: vec![0.0; capacity],
             z: vec![0.0; capacity],
             w: vec![0.0; capacity],
+            mu: vec![0.0; capacity],
+            position: vec![NOT_SOLVED; capacity],
             limit_lambda: vec![0.0; 5 * model.joints.len()],
             jacs: (0..model.links.len())
                 .map(|l| PointJacobian::for_link(model, l))
@@ -411,13 +481,14 @@ impl ConstraintStage {
 
     /// The power of the constraint forces of the current RKMK stage on the velocity `nu`,
     /// `ν · f_c` with `f_c = Nᵀ λ = Σ λ_r n_rᵀ` over the rows its ν was corrected with (0 when none
-    /// was): the energy ledger's contact term. Equal to `ν · H Δν`, the force the correction
-    /// `Δν = H⁻¹ Nᵀ λ` stands for.
-    pub fn power(&self, solver: &Eq10Solver, nu: &[f64]) -> f64 {
+    /// was), split into the friction rows' share and the rest's: the energy ledger's friction
+    /// and contact terms. Equal to `ν · H Δν`, the force the correction `Δν = H⁻¹ Nᵀ λ` stands for.
+    /// The friction's share is `−β Σ_d λ_d ≤ 0` at a solution (module doc, "Friction").
+    pub fn power(&self, solver: &Eq10Solver, nu: &[f64]) -> ConstraintPower {
         let nv = self.nv;
         // The rows' supports are built on the tree factor's path only.
         let sparse = self.tree(solver).is_some();
-        let mut p = 0.0;
+        let mut p = ConstraintPower::default();
         for (&r, &l) in self.applied.iter().zip(&self.applied_lambda) {
             let row = &self.n[r * nv..(r + 1) * nv];
             let mut v = 0.0;
@@ -430,7 +501,10 @@ impl ConstraintStage {
                     v += a * b;
                 }
             }
-            p += l * v;
+            match self.kinds[r] {
+                RowKind::Friction { .. } => p.friction += l * v,
+                _ => p.contacts += l * v,
+            }
         }
         p
     }
@@ -460,6 +534,7 @@ impl ConstraintStage {
             overflow: self.collision.overflow(),
             fallbacks: self.report.fallbacks,
             stage_fallbacks: self.report.stage_fallbacks,
+            friction_fallbacks: self.report.friction_fallbacks,
             ..Default::default()
         };
         self.contact_rows(model, kin, dt, &mut rep);
@@ -492,20 +567,36 @@ impl ConstraintStage {
     ) -> bool {
         let warm = self.solve_warm_set(solver, m, false, nu);
         let formed = warm.is_some();
-        let report = match warm {
-            Some(report) => {
-                for r in 0..m {
-                    self.z[r] = self.lambda_row[r];
-                    self.w[r] = self.w_row[r];
-                }
-                report
-            }
+        let mut report = match warm {
+            // `lambda_row`, `w_row` hold its answer.
+            Some(report) => report,
             None => {
                 self.solved.clear();
                 self.solved.extend(0..m);
-                self.solve_lcp(solver, m)
+                let report = self.solve_lcp(solver, m);
+                self.scatter(m);
+                report
             }
         };
+        // The cone rows make the LCP harder (not symmetric, three times the rows): when it is not
+        // solved, the same contacts and limits are solved without friction, cold, rather than
+        // applying no correction at all (module doc, "Friction").
+        let frictionless = report.status != LcpStatus::Solved && rep.friction_contacts > 0;
+        if frictionless {
+            self.solved.clear();
+            for r in 0..m {
+                if !matches!(self.kinds[r], RowKind::Friction { .. } | RowKind::Slide { .. }) {
+                    self.solved.push(r);
+                }
+            }
+            let k = self.solved.len();
+            self.z[..k].fill(0.0);
+            report = self.solve_lcp(solver, k);
+            self.lambda_row[..m].fill(0.0);
+            self.w_row[..m].fill(0.0);
+            self.scatter(k);
+            rep.friction_fallbacks += 1;
+        }
         rep.status = Some(report.status);
         rep.iterations = report.iterations;
         rep.complementarity = report.complementarity;
@@ -515,8 +606,8 @@ impl ConstraintStage {
         let usable = report.status == LcpStatus::Solved;
         self.limit_lambda.fill(0.0);
         for r in 0..m {
-            let l = if usable && self.z[r].is_finite() {
-                self.z[r].max(0.0)
+            let l = if usable && self.lambda_row[r].is_finite() {
+                self.lambda_row[r].max(0.0)
             } else {
                 0.0
             };
@@ -528,8 +619,11 @@ impl ConstraintStage {
         }
         // ν with the multipliers just applied (the warm set formed it already).
         if !formed && usable {
-            self.lam[..m].copy_from_slice(&self.lambda0[..m]);
-            self.correction(self.tree(solver), m, nu);
+            let k = self.solved.len();
+            for j in 0..k {
+                self.lam[j] = self.lambda0[self.solved[j]];
+            }
+            self.correction(self.tree(solver), k, nu);
         }
         if !(usable && nu.iter().all(|x| x.is_finite())) {
             self.no_correction(self.tree(solver), nu);
@@ -543,9 +637,28 @@ impl ConstraintStage {
         }
         // A multiplier is positive only in a solved, applied answer (the fallback zeroes them).
         let changed = rep.active_rows > 0;
-        // The rows stages 1-3 solve again (`solve_stage`).
+        // The rows stages 1-3 solve again (`solve_stage`): a contact's cone rows go with its
+        // normal.
+        let mut normal_in = false;
         for r in 0..m {
-            if self.lambda0[r] > 0.0 || self.w[r] < STAGE_ROW_SLACK {
+            let include = match self.kinds[r] {
+                RowKind::Friction { .. } => normal_in && !frictionless,
+                RowKind::Slide { normal, .. } => {
+                    if self.lambda0[normal] > 0.0 {
+                        if self.lambda0[r] > 0.0 {
+                            rep.sliding += 1;
+                        } else {
+                            rep.sticking += 1;
+                        }
+                    }
+                    normal_in && !frictionless
+                }
+                _ => {
+                    normal_in = self.lambda0[r] > 0.0 || self.w_row[r] < STAGE_ROW_SLACK;
+                    normal_in
+                }
+            };
+            if include {
                 self.stage_rows.push(r);
             }
         }
@@ -661,6 +774,10 @@ impl ConstraintStage {
     fn set_lambda(&mut self, r: usize, l: f64) {
         match self.kinds[r] {
             RowKind::Contact(k) => self.collision.contacts_mut()[k].lambda = l,
+            RowKind::Friction { contact, dir, .. } => {
+                self.collision.contacts_mut()[contact].friction[dir as usize] = l
+            }
+            RowKind::Slide { contact, .. } => self.collision.contacts_mut()[contact].slide = l,
             RowKind::Limit(j, kind) => self.limit_lambda[5 * j + kind as usize] = l,
         }
     }

@@ -1,5 +1,6 @@
-//! The rows of the step's LCP: one per contact of the collision pass and one per joint limit within
-//! its margin, each with its bias and warm start, and their supports along the tree.
+//! The rows of the step's LCP: one per contact of the collision pass (six with friction: the
+//! normal, four tangent directions and the cone's slide) and one per joint limit within its
+//! margin, each with its bias and warm start, and their supports along the tree.
 
 use super::*;
 
@@ -55,9 +56,66 @@ impl ConstraintStage {
             }
             self.q[r] = bias(c.gap);
             self.z[r] = c.lambda.max(0.0);
+            self.mu[r] = 0.0;
             self.kinds.push(RowKind::Contact(k));
             self.chains.push(chain);
+            let mu = if self.config.friction {
+                self.config.scene.friction(c.other)
+            } else {
+                0.0
+            };
+            // The cone's five rows, when they fit (a contact beyond them stays frictionless).
+            if mu > 0.0 && self.kinds.len() + 5 <= self.capacity {
+                self.friction_rows(k, r, mu, chain);
+                rep.friction_contacts += 1;
+            }
         }
+    }
+
+    /// The friction cone of the contact `k` whose normal is row `normal` (module doc, "Friction"):
+    /// four rows `d ν = dᵀ J_a ν` along `t₁, −t₁, t₂, −t₂` (the velocity of the skin point along the
+    /// force each pushes it with; `J_a` is in `jacs`, from the normal's row) and the cone's slide
+    /// `β`, a row of zeros whose LCP entries [`Self::couple_friction`] fills. `t₁` is the direction
+    /// of the contact's friction force in the last step, projected on the tangent plane (its warm
+    /// start then is that force on `t₁` alone), or [`tangents`]' fixed basis when it had none.
+    fn friction_rows(&mut self, k: usize, normal: usize, mu: f64, chain: (Option<usize>, Option<usize>)) {
+        let nv = self.nv;
+        let c = self.collision.contacts()[k];
+        let u = c.normal;
+        let [p1, p2] = c.tangents;
+        let f = &c.friction;
+        let force = p1 * (f[0] - f[1]) + p2 * (f[2] - f[3]);
+        let force = force - u * u.dot(&force);
+        let magnitude = force.norm();
+        let (t1, t2, warm) = if magnitude > FRICTION_ALIGN_N && magnitude.is_finite() {
+            let t1 = force / magnitude;
+            (t1, u.cross(&t1), [magnitude, 0.0, 0.0, 0.0])
+        } else {
+            let (t1, t2) = tangents(&u);
+            (t1, t2, [0.0; 4])
+        };
+        self.collision.contacts_mut()[k].tangents = [t1, t2];
+        let jac = &self.jacs[c.link];
+        for (dir, d) in [t1, -t1, t2, -t2].iter().enumerate() {
+            let r = self.kinds.len();
+            let row = &mut self.n[r * nv..(r + 1) * nv];
+            row.fill(0.0);
+            for (col, &i) in jac.cols.iter().zip(&jac.v_indices) {
+                row[i] += d.x * col[0] + d.y * col[1] + d.z * col[2];
+            }
+            self.q[r] = 0.0;
+            self.z[r] = warm[dir];
+            self.mu[r] = 0.0;
+            self.kinds.push(RowKind::Friction { contact: k, normal, dir: dir as u8 });
+            self.chains.push(chain);
+        }
+        let r = self.kinds.len();
+        self.n[r * nv..(r + 1) * nv].fill(0.0);
+        self.q[r] = 0.0;
+        self.z[r] = c.slide.max(0.0);
+        self.mu[r] = mu;
+        self.kinds.push(RowKind::Slide { contact: k, normal });
+        self.chains.push((None, None));
     }
 
     /// One row per joint limit within `limit_margin`: scalar bounds, the spherical swing cone and
@@ -190,4 +248,23 @@ impl ConstraintStage {
         // The entries are one joint's dofs: the chain of the last one holds them all.
         self.chains.push((entries.iter().map(|e| e.0).max(), None));
     }
+}
+
+/// A friction force below this (N) does not orient the next step's cone ([`tangents`] does).
+const FRICTION_ALIGN_N: f64 = 1e-9;
+
+/// An orthonormal tangent basis `(t₁, t₂)` of the plane normal to the unit `u`, the same for the
+/// same `u` in every step (so the friction's warm start carries over): `t₁ = u × a / |u × a|` with
+/// `a` the world axis least aligned with `u`, `t₂ = u × t₁`. For a floor or a table top (`u = ∓z`)
+/// the directions are the world's x and y axes.
+pub(super) fn tangents(u: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let a = if u.x.abs() <= u.y.abs() && u.x.abs() <= u.z.abs() {
+        Vector3::x()
+    } else if u.y.abs() <= u.z.abs() {
+        Vector3::y()
+    } else {
+        Vector3::z()
+    };
+    let t1 = u.cross(&a).normalize();
+    (t1, u.cross(&t1))
 }

@@ -47,9 +47,10 @@ pub enum LcpStatus {
     /// LCP has no solution, e.g. `M = 0` with some `q_i < 0`, or a zero row with `q_i < 0`. For other
     /// matrices it means the method cannot decide. `z = 0` and `w = q`.
     NoSolution,
-    /// Pivoting reached a complementary basis but the polished solution misses the tolerance (the
-    /// basis matrix `M_SS` is too ill-conditioned for f64), or the arithmetic broke down (a singular
-    /// basis on refactorisation, an overflow). `z` is the best candidate found (clamped to `z >= 0`,
+    /// Pivoting reached a complementary basis but its solution (polished, or the pivoting's own
+    /// when `M_SS` cannot be refactored) misses the tolerance (the basis matrix is too
+    /// ill-conditioned for f64), or the arithmetic broke down (a singular basis on
+    /// refactorisation, an overflow). `z` is the best candidate found (clamped to `z >= 0`,
     /// or `0` if it was not finite) and `w = M z + q`.
     Inaccurate,
     /// `M` or `q` holds a NaN or an infinity. `z` and `w` are zeroed and nothing is solved.
@@ -400,13 +401,12 @@ impl LcpSolver {
                     None
                 };
                 residual(m, q, z, w, support);
-                // `finish` demotes Solved to Inaccurate when the tolerance is missed.
-                let status = if polished {
-                    LcpStatus::Solved
-                } else {
-                    LcpStatus::Inaccurate
-                };
-                finish(status, iterations, warm_started, z, w, tolerance)
+                // `finish` demotes Solved to Inaccurate when the tolerance is missed. A basis whose
+                // `M_SS` the polish cannot refactor (nearly dependent rows: several contacts of one
+                // rigid link with their friction cones) still ends complementary: its pivoted
+                // answer, with `w` computed from the data over every column, is taken when it
+                // meets the tolerance like any other.
+                finish(LcpStatus::Solved, iterations, warm_started, z, w, tolerance)
             }
         }
     }

@@ -5,7 +5,8 @@ use super::*;
 
 impl LcpSolver {
     /// The active-set shortcut of a warm start: with `S = {i : z_i > 0}` of the incoming `z`, solves
-    /// `M_SS z_S = −q_S` by Cholesky (with the polish's refinement) and accepts the answer when it
+    /// `M_SS z_S = −q_S` by Cholesky (LU when the block is not symmetric; with the polish's
+    /// refinement) and accepts the answer when it
     /// solves the LCP: `z_S > 0`, `w = M z + q ≥ −tolerance` off S and `|z_i w_i| ≤ tolerance`. That
     /// is the answer Lemke's method reaches from the same basis (a complementary feasible basis
     /// needs no pivot), without building the basis inverse (`O(n²)` per warm pivot). Declines (and
@@ -33,30 +34,39 @@ impl LcpSolver {
             return None;
         }
         let s = &self.support[..k];
-        // M_SS = L Lᵀ, L row-major in `lu`.
-        let l = &mut self.lu[..k * k];
-        for a in 0..k {
-            for b in 0..=a {
-                let mut v = m[s[a] * n + s[b]];
-                for c in 0..b {
-                    v -= l[a * k + c] * l[b * k + c];
-                }
-                if a == b {
-                    let diagonal = m[s[a] * n + s[a]].abs();
-                    let floor = (WARM_PIVOT_TOL * alpha).max(WARM_SCHUR_RATIO * diagonal);
-                    if v.is_nan() || v <= floor {
-                        return None;
-                    }
-                    l[a * k + a] = v.sqrt();
-                } else {
-                    l[a * k + b] = v / l[b * k + b];
+        // A symmetric block (contacts and limits alone) is factored by Cholesky, whose pivots
+        // test the set's independence; a block with friction's cone rows is not symmetric
+        // (`constraints`' module doc, "Friction") and is factored by LU with partial pivoting.
+        let symmetric = s
+            .iter()
+            .enumerate()
+            .all(|(a, &i)| s[..a].iter().all(|&j| m[i * n + j] == m[j * n + i]));
+        let factored = if symmetric {
+            self.warm_cholesky(m, n, k, alpha)
+        } else {
+            let lu = &mut self.lu[..k * k];
+            for (a, &i) in s.iter().enumerate() {
+                for (b, &j) in s.iter().enumerate() {
+                    lu[a * k + b] = m[i * n + j];
                 }
             }
+            lu_factor(lu, &mut self.perm[..k], k)
+        };
+        if !factored {
+            return None;
         }
+        let solve = |lu: &[f64], perm: &[usize], b: &[f64], x: &mut [f64]| {
+            if symmetric {
+                cholesky_solve(lu, k, b, x)
+            } else {
+                lu_solve(lu, perm, k, b, x)
+            }
+        };
+        let s = &self.support[..k];
         for (a, &i) in s.iter().enumerate() {
             self.rhs[a] = -q[i];
         }
-        cholesky_solve(&self.lu[..k * k], k, &self.rhs[..k], &mut self.tmp[..k]);
+        solve(&self.lu[..k * k], &self.perm[..k], &self.rhs[..k], &mut self.tmp[..k]);
         for _ in 0..REFINE_STEPS {
             for (a, &i) in s.iter().enumerate() {
                 let row = &m[i * n..(i + 1) * n];
@@ -65,7 +75,7 @@ impl LcpSolver {
                     s.iter().zip(&self.tmp[..k]).map(|(&j, &v)| (row[j], v)),
                 );
             }
-            cholesky_solve(&self.lu[..k * k], k, &self.rhs[..k], &mut self.sol[..k]);
+            solve(&self.lu[..k * k], &self.perm[..k], &self.rhs[..k], &mut self.sol[..k]);
             for a in 0..k {
                 self.tmp[a] += self.sol[a];
             }
@@ -98,6 +108,32 @@ impl LcpSolver {
         w.copy_from_slice(&self.rhs[..n]);
         let report = finish(LcpStatus::Solved, 0, true, z, w, tolerance);
         (report.status == LcpStatus::Solved).then_some(report)
+    }
+
+    /// `M_SS = L Lᵀ` into `lu` (row-major) for the `k` indices in `support`; false when a pivot is
+    /// small against its diagonal (a nearly dependent set, [`WARM_SCHUR_RATIO`]) or not positive.
+    fn warm_cholesky(&mut self, m: &[f64], n: usize, k: usize, alpha: f64) -> bool {
+        let s = &self.support[..k];
+        let l = &mut self.lu[..k * k];
+        for a in 0..k {
+            for b in 0..=a {
+                let mut v = m[s[a] * n + s[b]];
+                for c in 0..b {
+                    v -= l[a * k + c] * l[b * k + c];
+                }
+                if a == b {
+                    let diagonal = m[s[a] * n + s[a]].abs();
+                    let floor = (WARM_PIVOT_TOL * alpha).max(WARM_SCHUR_RATIO * diagonal);
+                    if v.is_nan() || v <= floor {
+                        return false;
+                    }
+                    l[a * k + a] = v.sqrt();
+                } else {
+                    l[a * k + b] = v / l[b * k + b];
+                }
+            }
+        }
+        true
     }
 
     /// Solves `M_SS z_S = -q_S` for the basic set S from the original data, with refinement; indices
