@@ -23,6 +23,12 @@ fn controller(fast: bool) -> Controller {
     cc.collision.margin = 0.06;
     cc.sparse_rows = fast;
     cc.lcp.active_set_shortcut = fast;
+    // Frictionless: the two paths are compared on answers that are unique (the contacts' `w`, so
+    // ν). With friction the feet's many contacts on one rigid link make the friction forces, and
+    // with them the sliding of a loaded foot, one among many solutions, and the paths pick
+    // different ones (4.5 mm apart after 3000 steps). `engine/tests/friction.rs` checks friction
+    // against Coulomb's law instead.
+    cc.friction = false;
     config.constraints = Some(cc);
     Controller::new(model, config).unwrap()
 }

@@ -25,6 +25,9 @@ pub struct Origin {
     pub target: &'static str,
     /// The test package's manifest directory (to find `docs/generated/`).
     pub manifest_dir: &'static str,
+    /// Whether the test is an integration test (`CARGO_TARGET_TMPDIR` is set for those and for
+    /// benchmarks only); otherwise a unit test of the package's library.
+    pub integration: bool,
 }
 
 /// Publishes `value` as the figure `key` (see the module doc). Called through [`figure!`](crate::figure).
@@ -37,7 +40,11 @@ pub fn publish(origin: &Origin, key: &str, value: impl Display) {
     );
     // libtest names each test's thread after the test's path in its binary.
     let test = std::thread::current().name().unwrap_or("").to_string();
-    let command = format!("cargo test --workspace --test {} -- --exact {test}", origin.target);
+    let command = if origin.integration {
+        format!("cargo test --workspace --test {} -- --exact {test}", origin.target)
+    } else {
+        format!("cargo test -p {} --lib -- --exact {test}", origin.package)
+    };
     match std::env::var_os(ENV) {
         Some(dir) => write(Path::new(&dir), origin, key, &value, &command),
         None => check(origin, key, &value),
@@ -93,6 +100,7 @@ macro_rules! figure {
                 package: env!("CARGO_PKG_NAME"),
                 target: env!("CARGO_CRATE_NAME"),
                 manifest_dir: env!("CARGO_MANIFEST_DIR"),
+                integration: option_env!("CARGO_TARGET_TMPDIR").is_some(),
             },
             $key,
             $value,
