@@ -273,6 +273,7 @@ pub fn energy_ledger_json(
         "covers_priority": l.covers_priority,
         "control_points": points,
         "joint_damping": {"dissipated_j": l.joint_damping_dissipated.total},
+        "friction": {"dissipated_j": l.friction_dissipated.total},
         "gravity": {"stored_j": l.gravity_stored.total},
         "contacts": injected(&l.contacts),
         "weight_ramps": injected(&l.weight_ramps),

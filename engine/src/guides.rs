@@ -18,7 +18,9 @@
 //! - the operator supplies `w_op·v_op`, which goes into the operator spring `(K_op e_op)·(v_op − v)`,
 //!   its damper `(v_op − v)ᵀB_op(v_op − v)` and the object, `w_op·v`;
 //! - the object's balance `B_v ṡ = J_mᵀ(w_op + f_t)` (the equation above) splits `w_op·v` into its
-//!   damping `ṡᵀB_vṡ`, the end stops' work and what it **delivers** to the tool coupling, `−f_t·v`.
+//!   damping `ṡᵀB_vṡ`, the end stops' work (from the clamp: `h ṡ (ṡ_free − ṡ)`, ≥ 0) and what it
+//!   **delivers** to the tool coupling, `−f_t·v`. Each term is computed from its own element, so
+//!   the balance closing is a check, not an identity.
 //!
 //! What is delivered is what the manikin's control point should receive through its target. It
 //! does not exactly (the point's spring is evaluated at the step's RK stages, the object here with
@@ -88,9 +90,11 @@ impl Default for GuideGains {
     }
 }
 
-/// A guide's energy in one step, or summed over steps (J; module doc, "Energy"). Exactly, to
-/// rounding: `supplied = spring_stored + operator_damper_dissipated + object_damper_dissipated +
-/// stop_absorbed + delivered`.
+/// A guide's energy in one step, or summed over steps (J; module doc, "Energy"), each term from
+/// its own element. They balance to rounding, `supplied = spring_stored + operator_damper_dissipated
+/// + object_damper_dissipated + stop_absorbed + delivered`, because the object's motion solves its
+/// force balance; an element whose force and power disagree (a flipped reaction, an elastic stop)
+/// leaves a [`GuideEnergy::residual`].
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct GuideEnergy {
     /// `w_op·v_op Δt`: what the operator's target put into the operator coupling.
@@ -101,7 +105,8 @@ pub struct GuideEnergy {
     pub operator_damper_dissipated: f64,
     /// `ṡᵀ B_v ṡ Δt ≥ 0`: the object's own damping.
     pub object_damper_dissipated: f64,
-    /// Absorbed by the end stops (an inelastic stop, ≥ 0) and by a singular aiming solve.
+    /// `h ṡ (ṡ_free − ṡ) Δt`: absorbed by the end stops, from the clamp's own force (an inelastic
+    /// stop, ≥ 0). Not the balance's remainder: [`GuideEnergy::residual`] is then a check.
     pub stop_absorbed: f64,
     /// `−f_t·v Δt`: what the object gave the tool coupling, i.e. the manikin's control point.
     pub delivered: f64,
@@ -271,15 +276,18 @@ impl VirtualMechanism {
             + k_t.component_mul(&e_t)
             + b_t.component_mul(tool_twist);
         let b = g.operator_damping + b_t;
-        // ṡᵀ B_v ṡ of the object's coordinates (module doc, "Energy").
+        // ṡᵀ B_v ṡ of the object's coordinates (module doc, "Energy"), and the power the end stops
+        // absorb, from the clamp itself.
         let object_dissipation;
+        let stop_power;
         match self.mechanism {
             Mechanism::Prismatic {
                 axis, s_min, s_max, ..
             } => {
                 let jm = Vec6::new(axis.x, axis.y, axis.z, 0.0, 0.0, 0.0);
                 let h = g.object_damping + jm.dot(&b.component_mul(&jm));
-                let mut sdot = jm.dot(&f) / h;
+                let free = jm.dot(&f) / h;
+                let mut sdot = free;
                 // End stops: an inelastic stop only removes energy.
                 let next = self.s + sdot * dt;
                 if next < s_min || next > s_max {
@@ -291,6 +299,10 @@ impl VirtualMechanism {
                 }
                 self.twist = jm * sdot;
                 object_dissipation = g.object_damping * sdot * sdot;
+                // The stop's force is `h (ṡ − ṡ_free)` along the axis (`h ṡ = jmᵀ f + f_stop`); it
+                // absorbs `−f_stop ṡ = h ṡ (ṡ_free − ṡ)`, ≥ 0 when the clamp only slows the object
+                // towards the stop (`ṡ` between 0 and `ṡ_free`).
+                stop_power = h * sdot * (free - sdot);
             }
             Mechanism::Aiming { point, tool_axis } => {
                 let jm = aiming_jacobian(&self.p, &point);
@@ -307,12 +319,15 @@ impl VirtualMechanism {
                 self.p += pdot * dt;
                 self.twist = jm * pdot;
                 object_dissipation = g.object_damping * pdot.norm_squared();
+                // No stop; a singular solve leaves the object still (`v = 0`: every term is 0).
+                stop_power = 0.0;
                 let w = ang(&self.twist) * dt;
                 self.r = aim(&(so3_exp(&w) * self.r), &tool_axis, &(point - self.p));
             }
             Mechanism::Fixed { .. } => {
                 self.twist = Vec6::zeros();
                 object_dissipation = 0.0;
+                stop_power = 0.0;
             }
         }
         // Power the operator supplies at this port: the coupling's wrench on the operator's side times
@@ -324,13 +339,12 @@ impl VirtualMechanism {
         let v = self.twist;
         let slip = operator.twist - v;
         let f_t = k_t.component_mul(&e_t) + b_t.component_mul(&(tool_twist - v));
-        let into_object = w_op.dot(&v);
         self.energy = GuideEnergy {
             supplied: w_op.dot(&operator.twist) * dt,
             spring_stored: g.operator_stiffness.component_mul(&e_op).dot(&slip) * dt,
             operator_damper_dissipated: slip.dot(&g.operator_damping.component_mul(&slip)) * dt,
             object_damper_dissipated: object_dissipation * dt,
-            stop_absorbed: (into_object + f_t.dot(&v) - object_dissipation) * dt,
+            stop_absorbed: stop_power * dt,
             delivered: -f_t.dot(&v) * dt,
         };
         self.energy_total.accumulate(&self.energy);

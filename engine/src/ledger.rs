@@ -45,6 +45,13 @@
 //!   positive part (**created**) and negative part (**absorbed**), so an element that creates
 //!   energy shows even when it absorbs more.
 //!
+//! Balanced mode (`StepConfig::balanced`): a point's Jacobian loses the floating root's columns
+//! (`J̃`), so its wrench acts through the joints only and its damper sees `Ṽ = J̃ν`; the body's
+//! balance is then `Σ W·Ṽ`. The spring's error still moves with the whole twist `V = Ṽ + J_root
+//! ν_root`, so spring stored is `(wKe)·(ξ_t − V)` and **root actuation injected**
+//! `−(wKe)·J_root ν_root` books the work of the reactions the root no longer receives:
+//! `W·ξ_t − spring − damper − W·Ṽ = (wKe)·J_root ν_root`.
+//!
 //! Sign convention: `injected` is the energy an element put INTO the system (`ν·Γ_int`, `ν·f_c`);
 //! `created ≥ 0`, `absorbed ≥ 0` and `injected = created − absorbed`. Then
 //! `residual = supplied + injected − Δstored − dissipated` with `supplied = Σ_i W·ξ_t`,
@@ -156,13 +163,17 @@ pub struct EnergyLedger {
     pub rest_posture: Injected,
     /// `Σ_i weight_ramp`: the control points' weight ramps.
     pub weight_ramps: Injected,
+    /// Balanced mode (`StepConfig::balanced`): `∫ −(wKe)·J_root ν_root`, the work of the springs'
+    /// cut reactions: a spring's error changes with the root's motion, which its wrench no longer
+    /// pushes (module doc).
+    pub root_actuation: Injected,
     /// `Σ_i supplied`.
     pub supplied: Energy,
     /// `Σ_i spring_stored + gravity_stored`.
     pub stored: Energy,
     /// `Σ_i damper_dissipated + joint_damping_dissipated + friction_dissipated`.
     pub dissipated: Energy,
-    /// `contacts.net + rest_posture.net + weight_ramps.net`.
+    /// `contacts.net + rest_posture.net + weight_ramps.net + root_actuation.net`.
     pub injected: Energy,
     /// `supplied + injected − stored − dissipated` (rounding, unless `covers_priority` is false).
     pub residual: Energy,
@@ -206,6 +217,9 @@ impl EnergyLedger {
             &mut self.weight_ramps.net,
             &mut self.weight_ramps.created,
             &mut self.weight_ramps.absorbed,
+            &mut self.root_actuation.net,
+            &mut self.root_actuation.created,
+            &mut self.root_actuation.absorbed,
         ] {
             e.step = 0.0;
         }
@@ -236,6 +250,7 @@ impl EnergyLedger {
         self.contacts.commit(ok);
         self.rest_posture.commit(ok);
         self.weight_ramps.commit(ok);
+        self.root_actuation.commit(ok);
         for e in [
             &self.joint_damping_dissipated,
             &self.friction_dissipated,
@@ -248,6 +263,8 @@ impl EnergyLedger {
             &self.rest_posture.absorbed,
             &self.weight_ramps.created,
             &self.weight_ramps.absorbed,
+            &self.root_actuation.created,
+            &self.root_actuation.absorbed,
         ] {
             largest = largest.max(e.step.abs());
         }
@@ -255,8 +272,10 @@ impl EnergyLedger {
         self.stored.step = spring + self.gravity_stored.step;
         self.dissipated.step =
             damper + self.joint_damping_dissipated.step + self.friction_dissipated.step;
-        self.injected.step =
-            self.contacts.net.step + self.rest_posture.net.step + self.weight_ramps.net.step;
+        self.injected.step = self.contacts.net.step
+            + self.rest_posture.net.step
+            + self.weight_ramps.net.step
+            + self.root_actuation.net.step;
         self.residual.step =
             self.supplied.step + self.injected.step - self.stored.step - self.dissipated.step;
         for e in [
@@ -321,6 +340,7 @@ impl LedgerScratch {
         let nu = &s.nu[..n];
         // Ports (eq. 9).
         let mut ledger_ramps = 0.0;
+        let mut root_actuation = 0.0;
         for (((cp, tg), st), pl) in s
             .points
             .iter()
@@ -356,8 +376,15 @@ impl LedgerScratch {
             let bd = b.component_mul(&d);
             let w = ke + bd;
             pl.supplied.add(h * w.dot(&tg.twist));
-            pl.spring_stored.add(h * ke.dot(&d));
+            // Balanced mode: the spring's error moves with the whole twist, the cut root part
+            // `J_root ν_root` included, while the body feels `W` through the joints only.
+            let v_root = cp.root_twist(nu);
+            pl.spring_stored.add(h * ke.dot(&(d - v_root)));
             pl.damper_dissipated.add(h * d.dot(&bd));
+            root_actuation -= h * ke.dot(&v_root);
+        }
+        if root_actuation != 0.0 {
+            ledger.root_actuation.add(root_actuation);
         }
         let mut ba = 0.0;
         for (v, b) in nu.iter().zip(s.joint_damping) {

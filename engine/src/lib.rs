@@ -9,6 +9,7 @@
 
 #![forbid(unsafe_code)]
 
+pub mod balance;
 pub mod contact;
 pub mod control;
 pub mod file_error;

@@ -13,6 +13,7 @@ use nalgebra::{Isometry3, Vector3};
 use shm_types::point::NAMES;
 use thiserror::Error;
 
+use crate::balance::{Balance, BalanceReport};
 use crate::contact::collision::Contact;
 use crate::contact::constraints::ConstraintStage;
 pub use crate::contact::constraints::{
@@ -50,6 +51,12 @@ pub struct StepConfig {
     /// The prioritised external tasks of eq. 3 (first-priority points by name, the others projected
     /// into their null space); `None` (the paper's default) for the plain eq. 10 solve.
     pub priority: Option<crate::control::TaskPriority>,
+    /// Balanced mode: the tracked points act through the joints only, with no force on the
+    /// floating root but for a point on the root's own link (the pelvis, if it is tracked)
+    /// ([`ControlPoint::cut_root`]). The manikin then stands on its contacts or falls; a point off
+    /// target while the contacts cannot carry the body is reported
+    /// [`Feasibility::BlockedByBalance`]. Off by default (the paper's springs act on every dof).
+    pub balanced: bool,
 }
 
 impl StepConfig {
@@ -91,6 +98,7 @@ impl StepConfig {
             constraints: None,
             rest_posture: None,
             priority: None,
+            balanced: false,
         }
     }
 
@@ -139,11 +147,12 @@ pub enum StepError {
 pub struct PointOutput {
     /// The point's pose at the start of the step.
     pub pose: Isometry3<f64>,
-    /// Its twist `J ν` at the start of the step.
+    /// Its twist `J ν` at the start of the step (the whole twist, in balanced mode too).
     pub twist: Vec6,
     /// The coupling wrench on the manikin (eq. 9), world-aligned at the point.
     pub wrench: Vec6,
-    /// Port power `W·V` at the start of the step (W).
+    /// Port power `W·V` at the start of the step (W): what the body receives (in balanced mode
+    /// `W·J̃ν`, through the joints).
     pub power_w: f64,
     /// Energy supplied through this port since the start (J), integrated with the RK weights.
     pub energy_j: f64,
@@ -174,6 +183,9 @@ pub struct StepOutputs {
     pub constraints: ConstraintReport,
     /// Every element's energy in this step and since the start (module `ledger`).
     pub ledger: EnergyLedger,
+    /// What holds the manikin up at the step's start: the sky-hook wrench of the control points,
+    /// the contacts' share of the weight, the centre of mass against the support (module `balance`).
+    pub balance: BalanceReport,
 }
 
 /// The manikin and its passive controller: state, parameters and every buffer the step needs.
@@ -198,6 +210,8 @@ pub struct Controller {
     nu0: Vec<f64>,
     /// The energy ledger's per-stage scratch.
     ledger_scratch: LedgerScratch,
+    /// The balance's workspace.
+    balance: Balance,
     outputs: StepOutputs,
 }
 
@@ -220,10 +234,20 @@ impl Controller {
             if !ok(&s.stiffness) || !ok(&s.coupling_damping) {
                 return Err(StepError::BadGains(s.name.clone()));
             }
-            points.push(ControlPoint {
-                spec: s.clone(),
-                jacobian: PointJacobian::for_link(&model, link),
-            });
+            // Balanced mode cuts the floating root's columns of a point off the root's own link.
+            let chain = &model.support[link];
+            let root_dofs = match chain.first() {
+                Some(&j) if config.balanced && chain.len() > 1 => match model.joints[j].kind {
+                    crate::model::JointKind::Floating => 6,
+                    _ => 0,
+                },
+                _ => 0,
+            };
+            points.push(ControlPoint::new(
+                s.clone(),
+                PointJacobian::for_link(&model, link),
+                root_dofs,
+            ));
         }
         let q = match &config.q0 {
             Some(q0) if q0.len() != model.nq => {
@@ -302,8 +326,16 @@ impl Controller {
                 step_index: 0,
                 constraints: ConstraintReport::default(),
                 ledger: EnergyLedger::new(np, config.priority.is_none()),
+                balance: BalanceReport::default(),
             },
             ledger_scratch: LedgerScratch::new(&model),
+            balance: Balance::new(
+                &model,
+                config
+                    .constraints
+                    .as_ref()
+                    .map_or(0, |c| c.collision.capacity),
+            ),
             model,
             config,
         };
@@ -549,13 +581,17 @@ impl Controller {
             ..
         } = self;
         let dt = config.dt;
+        // Whether the contacts carried the body in the last step (balanced mode's reason).
+        let b = &outputs.balance;
+        let standing = b.com_inside_support
+            && b.weight_share >= crate::contact::constraints::BALANCED_WEIGHT_SHARE;
         for (i, out) in outputs.points.iter_mut().enumerate() {
             let s0 = &stage_states[0][i];
             let p = |s: usize| stage_states[s][i].wrench.dot(&stage_states[s][i].twist);
             // Same quadrature as RKMK4's: the energy and the motion stay consistent.
             let de = dt * (p(0) + 2.0 * p(1) + 2.0 * p(2) + p(3)) / 6.0;
             out.pose = s0.pose;
-            out.twist = s0.twist;
+            out.twist = s0.twist + s0.root_twist;
             out.wrench = if failed { Vec6::zeros() } else { s0.wrench };
             out.power_w = p(0);
             if de.is_finite() {
@@ -588,6 +624,10 @@ impl Controller {
                         Some(cs) => cs.blocking(model, points[i].jacobian.link),
                         None => Feasibility::OutOfReach,
                     };
+                    // Balanced mode: a target the body cannot reach standing on its contacts.
+                    if out.feasibility == Feasibility::OutOfReach && config.balanced && !standing {
+                        out.feasibility = Feasibility::BlockedByBalance;
+                    }
                 }
             } else {
                 out.off_target_steps = 0;
@@ -603,12 +643,24 @@ impl Controller {
             q,
             outputs,
             constraints,
+            balance,
+            config,
+            points,
             ..
         } = self;
         outputs.constraints = match constraints.as_mut() {
             Some(cs) => *cs.report(),
             None => ConstraintReport::default(),
         };
+        let contacts = constraints.as_ref().map_or(&[][..], |cs| cs.contacts());
+        outputs.balance = balance.evaluate(
+            model,
+            &outputs.link_poses,
+            &outputs.points,
+            points,
+            contacts,
+            config.gravity,
+        );
         outputs.nonfinite = failed;
         outputs.rejected_targets = rejected;
         outputs.step_index += 1;

@@ -63,7 +63,11 @@ fn run(friction: bool, press: f64, pull: f64) -> Pull {
         .max_by(|a, b| a.stiffness[0].total_cmp(&b.stiffness[0]))
         .cloned()
         .unwrap();
-    let hand_i = config.control_points.iter().position(|p| p.name == "right_hand").unwrap();
+    let hand_i = config
+        .control_points
+        .iter()
+        .position(|p| p.name == "right_hand")
+        .unwrap();
     config.control_points[hand_i].stiffness = stiff.stiffness;
     config.control_points[hand_i].coupling_damping = stiff.coupling_damping;
     let mut cc = ConstraintConfig::with_scene(Scene::from_toml_str(BENCH, "bench").unwrap());
@@ -83,7 +87,10 @@ fn run(friction: bool, press: f64, pull: f64) -> Pull {
     };
     let (lift, down, settle, ramp, hold) = (1.5, 0.5, 1.0, 0.5, 1.0);
     let steps = ((lift + down + settle + ramp + hold) / 1e-3) as usize;
-    let mut r = Pull { friction_step_min_j: f64::INFINITY, ..Default::default() };
+    let mut r = Pull {
+        friction_step_min_j: f64::INFINITY,
+        ..Default::default()
+    };
     // The hand's material point under its deepest contact at the pull's start, in the hand's frame.
     let mut skin: Option<nalgebra::Point3<f64>> = None;
     let mut x0 = Vector3::zeros();
@@ -126,7 +133,7 @@ fn run(friction: bool, press: f64, pull: f64) -> Pull {
         r.friction_j += l.friction_dissipated.step;
         r.friction_step_min_j = r.friction_step_min_j.min(l.friction_dissipated.step);
         r.slip_m = r.slip_m.max(y.norm());
-        let (normal, tangential, sliding_normal, sliding) = hand_forces(c.contacts(), hand_link);
+        let (_, tangential, sliding_normal, sliding) = hand_forces(c.contacts(), hand_link);
         if sliding {
             r.sliding_s += 1e-3;
             // Away from the ramp's start, where the slip begins.
@@ -142,11 +149,17 @@ fn run(friction: bool, press: f64, pull: f64) -> Pull {
 
 /// The hand's contacts with the bench: total normal force (N); the tangential force (N) and the
 /// normal force of those that slide (their cone's `β > 0`, pressed); whether one slides.
-fn hand_forces(contacts: &[engine::contact::collision::Contact], hand: usize) -> (f64, f64, f64, bool) {
+fn hand_forces(
+    contacts: &[engine::contact::collision::Contact],
+    hand: usize,
+) -> (f64, f64, f64, bool) {
     let mut normal = 0.0;
     let mut sliding_normal = 0.0;
     let mut t = Vector3::zeros();
-    for c in contacts.iter().filter(|c| c.link == hand && matches!(c.other, ContactOther::Scene(_))) {
+    for c in contacts
+        .iter()
+        .filter(|c| c.link == hand && matches!(c.other, ContactOther::Scene(_)))
+    {
         normal += c.lambda;
         if c.lambda > 0.0 && c.slide > 0.0 {
             let [t1, t2] = c.tangents;
@@ -161,22 +174,55 @@ fn hand_forces(contacts: &[engine::contact::collision::Contact], hand: usize) ->
 fn a_pressed_hand_holds_a_small_pull_and_slides_beyond_its_cone() {
     let hold = run(true, 0.02, 0.02);
     println!("friction, 2 cm pull: {hold:?}");
-    figure!("friction.hold_slip_mm", format!("{:.3} mm", hold.slip_m * 1e3));
-    assert!(hold.slip_m <= 0.5e-3, "the hand slipped {} m under a 2 cm pull", hold.slip_m);
-    assert!(hold.friction_step_min_j >= -1e-12, "friction created {} J in a step", hold.friction_step_min_j);
+    figure!(
+        "friction.hold_slip_mm",
+        format!("{:.3} mm", hold.slip_m * 1e3)
+    );
+    assert!(
+        hold.slip_m <= 0.5e-3,
+        "the hand slipped {} m under a 2 cm pull",
+        hold.slip_m
+    );
+    assert!(
+        hold.friction_step_min_j >= -1e-12,
+        "friction created {} J in a step",
+        hold.friction_step_min_j
+    );
 
     let slide = run(true, 0.02, 0.3);
     println!("friction, 15 cm pull: {slide:?}");
-    figure!("friction.slide_force_ratio_err", format!("{:.2} %", slide.slide_ratio_err * 100.0));
+    figure!(
+        "friction.slide_force_ratio_err",
+        format!("{:.2} %", slide.slide_ratio_err * 100.0)
+    );
     figure!(
         "friction.sliding_created_j_per_s",
         format!("{:.1e} J/s", slide.created_j / slide.sliding_s.max(1e-3))
     );
-    assert!(slide.slip_m > 5e-3, "the hand held a 15 cm pull ({} m)", slide.slip_m);
-    assert!(slide.slide_steps > 100, "slid in {} steps", slide.slide_steps);
-    assert!(slide.slide_ratio_err <= 0.05, "tangential force off μN by {}", slide.slide_ratio_err);
-    assert!(slide.friction_step_min_j >= -1e-12, "friction created {} J in a step", slide.friction_step_min_j);
-    assert!(slide.friction_j > 0.0, "nothing dissipated by a sliding hand");
+    assert!(
+        slide.slip_m > 5e-3,
+        "the hand held a 15 cm pull ({} m)",
+        slide.slip_m
+    );
+    assert!(
+        slide.slide_steps > 100,
+        "slid in {} steps",
+        slide.slide_steps
+    );
+    assert!(
+        slide.slide_ratio_err <= 0.05,
+        "tangential force off μN by {}",
+        slide.slide_ratio_err
+    );
+    assert!(
+        slide.friction_step_min_j >= -1e-12,
+        "friction created {} J in a step",
+        slide.friction_step_min_j
+    );
+    assert!(
+        slide.friction_j > 0.0,
+        "nothing dissipated by a sliding hand"
+    );
     assert!(
         slide.created_j <= 1e-9 * slide.sliding_s.max(1e-3),
         "contacts created {} J over {} s of sliding",
@@ -189,5 +235,9 @@ fn a_pressed_hand_holds_a_small_pull_and_slides_beyond_its_cone() {
 fn without_friction_the_small_pull_slides_the_hand() {
     let free = run(false, 0.02, 0.02);
     println!("frictionless, 2 cm pull: {free:?}");
-    assert!(free.slip_m > 5e-3, "the hand held without friction ({} m)", free.slip_m);
+    assert!(
+        free.slip_m > 5e-3,
+        "the hand held without friction ({} m)",
+        free.slip_m
+    );
 }

@@ -188,6 +188,7 @@ pub fn haptic_json(d: &Diagnostics) -> Value {
 pub fn step_settings_json(c: &StepConfig) -> Value {
     json!({
         "gravity": c.gravity.is_some(),
+        "balanced": c.balanced,
         "joint_damping_rate_per_s": c.joint_damping.rate_per_s,
         "control_points": c.control_points.iter().map(|p| json!({
             "name": p.name,
@@ -199,6 +200,7 @@ pub fn step_settings_json(c: &StepConfig) -> Value {
             "scene": k.scene.name,
             "joint_limits": k.joint_limits,
             "self_collision": k.collision.self_collision,
+            "friction": k.friction,
             "infeasible_error_m": k.infeasible_error_m,
             "infeasible_error_rad": k.infeasible_error_rad,
             "infeasible_after_steps": k.infeasible_after_steps,

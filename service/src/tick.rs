@@ -47,6 +47,7 @@ pub fn point_state_flags(weight: f64, feasibility: Feasibility, held: bool) -> u
             point_flags::INFEASIBLE | point_flags::REASON_JOINT_LIMIT
         }
         Feasibility::OutOfReach => point_flags::INFEASIBLE | point_flags::REASON_REACH,
+        Feasibility::BlockedByBalance => point_flags::INFEASIBLE | point_flags::REASON_BALANCE,
     }
 }
 
@@ -977,6 +978,7 @@ mod tests {
              (largest force {largest:.3} N; the hand's velocity changed by at most {worst_dv:.2e} \
              m/s in a step)"
         );
+        testkit::figure!("haptic.command_vs_step_max_n", format!("{worst:.2} N"));
         assert!(largest > 0.5, "{largest} N");
         // The bound: B_c |Δv| of one step, `B_c a dt` for a hand accelerating at `a`: 80 N·s/m x
         // 5 m/s² x 1 ms = 0.4 N here, a tenth of the transparency budget.
@@ -1139,6 +1141,8 @@ mod tests {
              {worn_e:.4} J); fixed frame {fixed_rms:.3} N RMS ({fixed_max:.3} N max, E min \
              {fixed_e:.4} J); {untracked} commands untracked"
         );
+        testkit::figure!("worn.glide_worn_rms_n", format!("{worn_rms:.2} N"));
+        testkit::figure!("worn.glide_fixed_rms_n", format!("{fixed_rms:.1} N"));
         // The hand moves with the trunk that carries the device: only the arm's own lag is felt.
         assert!(worn_max < 1.5, "worn: {worn_max} N");
         assert!(worn_e > -0.03, "worn: E {worn_e} J");

@@ -422,6 +422,9 @@ pub mod point_flags {
     /// The point's mocap target is held: no frame for more than a frame period (it fades out
     /// after the service's mocap timeout).
     pub const HELD: u32 = 32;
+    /// Infeasible, in balanced mode: the contacts do not carry the body, so reaching the target
+    /// would need a push from the sky.
+    pub const REASON_BALANCE: u32 = 64;
 
     /// The reason of an infeasible point as a word (`None` when feasible).
     pub fn reason(flags: u32) -> Option<&'static str> {
@@ -431,6 +434,8 @@ pub mod point_flags {
             Some("contact")
         } else if flags & REASON_JOINT_LIMIT != 0 {
             Some("joint_limit")
+        } else if flags & REASON_BALANCE != 0 {
+            Some("balance")
         } else {
             Some("reach")
         }

@@ -89,6 +89,17 @@ pub struct Args {
     /// in the configuration does the same).
     #[arg(long)]
     pub no_foot_lock: bool,
+    /// Frictionless contacts (the floor's μ is 0.8 otherwise; a scene file gives each body's).
+    #[arg(long)]
+    pub no_friction: bool,
+    /// Gravity on the manikin (9.81 m/s² down): its weight then rests on the contacts, or hangs
+    /// from the tracked points' springs (the report's `balance`).
+    #[arg(long)]
+    pub gravity: bool,
+    /// Balanced mode (with --gravity): the tracked points act through the joints only, no force
+    /// on the floating root but the pelvis's, so the manikin stands on its feet or falls.
+    #[arg(long)]
+    pub balanced: bool,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -353,13 +364,31 @@ fn replay_controller(
         // on request (they make the manikin refuse parts of the shipped clips, see docs/guide/manikin-and-mocap.md).
         constraints.joint_limits = a.joint_limits;
         constraints.collision.self_collision = a.self_collision;
+        constraints.friction = !a.no_friction;
         config.constraints = Some(constraints);
     }
     config.control_points = points.specs.clone();
     config.q0 = Some(q0);
+    if a.gravity {
+        config.gravity = Some(nalgebra::Vector3::new(0.0, 0.0, -9.81));
+    }
+    config.balanced = a.balanced;
     let dt = config.dt;
     let ctl = Controller::new(model, config).map_err(|e| bad_input(e.to_string()))?;
     Ok((ctl, dt))
+}
+
+/// A report's `balance` (`engine::balance::BalanceSummary`): what held the manikin up.
+pub fn balance_json(b: &engine::balance::BalanceSummary) -> Value {
+    json!({
+        "steps": b.steps,
+        "weight_share_mean": b.weight_share_mean,
+        "weight_share_min": b.weight_share_min,
+        "skyhook_force_mean_n": b.skyhook_force_mean_n,
+        "skyhook_force_max_n": b.skyhook_force_max_n,
+        "com_inside_support_share": b.com_inside_share,
+        "support_margin_min_m": if b.support_margin_min_m.is_finite() { b.support_margin_min_m } else { 0.0 },
+    })
 }
 
 // Long (CONTRIBUTING.md 17): one loop over the replay's steps with its accumulators (errors,
@@ -420,6 +449,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     // The ledger's worst per-step residual, relative to the step's largest term.
     let mut ledger_worst: f64 = 0.0;
     let mut nonfinite = 0u64;
+    let mut balance = engine::balance::BalanceSummary::default();
     let mut skate = [(0.0f64, 0u64); 2];
     let mut skate_ref = [(0.0f64, 0u64); 2];
     let feet = [(LEFT_FOOT, "left_foot"), (RIGHT_FOOT, "right_foot")];
@@ -517,6 +547,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if t < lead {
             continue;
         }
+        balance.add(&out.balance);
         let tm = t - lead;
         for (k, p) in out.points.iter().enumerate() {
             let s = &mut stats[k];
@@ -633,6 +664,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "output_sha256": sha_hex,
         "foot_skate_m_per_s": skate_j,
         "foot_skate_targets_m_per_s": skate_ref_j,
+        "friction": !a.no_contacts && !a.no_friction,
+        "balance": balance_json(&balance),
         "wall_time_s": wall_s,
         "real_time_factor": if wall_s > 0.0 { steps as f64 * dt / wall_s } else { 0.0 },
     });

@@ -41,7 +41,10 @@ pub fn publish(origin: &Origin, key: &str, value: impl Display) {
     // libtest names each test's thread after the test's path in its binary.
     let test = std::thread::current().name().unwrap_or("").to_string();
     let command = if origin.integration {
-        format!("cargo test --workspace --test {} -- --exact {test}", origin.target)
+        format!(
+            "cargo test --workspace --test {} -- --exact {test}",
+            origin.target
+        )
     } else {
         format!("cargo test -p {} --lib -- --exact {test}", origin.package)
     };
@@ -52,8 +55,11 @@ pub fn publish(origin: &Origin, key: &str, value: impl Display) {
 }
 
 fn valid_key(key: &str) -> bool {
-    key.split_once('.').is_some_and(|(area, rest)| !area.is_empty() && !rest.is_empty())
-        && key.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '.')
+    key.split_once('.')
+        .is_some_and(|(area, rest)| !area.is_empty() && !rest.is_empty())
+        && key
+            .chars()
+            .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '.')
 }
 
 fn write(dir: &Path, origin: &Origin, key: &str, value: &str, command: &str) {
@@ -76,7 +82,10 @@ fn table(origin: &Origin) -> PathBuf {
         .map(|d| d.join("docs/generated/figures.md"))
         .find(|p| p.exists())
         .unwrap_or_else(|| {
-            panic!("no docs/generated/figures.md above {}: run scripts/refresh-figures", origin.manifest_dir)
+            panic!(
+                "no docs/generated/figures.md above {}: run scripts/refresh-figures",
+                origin.manifest_dir
+            )
         })
 }
 

@@ -1,5 +1,5 @@
 //! Which retargeted points the manikin could not follow, and when: intervals per point, with the
-//! reason (out of reach, a contact, a joint limit) the step gave.
+//! reason (out of reach, a contact, a joint limit, balance) the step gave.
 
 use super::*;
 
@@ -31,6 +31,8 @@ pub enum Reason {
     JointLimit,
     /// The target went under the floor, or a contact on the point's chain pushed back.
     Contact,
+    /// Balanced mode: the contacts did not carry the body (a push from the sky was needed).
+    Balance,
 }
 
 impl Reason {
@@ -42,6 +44,7 @@ impl Reason {
             F::BlockedByContact => Some(Reason::Contact),
             F::BlockedByJointLimit => Some(Reason::JointLimit),
             F::OutOfReach => Some(Reason::Reach),
+            F::BlockedByBalance => Some(Reason::Balance),
         }
     }
 
@@ -54,17 +57,20 @@ impl Reason {
             Some(Reason::Contact)
         } else if flags & pf::REASON_JOINT_LIMIT != 0 {
             Some(Reason::JointLimit)
+        } else if flags & pf::REASON_BALANCE != 0 {
+            Some(Reason::Balance)
         } else {
             Some(Reason::Reach)
         }
     }
 
-    /// The reason's name in reports: `reach`, `joint_limit` or `contact`.
+    /// The reason's name in reports: `reach`, `joint_limit`, `contact` or `balance`.
     pub fn as_str(self) -> &'static str {
         match self {
             Reason::Reach => "reach",
             Reason::JointLimit => "joint_limit",
             Reason::Contact => "contact",
+            Reason::Balance => "balance",
         }
     }
 }

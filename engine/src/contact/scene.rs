@@ -229,7 +229,11 @@ impl Scene {
                 if (0.0..=MAX_FRICTION).contains(&mu) {
                     Ok(mu)
                 } else {
-                    Err(err(f.span(), field, "friction (Coulomb μ) must be within [0, 5]"))
+                    Err(err(
+                        f.span(),
+                        field,
+                        "friction (Coulomb μ) must be within [0, 5]",
+                    ))
                 }
             }
         };
@@ -377,7 +381,8 @@ mod tests {
         let e = Scene::from_toml_str("[floor]\nheight = \"low\"\n", "f.toml").unwrap_err();
         assert_eq!(e.line, 2, "{e}");
         assert!(e.to_string().starts_with("f.toml:2:"), "{e}");
-        let e = Scene::from_toml_str("[floor]\nheight = 0\nfriction = -0.1\n", "f.toml").unwrap_err();
+        let e =
+            Scene::from_toml_str("[floor]\nheight = 0\nfriction = -0.1\n", "f.toml").unwrap_err();
         assert_eq!((e.line, e.field.as_str()), (3, "floor.friction"), "{e}");
     }
 

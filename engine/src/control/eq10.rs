@@ -159,6 +159,7 @@ impl Eq10Solver {
             let pose = kin.link_poses[cp.jacobian.link] * cp.spec.offset;
             let x = pose.translation.vector;
             kin.point_jacobian(model, &x, &mut cp.jacobian);
+            cp.cut_root();
             let (x_d, r_d) = tg.advanced(tau);
             st.pose = pose;
             st.error = pose_error(&x, &pose.rotation, &x_d, &r_d);

@@ -269,6 +269,53 @@ pub struct ControlPoint {
     pub spec: ControlPointSpec,
     /// Storage for the Jacobian of the point's link (its `link` is the resolved link index).
     pub jacobian: PointJacobian,
+    /// The leading columns of `jacobian` cut off in balanced mode (`StepConfig::balanced`): the
+    /// floating root's 6, or 0 when the point acts on the root too (it is not in balanced mode,
+    /// or it is on the root's own link).
+    pub root_dofs: usize,
+    /// The cut columns of the last [`ControlPoint::cut_root`] (`J_root`, world, at the point).
+    pub root_cols: [Vec6; 6],
+}
+
+impl ControlPoint {
+    /// A point on `jacobian.link`, acting on the root when `root_dofs` is 0.
+    pub fn new(spec: ControlPointSpec, jacobian: PointJacobian, root_dofs: usize) -> ControlPoint {
+        ControlPoint {
+            spec,
+            jacobian,
+            root_dofs: root_dofs.min(6),
+            root_cols: [Vec6::zeros(); 6],
+        }
+    }
+
+    /// Balanced mode: keeps the root's columns of the Jacobian just computed in `root_cols` and
+    /// zeroes them, so that the point's coupling acts through the joints only: its wrench `W`
+    /// becomes the joint torques `J̃ᵀW` (no force on the floating root, no sky-hook) and its
+    /// damper sees `J̃ν`, the point's velocity relative to the root's motion.
+    pub fn cut_root(&mut self) {
+        for (k, c) in self
+            .jacobian
+            .cols
+            .iter_mut()
+            .take(self.root_dofs)
+            .enumerate()
+        {
+            self.root_cols[k] = *c;
+            *c = Vec6::zeros();
+        }
+    }
+
+    /// `J_root ν_root`: the part of the point's twist its Jacobian cut (0 out of balanced mode).
+    pub fn root_twist(&self, nu: &[f64]) -> Vec6 {
+        let mut t = Vec6::zeros();
+        for (c, &i) in self.root_cols[..self.root_dofs]
+            .iter()
+            .zip(&self.jacobian.v_indices)
+        {
+            t += c * nu[i];
+        }
+        t
+    }
 }
 
 /// What one evaluation of eq. 10 found at one control point.
@@ -276,8 +323,11 @@ pub struct ControlPoint {
 pub struct PointState {
     /// The point's current pose `x` (world, m).
     pub pose: Pose,
-    /// `J ν`.
+    /// `J ν` (in balanced mode `J̃ν`, the twist relative to the root's motion that the coupling's
+    /// damper sees and the body's power is computed with).
     pub twist: Vec6,
+    /// `J_root ν_root`: the rest of the point's twist in balanced mode (0 otherwise).
+    pub root_twist: Vec6,
     /// The coupling wrench on the manikin (eq. 9).
     pub wrench: Vec6,
     /// Pose error `[x_d - x; log(R_d Rᵀ)]`.
@@ -306,6 +356,7 @@ pub fn port_wrenches(
     }
     for ((cp, tg), st) in points.iter().zip(targets).zip(states.iter_mut()) {
         st.twist = cp.jacobian.twist(nu);
+        st.root_twist = cp.root_twist(nu);
         st.wrench = if tg.weight > 0.0 {
             (cp.spec.stiffness * tg.weight).component_mul(&st.error)
                 + (cp.spec.coupling_damping * tg.weight).component_mul(&(tg.twist - st.twist))

@@ -36,7 +36,7 @@ pub struct FeasibilitySettings {
 }
 
 /// The step's settings: the rate of B_a (a flag) and the keys only a file sets (per point gains,
-/// gravity, the constraint stage's switches and the infeasibility report).
+/// gravity, balanced mode, the constraint stage's switches and the infeasibility report).
 #[derive(clap::Args, Serialize, Deserialize, Debug, Clone, Default, PartialEq)]
 #[serde(default)]
 pub struct StepSettings {
@@ -59,6 +59,15 @@ pub struct StepSettings {
     /// Self-collision in the constraint stage (file only; with contacts).
     #[arg(skip)]
     pub self_collision: Option<bool>,
+    /// Coulomb friction at the scene's contacts (file only; with contacts; default on, each
+    /// body's μ from the scene file).
+    #[arg(skip)]
+    pub friction: Option<bool>,
+    /// Balanced mode (file only): the tracked points act through the joints only, no force on
+    /// the floating root but the pelvis's; with gravity and contacts the manikin stands on its
+    /// feet or falls, and a point that would need a push from the sky is flagged `balance`.
+    #[arg(skip)]
+    pub balanced: Option<bool>,
     /// When a point is reported infeasible (file only; with contacts).
     #[arg(skip)]
     pub feasibility: Option<FeasibilitySettings>,
@@ -138,10 +147,14 @@ impl StepSettings {
             Some(false) => config.gravity = None,
             None => {}
         }
+        config.balanced = self.balanced.unwrap_or(false);
         config.constraints = scene.map(ConstraintConfig::with_scene);
         if let Some(c) = config.constraints.as_mut() {
             if let Some(j) = self.joint_limits {
                 c.joint_limits = j;
+            }
+            if let Some(f) = self.friction {
+                c.friction = f;
             }
             if let Some(sc) = self.self_collision {
                 c.collision.self_collision = sc;

@@ -194,10 +194,12 @@ impl ConstraintStage {
     /// cone `μ λ_n − Σ_d λ_d` (`M_βn = μ`, `M_βd = −1`; its `y` is zero, so the rest of its row and
     /// column is already 0). Rows of a cone missing from `solved` are 0 in this LCP.
     fn couple_friction(&mut self, m: usize) {
-        if !self.solved[..m]
-            .iter()
-            .any(|&r| matches!(self.kinds[r], RowKind::Slide { .. } | RowKind::Friction { .. }))
-        {
+        if !self.solved[..m].iter().any(|&r| {
+            matches!(
+                self.kinds[r],
+                RowKind::Slide { .. } | RowKind::Friction { .. }
+            )
+        }) {
             return;
         }
         for j in 0..m {

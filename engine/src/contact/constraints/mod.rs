@@ -208,7 +208,16 @@ pub enum Feasibility {
     BlockedByJointLimit,
     /// Neither: the target is beyond reach (or other points pull the body away).
     OutOfReach,
+    /// Balanced mode (`StepConfig::balanced`): the point is off target while the contacts do not
+    /// carry the body (its centre of mass outside the support polygon, or less than
+    /// [`BALANCED_WEIGHT_SHARE`] of its weight on them): reaching the target would need a push
+    /// from the sky.
+    BlockedByBalance,
 }
+
+/// The share of the weight the contacts must carry for a balanced-mode manikin to count as
+/// standing on them ([`Feasibility::BlockedByBalance`]).
+pub const BALANCED_WEIGHT_SHARE: f64 = 0.9;
 
 /// `ConstraintStage::position` of a row outside the LCP being assembled.
 const NOT_SOLVED: usize = usize::MAX;
@@ -324,8 +333,15 @@ impl Default for ConstraintReport {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum RowKind {
     Contact(usize),
-    Friction { contact: usize, normal: usize, dir: u8 },
-    Slide { contact: usize, normal: usize },
+    Friction {
+        contact: usize,
+        normal: usize,
+        dir: u8,
+    },
+    Slide {
+        contact: usize,
+        normal: usize,
+    },
     /// Joint index, and 0 lower / 1 upper / 2 swing / 3 twist lower / 4 twist upper.
     Limit(usize, u8),
 }
@@ -585,7 +601,10 @@ impl ConstraintStage {
         if frictionless {
             self.solved.clear();
             for r in 0..m {
-                if !matches!(self.kinds[r], RowKind::Friction { .. } | RowKind::Slide { .. }) {
+                if !matches!(
+                    self.kinds[r],
+                    RowKind::Friction { .. } | RowKind::Slide { .. }
+                ) {
                     self.solved.push(r);
                 }
             }

@@ -78,7 +78,13 @@ impl ConstraintStage {
     /// `β`, a row of zeros whose LCP entries [`Self::couple_friction`] fills. `t₁` is the direction
     /// of the contact's friction force in the last step, projected on the tangent plane (its warm
     /// start then is that force on `t₁` alone), or [`tangents`]' fixed basis when it had none.
-    fn friction_rows(&mut self, k: usize, normal: usize, mu: f64, chain: (Option<usize>, Option<usize>)) {
+    fn friction_rows(
+        &mut self,
+        k: usize,
+        normal: usize,
+        mu: f64,
+        chain: (Option<usize>, Option<usize>),
+    ) {
         let nv = self.nv;
         let c = self.collision.contacts()[k];
         let u = c.normal;
@@ -106,7 +112,11 @@ impl ConstraintStage {
             self.q[r] = 0.0;
             self.z[r] = warm[dir];
             self.mu[r] = 0.0;
-            self.kinds.push(RowKind::Friction { contact: k, normal, dir: dir as u8 });
+            self.kinds.push(RowKind::Friction {
+                contact: k,
+                normal,
+                dir: dir as u8,
+            });
             self.chains.push(chain);
         }
         let r = self.kinds.len();

@@ -66,7 +66,12 @@ impl LcpSolver {
         for (a, &i) in s.iter().enumerate() {
             self.rhs[a] = -q[i];
         }
-        solve(&self.lu[..k * k], &self.perm[..k], &self.rhs[..k], &mut self.tmp[..k]);
+        solve(
+            &self.lu[..k * k],
+            &self.perm[..k],
+            &self.rhs[..k],
+            &mut self.tmp[..k],
+        );
         for _ in 0..REFINE_STEPS {
             for (a, &i) in s.iter().enumerate() {
                 let row = &m[i * n..(i + 1) * n];
@@ -75,7 +80,12 @@ impl LcpSolver {
                     s.iter().zip(&self.tmp[..k]).map(|(&j, &v)| (row[j], v)),
                 );
             }
-            solve(&self.lu[..k * k], &self.perm[..k], &self.rhs[..k], &mut self.sol[..k]);
+            solve(
+                &self.lu[..k * k],
+                &self.perm[..k],
+                &self.rhs[..k],
+                &mut self.sol[..k],
+            );
             for a in 0..k {
                 self.tmp[a] += self.sol[a];
             }
