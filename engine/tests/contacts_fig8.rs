@@ -11,6 +11,7 @@ use engine::contact::scene::Scene;
 use engine::model::anthropometry::{default_manikin, standing_configuration};
 use engine::step::{Controller, StepConfig, Target};
 use nalgebra::{Isometry3, Translation3, Vector3};
+use testkit::figure;
 
 fn run(constraints: bool) -> (f64, usize, usize) {
     let model = default_manikin(1.75, 75.0).unwrap();
@@ -62,6 +63,7 @@ fn run(constraints: bool) -> (f64, usize, usize) {
 fn crossing_forearms_and_head_through_torso_do_not_overlap() {
     let (worst, rows, iters) = run(true);
     println!("fig8: max self overlap {worst:.3e} m, max LCP rows {rows}, max iterations {iters}");
+    figure!("contacts.fig8_overlap_mm", format!("{:.3} mm", worst * 1e3));
     assert!(worst <= 1e-3, "skins overlap by {worst} m");
 }
 
@@ -69,6 +71,10 @@ fn crossing_forearms_and_head_through_torso_do_not_overlap() {
 fn without_constraints_the_skins_overlap() {
     let (worst, _, _) = run(false);
     println!("fig8 unconstrained: max self overlap {worst:.3e} m");
+    figure!(
+        "contacts.fig8_overlap_unconstrained_mm",
+        format!("{:.0} mm", worst * 1e3)
+    );
     assert!(
         worst > 0.02,
         "the scenario must drive the skins into each other, got {worst}"

@@ -10,6 +10,7 @@ use engine::contact::scene::Scene;
 use engine::model::anthropometry::{default_manikin, standing_configuration};
 use engine::step::{Controller, StepConfig, Target};
 use nalgebra::{Isometry3, Translation3, Vector3};
+use testkit::figure;
 
 /// A workbench in front of the manikin: top at 0.95 m, near edge 0.2 m ahead; a floor.
 const BENCH: &str = r#"
@@ -139,6 +140,10 @@ fn hand_pressed_into_the_bench_stays_on_its_top() {
         r.max_complementarity,
         r.final_hand_feasibility,
         r.hand_z_min
+    );
+    figure!(
+        "contacts.fig9_penetration_mm",
+        format!("{:.3} mm", r.max_hand_penetration * 1e3)
     );
     assert!(
         r.max_hand_penetration <= 1e-3,

@@ -10,6 +10,7 @@ use engine::math::Vec6;
 use engine::model::anthropometry::{default_manikin, standing_configuration};
 use engine::step::{Controller, StepConfig, Target};
 use nalgebra::{Isometry3, Translation3, Vector3};
+use testkit::figure;
 
 /// The default manikin in the workshop, gravity on, a gap margin wide enough for self-contacts.
 fn controller(fast: bool) -> Controller {
@@ -132,6 +133,11 @@ fn sparse_rows_and_the_active_set_shortcut_follow_the_dense_lemke_path() {
         "largest link position difference {worst:.2e} m; no-pivot steps {} of {n}; active \
          sets equal in {same_active}",
         fast.no_pivot
+    );
+    figure!("oracle.sparse_vs_dense_link_m", format!("{worst:.1e} m"));
+    figure!(
+        "contacts.warm_set_no_pivot_steps",
+        fast.no_pivot.to_string()
     );
 }
 

@@ -4,7 +4,8 @@
 #![allow(clippy::unwrap_used)] // a failed unwrap in a test is a failed test
 
 use engine::model::anthropometry::{default_manikin, standing_configuration};
-use engine::scenario::drilling::{run, DrillingScenario};
+use engine::scenario::drilling::{run, DrillingScenario, ToolRole};
+use testkit::figure;
 
 #[test]
 fn guides_make_the_drill_straight_and_the_lamp_aimed() {
@@ -30,6 +31,30 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
     println!("guided ports: {:?}", guided.ports);
     println!("guided infeasible: {:?}", guided.infeasible);
     println!("unguided infeasible: {:?}", free.infeasible);
+    figure!(
+        "drilling.angle_rms_off_deg",
+        format!("{:.2}°", f.drill_angle_rms_deg)
+    );
+    figure!(
+        "drilling.angle_rms_on_deg",
+        format!("{:.3}°", g.drill_angle_rms_deg)
+    );
+    figure!(
+        "drilling.hole_err_off_mm",
+        format!("{:.1} mm", f.hole_position_error_m * 1e3)
+    );
+    figure!(
+        "drilling.hole_err_on_mm",
+        format!("{:.2} mm", g.hole_position_error_m * 1e3)
+    );
+    figure!(
+        "drilling.lamp_aim_rms_off_deg",
+        format!("{:.2}°", f.lamp_aim_error_rms_deg)
+    );
+    figure!(
+        "drilling.lamp_aim_rms_on_deg",
+        format!("{:.2}°", g.lamp_aim_error_rms_deg)
+    );
     assert!(
         g.drill_angle_rms_deg <= 0.5,
         "guided drill angle RMS {} deg",
@@ -103,6 +128,26 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
             r.ledger_max_step_residual_relative
         );
     }
+    // The lamp hand's spring in the guided run: power form against its potential's change.
+    let lamp = scenario
+        .points
+        .iter()
+        .find(|p| p.tool == Some(ToolRole::Lamp))
+        .map(|p| p.name.as_str())
+        .unwrap();
+    let lamp_i = guided.ledger_points.iter().position(|p| p == lamp).unwrap();
+    let lamp_l = &guided.ledger.points[lamp_i];
+    figure!(
+        "ledger.lamp_spring_stored_j",
+        format!("{:.2} J", lamp_l.spring_stored.total)
+    );
+    figure!(
+        "ledger.lamp_spring_potential_change_j",
+        format!(
+            "{:.2} J",
+            lamp_l.spring_potential_j - lamp_l.spring_potential_start_j
+        )
+    );
     println!(
         "guides: delivered {:.4} J, injected created {:.4} J ({:.4} J in ramps), absorbed {:.4} J, \
          balance residual {:e} J",
@@ -111,6 +156,10 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
         g.guide_injected_ramp_created_j,
         g.guide_injected_absorbed_j,
         g.guide_balance_residual_max_j
+    );
+    figure!(
+        "ledger.guides_created_j",
+        format!("{:.2} J", g.guide_injected_created_j)
     );
     assert!(g.guide_balance_residual_max_j < 1e-12);
     assert!(
@@ -164,6 +213,10 @@ fn the_drills_body_is_stopped_by_the_wall_the_bit_passes_its_opening() {
     }
     let without = engine::scenario::drilling::push_drill_into_wall(&m, &q0, &bare, 0.10).unwrap();
     println!("with tool skins: {with:?}; without: {without:?}");
+    figure!(
+        "drilling.wall_push_tip_depth_mm",
+        format!("{:.0} mm", with.deepest_tip_m * 1e3)
+    );
     // Bit tip to the body's front along the drill's axis (5 cm), plus how far the body's rounded
     // front (radius 3 cm) sinks into the wall's 3 cm square opening before it rests on its edges.
     let (r, h) = (0.03f64, 0.015f64);

@@ -13,6 +13,7 @@ use engine::model::anthropometry::{default_manikin, standing_configuration};
 use engine::scenario::drilling::{DrillingScenario, LeanPath};
 use engine::step::{Controller, EnergyLedger, StepConfig, Target};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use testkit::figure;
 
 use testkit as alloc;
 
@@ -257,6 +258,7 @@ fn the_ledger_closes_every_step_with_the_rest_posture() {
     let (r, l) = identity_run(true, 10_000);
     println!("{r:?}");
     print_totals("10^4 steps, contacts, gravity, rest posture", &l);
+    figure!("ledger.worst_step_residual", format!("{:.1e}", r.worst));
     assert!(
         r.hand_on_table_steps > 5000,
         "{} steps on the table",
@@ -345,7 +347,6 @@ fn injected_rate(
         }
     }
     let span = steps as f64 * dt - from;
-
     (cr / span, ab / span, (cr - ab) / span)
 }
 
@@ -413,6 +414,10 @@ fn contacts_create_no_energy_at_rest_and_in_the_lean() {
     println!(
         "hand at rest on the table, 5 s: contacts created {cr:.3e} J/s, absorbed {ab:.3e} J/s, net \
          injected {net:.3e} J/s (target <= {CREATED_AT_REST_J_PER_S:e} J/s created)"
+    );
+    figure!(
+        "ledger.resting_contacts_created_j_per_s",
+        format!("{cr:.1e} J/s")
     );
     assert!(
         cr <= CREATED_AT_REST_J_PER_S && ab.is_finite(),

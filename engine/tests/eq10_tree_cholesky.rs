@@ -17,6 +17,7 @@ use engine::step::StepConfig;
 use faer::linalg::solvers::Solve;
 use faer::Mat;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use testkit::figure;
 
 fn rng(mut seed: u64) -> impl FnMut() -> f64 {
     move || {
@@ -41,9 +42,9 @@ fn tree_factor_matches_faer_on_random_manikin_configurations() {
     let mut points: Vec<ControlPoint> = cfg
         .control_points
         .iter()
-        .map(|s| ControlPoint {
-            spec: s.clone(),
-            jacobian: PointJacobian::for_link(&m, m.link_index(&s.link).unwrap()),
+        .map(|s| {
+            let jacobian = PointJacobian::for_link(&m, m.link_index(&s.link).unwrap());
+            ControlPoint::new(s.clone(), jacobian, 0)
         })
         .collect();
     let b_a = joint_damping(&m, &JointDampingSpec::default());
@@ -123,6 +124,7 @@ fn tree_factor_matches_faer_on_random_manikin_configurations() {
         worst_solve = worst_solve.max(rel(&x_t, &x_d));
     }
     println!("tree LᵀL vs faer LLᵀ over 50 configurations: ν rel {worst_nu:.2e}, H⁻¹b rel {worst_solve:.2e}");
+    figure!("oracle.eq10_nu_rel_err", format!("{worst_nu:.1e}"));
     assert!(worst_nu < 1e-12, "ν differs by {worst_nu:e} relative");
     assert!(
         worst_solve < 1e-12,

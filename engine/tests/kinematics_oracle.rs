@@ -7,6 +7,7 @@ use std::path::PathBuf;
 
 use engine::kinematics::{Kinematics, PointJacobian};
 use engine::model::urdf::load_urdf_file;
+use testkit::figure;
 
 fn data(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -85,6 +86,8 @@ fn human36_matches_pinocchio_to_1e9() {
         assert!(worst_pose < 1e-9, "case {ci}: pose differs by {worst_pose}");
     }
     println!("{n_links} link poses, {n_jac} Jacobians: worst pose error {worst_pose:.2e}, worst Jacobian error {worst_jac:.2e}");
+    figure!("oracle.fk_pose_err", format!("{worst_pose:.1e}"));
+    figure!("oracle.fk_jacobian_err", format!("{worst_jac:.1e}"));
     assert_eq!(n_links, 12 * 37);
     assert_eq!(n_jac, 12 * 5);
 }

@@ -6,6 +6,7 @@
 
 use engine::contact::lcp::{LcpReport, LcpSettings, LcpSolver, LcpStatus};
 use proptest::prelude::*;
+use testkit::figure;
 
 // The counting allocator (per thread, so the tests running in parallel do not disturb a count).
 use testkit as alloc;
@@ -134,6 +135,9 @@ fn reproduces_the_siconos_oracle() {
         "kind     n  status   iters  warm-iters  |Mz+q-w|   max|z_i w_i|  min w      \
          error vs oracle"
     );
+    // The figures the docs quote: the worst z error (spd cases), the worst complementarity
+    // (contact cases).
+    let (mut worst_spd_z, mut worst_contact_comp) = (0.0f64, 0.0f64);
     for c in &cases {
         let (mut z, mut w) = (vec![0.0; c.n], vec![0.0; c.n]);
         let r = solver.solve(&c.m, &c.q, &mut z, &mut w, &cold(1e-10));
@@ -159,8 +163,12 @@ fn reproduces_the_siconos_oracle() {
         assert_eq!(r.status, LcpStatus::Solved, "{} n={}: {r:?}", c.kind, c.n);
         assert!(res <= 1e-9, "{} n={}: residual {res}", c.kind, c.n);
         match c.kind.as_str() {
-            "spd" => assert!(err <= 1e-8, "spd n={}: |z - z_oracle| = {err}", c.n),
+            "spd" => {
+                assert!(err <= 1e-8, "spd n={}: |z - z_oracle| = {err}", c.n);
+                worst_spd_z = worst_spd_z.max(err);
+            }
             _ => {
+                worst_contact_comp = worst_contact_comp.max(comp);
                 assert!(err <= 1e-8, "contact n={}: |w - w_oracle| = {err}", c.n);
                 assert!(comp < 1e-10, "contact n={}: complementarity {comp}", c.n);
             }
@@ -170,6 +178,12 @@ fn reproduces_the_siconos_oracle() {
         assert!(r2.iterations <= r.iterations);
         assert!(max_diff(&w2, &w) <= 1e-8);
     }
+    println!("worst z error (spd) {worst_spd_z:.1e}, worst complementarity (contact) {worst_contact_comp:.1e}");
+    figure!("oracle.lcp_z_err", format!("{worst_spd_z:.1e}"));
+    figure!(
+        "oracle.lcp_complementarity",
+        format!("{worst_contact_comp:.1e}")
+    );
 }
 
 /// Deterministic pseudo-random numbers in [-1, 1) (a 64-bit LCG), so runs are repeatable.

@@ -26,6 +26,7 @@ use nalgebra::Vector3;
 use oracle::projections::{
     b_inv_times, min_symmetric_eigen, null_space_projector, prioritized_velocity, stack, Projector,
 };
+use testkit::figure;
 
 fn manikin() -> (Model, Vec<f64>, Mat<f64>) {
     let m = default_manikin(1.75, 75.0).unwrap();
@@ -108,6 +109,9 @@ fn eq3_to_8_prioritized_tasks_supply_negative_energy_without_bound() {
             rate_bound * t
         );
     }
+    let (t_end, e_end) = *log.last().unwrap();
+    assert_eq!(t_end.round(), 4.0);
+    figure!("claims.eq7_supplied_4s_j", format!("{e_end:.2} J"));
     // Linear in time: each second removes about as much as the first.
     let first = log[0].1;
     for w in log.windows(2) {
@@ -164,6 +168,11 @@ fn eq14_as_printed_is_the_orthogonal_projector_onto_ker_j1_b_inv() {
             .transpose()
             .to_owned();
         let leak = norm(&(&jb * &pt)) / norm(&jb);
+        match kind {
+            Projector::PaperEq14 => figure!("claims.eq14_leak", format!("{leak:.0e}")),
+            Projector::MoorePenrose => figure!("claims.moore_penrose_leak", format!("{leak:.2}")),
+            _ => {}
+        }
         let v_hand = norm(&(&jb * &pt * &gamma));
         let v_free = norm(&(&jb * &gamma));
         println!(
@@ -253,6 +262,9 @@ fn eq14_b_inv_pi_is_indefinite_for_anisotropic_damping() {
             "manikin, {kind:?}: min eig {lam:.3e} (counterexample xᵀB⁻¹Π₁ᵀx = {quad:.3}), over the \
              joints' torques {lam_joints:.3e}"
         );
+        if kind == Projector::PaperEq14 {
+            figure!("claims.eq14_manikin_min_eig", format!("{lam:.3}"));
+        }
         assert!(
             quad < -1e-2 && lam_joints < -1e-2,
             "{kind:?}: expected a counterexample"
@@ -439,13 +451,15 @@ fn eq14_as_printed_gains_energy_with_no_port_moving() {
         );
         (u_max, rises, u_end, moved)
     };
-    let (u_max, rises, _, moved) = run(Projector::PaperEq14);
+    let (u_max, rises, u_end, moved) = run(Projector::PaperEq14);
+    figure!("claims.eq14_potential_end_j", format!("{u_end:.2} J"));
     assert!(moved < 1e-4, "eq. 14 moved the hand by {moved} m");
     assert!(
         u_max > 1.5 * u0 && rises > 0.5 * u0,
         "eq. 14: expected the potential to gain energy, highest {u_max} J from {u0} J"
     );
     let (u_max, rises, u_end, moved) = run(Projector::Weighted);
+    figure!("claims.weighted_potential_end_j", format!("{u_end:.2} J"));
     assert!(
         moved < 1e-4,
         "the weighted projector moved the hand by {moved} m"
@@ -592,7 +606,16 @@ fn eq12_14_projected_potential_is_not_passive_at_a_second_port() {
         (at_cycle, lowest)
     };
     let (at_cycle, _) = run(Some(Projector::Weighted));
-    println!("weighted: predicted per cycle {predicted:.4} J");
+    // The fall of the supplied energy per cycle, averaged over the cycles after the first.
+    let loss_per_cycle = (at_cycle[0] - at_cycle[at_cycle.len() - 1]) / (at_cycle.len() - 1) as f64;
+    println!(
+        "weighted: predicted per cycle {predicted:.4} J, measured {:.4} J",
+        -loss_per_cycle
+    );
+    figure!(
+        "claims.outside_j1_loss_per_cycle_j",
+        format!("{loss_per_cycle:.3} J")
+    );
     for pair in at_cycle.windows(2) {
         let d = pair[1] - pair[0];
         assert!(
@@ -638,7 +661,7 @@ fn rest_posture_stage_is_the_dense_operator() {
         .map(|n| {
             let spec = specs.iter().find(|s| s.name == *n).unwrap().clone();
             let jacobian = PointJacobian::for_link(&m, m.link_index(&spec.link).unwrap());
-            ControlPoint { spec, jacobian }
+            ControlPoint::new(spec, jacobian, 0)
         })
         .collect();
     let targets: Vec<Target> = points

@@ -8,6 +8,7 @@ use engine::math::Vec6;
 use engine::model::anthropometry::{default_manikin, standing_configuration};
 use engine::step::{Controller, StepConfig, Target};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use testkit::figure;
 
 use testkit as alloc;
 
@@ -126,6 +127,10 @@ fn rest_posture_moves_in_the_null_space_and_allocates_nothing() {
     }
     let (d_mp, hand_mp, _) = run(1.0, NullSpaceProjection::MoorePenrose);
     println!("MoorePenrose: distance to rest {d_mp:.4}; hand error max {hand_mp:.2e} m");
+    figure!(
+        "claims.rest_moore_penrose_hand_mm",
+        format!("{:.1} mm", hand_mp * 1e3)
+    );
     assert!(
         hand_mp > 1e-3,
         "Moore-Penrose: the hand moved only {hand_mp} m"

@@ -12,6 +12,7 @@ use engine::model::{quat_at, JointKind, Model};
 use engine::step::{Controller, StepConfig};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use sha2::{Digest, Sha256};
+use testkit::figure;
 
 fn manikin() -> (Model, Vec<f64>) {
     let m = default_manikin(1.75, 75.0).unwrap();
@@ -96,6 +97,12 @@ fn rkmk4_has_order_four() {
             "halving the step divided the error by {ratio}, not about 16"
         );
     }
+    // The docs quote the order from the two smallest steps (4 -> 2 ms).
+    let last = steps.len() - 1;
+    figure!(
+        "integrate.rkmk4_order",
+        format!("{:.2}", (errors[last - 1] / errors[last]).log2())
+    );
 }
 
 #[test]
@@ -136,6 +143,10 @@ fn rotations_stay_orthonormal_and_exact_over_a_million_steps() {
     }
     println!(
         "after {steps} steps: |RᵀR - I| max {worst_orth:.2e}, angle to exact {worst_exact:.2e} rad"
+    );
+    figure!(
+        "integrate.rotation_flow_err_rad",
+        format!("{worst_exact:.1e} rad")
     );
     assert!(worst_orth < 1e-12);
     assert!(worst_exact < 1e-8);
@@ -217,10 +228,8 @@ fn eq2_with_pd_ports_is_passive_under_random_wrenches() {
                 50.0,
                 50.0,
             );
-            engine::control::ControlPoint {
-                jacobian: PointJacobian::for_link(&m, m.link_index(&s.link).unwrap()),
-                spec: s,
-            }
+            let jacobian = PointJacobian::for_link(&m, m.link_index(&s.link).unwrap());
+            engine::control::ControlPoint::new(s, jacobian, 0)
         })
         .collect();
     let np = points.len();

@@ -34,7 +34,7 @@ fn bad_configs_are_refused_and_a_good_one_sets_the_step() {
         (
             "unknown_key.json",
             r#"{"gravty": true}"#,
-            ":1: `gravty`: not a setting of serve (one of calibration,",
+            ":1: `gravty`: not a setting of serve (one of balanced, calibration,",
         ),
         ("bad_json.json", "{\n  \"gravity\": tru\n}", "line 3"),
         (

@@ -299,6 +299,7 @@ fn ten_thousand_mutations_of_each_file_load_or_are_refused_naming_the_file() {
     // Quiet panics: they are counted, not printed 10^4 times.
     std::panic::set_hook(Box::new(|_| {}));
     let mut failures = Vec::new();
+    let mut loads = 0u64;
     for (n, k) in kinds().iter().enumerate() {
         if k.name == "serve --config" {
             continue;
@@ -328,8 +329,11 @@ fn ten_thousand_mutations_of_each_file_load_or_are_refused_naming_the_file() {
             k.name,
             t0.elapsed().as_secs_f64()
         );
+        loads += tried;
     }
     let _ = std::panic::take_hook();
+    println!("fault campaign files (in-process): {loads} loads in all");
+    testkit::figure!("reliability.file_loads", crate::support::grouped(loads));
     assert!(failures.is_empty(), "{failures:#?}");
 }
 

@@ -31,6 +31,7 @@ use crate::support::{command_wrong, diagnostics_until, serial, Instance, BOUND};
 use client::clock::monotonic_ns;
 use client::{DeviceLink, DeviceLinkConfig, Reader};
 use shm_types::{AvatarState, DeviceState, Diagnostics, WrenchCommand};
+use testkit::figure;
 
 /// States of each fault alone, of the mixed phase, and of the flood.
 const PER_FAULT: u64 = 150;
@@ -380,6 +381,18 @@ fn run_campaign(test: &str, serve_args: &[&str], seed: u64) {
         early <= ENGAGE_MAX_N,
         "the good driver felt {early} N in its first {ENGAGE_WINDOW_S} s"
     );
+    let timer = !serve_args.contains(&"device");
+    if timer {
+        // The docs quote the timer campaign's figures (the device one runs the same rogues).
+        figure!(
+            "reliability.rogue_driver_states",
+            crate::support::grouped(c.faults_tried)
+        );
+        figure!(
+            "reliability.fresh_session_first_100ms_n",
+            format!("{early:.2} N")
+        );
+    }
     assert!(
         rows.iter().filter(|r| r[0] <= ENGAGE_WINDOW_S).count() >= 50,
         "the good driver's log does not cover its engage"
@@ -426,6 +439,13 @@ fn run_campaign(test: &str, serve_args: &[&str], seed: u64) {
             );
         } else {
             println!("serve ran without SCHED_FIFO: the ±5 % rate is not asserted");
+        }
+        // The rate through the flood with SCHED_FIFO, as measured (none without it).
+        if a.realtime_scheduling == 1 {
+            figure!(
+                "reliability.flood_fifo_rate_hz",
+                format!("{tick_rate:.1} Hz")
+            );
         }
     }
 }

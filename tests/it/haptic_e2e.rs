@@ -36,6 +36,7 @@ use engine::model::SkinShape;
 use engine::wire::pose_from_wire;
 use nalgebra::{Isometry3, Point3, Translation3, Unit, UnitQuaternion, Vector3};
 use shm_types::{point, topology, AvatarState, Diagnostics, Pose, TrackedPoint, WrenchCommand};
+use testkit::figure;
 
 /// Port energy floor, J.
 const EPS_J: f64 = 0.03;
@@ -438,6 +439,8 @@ fn device_sim_pushes_the_hand_onto_the_table_the_felt_force_balances_and_the_por
         late.as_slice(),
         hand_rest_z - intent_z
     );
+    figure!("haptic.table_push_felt_n", format!("{:.2} N", late.z));
+    figure!("haptic.table_push_expected_n", format!("{expected:.2} N"));
     eprintln!(
         "hand over the table in {n_over} of {} AvatarStates of the push ({n_states} read): largest penetration {:.2} mm, \
          lowest clearance {:.2} mm, resting clearance {:.2}..{:.2} mm at the end",
@@ -529,18 +532,19 @@ fn device_sim_pushes_the_hand_onto_the_table_the_felt_force_balances_and_the_por
     // The felt force rose from nothing to balance the push, upwards in the world.
     assert!(early.norm() < 1.0, "force before the push: {early:?} N");
     // 5 %: the hand's resting height is averaged over the last 0.5 s, the force over the last
-    // ~1.4 s (both of the operator's timeline), while the hand still slides by a few mm on the frictionless table (measured: 0.1 %).
+    // ~1.4 s (both of the operator's timeline).
     assert!(
         (late.z - expected).abs() < 0.05 * expected,
         "felt {:.2} N up, expected {expected:.2} N",
         late.z
     );
-    // The table bears only the vertical part; a horizontal part is held by the body through the
-    // arm and decays as the hand slides (measured: 7 %). A wrong mapping would turn the push's
-    // 20 N into another direction entirely.
+    // The table bears the vertical part, and its friction (μ 0.6, the workshop's table) up to μ
+    // of it sideways; the body holds the rest of a horizontal part through the arm (frictionless,
+    // 7 % decaying as the hand slid). A wrong mapping would turn the push's 20 N into another
+    // direction entirely.
     assert!(
-        late.xy().norm() < 0.15 * expected,
-        "felt force not vertical in the world: {late:?}"
+        late.xy().norm() < (engine::contact::scene::BODY_FRICTION + 0.15) * expected,
+        "felt force not within the table's friction cone: {late:?}"
     );
     assert!(
         (arm - late.z).abs() < 0.02 * expected,

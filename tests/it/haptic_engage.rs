@@ -14,6 +14,7 @@ use std::time::Duration;
 use crate::support::{diagnostics_until, serial, Instance, BOUND};
 use client::Reader;
 use shm_types::Diagnostics;
+use testkit::figure;
 
 /// The first session's reach from the standing hand, m (device frame = world: no calibration).
 const REACH: [f64; 3] = [0.12, 0.0, 0.16];
@@ -88,6 +89,7 @@ fn a_driver_attaching_20_cm_from_the_hand_is_not_yanked() {
         gap, second["port"]
     );
     eprintln!("serve clock: {}", serve_summary["clock_summary"]);
+    figure!("haptic.engage_first_100ms_n", format!("{early:.2} N"));
     assert!(gap > 0.15, "the second session attached only {gap} m away");
     assert!(
         rows.iter().filter(|r| r[0] <= ENGAGE_WINDOW_S).count() >= 50,

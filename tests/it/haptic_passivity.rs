@@ -13,6 +13,7 @@ use engine::math::Vec6;
 use nalgebra::Vector3;
 use proptest::prelude::*;
 use shm_types::{DeviceState, Pose};
+use testkit::figure;
 
 /// Tolerance on the observed energy, J. The controller corrects a deficit with damping that reaches
 /// the operator only after the device's delay, and its ceiling must stay below what a damper
@@ -417,6 +418,11 @@ fn active_case_stiff_wall_with_delay_grows_without_the_controller_and_decays_wit
         on.dissipated_j,
         on.activations,
         on.alpha.iter().cloned().fold(0.0, f64::max)
+    );
+    figure!("haptic.active_wall_min_e_off_j", format!("{min_off:.0} J"));
+    figure!(
+        "haptic.active_wall_min_e_on_mj",
+        format!("{:.1} mJ", min_on * 1e3)
     );
     let ratio_off = (a_off[3] / a_off[0]).powf(1.0 / 3.0);
     eprintln!("amplitude ratio per cycle without controller: {ratio_off:.3}");

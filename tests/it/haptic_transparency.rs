@@ -14,6 +14,7 @@ use std::time::Duration;
 use crate::support::{diagnostics_until, serial, Instance, BOUND};
 use client::Reader;
 use shm_types::Diagnostics;
+use testkit::figure;
 
 /// The floor on the felt force in free air, N.
 const MAX_FELT_N: f64 = 5.0;
@@ -24,13 +25,14 @@ const FROM_S: f64 = 0.6;
 const RUN_S: f64 = 4.0;
 const EPS_J: f64 = 0.03;
 
-/// (largest felt force at speeds up to MAX_SPEED, largest speed, lowest port energy) of a run.
-fn felt(args: &[&str], name: &str) -> (f64, f64, f64) {
+/// (largest felt force at speeds up to MAX_SPEED, largest speed, lowest port energy) of a run:
+/// `serve` with `serve_args`, `device-sim` with `args`.
+fn felt(serve_args: &[&str], args: &[&str], name: &str) -> (f64, f64, f64) {
     let inst = Instance::new(name, Duration::from_secs(60));
     let dir = std::env::temp_dir().join(format!("manikin-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let log = dir.join("device.csv");
-    let serve = inst.spawn("serve", &["serve"]);
+    let serve = inst.spawn("serve", &[&["serve"][..], serve_args].concat());
     let mut diag = Reader::<Diagnostics>::diagnostics(&inst.domain()).unwrap();
     diagnostics_until(&mut diag, "the service running", BOUND, |_| true);
     let d = RUN_S.to_string();
@@ -85,10 +87,30 @@ fn free_air_feels_light_along_the_reach_and_the_circles() {
             ][..],
         ),
     ] {
-        let (f, v, e) = felt(args, &format!("transp{name}"));
+        let (f, v, e) = felt(&[], args, &format!("transp{name}"));
         eprintln!("{name}: felt at most {f:.2} N at speeds up to {v:.3} m/s; E >= {e:.4} J");
         assert!(v > 0.2, "{name}: the hand moved at {v} m/s at most");
         assert!(f <= MAX_FELT_N, "{name}: {f} N felt in free air");
         assert!(e >= -EPS_J, "{name}: port energy {e} J");
+        if name == "reach" {
+            figure!("haptic.transparency_reach_n", format!("{f:.2} N"));
+        }
     }
+}
+
+/// The reach with the engine's joint damping rate (`--joint-damping-rate 10`): B_a seen through
+/// the arm, felt several times more than with serve's default rate.
+#[test]
+fn the_engines_joint_damping_rate_feels_heavy_along_the_reach() {
+    let _g = serial();
+    let reach = ["--reach", "0.1,0,0.15", "--reach-s", "1"];
+    let (f, v, e) = felt(&["--joint-damping-rate", "10"], &reach, "transpreach10");
+    eprintln!("reach, --joint-damping-rate 10: felt at most {f:.2} N at speeds up to {v:.3} m/s; E >= {e:.4} J");
+    assert!(v > 0.2, "the hand moved at {v} m/s at most");
+    assert!(
+        f > MAX_FELT_N,
+        "{f} N felt with the engine's damping rate: no heavier than the floor"
+    );
+    assert!(e >= -EPS_J, "port energy {e} J");
+    figure!("haptic.transparency_reach_rate10_n", format!("{f:.1} N"));
 }

@@ -24,6 +24,7 @@ use std::time::{Duration, Instant};
 use crate::support::{serial, Instance, BOUND};
 use client::Reader;
 use shm_types::{command_flags, point, point_flags, topology, AvatarState, WrenchCommand};
+use testkit::figure;
 
 /// What one session gave: device-sim's summary and log rows, serve's summary, and the commands
 /// and avatar states read beside it (empty unless asked for).
@@ -168,6 +169,10 @@ fn a_worn_device_on_a_swaying_operator_feels_the_task_not_the_body() {
         "worn, scripted sway: window {w}; port {}; serve haptic {}",
         s.device["port"], s.serve["haptic"]
     );
+    figure!(
+        "worn.sway_felt_rms_n",
+        format!("{:.2} N", f(&w["felt_rms_n"]))
+    );
     assert_few_late(w);
     assert!(f(&w["felt_rms_n"]) <= 1.5, "RMS {}", w["felt_rms_n"]);
     assert!(f(&w["felt_max_n"]) <= 4.0, "peak {}", w["felt_max_n"]);
@@ -293,6 +298,10 @@ fn mocap_attaching_mid_engagement_is_soft_and_a_real_conflict_is_bounded_and_fla
     assert!(peak <= 25.0, "peak {peak} N");
     assert_eq!(s.device["port"]["saturated_commands"], 0);
     // Held 15 cm below the hanging arm: the bounded resistance, felt and flagged.
+    figure!(
+        "worn.conflict_felt_n",
+        format!("{:.2} N", f(&w["felt_rms_n"]))
+    );
     assert_few_late(w);
     assert!(f(&w["felt_rms_n"]) > 15.0, "the conflict is felt: {w}");
     assert!(f(&w["conflict_commands"]) >= 0.99 * f(&w["timely_periods"]));

@@ -16,6 +16,7 @@ use crate::support::{
 use client::mocap::to_wire_pose as wire;
 use client::{MocapSource, Reader};
 use shm_types::{point, point_flags, topology, AvatarState, Diagnostics, TrackedPoint};
+use testkit::figure;
 
 const PERIOD_S: f64 = 1.0 / 30.0;
 /// The sway of the left hand: amplitude (m) and frequency (Hz); peak speed 2π·0.06·0.5 = 0.19 m/s.
@@ -260,6 +261,10 @@ fn targets_are_interpolated_between_30_hz_frames_then_held_and_faded_without_for
         between.len(),
         max(&arrivals),
         arrivals.len()
+    );
+    figure!(
+        "mocap.between_frames_force_step_n",
+        format!("{:.2} N", max(&between))
     );
     assert!(
         between.len() >= MIN_PAIRS,

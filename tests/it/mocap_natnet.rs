@@ -27,6 +27,7 @@ use natnet::{
     ServerInfo, Skeleton, SkeletonDef, SyntheticServer, Version,
 };
 use shm_types::{point, point_flags, topology, AvatarState, MocapFrame};
+use testkit::figure;
 
 /// The synthetic server's frame rate.
 const RATE_HZ: f64 = 120.0;
@@ -646,6 +647,11 @@ fn a_skeleton_on_a_known_path_reaches_the_service_in_z_up_at_its_own_timestamps(
         errors.iter().map(|e| e.0).collect::<Vec<_>>(),
         ALL.to_vec(),
         "every point active"
+    );
+    let (_, hand_rms, _) = errors.iter().find(|e| e.0 == point::LEFT_HAND).unwrap();
+    figure!(
+        "natnet.sway_hand_rms_mm",
+        format!("{:.2} mm", hand_rms * 1e3)
     );
     for (p, rms, max) in errors {
         assert!(

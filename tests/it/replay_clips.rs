@@ -20,6 +20,7 @@ use std::path::Path;
 use std::process::Command;
 
 use serde_json::Value;
+use testkit::figure;
 
 /// (point, rms bound, max bound) in metres.
 type Bounds = &'static [(&'static str, f64, f64)];
@@ -57,6 +58,42 @@ fn num(r: &Value, path: &[&str]) -> f64 {
     }
     v.as_f64()
         .unwrap_or_else(|| panic!("{path:?} missing in {r}"))
+}
+
+/// The six control points a replay report lists.
+const POINTS: [&str; 6] = [
+    "pelvis",
+    "head",
+    "left_hand",
+    "right_hand",
+    "left_foot",
+    "right_foot",
+];
+
+/// The worst control point's RMS position error (m) in a replay report.
+fn worst_rms(r: &Value) -> f64 {
+    POINTS
+        .iter()
+        .map(|p| num(r, &["control_points", p, "rms_error_m"]))
+        .fold(0.0, f64::max)
+}
+
+/// The worse foot's skate (m/s) in a replay report.
+fn worst_skate(r: &Value) -> f64 {
+    num(r, &["foot_skate_m_per_s", "left_foot"]).max(num(r, &["foot_skate_m_per_s", "right_foot"]))
+}
+
+/// Publishes a replay's worst RMS error and its floor penetration as `mocap.{name}_rms_err_m` and
+/// `mocap.{name}_floor_penetration_mm`.
+fn publish_tracking(r: &Value, name: &str) {
+    figure!(
+        &format!("mocap.{name}_rms_err_m"),
+        format!("{:.3} m", worst_rms(r))
+    );
+    figure!(
+        &format!("mocap.{name}_floor_penetration_mm"),
+        format!("{:.1} mm", num(r, &["max_penetration_m"]) * 1e3)
+    );
 }
 
 /// Per point: bound on the rms and the max position error (m).
@@ -120,7 +157,7 @@ fn check(r: &Value, what: &str, bounds: &[(&str, f64, f64)]) {
     }
     eprintln!(
         "{what}: {} | skate {:.3}/{:.3} m/s (targets {:.3}/{:.3}) | penetration {:.4} m | {:.1}x real time",
-        ["pelvis", "head", "left_hand", "right_hand", "left_foot", "right_foot"]
+        POINTS
             .iter()
             .map(|p| format!("{p} {:.3}/{:.3}", num(r, &["control_points", p, "rms_error_m"]), num(r, &["control_points", p, "max_error_m"])))
             .collect::<Vec<_>>()
@@ -175,12 +212,24 @@ fn foot_lock_keeps_the_feet_from_sliding() {
         let motion = data(&format!("deepmimic/humanoid3d_{clip}.txt"));
         let (r, _) = replay(&["--motion", &motion], &format!("lock-{clip}"));
         check_skate(&r, &format!("{clip} on the default manikin"), bounds);
+        if clip == "walk" {
+            figure!(
+                "mocap.walk_foot_skate_m_per_s",
+                format!("{:.3} m/s", worst_skate(&r))
+            );
+        }
         // Without the lock the targets slide as the clip has them: the flag does switch it off.
         let (f, _) = replay(
             &["--motion", &motion, "--no-foot-lock"],
             &format!("free-{clip}"),
         );
         assert_eq!(f["retarget"]["foot_lock"], false);
+        if clip == "walk" {
+            figure!(
+                "mocap.walk_foot_skate_unlocked_m_per_s",
+                format!("{:.3} m/s", worst_skate(&f))
+            );
+        }
         let slide = |r: &Value| {
             num(r, &["foot_skate_targets_m_per_s", "left_foot"])
                 + num(r, &["foot_skate_targets_m_per_s", "right_foot"])
@@ -238,6 +287,20 @@ fn deepmimic_clips_drive_the_default_manikin() {
         );
         assert_eq!(r["map"], "deepmimic");
         check(&r, &format!("{clip} on the default manikin"), bounds);
+        match clip {
+            "walk" => {
+                publish_tracking(&r, "walk");
+                figure!(
+                    "ledger.walk_contacts_created_j",
+                    format!(
+                        "{:.3} J",
+                        num(&r, &["energy_ledger", "contacts", "created_j"])
+                    )
+                );
+            }
+            "run" => publish_tracking(&r, "run"),
+            _ => {}
+        }
     }
 }
 
@@ -295,6 +358,9 @@ fn deepmimic_clips_drive_the_deepmimic_humanoid() {
         // Same rig: no rescaling.
         assert!((num(&r, &["retarget", "leg_scale"]) - 1.0).abs() < 1e-6);
         check(&r, &format!("{clip} on deepmimic_humanoid.urdf"), bounds);
+        if clip == "walk" {
+            publish_tracking(&r, "walk_urdf");
+        }
     }
 }
 
@@ -315,6 +381,7 @@ fn mocapbank_bvh_drives_the_default_manikin() {
             ("right_foot", 0.005, 0.018),
         ],
     );
+    publish_tracking(&r, "mocapbank");
     assert!(
         r["infeasible_intervals"].as_array().unwrap().is_empty(),
         "{}",
@@ -364,4 +431,44 @@ fn bad_motion_files_exit_with_status_2_and_the_line() {
         "{err}"
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Landings create no energy: over DeepMimic's walk, jump and kick on the default manikin (with
+/// gravity, the weight landing on the feet, and without) and the kick on its own humanoid, the
+/// contacts' created energy stays ≤ 1e-3 J and the skins within 2.5 mm of the floor. A contact
+/// does work only through its bias (`λ·w = 0`): the speculative row only absorbs, and the push-out
+/// acts only beyond a 2 mm penetration (`ConstraintConfig::push_out_gap`), which no clip reaches.
+#[test]
+fn landings_create_no_energy() {
+    let urdf = data("deepmimic_humanoid.urdf");
+    let mut runs: Vec<(String, Vec<String>)> = Vec::new();
+    for clip in ["walk", "jump", "kick"] {
+        let motion = data(&format!("deepmimic/humanoid3d_{clip}.txt"));
+        runs.push((clip.into(), vec!["--motion".into(), motion.clone()]));
+        runs.push((format!("{clip}, gravity"), vec!["--motion".into(), motion, "--gravity".into()]));
+    }
+    runs.push((
+        "kick on deepmimic_humanoid.urdf".into(),
+        ["--motion", &data("deepmimic/humanoid3d_kick.txt"), "--urdf", &urdf, "--urdf-scale", "0.25", "--floating"]
+            .map(String::from)
+            .to_vec(),
+    ));
+    let (mut created, mut penetration): (f64, f64) = (0.0, 0.0);
+    for (what, args) in &runs {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let (r, _) = replay(&args, &format!("landing-{}", what.replace([' ', ','], "-")));
+        let c = num(&r, &["energy_ledger", "contacts", "created_j"]);
+        let p = num(&r, &["max_penetration_m"]);
+        eprintln!(
+            "{what}: contacts created {c:.2e} J, absorbed {:.3} J, deepest {:.2} mm",
+            num(&r, &["energy_ledger", "contacts", "absorbed_j"]),
+            p * 1e3
+        );
+        assert!(c <= 1e-3, "{what}: the contacts created {c} J");
+        assert!(p <= 2.5e-3, "{what}: a skin went {p} m into the floor");
+        created = created.max(c);
+        penetration = penetration.max(p);
+    }
+    figure!("landing.created_max_j", format!("{created:.1e} J"));
+    figure!("landing.penetration_max_mm", format!("{:.2} mm", penetration * 1e3));
 }

@@ -331,6 +331,20 @@ pub fn felt_n(row: &[f64]) -> f64 {
     (row[5].powi(2) + row[6].powi(2) + row[7].powi(2)).sqrt()
 }
 
+/// `n` with its digits in groups of three, a space between groups, as the docs write counts
+/// (`757 455`).
+pub fn grouped(n: u64) -> String {
+    let digits = n.to_string();
+    let mut out = String::new();
+    for (i, c) in digits.chars().enumerate() {
+        if i > 0 && (digits.len() - i).is_multiple_of(3) {
+            out.push(' ');
+        }
+        out.push(c);
+    }
+    out
+}
+
 /// The largest felt force of the log's rows up to `window_s` after its start, N.
 pub fn peak_felt_within(rows: &[Vec<f64>], window_s: f64) -> f64 {
     rows.iter()

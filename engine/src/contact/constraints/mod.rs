@@ -23,21 +23,23 @@
 //! - `g < push_out_gap`: `b = (g − push_out_gap)/Δt`, bounded below by `−max_recovery_speed`: the
 //!   push-out.
 //!
-//! Why a dead band (issue 13, "Contacts inject no energy at rest"). Complementarity gives
-//! `λ w = 0`, so the constraint force's work on the manikin is `λᵀ N ν = −λᵀ b`. Above the rest gap
-//! `b > 0` and the contact only absorbs (an inelastic impact). The former bias `(g − rest_gap)/Δt`
-//! was negative for every resting contact (the RK average leaves it a few µm below `rest_gap`), so a
-//! hand resting on the table was pushed up and created energy all the time (4.2e-4 J/s; Baumgarte
-//! stabilisation does the same). With the dead band, a contact anywhere in
+//! Why a dead band. Complementarity gives `λ w = 0`, so the constraint force's work on the manikin
+//! is `λᵀ N ν = −λᵀ b`. Above the rest gap `b > 0` and the contact only absorbs (an inelastic,
+//! zero-restitution impact: the speculative row stops the approach within the step). A bias
+//! `(g − rest_gap)/Δt` all the way down would be negative for every resting contact (the RK average
+//! leaves it a few µm below `rest_gap`), so a resting hand would be pushed up and create energy
+//! all the time (Baumgarte stabilisation does the same). With the dead band, a contact anywhere in
 //! `[push_out_gap, rest_gap)` does no work at all (`b = 0`), and energy is created only while a
-//! contact is deeper than `push_out_gap`: at most `λ (push_out_gap − g)` per push-out, bounded by the
-//! depth of the excursion (a first contact faster than the speculative row can catch, a drift of the
-//! integrator, a target driven into the surface through a joint limit). This is the "linear slop"
-//! of Box2D and PhysX, chosen over a post-step position projection because the projection moves
-//! the configuration outside the ledger (it changes gravity's and the springs' potentials with no
-//! port doing the work). The skins still never touch while `push_out_gap > 0` (the narrow phase
-//! stays in GJK's separated case). Joint limits use the same bias on `gap + rest_gap`, so a limit
-//! is approached down to 0 and pushed back only beyond `rest_gap − push_out_gap` (0.25 mrad).
+//! contact is deeper than `push_out_gap`: at most `λ (push_out_gap − g)` per push-out. The default
+//! `push_out_gap` is −2 mm, a penetration depth: the push-out is a safety net for an excursion no
+//! landing reaches (a target driven into the surface through a joint limit, a body started inside
+//! a shape), and a landing, caught by the speculative row, creates nothing (`tests/it/replay_clips.rs`:
+//! DeepMimic's walk, jump and kick; a push-out from 0.25 mm instead created 0.16 J settling the
+//! body on its feet). This is the "linear slop" of Box2D and PhysX, chosen over a post-step position
+//! projection because the projection moves the configuration outside the ledger (it changes
+//! gravity's and the springs' potentials with no port doing the work). Joint limits use the same
+//! bias on `gap + rest_gap`, so a limit is approached down to 0 and pushed back only beyond
+//! `rest_gap − push_out_gap` (2.5 mrad).
 //!
 //! Integration: the rows `N` and their biases are built once per step, at RKMK stage 0 (the
 //! start configuration: collision, Jacobians, gaps), and the LCP on them is solved at every stage
@@ -129,9 +131,10 @@ pub struct ConstraintConfig {
     pub limit_margin: f64,
     /// The gap a contact may close to in one step (m): the speculative row's target.
     pub rest_gap: f64,
-    /// Contacts are pushed out only below this gap (m, `<= rest_gap`); between the two the bias is 0
-    /// and a resting contact does no work (module doc). `push_out_gap = rest_gap` gives the former
-    /// bias `(g − rest_gap)/Δt`; both 0 give ARCHITECTURE.md's bare `g/Δt`.
+    /// Contacts are pushed out only below this gap (m, `<= rest_gap`; negative: beyond that
+    /// penetration depth); between the two the bias is 0 and a resting or landing contact does no
+    /// work (module doc). `push_out_gap = rest_gap` gives the plain bias `(g − rest_gap)/Δt`; both
+    /// 0 give ARCHITECTURE.md's bare `g/Δt`.
     pub push_out_gap: f64,
     /// Fastest recovery from a penetration or a violated limit (m/s or rad/s).
     pub max_recovery_speed: f64,
@@ -174,7 +177,7 @@ impl ConstraintConfig {
             friction: true,
             limit_margin: 0.05,
             rest_gap: 5e-4,
-            push_out_gap: 2.5e-4,
+            push_out_gap: -2.0e-3,
             max_recovery_speed: 0.2,
             lcp: LcpSettings {
                 max_iterations: 200,
@@ -768,14 +771,38 @@ impl ConstraintStage {
             for j in 0..m {
                 self.z[j] = self.lambda0[self.stage_rows[j]];
             }
-            let report = self.solve_lcp(solver, m);
+            let mut k = m;
+            let mut report = self.solve_lcp(solver, m);
+            // As at stage 0: the same rows without friction when the cone's LCP is not solved.
+            let is_cone =
+                |kind: RowKind| matches!(kind, RowKind::Friction { .. } | RowKind::Slide { .. });
+            if report.status != LcpStatus::Solved
+                && self.stage_rows.iter().any(|&r| is_cone(self.kinds[r]))
+            {
+                self.solved.clear();
+                for &r in &self.stage_rows {
+                    if !is_cone(self.kinds[r]) {
+                        self.solved.push(r);
+                    }
+                }
+                k = self.solved.len();
+                self.z[..k].fill(0.0);
+                report = self.solve_lcp(solver, k);
+                self.report.friction_fallbacks += 1;
+            }
             let mut ok = report.status == LcpStatus::Solved;
             if ok {
-                self.lam[..m].copy_from_slice(&self.z[..m]);
-                self.correction(self.tree(solver), m, nu);
+                self.lam[..k].copy_from_slice(&self.z[..k]);
+                self.correction(self.tree(solver), k, nu);
                 ok = nu.iter().all(|x| x.is_finite());
             }
             if !ok {
+                self.solved.clear();
+                self.solved.extend_from_slice(&self.stage_rows);
+                match self.tree(solver) {
+                    Some(tree) => self.assemble_sparse(tree, m),
+                    None => self.assemble_dense(solver, m),
+                }
                 // Stage 0's multipliers on the rows just assembled with this stage's factor.
                 self.report.stage_fallbacks += 1;
                 for j in 0..m {
