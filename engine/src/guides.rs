@@ -488,6 +488,61 @@ mod tests {
         assert!((g.pose().translation.vector.x - 0.53).abs() < 1e-12);
     }
 
+    /// The end stops only absorb, and the guide's balance closes with each term from its own
+    /// element: an operator pulling the object through its stop at `s_max` (with the tool coupling
+    /// on) loses energy into the stop (`stop_absorbed ≥ 0` every step, `> 0` in all) and
+    /// `supplied = stored + dissipated + stop + delivered` to rounding. An elastic stop (the object
+    /// bounced back) or a tool reaction of the wrong sign breaks one or the other.
+    #[test]
+    fn end_stops_only_absorb_and_the_balance_closes() {
+        let axis = Unit::new_normalize(Vector3::new(1.0, 0.0, 0.0));
+        let m = Mechanism::Prismatic {
+            origin: Vector3::new(0.5, 0.0, 1.2),
+            axis,
+            rotation: UnitQuaternion::identity(),
+            s_min: -0.5,
+            s_max: 0.03,
+        };
+        let mut g = VirtualMechanism::new(m, GuideGains::default(), &Pose::identity());
+        g.set_engaged(true);
+        let (k, b) = (
+            Vec6::new(500.0, 500.0, 500.0, 20.0, 20.0, 20.0),
+            Vec6::new(20.0, 20.0, 20.0, 1.0, 1.0, 1.0),
+        );
+        let (dt, v) = (1e-3, 0.2);
+        let (mut stop, mut stop_min, mut residual): (f64, f64, f64) = (0.0, f64::INFINITY, 0.0);
+        let mut tool = g.pose();
+        for i in 0..3000 {
+            // The operator's target moves along the axis at 0.2 m/s, 0.5 m → 1.1 m: through the
+            // stop at 0.53 m; the tool lags the object by 5 mm.
+            let x = 0.5 + v * i as f64 * dt;
+            let mut op = Target::hold(Pose::from_parts(
+                Vector3::new(x, 0.01, 1.2).into(),
+                UnitQuaternion::identity(),
+            ));
+            op.twist = Vec6::new(v, 0.0, 0.0, 0.0, 0.0, 0.0);
+            let tool_twist = g.twist;
+            g.step(dt, &op, &tool, &tool_twist, &k, &b);
+            tool = Pose::from_parts(
+                (g.pose().translation.vector - Vector3::new(0.005, 0.0, 0.0)).into(),
+                g.pose().rotation,
+            );
+            let e = g.energy;
+            stop += e.stop_absorbed;
+            stop_min = stop_min.min(e.stop_absorbed);
+            residual = residual.max(e.residual().abs() / e.supplied.abs().max(1e-9));
+        }
+        assert!(
+            stop_min >= -1e-15,
+            "an end stop put {stop_min} J into the object"
+        );
+        assert!(stop > 1e-3, "the stop absorbed only {stop} J");
+        assert!(
+            residual < 1e-9,
+            "the guide's balance is off by {residual} of a step's supply"
+        );
+    }
+
     #[test]
     fn aiming_object_points_at_its_point_from_anywhere() {
         let point = Vector3::new(1.0, 0.0, 1.2);

@@ -397,6 +397,11 @@ impl Controller {
         self.constraints.as_mut()
     }
 
+    /// The constraint stage (its configuration, its last report), when constraints are on.
+    pub fn constraint_stage(&self) -> Option<&ConstraintStage> {
+        self.constraints.as_ref()
+    }
+
     /// What holds control point `i` back, from the multipliers of the last solve: a contact on
     /// its chain, a joint limit of its chain, or neither (`OutOfReach`, also without
     /// constraints). Unlike the point's `feasibility`, it does not wait for the point to be off

@@ -87,15 +87,35 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
         g.guide_stored_start_j
     );
     assert!(guided.samples.iter().all(|s| s.drill_angle_deg.is_finite()));
-    // The ports' total energy. Without gravity this is eq. 10's `ΣW·V = νᵀB_aν − λᵀNν`: it checks
-    // that the contacts took out no more than B_a dissipated, not the passivity of every element
-    // (issue 13's ledger is the test of that).
+    // Each port's energy against its own elements, each from its own state: what the target
+    // supplied went into the spring (its potential's change, from the pose error), the damper
+    // (dissipated, ≥ 0) and the manikin (`∫ W·V` by the step's quadrature of its stage twists and
+    // wrenches, `DrillingRun::ports`). A repulsive spring, a dropped `B_c` or a wrench that is not
+    // the one the body moved with leaves the difference.
     for (name, r) in [("unguided", &free), ("guided", &guided)] {
-        assert!(
-            r.figures.port_energy_min_j > -1e-6,
-            "{name}: the ports' total energy fell to {} J",
-            r.figures.port_energy_min_j
-        );
+        for (p, l) in r.ledger_points.iter().zip(&r.ledger.points) {
+            let port = r.ports.iter().find(|q| &q.point == p).unwrap();
+            let stored = l.spring_potential_j - l.spring_potential_start_j;
+            let accounted = stored + l.damper_dissipated.total + port.final_j;
+            let tolerance = 0.05 + 1e-4 * l.spring_potential_start_j;
+            println!(
+                "{name} {p}: supplied {:.4} J = potential change {stored:.4} + damper {:.4} + \
+                 port {:.4} (off by {:.2e} J)",
+                l.supplied.total,
+                l.damper_dissipated.total,
+                port.final_j,
+                l.supplied.total - accounted
+            );
+            assert!(
+                l.damper_dissipated.total >= 0.0,
+                "{name} {p}: a damper supplied energy"
+            );
+            assert!(
+                (l.supplied.total - accounted).abs() < tolerance,
+                "{name} {p}: supplied {} J, accounted for {accounted} J",
+                l.supplied.total
+            );
+        }
     }
     // Issue 13's ledger over both runs: it closes every step, each guide's own balance closes, and
     // the energy the guides created (engage ramps, the objects' one-step-old tool pose) is shown.
@@ -162,6 +182,13 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
         format!("{:.2} J", g.guide_injected_created_j)
     );
     assert!(g.guide_balance_residual_max_j < 1e-12);
+    // Each guide's end stops only absorb (`stop_absorbed` from the clamp's own force, not the
+    // balance's remainder: the residual above is then a check of every term).
+    assert!(
+        g.guide_stop_absorbed_min_j >= -1e-12,
+        "an end stop put {} J into its object in one step",
+        -g.guide_stop_absorbed_min_j
+    );
     assert!(
         g.guide_delivered_j > 1.0,
         "the guides delivered {} J",

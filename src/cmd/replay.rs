@@ -284,6 +284,25 @@ fn contact_speed(twist: &engine::math::Vec6, pose: &Pose, at: &Vector3<f64>) -> 
     (vc.x * vc.x + vc.y * vc.y).sqrt()
 }
 
+/// While a foot stands and slides (one of its loaded contacts' cones has `β > 0`): its spring's
+/// horizontal force over the friction its contacts can hold, `Σ μ λ` (> 1: the spring drags the
+/// foot through its cone). `None` when the foot does not slide or carries nothing.
+fn skate_drag(ctl: &Controller, link: usize, wrench: &engine::math::Vec6) -> Option<f64> {
+    let stage = ctl.constraint_stage()?;
+    let scene = &stage.config().scene;
+    let (mut cone, mut sliding) = (0.0, false);
+    for c in ctl
+        .contacts()
+        .iter()
+        .filter(|c| c.link == link && c.lambda > 0.0)
+    {
+        cone += scene.friction(c.other) * c.lambda;
+        sliding |= c.slide > 0.0;
+    }
+    let spring = (wrench[0] * wrench[0] + wrench[1] * wrench[1]).sqrt();
+    (sliding && cone > 0.0).then(|| spring / cone)
+}
+
 fn hash_f64s(h: &mut Sha256, xs: &[f64]) {
     for x in xs {
         h.update(x.to_le_bytes());
@@ -451,6 +470,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut nonfinite = 0u64;
     let mut balance = engine::balance::BalanceSummary::default();
     let mut skate = [(0.0f64, 0u64); 2];
+    // Per foot, its spring's horizontal force over its cone's hold at each sliding step.
+    let mut drag: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
     let mut skate_ref = [(0.0f64, 0u64); 2];
     let feet = [(LEFT_FOOT, "left_foot"), (RIGHT_FOOT, "right_foot")];
     let mut point_of = vec![0usize; np];
@@ -584,6 +605,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 let p = &out.points[k];
                 skate[f].0 += contact_speed(&p.twist, &p.pose, &low);
                 skate[f].1 += 1;
+                if let Some(r) = skate_drag(&ctl, l, &p.wrench) {
+                    drag[f].push(r);
+                }
                 // The same measure on the targets over the same steps: the sliding the motion
                 // itself asks for while the manikin's foot stands.
                 let tg = &targets[k];
@@ -621,6 +645,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     let mut skate_j = serde_json::Map::new();
     let mut skate_ref_j = serde_json::Map::new();
+    let mut drag_j = serde_json::Map::new();
     for (f, (_, name)) in feet.iter().enumerate() {
         let (sum, n) = skate[f];
         skate_j.insert(
@@ -634,6 +659,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             json!(if n > 0 { sum / n as f64 } else { 0.0 }),
         );
         skate_ref_j.insert(format!("{name}_contact_s"), json!(n as f64 * dt));
+        let d = &mut drag[f];
+        d.sort_by(f64::total_cmp);
+        drag_j.insert(
+            name.to_string(),
+            json!({
+                "sliding_s": d.len() as f64 * dt,
+                "spring_over_cone_median": d.get(d.len() / 2).copied().unwrap_or(0.0),
+                "spring_over_cone_min": d.first().copied().unwrap_or(0.0),
+            }),
+        );
     }
     let intervals: Vec<Value> = feas
         .intervals
@@ -664,6 +699,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "output_sha256": sha_hex,
         "foot_skate_m_per_s": skate_j,
         "foot_skate_targets_m_per_s": skate_ref_j,
+        "foot_skate_drag": drag_j,
         "friction": !a.no_contacts && !a.no_friction,
         "balance": balance_json(&balance),
         "wall_time_s": wall_s,

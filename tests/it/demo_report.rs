@@ -89,7 +89,8 @@ fn demo_pushes_the_hand_onto_the_table_and_reports_the_balance_the_clearance_and
     );
     // The table's friction (μ 0.6) may hold up to μ of the push sideways.
     assert!(
-        num(p, "felt_force_horizontal_n") < (engine::contact::scene::BODY_FRICTION + 0.15) * expected,
+        num(p, "felt_force_horizontal_n")
+            < (engine::contact::scene::BODY_FRICTION + 0.15) * expected,
         "felt force not within the table's friction cone: {p}"
     );
     assert!(num(p, "felt_force_max_n") <= MAX_FORCE_N + 1e-6);

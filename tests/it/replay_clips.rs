@@ -445,13 +445,24 @@ fn landings_create_no_energy() {
     for clip in ["walk", "jump", "kick"] {
         let motion = data(&format!("deepmimic/humanoid3d_{clip}.txt"));
         runs.push((clip.into(), vec!["--motion".into(), motion.clone()]));
-        runs.push((format!("{clip}, gravity"), vec!["--motion".into(), motion, "--gravity".into()]));
+        runs.push((
+            format!("{clip}, gravity"),
+            vec!["--motion".into(), motion, "--gravity".into()],
+        ));
     }
     runs.push((
         "kick on deepmimic_humanoid.urdf".into(),
-        ["--motion", &data("deepmimic/humanoid3d_kick.txt"), "--urdf", &urdf, "--urdf-scale", "0.25", "--floating"]
-            .map(String::from)
-            .to_vec(),
+        [
+            "--motion",
+            &data("deepmimic/humanoid3d_kick.txt"),
+            "--urdf",
+            &urdf,
+            "--urdf-scale",
+            "0.25",
+            "--floating",
+        ]
+        .map(String::from)
+        .to_vec(),
     ));
     let (mut created, mut penetration): (f64, f64) = (0.0, 0.0);
     for (what, args) in &runs {
@@ -470,5 +481,40 @@ fn landings_create_no_energy() {
         penetration = penetration.max(p);
     }
     figure!("landing.created_max_j", format!("{created:.1e} J"));
-    figure!("landing.penetration_max_mm", format!("{:.2} mm", penetration * 1e3));
+    figure!(
+        "landing.penetration_max_mm",
+        format!("{:.2} mm", penetration * 1e3)
+    );
+}
+
+/// The balance summary of a replay: with gravity the walk's report says how much of the weight the
+/// contacts carried and how much the springs did (the sky-hook), in the default mode and in
+/// balanced mode, where only the pelvis's spring acts on the root; without gravity the contacts
+/// carry none.
+#[test]
+fn the_walk_reports_what_holds_it_up() {
+    let motion = data("deepmimic/humanoid3d_walk.txt");
+    let (free, _) = replay(&["--motion", &motion], "balance-free");
+    assert_eq!(num(&free, &["balance", "weight_share_mean"]), 0.0);
+    let mut shares = Vec::new();
+    for (mode, extra) in [("default", &[][..]), ("balanced", &["--balanced"][..])] {
+        let mut args = vec!["--motion", motion.as_str(), "--gravity"];
+        args.extend_from_slice(extra);
+        let (r, _) = replay(&args, &format!("balance-{mode}"));
+        let share = num(&r, &["balance", "weight_share_mean"]);
+        let sky = num(&r, &["balance", "skyhook_force_mean_n"]);
+        eprintln!(
+            "walk, gravity, {mode}: weight on the contacts {share:.3}, sky-hook {sky:.0} N (mean), \
+             centre of mass over the support {:.2} of the time",
+            num(&r, &["balance", "com_inside_support_share"])
+        );
+        assert!(share > 0.0 && share <= 1.1, "{mode}: weight share {share}");
+        assert!(sky > 100.0, "{mode}: the springs hold nothing up ({sky} N)");
+        shares.push(share);
+    }
+    figure!("balance.walk_weight_share", format!("{:.2}", shares[0]));
+    figure!(
+        "balance.walk_weight_share_balanced",
+        format!("{:.2}", shares[1])
+    );
 }

@@ -37,6 +37,8 @@ pub struct DrillingFigures {
     pub guide_delivered_j: f64,
     /// Largest |residual| of a guide's own balance in one step (J; rounding).
     pub guide_balance_residual_max_j: f64,
+    /// Smallest energy a guide's end stops absorbed in one step (J; ≥ 0 for an inelastic stop).
+    pub guide_stop_absorbed_min_j: f64,
 }
 
 impl DrillingFigures {

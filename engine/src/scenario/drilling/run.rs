@@ -356,13 +356,28 @@ pub fn run(
 /// tool pose the objects use, and the point's RK stages against the objects' single step. Summed
 /// by sign, and during ramps separately. A composed chain's inner couplings count as supplied by the
 /// previous guide's output.
-#[derive(Default)]
+#[derive(Debug)]
 struct GuideInjection {
     created: f64,
     absorbed: f64,
     ramp_created: f64,
     delivered: f64,
     residual_max: f64,
+    /// The smallest `stop_absorbed` of a guide in one step (`+inf` before any).
+    stop_min: f64,
+}
+
+impl Default for GuideInjection {
+    fn default() -> Self {
+        GuideInjection {
+            created: 0.0,
+            absorbed: 0.0,
+            ramp_created: 0.0,
+            delivered: 0.0,
+            residual_max: 0.0,
+            stop_min: f64::INFINITY,
+        }
+    }
 }
 
 impl GuideInjection {
@@ -383,6 +398,7 @@ impl GuideInjection {
                 delivered += g.energy.delivered;
                 ramping |= t > 0.0 && t < 1.0;
                 self.residual_max = self.residual_max.max(g.energy.residual().abs());
+                self.stop_min = self.stop_min.min(g.energy.stop_absorbed);
             }
             if !any {
                 continue;
@@ -406,6 +422,11 @@ impl GuideInjection {
         f.guide_injected_ramp_created_j = self.ramp_created;
         f.guide_delivered_j = self.delivered;
         f.guide_balance_residual_max_j = self.residual_max;
+        f.guide_stop_absorbed_min_j = if self.stop_min.is_finite() {
+            self.stop_min
+        } else {
+            0.0
+        };
     }
 }
 
