@@ -229,6 +229,15 @@ fn foot_lock_keeps_the_feet_from_sliding() {
                 "mocap.walk_foot_skate_unlocked_m_per_s",
                 format!("{:.3} m/s", worst_skate(&f))
             );
+            // Friction holds what it can: an unlocked foot slides while its spring pulls harder
+            // than its contacts' cone `Σ μλ` holds (the clip's own targets slide; without gravity
+            // only the springs press the feet on the floor).
+            let drag = ["left_foot", "right_foot"]
+                .map(|foot| num(&f, &["foot_skate_drag", foot, "spring_over_cone_median"]))
+                .into_iter()
+                .fold(0.0, f64::max);
+            assert!(drag > 1.0, "an unlocked foot slid with its spring within its cone ({drag})");
+            figure!("mocap.walk_skate_spring_over_cone", format!("{drag:.2}"));
         }
         let slide = |r: &Value| {
             num(r, &["foot_skate_targets_m_per_s", "left_foot"])
