@@ -66,6 +66,7 @@ fn write(dir: &Path, origin: &Origin, key: &str, value: &str, command: &str) {
     let line = serde_json::json!({
         "key": key, "value": value, "command": command, "package": origin.package,
     });
+    std::fs::create_dir_all(dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
     let file = dir.join(format!("{}-{}.jsonl", origin.target, std::process::id()));
     let mut f = std::fs::OpenOptions::new()
         .create(true)

@@ -236,7 +236,10 @@ fn foot_lock_keeps_the_feet_from_sliding() {
                 .map(|foot| num(&f, &["foot_skate_drag", foot, "spring_over_cone_median"]))
                 .into_iter()
                 .fold(0.0, f64::max);
-            assert!(drag > 1.0, "an unlocked foot slid with its spring within its cone ({drag})");
+            assert!(
+                drag > 1.0,
+                "an unlocked foot slid with its spring within its cone ({drag})"
+            );
             figure!("mocap.walk_skate_spring_over_cone", format!("{drag:.2}"));
         }
         let slide = |r: &Value| {

@@ -30,13 +30,39 @@ impl ConstraintStage {
         let nv = self.nv;
         let candidate = |s: &Self, i: usize| if stage { s.stage_rows[i] } else { i };
         let warm = |s: &Self, r: usize| if stage { s.lambda0[r] } else { s.z[r] };
+        let positive = |l: f64| l > 0.0 && l.is_finite();
+        // S: the rows with a positive warm multiplier; but a contact that sticks (pressed, its
+        // cone's slide 0) takes its tangential force along t₁ and t₂ as two free components, the
+        // rows of t₁ and t₂ with `w = 0` (no slip), whatever their warm values: a sticking force on
+        // one direction leaves the other at a degenerate 0 that a set of positive multipliers
+        // would miss. A negative component is the opposite direction's multiplier.
         self.solved.clear();
+        let mut free = false;
         for i in 0..m {
             let r = candidate(self, i);
-            let l = warm(self, r);
-            if l > 0.0 && l.is_finite() {
+            let member = match self.kinds[r] {
+                RowKind::Friction { normal, dir, .. } => {
+                    let pressed = positive(warm(self, normal));
+                    let sticks = pressed && !positive(warm(self, normal + 5));
+                    free |= sticks && dir % 2 == 0;
+                    // Sticking: t₁ and t₂ free; sliding: the pushing directions; unloaded: none
+                    // (its cone is empty).
+                    if sticks {
+                        dir % 2 == 0
+                    } else {
+                        pressed && positive(warm(self, r))
+                    }
+                }
+                // An unloaded contact's slide is not solved for: it is its skin's tangential
+                // speed, set below.
+                RowKind::Slide { normal, .. } => {
+                    positive(warm(self, normal)) && positive(warm(self, r))
+                }
+                _ => positive(warm(self, r)),
+            };
+            if member {
                 self.solved.push(r);
-                self.zs[self.solved.len() - 1] = l;
+                self.zs[self.solved.len() - 1] = warm(self, r).max(0.0);
             }
         }
         let k = self.solved.len();
@@ -50,15 +76,44 @@ impl ConstraintStage {
         };
         if k > 0 {
             self.assemble_sparse(tree, k);
-            report = self.lcp.solve(
-                &self.m[..k * k],
-                &self.q[..k],
-                &mut self.zs[..k],
-                &mut self.ws[..k],
-                &self.config.lcp,
-            );
-            if report.status != LcpStatus::Solved {
-                return None;
+            if free {
+                // Every member's `w = 0`: one linear solve; the members that are multipliers
+                // must come out ≥ 0, the free components may take either sign.
+                if !self
+                    .lcp
+                    .solve_equalities(&self.m[..k * k], &self.q[..k], &mut self.zs[..k])
+                {
+                    return None;
+                }
+                for j in 0..k {
+                    let r = self.solved[j];
+                    let tangential = matches!(self.kinds[r], RowKind::Friction { dir, .. } if dir % 2 == 0)
+                        && matches!(self.kinds[r], RowKind::Friction { normal, .. } if !positive(warm(self, normal + 5)));
+                    if self.zs[j] < 0.0 && tangential {
+                        // The opposite direction's row: its `n` and `y` are this one's negated.
+                        self.solved[j] = r + 1;
+                        self.zs[j] = -self.zs[j];
+                        let supp = &self.support[r * nv..r * nv + self.support_len[r]];
+                        let y = &mut self.y[j * nv..(j + 1) * nv];
+                        for &i in supp {
+                            y[i as usize] = -y[i as usize];
+                        }
+                    } else if !(self.zs[j] >= 0.0) {
+                        return None;
+                    }
+                    self.ws[j] = 0.0;
+                }
+            } else {
+                report = self.lcp.solve(
+                    &self.m[..k * k],
+                    &self.q[..k],
+                    &mut self.zs[..k],
+                    &mut self.ws[..k],
+                    &self.config.lcp,
+                );
+                if report.status != LcpStatus::Solved {
+                    return None;
+                }
             }
         }
         self.lam[..k].copy_from_slice(&self.zs[..k]);
@@ -75,11 +130,32 @@ impl ConstraintStage {
             let r = self.solved[j];
             self.lambda_row[r] = self.zs[j];
             self.w_row[r] = self.ws[j];
+            self.position[r] = j;
         }
+        // The slide of a contact that carries nothing is its skin's tangential speed: `β = max(0,
+        // −d_i ν)` over its four directions, so that every `w_i = d_i ν + β ≥ 0` with `λ_i = 0`
+        // and `w_β = μ·0 − 0 = 0` (complementary whatever β).
         for i in 0..m {
             let r = candidate(self, i);
-            let l = warm(self, r);
-            if l > 0.0 && l.is_finite() {
+            if let RowKind::Slide { normal, .. } = self.kinds[r] {
+                if self.position[r] == NOT_SOLVED && self.lambda_row[normal] == 0.0 {
+                    let mut beta: f64 = 0.0;
+                    for d in normal + 1..normal + 5 {
+                        let row = &self.n[d * nv..(d + 1) * nv];
+                        let mut v = 0.0;
+                        for &x in &self.support[d * nv..d * nv + self.support_len[d]] {
+                            v += row[x as usize] * nu[x as usize];
+                        }
+                        beta = beta.max(-v);
+                    }
+                    self.lambda_row[r] = beta;
+                }
+            }
+        }
+        let mut verified = true;
+        for i in 0..m {
+            let r = candidate(self, i);
+            if self.position[r] != NOT_SOLVED {
                 continue;
             }
             // Off S: λ_r = 0, so its slack must hold (and NaN never does).
@@ -104,12 +180,16 @@ impl ConstraintStage {
                 }
             };
             if w.is_nan() || w < -tolerance {
-                return None;
+                verified = false;
+                break;
             }
             report.min_w = report.min_w.min(w);
             self.w_row[r] = w;
         }
-        Some(report)
+        for &r in &self.solved[..k] {
+            self.position[r] = NOT_SOLVED;
+        }
+        verified.then_some(report)
     }
 
     /// `M` and `q` from the tree factor `H = LᵀL` along each row's chains only: with

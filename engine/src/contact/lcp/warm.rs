@@ -120,6 +120,49 @@ impl LcpSolver {
         (report.status == LcpStatus::Solved).then_some(report)
     }
 
+    /// Solves `M z = −q` (`n = q.len()`, `M` row-major `n x n`) by LU with partial pivoting and the
+    /// polish's two steps of compensated refinement: the warm set of a constraint stage whose every
+    /// member is an equality. False (and `z` unspecified) when `M` is singular, too large or the
+    /// answer is not finite. Allocation-free.
+    pub fn solve_equalities(&mut self, m: &[f64], q: &[f64], z: &mut [f64]) -> bool {
+        let n = q.len();
+        if n == 0 || n > self.capacity || m.len() != n * n || z.len() != n {
+            return n == 0;
+        }
+        self.lu[..n * n].copy_from_slice(m);
+        if !lu_factor(&mut self.lu[..n * n], &mut self.perm[..n], n) {
+            return false;
+        }
+        for i in 0..n {
+            self.rhs[i] = -q[i];
+        }
+        lu_solve(
+            &self.lu[..n * n],
+            &self.perm[..n],
+            n,
+            &self.rhs[..n],
+            &mut self.tmp[..n],
+        );
+        for _ in 0..REFINE_STEPS {
+            for i in 0..n {
+                let row = &m[i * n..(i + 1) * n];
+                self.rhs[i] = -dot2(q[i], row.iter().copied().zip(self.tmp[..n].iter().copied()));
+            }
+            lu_solve(
+                &self.lu[..n * n],
+                &self.perm[..n],
+                n,
+                &self.rhs[..n],
+                &mut self.sol[..n],
+            );
+            for i in 0..n {
+                self.tmp[i] += self.sol[i];
+            }
+        }
+        z.copy_from_slice(&self.tmp[..n]);
+        z.iter().all(|v| v.is_finite())
+    }
+
     /// `M_SS = L Lᵀ` into `lu` (row-major) for the `k` indices in `support`; false when a pivot is
     /// small against its diagonal (a nearly dependent set, [`WARM_SCHUR_RATIO`]) or not positive.
     fn warm_cholesky(&mut self, m: &[f64], n: usize, k: usize, alpha: f64) -> bool {
