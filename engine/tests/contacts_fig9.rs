@@ -5,23 +5,14 @@
 
 #![allow(clippy::unwrap_used)]
 
-use engine::contact::constraints::{ConstraintConfig, Feasibility};
-use engine::contact::scene::Scene;
-use engine::model::anthropometry::{default_manikin, standing_configuration};
-use engine::step::{Controller, StepConfig, Target};
-use nalgebra::{Isometry3, Translation3, Vector3};
-use testkit::figure;
+mod bench_press;
 
-/// A workbench in front of the manikin: top at 0.95 m, near edge 0.2 m ahead; a floor.
-const BENCH: &str = r#"
-name = "bench"
-[floor]
-height = 0.0
-[[box]]
-name = "bench_top"
-center = [0.5, 0.0, 0.93]
-half_extents = [0.3, 0.6, 0.02]
-"#;
+use bench_press::{press_path, LIFT_S, PRESS_S, TOP};
+use engine::contact::constraints::{ConstraintConfig, Feasibility};
+use engine::contact::scene::BODY_FRICTION;
+use engine::step::Target;
+use nalgebra::{Isometry3, Translation3};
+use testkit::figure;
 
 struct Run {
     max_hand_penetration: f64,
@@ -35,42 +26,16 @@ struct Run {
 }
 
 fn run(constraints: bool, seconds: f64) -> Run {
-    let model = default_manikin(1.75, 75.0).unwrap();
-    let q0 = standing_configuration(&model, 1.75);
-    let mut config = StepConfig::default_for(&model);
-    config.q0 = Some(q0);
-    config.gravity = Some(Vector3::new(0.0, 0.0, -9.81));
-    // The stiffest spring configured for any point, on the right hand.
-    let stiff = config
-        .control_points
-        .iter()
-        .max_by(|a, b| a.stiffness[0].total_cmp(&b.stiffness[0]))
-        .cloned()
-        .unwrap();
-    let hand_i = config
-        .control_points
-        .iter()
-        .position(|p| p.name == "right_hand")
-        .unwrap();
-    config.control_points[hand_i].stiffness = stiff.stiffness;
-    config.control_points[hand_i].coupling_damping = stiff.coupling_damping;
-    if constraints {
-        config.constraints = Some(ConstraintConfig::with_scene(
-            Scene::from_toml_str(BENCH, "bench").unwrap(),
-        ));
-    }
-    let mut c = Controller::new(model, config).unwrap();
+    let scene =
+        constraints.then(|| ConstraintConfig::with_scene(bench_press::bench(BODY_FRICTION)));
+    let (mut c, hand_i) = bench_press::controller(scene);
     let hand_link = c.model().link_index("right_hand").unwrap();
     let np = c.point_names().len();
     let start: Vec<Isometry3<f64>> = (0..np).map(|i| c.point_pose(i)).collect();
     let mut targets: Vec<Target> = start.iter().map(|p| Target::hold(*p)).collect();
     let h0 = start[hand_i];
-    // 10 cm under the bench top (z = 0.95), 15 cm behind its near edge.
-    let goal = Vector3::new(0.35, h0.translation.y, 0.95 - 0.10);
-    // Up and over the bench's near edge first, then down into the top; pressed for `seconds`.
-    let above = Vector3::new(0.35, h0.translation.y, 1.15);
-    let (lift, press) = (1.5, 0.5);
-    let steps = ((lift + press + seconds) / 1e-3) as usize;
+    // Up and over the bench's near edge first, then 10 cm down into the top; pressed for `seconds`.
+    let steps = ((LIFT_S + PRESS_S + seconds) / 1e-3) as usize;
     let mut r = Run {
         max_hand_penetration: 0.0,
         max_reported_penetration: 0.0,
@@ -83,21 +48,7 @@ fn run(constraints: bool, seconds: f64) -> Run {
     };
     for k in 0..steps {
         let t = k as f64 * 1e-3;
-        let smooth = |x: f64| {
-            let x = x.clamp(0.0, 1.0);
-            x * x * (3.0 - 2.0 * x)
-        };
-        let p = if t < lift {
-            let s = smooth(t / lift);
-            // Raise first, then move forward: the path clears the bench's edge.
-            let up = Vector3::new(h0.translation.x, h0.translation.y, above.z);
-            let s1 = smooth(2.0 * s);
-            let s2 = smooth(2.0 * s - 1.0);
-            h0.translation.vector * (1.0 - s1) + up * s1 + (above - up) * s2
-        } else {
-            let s = smooth((t - lift) / press);
-            above * (1.0 - s) + goal * s
-        };
+        let p = press_path(&h0, 0.10, t);
         targets[hand_i].pose = Isometry3::from_parts(Translation3::from(p), h0.rotation);
         let out = c.step(&targets).clone();
         assert!(!out.nonfinite, "step {k}");
@@ -106,7 +57,7 @@ fn run(constraints: bool, seconds: f64) -> Run {
         r.max_iterations = r.max_iterations.max(rep.iterations);
         r.max_complementarity = r.max_complementarity.max(rep.complementarity);
         r.max_rows = r.max_rows.max(rep.rows);
-        if t > lift + press + 0.5 {
+        if t > LIFT_S + PRESS_S + 0.5 {
             for (i, po) in out.points.iter().enumerate() {
                 if i != hand_i {
                     r.max_other_error = r.max_other_error.max(po.error_m);
@@ -172,7 +123,7 @@ fn without_constraints_the_hand_goes_through() {
     // fail. Measured on the constrained controller's geometry.
     let free = run(false, 2.0);
     assert!(
-        free.hand_z_min < 0.95 - 0.03,
+        free.hand_z_min < TOP - 0.03,
         "hand z min {}",
         free.hand_z_min
     );

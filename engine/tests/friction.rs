@@ -6,27 +6,17 @@
 
 #![allow(clippy::unwrap_used)]
 
+mod bench_press;
+
+use bench_press::{press_path, LIFT_S, PRESS_S};
 use engine::contact::collision::ContactOther;
 use engine::contact::constraints::ConstraintConfig;
-use engine::contact::scene::Scene;
-use engine::model::anthropometry::{default_manikin, standing_configuration};
-use engine::step::{Controller, StepConfig, Target};
+use engine::step::Target;
 use nalgebra::{Isometry3, Translation3, Vector3};
 use testkit::figure;
 
-/// A bench top at 0.95 m, μ 0.6 (a hand on a table); a floor.
-const BENCH: &str = r#"
-name = "bench"
-[floor]
-height = 0.0
-[[box]]
-name = "bench_top"
-center = [0.5, 0.0, 0.93]
-half_extents = [0.3, 0.6, 0.02]
-friction = 0.6
-"#;
+/// The table's μ (a hand on a table).
 const MU: f64 = 0.6;
-const TOP: f64 = 0.95;
 
 /// What the pull did to the hand.
 #[derive(Debug, Default)]
@@ -52,40 +42,19 @@ struct Pull {
 /// Presses the right hand `press` m into the bench top with the stiffest configured spring, then
 /// moves its target `pull` m sideways (+y) over 0.5 s and holds it for 1 s.
 fn run(friction: bool, press: f64, pull: f64) -> Pull {
-    let model = default_manikin(1.75, 75.0).unwrap();
-    let q0 = standing_configuration(&model, 1.75);
-    let mut config = StepConfig::default_for(&model);
-    config.q0 = Some(q0);
-    config.gravity = Some(Vector3::new(0.0, 0.0, -9.81));
-    let stiff = config
-        .control_points
-        .iter()
-        .max_by(|a, b| a.stiffness[0].total_cmp(&b.stiffness[0]))
-        .cloned()
-        .unwrap();
-    let hand_i = config
-        .control_points
-        .iter()
-        .position(|p| p.name == "right_hand")
-        .unwrap();
-    config.control_points[hand_i].stiffness = stiff.stiffness;
-    config.control_points[hand_i].coupling_damping = stiff.coupling_damping;
-    let mut cc = ConstraintConfig::with_scene(Scene::from_toml_str(BENCH, "bench").unwrap());
+    let mut cc = ConstraintConfig::with_scene(bench_press::bench(MU));
     cc.friction = friction;
-    config.constraints = Some(cc);
-    let mut c = Controller::new(model, config).unwrap();
+    let (mut c, hand_i) = bench_press::controller(Some(cc));
     let hand_link = c.model().link_index("right_hand").unwrap();
     let np = c.point_names().len();
     let start: Vec<Isometry3<f64>> = (0..np).map(|i| c.point_pose(i)).collect();
     let mut targets: Vec<Target> = start.iter().map(|p| Target::hold(*p)).collect();
     let h0 = start[hand_i];
-    let goal = Vector3::new(0.35, h0.translation.y, TOP - press);
-    let above = Vector3::new(0.35, h0.translation.y, 1.15);
     let smooth = |x: f64| {
         let x = x.clamp(0.0, 1.0);
         x * x * (3.0 - 2.0 * x)
     };
-    let (lift, down, settle, ramp, hold) = (1.5, 0.5, 1.0, 0.5, 1.0);
+    let (lift, down, settle, ramp, hold) = (LIFT_S, PRESS_S, 1.0, 0.5, 1.0);
     let steps = ((lift + down + settle + ramp + hold) / 1e-3) as usize;
     let mut r = Pull {
         friction_step_min_j: f64::INFINITY,
@@ -96,17 +65,11 @@ fn run(friction: bool, press: f64, pull: f64) -> Pull {
     let mut x0 = Vector3::zeros();
     for k in 0..steps {
         let t = k as f64 * 1e-3;
-        let p = if t < lift {
-            let s = smooth(t / lift);
-            let up = Vector3::new(h0.translation.x, h0.translation.y, above.z);
-            let (s1, s2) = (smooth(2.0 * s), smooth(2.0 * s - 1.0));
-            h0.translation.vector * (1.0 - s1) + up * s1 + (above - up) * s2
-        } else if t < lift + down {
-            let s = smooth((t - lift) / down);
-            above * (1.0 - s) + goal * s
+        let p = if t < lift + down {
+            press_path(&h0, press, t)
         } else {
             let s = smooth((t - lift - down - settle) / ramp);
-            goal + Vector3::new(0.0, pull * s, 0.0)
+            press_path(&h0, press, t) + Vector3::new(0.0, pull * s, 0.0)
         };
         targets[hand_i].pose = Isometry3::from_parts(Translation3::from(p), h0.rotation);
         let out = c.step(&targets).clone();

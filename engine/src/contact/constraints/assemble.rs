@@ -98,7 +98,7 @@ impl ConstraintStage {
                         for &i in supp {
                             y[i as usize] = -y[i as usize];
                         }
-                    } else if !(self.zs[j] >= 0.0) {
+                    } else if self.zs[j].is_nan() || self.zs[j] < 0.0 {
                         return None;
                     }
                     self.ws[j] = 0.0;

@@ -133,8 +133,8 @@ impl LcpSolver {
         if !lu_factor(&mut self.lu[..n * n], &mut self.perm[..n], n) {
             return false;
         }
-        for i in 0..n {
-            self.rhs[i] = -q[i];
+        for (r, qi) in self.rhs[..n].iter_mut().zip(q) {
+            *r = -qi;
         }
         lu_solve(
             &self.lu[..n * n],
