@@ -450,8 +450,9 @@ pub fn split(v: &Vec6) -> (Vector3<f64>, Vector3<f64>) {
 mod tests {
     use super::*;
 
-    #[test]
-    fn prismatic_object_stays_on_its_axis_and_follows_the_operator_along_it() {
+    /// An engaged prismatic guide along x through (0.5, 0, 1.2), end stops at −0.5 and 0.03 m,
+    /// and its axis.
+    fn engaged_prismatic() -> (VirtualMechanism, Unit<Vector3<f64>>) {
         let axis = Unit::new_normalize(Vector3::new(1.0, 0.0, 0.0));
         let m = Mechanism::Prismatic {
             origin: Vector3::new(0.5, 0.0, 1.2),
@@ -462,6 +463,12 @@ mod tests {
         };
         let mut g = VirtualMechanism::new(m, GuideGains::default(), &Pose::identity());
         g.set_engaged(true);
+        (g, axis)
+    }
+
+    #[test]
+    fn prismatic_object_stays_on_its_axis_and_follows_the_operator_along_it() {
+        let (mut g, axis) = engaged_prismatic();
         let op = Target::hold(Pose::from_parts(
             Vector3::new(0.52, 0.05, 1.25).into(),
             UnitQuaternion::from_euler_angles(0.2, 0.1, 0.0),
@@ -495,16 +502,7 @@ mod tests {
     /// bounced back) or a tool reaction of the wrong sign breaks one or the other.
     #[test]
     fn end_stops_only_absorb_and_the_balance_closes() {
-        let axis = Unit::new_normalize(Vector3::new(1.0, 0.0, 0.0));
-        let m = Mechanism::Prismatic {
-            origin: Vector3::new(0.5, 0.0, 1.2),
-            axis,
-            rotation: UnitQuaternion::identity(),
-            s_min: -0.5,
-            s_max: 0.03,
-        };
-        let mut g = VirtualMechanism::new(m, GuideGains::default(), &Pose::identity());
-        g.set_engaged(true);
+        let (mut g, _) = engaged_prismatic();
         let (k, b) = (
             Vec6::new(500.0, 500.0, 500.0, 20.0, 20.0, 20.0),
             Vec6::new(20.0, 20.0, 20.0, 1.0, 1.0, 1.0),

@@ -60,15 +60,8 @@ fn num(r: &Value, path: &[&str]) -> f64 {
         .unwrap_or_else(|| panic!("{path:?} missing in {r}"))
 }
 
-/// The six control points a replay report lists.
-const POINTS: [&str; 6] = [
-    "pelvis",
-    "head",
-    "left_hand",
-    "right_hand",
-    "left_foot",
-    "right_foot",
-];
+// The six control points a replay report lists (the well-known points, by id).
+use shm_types::point::NAMES as POINTS;
 
 /// The worst control point's RMS position error (m) in a replay report.
 fn worst_rms(r: &Value) -> f64 {

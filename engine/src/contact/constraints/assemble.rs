@@ -36,22 +36,26 @@ impl ConstraintStage {
         // rows of t₁ and t₂ with `w = 0` (no slip), whatever their warm values: a sticking force on
         // one direction leaves the other at a degenerate 0 that a set of positive multipliers
         // would miss. A negative component is the opposite direction's multiplier.
+        // A free component: the t₁ or t₂ row of a pressed contact whose slide is 0.
+        let free_component = |s: &Self, r: usize| match s.kinds[r] {
+            RowKind::Friction { normal, dir, .. } => {
+                dir % 2 == 0 && positive(warm(s, normal)) && !positive(warm(s, normal + 5))
+            }
+            _ => false,
+        };
         self.solved.clear();
         let mut free = false;
         for i in 0..m {
             let r = candidate(self, i);
             let member = match self.kinds[r] {
-                RowKind::Friction { normal, dir, .. } => {
-                    let pressed = positive(warm(self, normal));
-                    let sticks = pressed && !positive(warm(self, normal + 5));
-                    free |= sticks && dir % 2 == 0;
-                    // Sticking: t₁ and t₂ free; sliding: the pushing directions; unloaded: none
-                    // (its cone is empty).
-                    if sticks {
-                        dir % 2 == 0
-                    } else {
-                        pressed && positive(warm(self, r))
-                    }
+                // Sticking: t₁ and t₂ free; sliding: the pushing directions; unloaded: none (its
+                // cone is empty).
+                RowKind::Friction { normal, .. } => {
+                    let component = free_component(self, r);
+                    free |= component;
+                    let sticks = positive(warm(self, normal)) && !positive(warm(self, normal + 5));
+                    component
+                        || (!sticks && positive(warm(self, normal)) && positive(warm(self, r)))
                 }
                 // An unloaded contact's slide is not solved for: it is its skin's tangential
                 // speed, set below.
@@ -87,9 +91,7 @@ impl ConstraintStage {
                 }
                 for j in 0..k {
                     let r = self.solved[j];
-                    let tangential = matches!(self.kinds[r], RowKind::Friction { dir, .. } if dir % 2 == 0)
-                        && matches!(self.kinds[r], RowKind::Friction { normal, .. } if !positive(warm(self, normal + 5)));
-                    if self.zs[j] < 0.0 && tangential {
+                    if self.zs[j] < 0.0 && free_component(self, r) {
                         // The opposite direction's row: its `n` and `y` are this one's negated.
                         self.solved[j] = r + 1;
                         self.zs[j] = -self.zs[j];

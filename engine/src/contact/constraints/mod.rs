@@ -797,11 +797,14 @@ impl ConstraintStage {
                 ok = nu.iter().all(|x| x.is_finite());
             }
             if !ok {
-                self.solved.clear();
-                self.solved.extend_from_slice(&self.stage_rows);
-                match self.tree(solver) {
-                    Some(tree) => self.assemble_sparse(tree, m),
-                    None => self.assemble_dense(solver, m),
+                // The frictionless retry assembled fewer rows: assemble them all again.
+                if k != m {
+                    self.solved.clear();
+                    self.solved.extend_from_slice(&self.stage_rows);
+                    match self.tree(solver) {
+                        Some(tree) => self.assemble_sparse(tree, m),
+                        None => self.assemble_dense(solver, m),
+                    }
                 }
                 // Stage 0's multipliers on the rows just assembled with this stage's factor.
                 self.report.stage_fallbacks += 1;

@@ -44,52 +44,13 @@ impl LcpSolver {
         let factored = if symmetric {
             self.warm_cholesky(m, n, k, alpha)
         } else {
-            let lu = &mut self.lu[..k * k];
-            for (a, &i) in s.iter().enumerate() {
-                for (b, &j) in s.iter().enumerate() {
-                    lu[a * k + b] = m[i * n + j];
-                }
-            }
-            lu_factor(lu, &mut self.perm[..k], k)
+            self.factor_block_lu(m, n, k)
         };
         if !factored {
             return None;
         }
-        let solve = |lu: &[f64], perm: &[usize], b: &[f64], x: &mut [f64]| {
-            if symmetric {
-                cholesky_solve(lu, k, b, x)
-            } else {
-                lu_solve(lu, perm, k, b, x)
-            }
-        };
+        self.solve_refined(m, q, k, symmetric);
         let s = &self.support[..k];
-        for (a, &i) in s.iter().enumerate() {
-            self.rhs[a] = -q[i];
-        }
-        solve(
-            &self.lu[..k * k],
-            &self.perm[..k],
-            &self.rhs[..k],
-            &mut self.tmp[..k],
-        );
-        for _ in 0..REFINE_STEPS {
-            for (a, &i) in s.iter().enumerate() {
-                let row = &m[i * n..(i + 1) * n];
-                self.rhs[a] = -dot2(
-                    q[i],
-                    s.iter().zip(&self.tmp[..k]).map(|(&j, &v)| (row[j], v)),
-                );
-            }
-            solve(
-                &self.lu[..k * k],
-                &self.perm[..k],
-                &self.rhs[..k],
-                &mut self.sol[..k],
-            );
-            for a in 0..k {
-                self.tmp[a] += self.sol[a];
-            }
-        }
         if !self.tmp[..k].iter().all(|&v| v > 0.0 && v.is_finite()) {
             return None;
         }
@@ -129,38 +90,70 @@ impl LcpSolver {
         if n == 0 || n > self.capacity || m.len() != n * n || z.len() != n {
             return n == 0;
         }
-        self.lu[..n * n].copy_from_slice(m);
-        if !lu_factor(&mut self.lu[..n * n], &mut self.perm[..n], n) {
+        for (i, s) in self.support[..n].iter_mut().enumerate() {
+            *s = i;
+        }
+        if !self.factor_block_lu(m, n, n) {
             return false;
         }
-        for (r, qi) in self.rhs[..n].iter_mut().zip(q) {
-            *r = -qi;
-        }
-        lu_solve(
-            &self.lu[..n * n],
-            &self.perm[..n],
-            n,
-            &self.rhs[..n],
-            &mut self.tmp[..n],
-        );
-        for _ in 0..REFINE_STEPS {
-            for i in 0..n {
-                let row = &m[i * n..(i + 1) * n];
-                self.rhs[i] = -dot2(q[i], row.iter().copied().zip(self.tmp[..n].iter().copied()));
-            }
-            lu_solve(
-                &self.lu[..n * n],
-                &self.perm[..n],
-                n,
-                &self.rhs[..n],
-                &mut self.sol[..n],
-            );
-            for i in 0..n {
-                self.tmp[i] += self.sol[i];
-            }
-        }
+        self.solve_refined(m, q, n, false);
         z.copy_from_slice(&self.tmp[..n]);
         z.iter().all(|v| v.is_finite())
+    }
+
+    /// `M_SS` of the `k` indices in `support` (`M` row-major `n x n`) into `lu`, factored by LU
+    /// with partial pivoting; false when it is singular.
+    fn factor_block_lu(&mut self, m: &[f64], n: usize, k: usize) -> bool {
+        let s = &self.support[..k];
+        let lu = &mut self.lu[..k * k];
+        for (a, &i) in s.iter().enumerate() {
+            for (b, &j) in s.iter().enumerate() {
+                lu[a * k + b] = m[i * n + j];
+            }
+        }
+        lu_factor(lu, &mut self.perm[..k], k)
+    }
+
+    /// `M_SS x = −q_S` for the `k` indices in `support` from the factor in `lu` (Cholesky's `L`
+    /// when `cholesky`, else [`Self::factor_block_lu`]'s), with [`REFINE_STEPS`] steps of
+    /// iterative refinement whose residuals use the compensated dot product; `x` into `tmp[..k]`.
+    fn solve_refined(&mut self, m: &[f64], q: &[f64], k: usize, cholesky: bool) {
+        let n = q.len();
+        let solve = |lu: &[f64], perm: &[usize], b: &[f64], x: &mut [f64]| {
+            if cholesky {
+                cholesky_solve(lu, k, b, x)
+            } else {
+                lu_solve(lu, perm, k, b, x)
+            }
+        };
+        let s = &self.support[..k];
+        for (a, &i) in s.iter().enumerate() {
+            self.rhs[a] = -q[i];
+        }
+        solve(
+            &self.lu[..k * k],
+            &self.perm[..k],
+            &self.rhs[..k],
+            &mut self.tmp[..k],
+        );
+        for _ in 0..REFINE_STEPS {
+            for (a, &i) in s.iter().enumerate() {
+                let row = &m[i * n..(i + 1) * n];
+                self.rhs[a] = -dot2(
+                    q[i],
+                    s.iter().zip(&self.tmp[..k]).map(|(&j, &v)| (row[j], v)),
+                );
+            }
+            solve(
+                &self.lu[..k * k],
+                &self.perm[..k],
+                &self.rhs[..k],
+                &mut self.sol[..k],
+            );
+            for a in 0..k {
+                self.tmp[a] += self.sol[a];
+            }
+        }
     }
 
     /// `M_SS = L Lᵀ` into `lu` (row-major) for the `k` indices in `support`; false when a pivot is
@@ -214,45 +207,11 @@ impl LcpSolver {
                 z[..n].fill(0.0);
                 return true;
             }
-            let s = &self.support[..k];
-            let lu = &mut self.lu[..k * k];
-            for (a, &i) in s.iter().enumerate() {
-                for (b, &j) in s.iter().enumerate() {
-                    lu[a * k + b] = m[i * n + j];
-                }
-            }
-            if !lu_factor(lu, &mut self.perm[..k], k) {
+            if !self.factor_block_lu(m, n, k) {
                 return false;
             }
-            for (a, &i) in s.iter().enumerate() {
-                self.rhs[a] = -q[i];
-            }
-            lu_solve(
-                &self.lu[..k * k],
-                &self.perm[..k],
-                k,
-                &self.rhs[..k],
-                &mut self.tmp[..k],
-            );
-            for _ in 0..REFINE_STEPS {
-                for (a, &i) in s.iter().enumerate() {
-                    let row = &m[i * n..(i + 1) * n];
-                    self.rhs[a] = -dot2(
-                        q[i],
-                        s.iter().zip(&self.tmp[..k]).map(|(&j, &v)| (row[j], v)),
-                    );
-                }
-                lu_solve(
-                    &self.lu[..k * k],
-                    &self.perm[..k],
-                    k,
-                    &self.rhs[..k],
-                    &mut self.sol[..k],
-                );
-                for a in 0..k {
-                    self.tmp[a] += self.sol[a];
-                }
-            }
+            self.solve_refined(m, q, k, false);
+            let s = &self.support[..k];
             if !self.tmp[..k].iter().all(|v| v.is_finite()) {
                 return false;
             }
