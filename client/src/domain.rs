@@ -341,20 +341,37 @@ pub fn remove_instance_files(prefix: &str) {
     }
 }
 
+/// How many nodes of an instance iceoryx2 lists, by state.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct NodeCensus {
+    /// Nodes whose process lives.
+    pub alive: usize,
+    /// Nodes whose process died and whose resources nobody has removed yet.
+    pub dead: usize,
+    /// Nodes that cannot be told alive or dead (another user's, or inconsistent: mid-cleanup).
+    pub unknown: usize,
+}
+
+/// Counts the nodes of instance `prefix` by state. `None` when the nodes cannot be listed.
+pub fn node_census(prefix: &str) -> Option<NodeCensus> {
+    let d = Domain::new(prefix).ok()?;
+    let mut c = NodeCensus::default();
+    Node::<ipc::Service>::list(d.config(), |state| {
+        match state {
+            iceoryx2::node::NodeState::Alive(_) => c.alive += 1,
+            iceoryx2::node::NodeState::Dead(_) => c.dead += 1,
+            _ => c.unknown += 1,
+        }
+        CallbackProgression::Continue
+    })
+    .ok()?;
+    Some(c)
+}
+
 /// Whether a node of instance `prefix` is alive (or cannot be told dead: another user's, or one
 /// iceoryx2 finds inconsistent). `None` when the nodes cannot be listed.
 pub fn any_node_alive(prefix: &str) -> Option<bool> {
-    let d = Domain::new(prefix).ok()?;
-    let mut alive = false;
-    Node::<ipc::Service>::list(d.config(), |state| match state {
-        iceoryx2::node::NodeState::Dead(_) => CallbackProgression::Continue,
-        _ => {
-            alive = true;
-            CallbackProgression::Stop
-        }
-    })
-    .ok()?;
-    Some(alive)
+    node_census(prefix).map(|c| c.alive + c.unknown > 0)
 }
 
 /// Called by every manikin process as it ends, after its nodes are gone: when no node of the

@@ -207,11 +207,14 @@ fn after_the_last_process_ends_no_service_and_no_segment_of_the_domain_is_left()
         diagnostics_until(&mut diag, "both inputs connected", START, |d| {
             d.device_connected == 1 && d.mocap_connected == 1
         });
-        // A crash: the service removes the dead node.
+        // A crash: housekeeping (the service's every 200 ms, the driver's every second, whichever
+        // comes first) removes the dead node.
+        let before = client::domain::node_census(domain.prefix()).expect("list the nodes");
         inst.signal(mocap, libc::SIGKILL);
         let _ = inst.finish(mocap, BOUND);
-        diagnostics_until(&mut diag, "the dead mocap node removed", BOUND, |d| {
-            d.dead_nodes_cleaned >= 1
+        wait_for("the dead mocap node removed", BOUND, || {
+            client::domain::node_census(domain.prefix())
+                .filter(|c| c.dead == 0 && c.unknown == 0 && c.alive < before.alive)
         });
         let watch = inst.spawn("watch", &["watch", "--once", "--json"]);
         let (status, out, err) = inst.finish(watch, BOUND);

@@ -443,7 +443,7 @@ fn pace(
 
 /// A viewer that stops reading (SIGSTOP) and then is killed (SIGKILL) in the middle of streaming
 /// to a page costs the loop nothing: the service's own tick counter keeps pace with the driver's
-/// sample counter (both 1 kHz, each on its own clock), and the service removes the dead viewer's
+/// sample counter (both 1 kHz, each on its own clock), and housekeeping removes the dead viewer's
 /// nodes.
 #[test]
 fn a_viewer_that_stops_reading_or_is_killed_mid_stream_leaves_the_service_at_its_rate() {
@@ -461,6 +461,8 @@ fn a_viewer_that_stops_reading_or_is_killed_mid_stream_leaves_the_service_at_its
     diagnostics_until(&mut diag, "the driver connected", BOUND, |d| {
         d.device_connected == 1
     });
+    // The nodes before the viewer (the service's, the driver's, this test's readers).
+    let before = client::domain::node_census(domain.prefix()).expect("list the nodes");
     let port = free_port();
     let bind = format!("127.0.0.1:{port}");
     let view = inst.spawn("view", &["view", "--bind", &bind]);
@@ -483,6 +485,11 @@ fn a_viewer_that_stops_reading_or_is_killed_mid_stream_leaves_the_service_at_its
         .await;
         c
     });
+    let viewing = client::domain::node_census(domain.prefix()).expect("list the nodes");
+    assert!(
+        viewing.alive > before.alive,
+        "the viewer's nodes are listed: {before:?} then {viewing:?}"
+    );
     let streaming = pace(&mut diag, &mut states, "pace while the page streams", 2000);
     inst.signal(view, libc::SIGSTOP);
     let stopped = pace(
@@ -510,14 +517,17 @@ fn a_viewer_that_stops_reading_or_is_killed_mid_stream_leaves_the_service_at_its
         "pace after the viewer was killed",
         2000,
     );
-    let d = diagnostics_until(&mut diag, "the dead viewer's nodes removed", BOUND, |d| {
-        d.dead_nodes_cleaned >= cleaned_before + 5
+    // The service's housekeeping (every 200 ms here) and the driver's (every second) both remove
+    // dead nodes, whichever comes first: the claim is that nothing of the viewer stays listed.
+    let after = wait_for("the dead viewer's nodes removed", BOUND, || {
+        client::domain::node_census(domain.prefix()).filter(|c| *c == before)
     });
+    let d = diagnostics_until(&mut diag, "diagnostics", BOUND, |_| true);
     rt.block_on(async { c.close().await.unwrap() });
     drop(driver);
     eprintln!(
-        "ticks per driver sample: streaming {}/{}, viewer stopped {}/{}, viewer killed {}/{}; dead nodes cleaned {}",
-        streaming.0, streaming.1, stopped.0, stopped.1, killed.0, killed.1, d.dead_nodes_cleaned
+        "ticks per driver sample: streaming {}/{}, viewer stopped {}/{}, viewer killed {}/{}; nodes {before:?}, viewing {viewing:?}, after {after:?}; the service removed {} dead nodes",
+        streaming.0, streaming.1, stopped.0, stopped.1, killed.0, killed.1, d.dead_nodes_cleaned.saturating_sub(cleaned_before)
     );
     assert!(inst.running(serve), "the service must survive the viewer");
     for (when, (ticks, samples)) in [
