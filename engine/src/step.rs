@@ -140,6 +140,10 @@ pub enum StepError {
     /// A first-priority name of [`crate::control::TaskPriority`] is not a control point.
     #[error("the task priority names `{0}`, which is not a control point")]
     UnknownPriorityPoint(String),
+    /// An initial joint angle names a joint the manikin does not have, or one that is not a
+    /// one-axis (revolute or prismatic) joint.
+    #[error("the initial posture names joint `{0}`, which is not a one-axis joint of the manikin")]
+    UnknownJoint(String),
 }
 
 /// What one control point did during the step.

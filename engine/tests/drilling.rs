@@ -7,19 +7,26 @@ use engine::model::anthropometry::{default_manikin, standing_configuration};
 use engine::scenario::drilling::{run, DrillingScenario, ToolRole};
 use testkit::figure;
 
+/// How far a spring's power form (`∫ K e·ė`, what the ledger books) may part from its potential's
+/// change (`½ eᵀK e`, from the pose error): the rotational part's first-order error, which grows with
+/// the orientation error while a target turns. The lamp turns from the start to its aim within
+/// 1.5 s: 0.11 J apart over the unguided run (measured), against 2 J in its damper.
+const SPRING_TOLERANCE_J: f64 = 0.15;
+
 #[test]
 fn guides_make_the_drill_straight_and_the_lamp_aimed() {
     let m = default_manikin(1.75, 75.0).unwrap();
     let q0 = standing_configuration(&m, 1.75);
     // The embedded default scenario file: guides, tools and skins as `manikin demo` runs them.
     let scenario = DrillingScenario::default_drilling().unwrap();
+    let contacts = scenario.contacts.unwrap();
     assert!(
-        scenario.contacts.is_some(),
-        "the default scenario runs with contacts"
+        contacts.joint_limits && contacts.self_collision,
+        "the default scenario runs with joint limits and self-collision"
     );
     let free = run(&m, &q0, &scenario, false).unwrap();
     let guided = run(&m, &q0, &scenario, true).unwrap();
-    let (f, g) = (free.figures, guided.figures);
+    let (f, g) = (&free.figures, &guided.figures);
     println!("unguided: {f:?}");
     println!("guided:   {g:?}");
     let deepest = guided
@@ -47,6 +54,29 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
         "drilling.hole_err_on_mm",
         format!("{:.2} mm", g.hole_position_error_m * 1e3)
     );
+    figure!(
+        "drilling.limit_margin_off_deg",
+        format!("{:.1}°", f.joint_limit_margin_deg)
+    );
+    figure!(
+        "drilling.limit_margin_on_deg",
+        format!("{:.1}°", g.joint_limit_margin_deg)
+    );
+    // A person's posture: every joint that carries a tool stays inside its range, and no control
+    // point is reported infeasible at any time of either run.
+    for (name, r) in [("unguided", &free), ("guided", &guided)] {
+        assert!(
+            r.figures.joint_limit_margin_deg >= 1.0,
+            "{name}: {} came within {:.2}° of its limit",
+            r.figures.joint_limit_nearest,
+            r.figures.joint_limit_margin_deg
+        );
+        assert!(
+            r.infeasible.is_empty(),
+            "{name}: reported infeasible in a feasible run: {:?}",
+            r.infeasible
+        );
+    }
     figure!(
         "drilling.lamp_aim_rms_off_deg",
         format!("{:.2}°", f.lamp_aim_error_rms_deg)
@@ -97,7 +127,7 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
             let port = r.ports.iter().find(|q| &q.point == p).unwrap();
             let stored = l.spring_potential_j - l.spring_potential_start_j;
             let accounted = stored + l.damper_dissipated.total + port.final_j;
-            let tolerance = 0.05 + 1e-4 * l.spring_potential_start_j;
+            let tolerance = SPRING_TOLERANCE_J + 1e-4 * l.spring_potential_start_j;
             println!(
                 "{name} {p}: supplied {:.4} J = potential change {stored:.4} + damper {:.4} + \
                  port {:.4} (off by {:.2e} J)",
@@ -131,11 +161,11 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
                 l.damper_dissipated.total
             );
             // Power form against the state function: what the ledger says the spring stored is
-            // its potential's change, to the rotational part's first-order error (0.02 J of the
-            // lamp hand's 496 J). A target moved without its twist (a guide ramp that does not
-            // declare `ṫ Δx`) breaks this by the work it did unseen.
+            // its potential's change, to the rotational part's first-order error. A target moved
+            // without its twist (a guide ramp that does not declare `ṫ Δx`) breaks this by the
+            // work it did unseen.
             let change = l.spring_potential_j - l.spring_potential_start_j;
-            let tolerance = 0.05 + 1e-4 * l.spring_potential_start_j;
+            let tolerance = SPRING_TOLERANCE_J + 1e-4 * l.spring_potential_start_j;
             assert!(
                 (l.spring_stored.total - change).abs() < tolerance,
                 "{name} {p}: spring stored {} J, its potential changed by {change} J",
@@ -230,8 +260,8 @@ fn the_drills_body_is_stopped_by_the_wall_the_bit_passes_its_opening() {
     let m = default_manikin(1.75, 75.0).unwrap();
     let q0 = standing_configuration(&m, 1.75);
     let scenario = DrillingScenario::default_drilling().unwrap();
-    // The drill's body (a capsule ending 5 cm behind the bit tip) against the wall; the target goes
-    // 10 cm past the wall's surface.
+    // The drill's body (a capsule whose front is 7 cm behind the bit tip) against the wall; the
+    // target goes 10 cm past the wall's surface.
     let with = engine::scenario::drilling::push_drill_into_wall(&m, &q0, &scenario, 0.10).unwrap();
     // The same push without the tools' skins: only the hand itself would meet the wall.
     let mut bare = scenario.clone();
@@ -244,10 +274,11 @@ fn the_drills_body_is_stopped_by_the_wall_the_bit_passes_its_opening() {
         "drilling.wall_push_tip_depth_mm",
         format!("{:.0} mm", with.deepest_tip_m * 1e3)
     );
-    // Bit tip to the body's front along the drill's axis (5 cm), plus how far the body's rounded
-    // front (radius 3 cm) sinks into the wall's 3 cm square opening before it rests on its edges.
+    // Bit tip (22 cm along the fingers from the palm) to the body's front along the drill's axis
+    // (its capsule ends 12 cm along, radius 3 cm: 7 cm), plus how far the body's rounded front
+    // sinks into the wall's 3 cm square opening before it rests on its edges.
     let (r, h) = (0.03f64, 0.015f64);
-    let body_reach = 0.25 - 0.20 + (r - (r * r - h * h).sqrt());
+    let body_reach = 0.22 - (0.12 + r) + (r - (r * r - h * h).sqrt());
     assert!(
         with.min_wall_gap_m > -1e-3,
         "the drill entered the wall by {} m",
@@ -263,9 +294,59 @@ fn the_drills_body_is_stopped_by_the_wall_the_bit_passes_its_opening() {
         "the bit went {} m past the surface; the body stops it at {body_reach} m",
         with.deepest_tip_m
     );
+    // Without them the hand's own skin (its fingers, 8.6 cm behind the tip) meets the wall later.
     assert!(
-        without.deepest_tip_m > 0.09,
-        "without the tools' skins the bit should follow the target 10 cm in, went {} m",
+        without.deepest_tip_m > with.deepest_tip_m + 0.005,
+        "without the tools' skins the bit should go further than {} m, went {} m",
+        with.deepest_tip_m,
         without.deepest_tip_m
+    );
+}
+
+#[test]
+fn a_hole_out_of_reach_is_flagged_and_the_joints_stay_in_range() {
+    let m = default_manikin(1.75, 75.0).unwrap();
+    let q0 = standing_configuration(&m, 1.75);
+    // The worker stands half a metre further back: the hole is beyond the arm's reach.
+    let text = engine::scenario::drilling::DEFAULT_DRILLING_TOML.replacen(
+        "stand_x = 0.20",
+        "stand_x = -0.30",
+        1,
+    );
+    let far = DrillingScenario::from_toml_str(&text, "far.toml", None).unwrap();
+    let r = run(&m, &q0, &far, false).unwrap();
+    let drill = far
+        .points
+        .iter()
+        .find(|p| p.tool == Some(ToolRole::Drill))
+        .map(|p| p.name.as_str())
+        .unwrap();
+    // How long the drill's point was flagged during the working phase (2.5-6.5 s).
+    let flagged: f64 = r
+        .infeasible
+        .iter()
+        .filter(|i| i.point == drill)
+        .map(|i| (i.end_s.min(6.5) - i.start_s.max(2.5)).max(0.0))
+        .sum();
+    println!(
+        "hole out of reach: drill flagged {flagged:.2} s of 4 s ({:?}); nearest limit {} at {:.2}°",
+        r.infeasible
+            .iter()
+            .filter(|i| i.point == drill)
+            .map(|i| i.reason)
+            .collect::<Vec<_>>(),
+        r.figures.joint_limit_nearest,
+        r.figures.joint_limit_margin_deg
+    );
+    assert!(
+        flagged > 3.5,
+        "the drill was flagged for {flagged} s of the 4 s working phase"
+    );
+    // The arm reaches as far as it can, to its limits and not past them.
+    assert!(
+        r.figures.joint_limit_margin_deg > -1.0,
+        "{} went {:.2}° past its limit",
+        r.figures.joint_limit_nearest,
+        -r.figures.joint_limit_margin_deg
     );
 }

@@ -155,13 +155,15 @@ pub fn write(
         ],
     )?;
     let figs = |r: &DrillingRun| {
-        let f = r.figures;
+        let f = &r.figures;
         json!({
             "drill_angle_rms_deg": f.drill_angle_rms_deg,
             "drill_angle_max_deg": f.drill_angle_max_deg,
             "drill_tip_axis_distance_max_m": f.drill_tip_axis_distance_max_m,
             "hole_position_error_m": finite(f.hole_position_error_m),
             "lamp_aim_error_rms_deg": f.lamp_aim_error_rms_deg,
+            "joint_limit_margin_deg": finite(f.joint_limit_margin_deg),
+            "joint_limit_nearest": f.joint_limit_nearest,
             "port_energy_min_j": f.port_energy_min_j,
             "port_energies": r.ports.iter().map(|p| json!({
                 "point": p.point, "min_j": p.min_j, "final_j": p.final_j,
@@ -185,6 +187,7 @@ pub fn write(
                 "stop_absorbed_j": e.stop_absorbed,
                 "delivered_j": e.delivered,
             })).collect::<Vec<_>>(),
+            "balance": crate::cmd::replay::balance_json(&r.balance),
             "infeasible_intervals": r.infeasible.iter().map(|i| json!({
                 "point": i.point,
                 "reason": format!("{:?}", i.reason),

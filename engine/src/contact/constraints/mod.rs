@@ -249,6 +249,25 @@ pub fn push_out_bias(
     }
 }
 
+/// The nearest joint limit of `model` at `q` among the joints `among` marks (indexed like
+/// `model.joints`; a shorter slice leaves the rest out): the joint's index, which bound (0 lower,
+/// 1 upper, 2 swing, 3 and 4 twist lower and upper) and the gap (rad, or m for a prismatic joint;
+/// negative past the limit). `None` when no marked joint has a finite limit. Allocates nothing.
+pub fn nearest_joint_limit(model: &Model, q: &[f64], among: &[bool]) -> Option<(usize, u8, f64)> {
+    let mut best: Option<(usize, u8, f64)> = None;
+    for (ji, j) in model.joints.iter().enumerate() {
+        if !among.get(ji).copied().unwrap_or(false) {
+            continue;
+        }
+        rows::limit_gaps(j, q, |g| {
+            if g.gap.is_finite() && best.is_none_or(|(_, _, b)| g.gap < b) {
+                best = Some((ji, g.slot, g.gap));
+            }
+        });
+    }
+    best
+}
+
 /// The constraint forces' power at one RKMK stage ([`ConstraintStage::power`], W).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ConstraintPower {

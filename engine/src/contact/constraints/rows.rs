@@ -134,73 +134,12 @@ impl ConstraintStage {
         let bias = self.bias_of(dt);
         let margin = self.config.limit_margin;
         for (ji, j) in model.joints.iter().enumerate() {
-            let v = j.v_index;
-            match (j.kind, j.limits) {
-                (kind, JointLimits::Scalar { lower, upper }) if kind.is_scalar() => {
-                    let x = q[j.q_index];
-                    if x - lower < margin && lower.is_finite() {
-                        self.push_limit(ji, 0, x - lower, &[(v, 1.0)], bias);
-                    }
-                    if upper - x < margin && upper.is_finite() {
-                        self.push_limit(ji, 1, upper - x, &[(v, -1.0)], bias);
-                    }
+            limit_gaps(j, q, |g| {
+                if g.gap < margin {
+                    let e = g.entries();
+                    self.push_limit(ji, g.slot, g.gap, &e[..g.dofs], &bias);
                 }
-                (JointKind::Spherical, JointLimits::Spherical(s)) => {
-                    let rq = quat_at(q, j.q_index);
-                    let an = s.twist_axis.norm();
-                    if an < 1e-12 {
-                        continue;
-                    }
-                    let a = s.twist_axis / an;
-                    // Swing: angle between a and Rᵀa.
-                    let b = rq.inverse() * a;
-                    let axb = a.cross(&b);
-                    let sin = axb.norm();
-                    let theta = sin.atan2(a.dot(&b));
-                    if s.swing_max_rad - theta < margin && sin > 1e-9 {
-                        let u = axb / sin;
-                        self.push_limit(
-                            ji,
-                            2,
-                            s.swing_max_rad - theta,
-                            &[(v, u.x), (v + 1, u.y), (v + 2, u.z)],
-                            bias,
-                        );
-                    }
-                    // Twist: ψ = 2 atan2(v·a, w), with w >= 0.
-                    let qq = rq.quaternion();
-                    let (w, vv) = if qq.w < 0.0 {
-                        (-qq.w, -qq.imag())
-                    } else {
-                        (qq.w, qq.imag())
-                    };
-                    let sa = vv.dot(&a);
-                    let d2 = w * w + sa * sa;
-                    if d2 > 1e-9 {
-                        let psi = 2.0 * sa.atan2(w);
-                        let grad: Vector3<f64> = (w * (w * a + a.cross(&vv)) + sa * vv) / d2;
-                        if psi - s.twist_lower_rad < margin {
-                            self.push_limit(
-                                ji,
-                                3,
-                                psi - s.twist_lower_rad,
-                                &[(v, grad.x), (v + 1, grad.y), (v + 2, grad.z)],
-                                bias,
-                            );
-                        }
-                        if s.twist_upper_rad - psi < margin {
-                            self.push_limit(
-                                ji,
-                                4,
-                                s.twist_upper_rad - psi,
-                                &[(v, -grad.x), (v + 1, -grad.y), (v + 2, -grad.z)],
-                                bias,
-                            );
-                        }
-                    }
-                }
-                _ => {}
-            }
+            });
         }
     }
 
@@ -236,7 +175,7 @@ impl ConstraintStage {
         kind: u8,
         gap: f64,
         entries: &[(usize, f64)],
-        bias: impl Fn(f64) -> f64,
+        bias: &impl Fn(f64) -> f64,
     ) {
         if self.kinds.len() >= self.capacity || !gap.is_finite() {
             return;
@@ -277,4 +216,87 @@ pub(super) fn tangents(u: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
     };
     let t1 = u.cross(&a).normalize();
     (t1, u.cross(&t1))
+}
+
+/// One joint limit's distance at a configuration: `gap` (rad or m, ≥ 0 inside the range), and the
+/// row `n` with `ġ = n·ν` over the joint's `dofs` velocity entries from `v_index`.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct LimitGap {
+    /// Which bound: 0 lower, 1 upper (scalar joints), 2 swing, 3 twist lower, 4 twist upper.
+    pub slot: u8,
+    pub gap: f64,
+    v_index: usize,
+    pub dofs: usize,
+    n: [f64; 3],
+}
+
+impl LimitGap {
+    /// The row's entries `(velocity index, coefficient)`; the first `dofs` are used.
+    pub fn entries(&self) -> [(usize, f64); 3] {
+        [0, 1, 2].map(|k| (self.v_index + k, self.n[k]))
+    }
+}
+
+/// Calls `f` with each finite limit of joint `j` at `q`: scalar bounds, the spherical swing cone
+/// (angle between the twist axis `a` and `Rᵀa`) and twist bounds (`ψ = 2 atan2(v·a, w)`, `w ≥ 0`).
+/// A swing at zero angle, or a twist undefined at a half turn, has no row.
+pub(super) fn limit_gaps(j: &crate::model::Joint, q: &[f64], mut f: impl FnMut(LimitGap)) {
+    let v = j.v_index;
+    let scalar = |slot, gap, c| LimitGap {
+        slot,
+        gap,
+        v_index: v,
+        dofs: 1,
+        n: [c, 0.0, 0.0],
+    };
+    let spherical = |slot, gap, n: Vector3<f64>| LimitGap {
+        slot,
+        gap,
+        v_index: v,
+        dofs: 3,
+        n: [n.x, n.y, n.z],
+    };
+    match (j.kind, j.limits) {
+        (kind, JointLimits::Scalar { lower, upper }) if kind.is_scalar() => {
+            let x = q[j.q_index];
+            if lower.is_finite() {
+                f(scalar(0, x - lower, 1.0));
+            }
+            if upper.is_finite() {
+                f(scalar(1, upper - x, -1.0));
+            }
+        }
+        (JointKind::Spherical, JointLimits::Spherical(s)) => {
+            let rq = quat_at(q, j.q_index);
+            let an = s.twist_axis.norm();
+            if an < 1e-12 {
+                return;
+            }
+            let a = s.twist_axis / an;
+            // Swing: angle between a and Rᵀa.
+            let b = rq.inverse() * a;
+            let axb = a.cross(&b);
+            let sin = axb.norm();
+            let theta = sin.atan2(a.dot(&b));
+            if sin > 1e-9 {
+                f(spherical(2, s.swing_max_rad - theta, axb / sin));
+            }
+            // Twist: ψ = 2 atan2(v·a, w), with w >= 0.
+            let qq = rq.quaternion();
+            let (w, vv) = if qq.w < 0.0 {
+                (-qq.w, -qq.imag())
+            } else {
+                (qq.w, qq.imag())
+            };
+            let sa = vv.dot(&a);
+            let d2 = w * w + sa * sa;
+            if d2 > 1e-9 {
+                let psi = 2.0 * sa.atan2(w);
+                let grad: Vector3<f64> = (w * (w * a + a.cross(&vv)) + sa * vv) / d2;
+                f(spherical(3, psi - s.twist_lower_rad, grad));
+                f(spherical(4, s.twist_upper_rad - psi, -grad));
+            }
+        }
+        _ => {}
+    }
 }

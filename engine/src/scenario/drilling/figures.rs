@@ -4,7 +4,7 @@
 use super::DrillingSample;
 
 /// Figures of one run.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct DrillingFigures {
     /// RMS of `drill_angle_deg` over the working phase, 2.5 s to 6.5 s (degrees).
     pub drill_angle_rms_deg: f64,
@@ -39,6 +39,12 @@ pub struct DrillingFigures {
     pub guide_balance_residual_max_j: f64,
     /// Smallest energy a guide's end stops absorbed in one step (J; ≥ 0 for an inelastic stop).
     pub guide_stop_absorbed_min_j: f64,
+    /// The joint-limit margin: the smallest distance of a joint that carries a tool (on the chain
+    /// from the root to the drill's or the lamp's link: trunk, shoulder, elbow, wrist) to any of
+    /// its limits over the run, every step (degrees; negative past a limit; NaN when none has one).
+    pub joint_limit_margin_deg: f64,
+    /// Which joint and bound that was (`"right_shoulder swing"`; empty without limits).
+    pub joint_limit_nearest: String,
 }
 
 impl DrillingFigures {

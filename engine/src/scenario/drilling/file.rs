@@ -68,8 +68,15 @@ pub struct PointSetup {
     pub name: String,
     /// The tool the point holds and the script drives; `None`: the point is only held.
     pub tool: Option<ToolRole>,
-    /// Tool frame in the link's frame (the control point's offset).
+    /// Tool frame's origin in the link's frame (the control point's offset).
     pub tool_frame: Vector3<f64>,
+    /// The grasp: the tool frame's orientation in the link's frame (`tool_rpy`, roll-pitch-yaw;
+    /// identity when absent). The tool's axis is its local x.
+    pub tool_rotation: UnitQuaternion<f64>,
+    /// The target's weight (`weight`, in [0, 1], 1 when absent): it scales the point's spring and
+    /// damper; 0 leaves the point untracked (a head that follows the body instead of holding its
+    /// start pose).
+    pub weight: f64,
     /// The control point's spring and damper (the object-tool coupling); `None` keeps the default.
     pub stiffness: Option<Vec6>,
     /// Diagonal of the coupling damping B_c (N·s/m ×3, N·m·s/rad ×3); `None` keeps the default.
@@ -91,6 +98,11 @@ pub struct DrillingScenario {
     pub contacts: Option<ContactSettings>,
     /// The hole, the tool frames, the seed and where the manikin stands.
     pub setup: DrillingSetup,
+    /// Gravity in world axes (m/s², `gravity`); `None` when absent: no gravity.
+    pub gravity: Option<Vector3<f64>>,
+    /// The posture the operator starts in, over the standing one: one-axis joints by name and
+    /// their angles (`start_joints_deg`, read in degrees, kept in radians), in name order.
+    pub start_joints: Vec<(String, f64)>,
     /// The declared control points, in file order.
     pub points: Vec<PointSetup>,
 }
@@ -102,6 +114,9 @@ struct RawScenario {
     scene: Option<Spanned<String>>,
     seed: Option<u64>,
     stand_x: Spanned<f64>,
+    gravity: Option<Spanned<[f64; 3]>>,
+    #[serde(default)]
+    start_joints_deg: std::collections::BTreeMap<String, Spanned<f64>>,
     contacts: Option<RawContacts>,
     hole: RawHole,
     #[serde(default, rename = "point")]
@@ -141,6 +156,8 @@ struct RawPoint {
     name: Spanned<String>,
     tool: Option<Spanned<String>>,
     tool_frame: Option<Spanned<[f64; 3]>>,
+    tool_rpy: Option<Spanned<[f64; 3]>>,
+    weight: Option<Spanned<f64>>,
     stiffness: Option<Spanned<[f64; 6]>>,
     damping: Option<Spanned<[f64; 6]>>,
     #[serde(default)]
@@ -489,6 +506,21 @@ impl DrillingScenario {
         let hole_axis = c.unit(&raw.hole.axis, "hole.axis")?.into_inner();
         let depth_m = c.positive(&raw.hole.depth, "hole.depth")?;
         let stand_x = c.num(&raw.stand_x, "stand_x")?;
+        let gravity = raw
+            .gravity
+            .as_ref()
+            .map(|g| c.vec3(g, "gravity"))
+            .transpose()?;
+        let start_joints = raw
+            .start_joints_deg
+            .iter()
+            .map(|(k, v)| {
+                Ok((
+                    k.clone(),
+                    c.num(v, &format!("start_joints_deg.{k}"))?.to_radians(),
+                ))
+            })
+            .collect::<Result<Vec<_>, FileError>>()?;
         let mut points: Vec<PointSetup> = Vec::with_capacity(raw.points.len());
         for (i, p) in raw.points.iter().enumerate() {
             let at = format!("point[{i}]");
@@ -549,6 +581,23 @@ impl DrillingScenario {
                     Some(v) => c.vec3(v, &f("tool_frame"))?,
                     None => Vector3::zeros(),
                 },
+                tool_rotation: match &p.tool_rpy {
+                    Some(v) => {
+                        let r = c.vec3(v, &f("tool_rpy"))?;
+                        UnitQuaternion::from_euler_angles(r.x, r.y, r.z)
+                    }
+                    None => UnitQuaternion::identity(),
+                },
+                weight: match &p.weight {
+                    Some(w) => {
+                        let x = c.non_negative(w, &f("weight"))?;
+                        if x > 1.0 {
+                            return Err(c.err(w.span(), &f("weight"), "must be in [0, 1]"));
+                        }
+                        x
+                    }
+                    None => 1.0,
+                },
                 stiffness: p
                     .stiffness
                     .as_ref()
@@ -592,6 +641,8 @@ impl DrillingScenario {
                 joint_limits: c.joint_limits,
             }),
             setup,
+            gravity,
+            start_joints,
             points,
         })
     }
@@ -680,9 +731,33 @@ mod tests {
                 "unknown control point",
             ),
             (
-                "point = [0.90, -0.20, 1.20]\ntool_axis",
-                "point = [0.90, -0.20, inf]\ntool_axis",
+                "point = [0.75, -0.20, 1.20]\ntool_axis",
+                "point = [0.75, -0.20, inf]\ntool_axis",
                 "point[1].guide[0].point",
+                "finite",
+            ),
+            (
+                "tool_rpy = [0.0, 1.5707963267948966, 0.0]",
+                "tool_rpy = [0.0, nan, 0.0]",
+                "point[0].tool_rpy",
+                "finite",
+            ),
+            (
+                "tool = \"drill\"",
+                "tool = \"drill\"\nweight = 1.5",
+                "point[0].weight",
+                "[0, 1]",
+            ),
+            (
+                "right_elbow = 90.0",
+                "right_elbow = inf",
+                "start_joints_deg.right_elbow",
+                "finite",
+            ),
+            (
+                "stand_x = 0.20",
+                "stand_x = 0.20\ngravity = [0.0, 0.0, nan]",
+                "gravity",
                 "finite",
             ),
             (
@@ -726,6 +801,12 @@ mod tests {
         // The line is the offending value's.
         let e = edited("name = \"left_hand\"", "name = \"left_hnad\"").unwrap_err();
         assert_eq!(e.line, line_with("name = \"left_hand\""));
+        // A start posture naming a joint the manikin lacks is refused by the run's configuration.
+        let s = edited("right_elbow = 90.0", "right_elbw = 90.0").unwrap();
+        let m = crate::model::anthropometry::default_manikin(1.75, 75.0).unwrap();
+        let q0 = m.neutral();
+        let e = crate::scenario::drilling::step_config(&m, &q0, &s).unwrap_err();
+        assert!(e.to_string().contains("right_elbw"), "{e}");
         // A scenario without the lamp is refused.
         let e = edited("tool = \"lamp\"", "").unwrap_err();
         assert!(e.message.contains("lamp"), "{e}");

@@ -1,11 +1,12 @@
 //! Running the experiment: the step configuration of a scenario, the 8 s run with guides off or
 //! on, its samples every 10 ms, the ports' energies and the infeasible intervals.
 
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 
 use super::operator::Operator;
 use super::{DrillingFigures, DrillingScenario, GuideSpec, ToolRole};
-use crate::contact::constraints::{ConstraintConfig, Feasibility};
+use crate::balance::BalanceSummary;
+use crate::contact::constraints::{nearest_joint_limit, ConstraintConfig, Feasibility};
 use crate::control::Target;
 use crate::guides::{axis_angle_error, distance_to_axis, GuideEnergy, Mechanism, VirtualMechanism};
 use crate::ledger::{EnergyLedger, PointLedger};
@@ -67,6 +68,8 @@ pub struct DrillingRun {
     /// Each guide's energies over the run (module `guides`, "Energy"): its control point's name,
     /// the mechanism's kind and the totals. Empty when the guides were off.
     pub guide_energies: Vec<(String, &'static str, GuideEnergy)>,
+    /// What held the manikin up over the run, every step (module `balance`).
+    pub balance: BalanceSummary,
 }
 
 /// An interval during which a control point was reported infeasible (constraints on).
@@ -102,6 +105,7 @@ pub fn step_config(
     scenario: &DrillingScenario,
 ) -> Result<(Model, StepConfig), StepError> {
     let mut cfg = StepConfig::default_for(model);
+    cfg.gravity = scenario.gravity;
     if let Some(cs) = scenario.contacts {
         let mut cc = ConstraintConfig::with_scene(scenario.scene.clone());
         cc.collision.self_collision = cs.self_collision;
@@ -109,6 +113,12 @@ pub fn step_config(
         cfg.constraints = Some(cc);
     }
     let mut q = q0.to_vec();
+    for (name, angle) in &scenario.start_joints {
+        match model.joints.iter().find(|j| &j.name == name) {
+            Some(j) if j.kind.is_scalar() && j.q_index < q.len() => q[j.q_index] = *angle,
+            _ => return Err(StepError::UnknownJoint(name.clone())),
+        }
+    }
     if let Some(j) = model
         .joints
         .iter()
@@ -127,7 +137,7 @@ pub fn step_config(
                 link: p.name.clone(),
             });
         };
-        cp.offset = Pose::from_parts(p.tool_frame.into(), UnitQuaternion::identity());
+        cp.offset = Pose::from_parts(p.tool_frame.into(), p.tool_rotation);
         if let Some(k) = p.stiffness {
             cp.stiffness = k;
         }
@@ -180,11 +190,21 @@ pub fn run(
         })
         .collect();
     let names: Vec<String> = cfg.control_points.iter().map(|c| c.name.clone()).collect();
+    let cps = cfg.control_points.clone();
     let mut c = Controller::new(m, cfg)?;
     let np = c.point_names().len();
-    let holds: Vec<Target> = (0..np).map(|i| Target::hold(c.point_pose(i))).collect();
+    let holds: Vec<Target> = (0..np)
+        .map(|i| Target {
+            weight: scenario
+                .points
+                .iter()
+                .find(|p| p.name == names[i])
+                .map_or(1.0, |p| p.weight),
+            ..Target::hold(c.point_pose(i))
+        })
+        .collect();
     let mut targets = holds.clone();
-    let op = Operator::new(setup);
+    let op = Operator::new(setup, holds[rh].pose, holds[lh].pose);
     // The guides, per control point in the file's order. Each object starts where the operator's
     // intended target starts, so its couplings start (almost: tremor) unstretched.
     let mut guides: Vec<(usize, VirtualMechanism, GuideSpec)> = Vec::new();
@@ -197,7 +217,10 @@ pub fn run(
             guides.push((i, VirtualMechanism::new(g.mechanism, g.gains, &start), *g));
         }
     }
-    let operator_target = |i: usize, t: f64| roles[i].map_or(holds[i], |r| op.target(r, t));
+    let operator_target = |i: usize, t: f64| Target {
+        weight: holds[i].weight,
+        ..roles[i].map_or(holds[i], |r| op.target(r, t))
+    };
     let stored_at_start: f64 = guides
         .iter()
         .map(|(i, g, _)| g.stored_energy_j(&operator_target(*i, 0.0).pose))
@@ -221,6 +244,11 @@ pub fn run(
     let mut last_tip: Option<(f64, f64)> = None;
     let mut ledger_worst = 0.0f64;
     let mut guide_figures = GuideInjection::default();
+    // The nearest joint limit over the run, (gap, joint, bound), among the joints that carry the
+    // tools: those on the chains from the root to the drill's and the lamp's links.
+    let arms = tool_chains(c.model(), &[cps[rh].link.as_str(), cps[lh].link.as_str()]);
+    let mut nearest: Option<(f64, usize, u8)> = None;
+    let mut balance = BalanceSummary::default();
     for k in 0..steps {
         let t = k as f64 * dt;
         let out = c.outputs();
@@ -237,7 +265,14 @@ pub fn run(
                 *tg = g.step(dt, tg, &tool_pose, &tool_twist, &gains[i].0, &gains[i].1);
             }
         }
-        let out = c.step(&targets);
+        c.step(&targets);
+        if let Some((j, b, gap)) = nearest_joint_limit(c.model(), c.q(), &arms) {
+            if nearest.is_none_or(|(g, _, _)| gap < g) {
+                nearest = Some((gap, j, b));
+            }
+        }
+        let out = c.outputs();
+        balance.add(&out.balance);
         let tool = out.points[rh].pose;
         let tip = tool.translation.vector;
         let depth = (tip - setup.hole).dot(&setup.hole_axis);
@@ -315,6 +350,15 @@ pub fn run(
     let mut figures = DrillingFigures::from_samples(&samples, operator_energy_min, stored_at_start);
     figures.hole_position_error_m = entry.unwrap_or(f64::NAN);
     figures.port_energy_min_j = total_min;
+    figures.joint_limit_margin_deg = f64::NAN;
+    if let Some((gap, j, bound)) = nearest {
+        figures.joint_limit_margin_deg = gap.to_degrees();
+        figures.joint_limit_nearest = format!(
+            "{} {}",
+            c.model().joints[j].name,
+            ["lower", "upper", "swing", "twist lower", "twist upper"][usize::from(bound.min(4))]
+        );
+    }
     guide_figures.write(&mut figures);
     Ok(DrillingRun {
         guided,
@@ -340,7 +384,24 @@ pub fn run(
         } else {
             Vec::new()
         },
+        balance,
     })
+}
+
+/// Marks the joints (indexed like `model.joints`) on the chains from the root to each of `links`.
+fn tool_chains(model: &Model, links: &[&str]) -> Vec<bool> {
+    let mut on = vec![false; model.joints.len()];
+    for name in links {
+        let mut link = model.link_index(name);
+        while let Some(l) = link {
+            let Some(j) = model.links[l].parent_joint else {
+                break;
+            };
+            on[j] = true;
+            link = Some(model.joints[j].parent_link);
+        }
+    }
+    on
 }
 
 /// The guides' injected energy, step by step (module `guides`, "Energy"). For a guided control
@@ -435,6 +496,7 @@ impl GuideInjection {
 mod tests {
     use super::*;
     use crate::scenario::drilling::DEFAULT_DRILLING_TOML;
+    use nalgebra::UnitQuaternion;
 
     #[test]
     fn a_points_guides_compose_in_order_without_a_jump() {

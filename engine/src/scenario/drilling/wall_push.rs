@@ -60,13 +60,17 @@ pub fn push_drill_into_wall(
     let mut c = Controller::new(m, cfg)?;
     let np = c.point_names().len();
     let mut targets: Vec<Target> = (0..np).map(|i| Target::hold(c.point_pose(i))).collect();
-    let op = Operator::new(setup);
-    if let Some(lh) = sc
+    let lh = sc
         .points
         .iter()
         .find(|p| p.tool == Some(ToolRole::Lamp))
-        .and_then(|p| c.point_names().iter().position(|n| n == &p.name))
-    {
+        .and_then(|p| c.point_names().iter().position(|n| n == &p.name));
+    let op = Operator::new(
+        setup,
+        c.point_pose(rh),
+        lh.map_or(Pose::identity(), |i| c.point_pose(i)),
+    );
+    if let Some(lh) = lh {
         targets[lh] = Target::hold(op.intended(ToolRole::Lamp, 0.0));
     }
     let start = op.intended(ToolRole::Drill, 0.0).translation.vector;
