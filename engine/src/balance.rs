@@ -111,8 +111,9 @@ impl Balance {
 
     /// The balance at the link poses `poses`, with the points' outputs (of `control`, in the same
     /// order) and the contacts of the same step; `gravity` as the step has it (world z is up
-    /// without it). A point in balanced mode (`root_dofs > 0`) acts through the joints: its
-    /// wrench is internal and not part of the sky-hook. Allocation-free.
+    /// without it). A point in balanced mode acts through the joints (its root cut, or the pelvis
+    /// through a stance leg: [`ControlPoint::acts_on_root`] is false): its wrench is internal and
+    /// not part of the sky-hook. Allocation-free.
     pub fn evaluate(
         &mut self,
         model: &Model,
@@ -134,7 +135,7 @@ impl Balance {
         if self.mass > 0.0 {
             r.com = mc / self.mass;
         }
-        for (p, _) in points.iter().zip(control).filter(|(_, c)| c.root_dofs == 0) {
+        for (p, _) in points.iter().zip(control).filter(|(_, c)| c.acts_on_root()) {
             let f = Vector3::new(p.wrench[0], p.wrench[1], p.wrench[2]);
             let m = Vector3::new(p.wrench[3], p.wrench[4], p.wrench[5]);
             r.skyhook_force += f;

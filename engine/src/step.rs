@@ -14,11 +14,12 @@ use shm_types::point::NAMES;
 use thiserror::Error;
 
 use crate::balance::{Balance, BalanceReport};
-use crate::contact::collision::Contact;
+use crate::contact::collision::{Contact, ContactOther};
 use crate::contact::constraints::ConstraintStage;
 pub use crate::contact::constraints::{
     ConstraintConfig, ConstraintReport, Feasibility, DEFAULT_INFEASIBILITY,
 };
+use crate::control::Stance;
 pub use crate::control::Target;
 use crate::control::{
     joint_damping, port_wrenches, ControlPoint, ControlPointSpec, Eq10Solution, Eq10Solver,
@@ -30,6 +31,12 @@ pub use crate::ledger::{Energy, EnergyLedger, Injected, PointLedger};
 use crate::ledger::{LedgerScratch, Stage};
 use crate::math::Vec6;
 use crate::model::{Model, Pose};
+
+/// Balanced mode: the other foot takes over the pelvis's coupling when it carries this many times
+/// the stance foot's load ([`Controller::choose_stance`]'s hysteresis, against chattering in
+/// double support: at 1.25 the replayed walk switched legs every 3 steps and carried 0.70 of the
+/// weight on the contacts; at 3, 0.96).
+pub const STANCE_SWITCH_RATIO: f64 = 3.0;
 
 /// Parameters of the step, fixed for a run.
 #[derive(Debug, Clone, PartialEq)]
@@ -52,8 +59,9 @@ pub struct StepConfig {
     /// into their null space); `None` (the paper's default) for the plain eq. 10 solve.
     pub priority: Option<crate::control::TaskPriority>,
     /// Balanced mode: the tracked points act through the joints only, with no force on the
-    /// floating root but for a point on the root's own link (the pelvis, if it is tracked)
-    /// ([`ControlPoint::cut_root`]). The manikin then stands on its contacts or falls; a point off
+    /// floating root ([`ControlPoint::cut_root`]); a point on the root's own link (the pelvis, if
+    /// it is tracked) acts through the loaded stance leg ([`crate::control::Stance`]), and on the
+    /// root only while neither foot is loaded. The manikin then stands on its contacts or falls; a point off
     /// target while the contacts cannot carry the body is reported
     /// [`Feasibility::BlockedByBalance`]. Off by default (the paper's springs act on every dof).
     pub balanced: bool,
@@ -253,6 +261,24 @@ impl Controller {
                 root_dofs,
             ));
         }
+        // Balanced mode: the point on the root's own link (the pelvis) acts through a loaded
+        // stance leg when the manikin has both feet as control points ([`Stance`]).
+        if config.balanced {
+            let foot = |n: &str| points.iter().find(|p| p.spec.name == n).map(|p| p.link);
+            if let (Some(l), Some(r)) = (foot(NAMES[4]), foot(NAMES[5])) {
+                for p in points.iter_mut() {
+                    let chain = &model.support[p.link];
+                    let on_root = chain.len() == 1
+                        && matches!(
+                            model.joints[chain[0]].kind,
+                            crate::model::JointKind::Floating
+                        );
+                    if on_root {
+                        p.stance = Some(Stance::new(&model, [l, r]));
+                    }
+                }
+            }
+        }
         let q = match &config.q0 {
             Some(q0) if q0.len() != model.nq => {
                 return Err(StepError::BadQ0 {
@@ -413,24 +439,55 @@ impl Controller {
     /// the body cannot follow.
     pub fn point_blocking(&self, i: usize) -> Feasibility {
         match self.constraints.as_ref() {
-            Some(cs) => cs.blocking(&self.model, self.points[i].jacobian.link),
+            Some(cs) => cs.blocking(&self.model, self.points[i].link),
             None => Feasibility::OutOfReach,
         }
     }
 
     /// Pose of a control point's frame at the current configuration (for initial targets).
     pub fn point_pose(&self, i: usize) -> Pose {
-        self.kin.link_poses[self.points[i].jacobian.link] * self.points[i].spec.offset
+        self.kin.link_poses[self.points[i].link] * self.points[i].spec.offset
     }
 
     /// Advances the manikin by `dt`. `targets[i]` drives control point `i`; missing targets count as
     /// off; non-finite ones are refused (point off for this step) and counted.
     pub fn step(&mut self, targets: &[Target]) -> &StepOutputs {
         let rejected = self.take_targets(targets);
+        self.choose_stance();
         let failed = !self.integrate();
         self.report_points(failed);
         self.finish_step(failed, rejected);
         &self.outputs
+    }
+
+    /// Balanced mode: which foot carries the pelvis's coupling this step ([`Stance`]), from the
+    /// normal forces of the last step's contacts on each foot: the loaded one, kept until the
+    /// other carries [`STANCE_SWITCH_RATIO`] times as much or it is unloaded; none when neither
+    /// foot touches.
+    fn choose_stance(&mut self) {
+        let contacts = self.constraints.as_ref().map_or(&[][..], |c| c.contacts());
+        for p in &mut self.points {
+            let Some(s) = p.stance.as_mut() else {
+                continue;
+            };
+            let mut load = [0.0f64; 2];
+            for c in contacts
+                .iter()
+                .filter(|c| !matches!(c.other, ContactOther::Link(_)))
+            {
+                for (l, &f) in load.iter_mut().zip(&s.feet) {
+                    if c.link == f && c.lambda.is_finite() {
+                        *l += c.lambda.max(0.0);
+                    }
+                }
+            }
+            let heavier = usize::from(load[1] > load[0]);
+            s.active = match s.active {
+                _ if load[heavier] <= 0.0 => None,
+                Some(f) if load[f] > 0.0 && load[1 - f] <= STANCE_SWITCH_RATIO * load[f] => Some(f),
+                _ => Some(heavier),
+            };
+        }
     }
 
     /// This step's targets: a missing or invalid one is off. Returns how many were invalid.
@@ -630,7 +687,7 @@ impl Controller {
                 }
                 if out.off_target_steps >= after {
                     out.feasibility = match constraints.as_ref() {
-                        Some(cs) => cs.blocking(model, points[i].jacobian.link),
+                        Some(cs) => cs.blocking(model, points[i].link),
                         None => Feasibility::OutOfReach,
                     };
                     // Balanced mode: a target the body cannot reach standing on its contacts.

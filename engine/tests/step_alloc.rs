@@ -174,3 +174,54 @@ fn prioritized_tasks_allocate_nothing() {
     );
     assert!(c.outputs().points.iter().all(|p| p.energy_j.is_finite()));
 }
+
+/// Balanced mode with contacts and gravity: the pelvis's coupling goes through a stance leg (its
+/// Jacobian layouts swapped in as the stance foot changes) and the tick still allocates nothing.
+/// The pelvis sways side to side over the feet, so the load moves from foot to foot.
+#[test]
+fn balanced_mode_through_a_stance_leg_allocates_nothing() {
+    let model = default_manikin(1.75, 75.0).unwrap();
+    let q0 = standing_configuration(&model, 1.75);
+    let mut config = StepConfig::default_with_constraints(&model);
+    config.q0 = Some(q0);
+    config.gravity = Some(nalgebra::Vector3::new(0.0, 0.0, -9.81));
+    config.balanced = true;
+    let mut c = Controller::new(model, config).unwrap();
+    let n = c.point_names().len();
+    let start: Vec<Isometry3<f64>> = (0..n).map(|i| c.point_pose(i)).collect();
+    let mut targets: Vec<Target> = start.iter().map(|p| Target::hold(*p)).collect();
+    // Settle on the feet first (the first steps find the contacts and size their rows).
+    for _ in 0..200 {
+        c.step(&targets);
+    }
+    let before = counts();
+    let mut shares = 0.0;
+    for k in 0..3000 {
+        let t = k as f64 * 1e-3;
+        let y = 0.06 * (std::f64::consts::TAU * 0.5 * t).sin();
+        targets[0].pose = Isometry3::from_parts(
+            Translation3::from(start[0].translation.vector + nalgebra::Vector3::new(0.0, y, 0.0)),
+            start[0].rotation,
+        );
+        let out = c.step(&targets);
+        assert!(!out.nonfinite);
+        shares += out.balance.weight_share;
+    }
+    let after = counts();
+    assert_eq!(
+        after.0 - before.0,
+        0,
+        "allocations during 3,000 balanced steps"
+    );
+    assert_eq!(
+        after.1 - before.1,
+        0,
+        "bytes allocated during 3,000 balanced steps"
+    );
+    // The stance leg carried the body: the contacts held its weight.
+    assert!(
+        shares / 3000.0 > 0.9,
+        "the contacts carried {} of the weight",
+        shares / 3000.0
+    );
+}

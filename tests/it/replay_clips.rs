@@ -494,8 +494,8 @@ fn landings_create_no_energy() {
 
 /// The balance summary of a replay: with gravity the walk's report says how much of the weight the
 /// contacts carried and how much the springs did (the sky-hook), in the default mode and in
-/// balanced mode, where only the pelvis's spring acts on the root; without gravity the contacts
-/// carry none.
+/// balanced mode, where the pelvis's spring acts through the stance leg (the root only when
+/// neither foot is loaded); without gravity the contacts carry none.
 #[test]
 fn the_walk_reports_what_holds_it_up() {
     let motion = data("deepmimic/humanoid3d_walk.txt");
@@ -514,7 +514,16 @@ fn the_walk_reports_what_holds_it_up() {
             num(&r, &["balance", "com_inside_support_share"])
         );
         assert!(share > 0.0 && share <= 1.1, "{mode}: weight share {share}");
-        assert!(sky > 100.0, "{mode}: the springs hold nothing up ({sky} N)");
+        if mode == "default" {
+            assert!(sky > 100.0, "{mode}: the springs hold nothing up ({sky} N)");
+        } else {
+            // Balanced mode: the pelvis's coupling goes through the stance leg, so the contacts
+            // carry the body but when neither foot is loaded.
+            assert!(
+                share >= 0.9,
+                "{mode}: the contacts carry only {share} of the weight"
+            );
+        }
         shares.push(share);
     }
     figure!("balance.walk_weight_share", format!("{:.2}", shares[0]));

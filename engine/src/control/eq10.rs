@@ -156,10 +156,9 @@ impl Eq10Solver {
             self.tree.add(i, i, self.joint_damping[i]);
         }
         for ((cp, tg), st) in points.iter_mut().zip(targets).zip(states.iter_mut()) {
-            let pose = kin.link_poses[cp.jacobian.link] * cp.spec.offset;
+            let pose = kin.link_poses[cp.link] * cp.spec.offset;
             let x = pose.translation.vector;
-            kin.point_jacobian(model, &x, &mut cp.jacobian);
-            cp.cut_root();
+            cp.update_jacobian(model, kin, &x);
             let (x_d, r_d) = tg.advanced(tau);
             st.pose = pose;
             st.error = pose_error(&x, &pose.rotation, &x_d, &r_d);

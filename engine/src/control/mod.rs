@@ -267,7 +267,10 @@ fn is_in_subtree(model: &Model, mut link: usize, root: usize) -> bool {
 pub struct ControlPoint {
     /// The point as configured (name, link, offset, K, B_c).
     pub spec: ControlPointSpec,
-    /// Storage for the Jacobian of the point's link (its `link` is the resolved link index).
+    /// The link the point is on (index into `Model::links`).
+    pub link: usize,
+    /// The Jacobian the coupling acts through, `J̃` (module doc of [`ControlPoint::update_jacobian`]):
+    /// the point's own, its root columns cut in balanced mode, or a stance leg's.
     pub jacobian: PointJacobian,
     /// The leading columns of `jacobian` cut off in balanced mode (`StepConfig::balanced`): the
     /// floating root's 6, or 0 when the point acts on the root too (it is not in balanced mode,
@@ -275,6 +278,45 @@ pub struct ControlPoint {
     pub root_dofs: usize,
     /// The cut columns of the last [`ControlPoint::cut_root`] (`J_root`, world, at the point).
     pub root_cols: [Vec6; 6],
+    /// How many of `root_cols` the last update cut.
+    root_cut: usize,
+    /// Balanced mode, on the root's own link: the coupling through a stance leg, when the
+    /// manikin has feet.
+    pub stance: Option<Stance>,
+}
+
+/// Balanced mode's coupling of the point on the root's own link (the pelvis) through a loaded
+/// stance leg, a virtual-model coupling (Pratt et al., "Virtual model control", IJRR 2001). With
+/// `J_f@x` the Jacobian of the stance foot's link at the point's position `x`, whose root columns
+/// equal the point's own `J_p` (a root motion moves both alike), the coupling acts through
+///
+/// `J̃ = J_p − J_f@x`: root columns 0, the leg's columns `−J_f@x,leg`,
+///
+/// so its wrench `W` becomes the leg's joint torques `J̃ᵀW` and the reaction goes into the foot's
+/// contacts instead of holding the root from the sky; its damper sees `J̃ν`, the point's twist
+/// relative to the stance foot. The twist it does not see, `J_p ν − J̃ν = J_f@x ν`, is the stance
+/// foot's own motion (zero while the foot stands), which the ledger books with the cut root's
+/// (`root_actuation`).
+#[derive(Debug, Clone)]
+pub struct Stance {
+    /// The feet's links (left, right).
+    pub feet: [usize; 2],
+    /// Which foot carries the coupling this step; `None`: no foot is loaded, and the point acts
+    /// on the root as out of balanced mode.
+    pub active: Option<usize>,
+    /// The two Jacobian layouts (of the own link and the feet's) not in `jacobian` now.
+    spare: [PointJacobian; 2],
+}
+
+impl Stance {
+    /// The layouts for `feet` (left, right links) on `model`.
+    pub fn new(model: &Model, feet: [usize; 2]) -> Stance {
+        Stance {
+            feet,
+            active: None,
+            spare: feet.map(|f| PointJacobian::for_link(model, f)),
+        }
+    }
 }
 
 impl ControlPoint {
@@ -282,9 +324,50 @@ impl ControlPoint {
     pub fn new(spec: ControlPointSpec, jacobian: PointJacobian, root_dofs: usize) -> ControlPoint {
         ControlPoint {
             spec,
+            link: jacobian.link,
             jacobian,
             root_dofs: root_dofs.min(6),
             root_cols: [Vec6::zeros(); 6],
+            root_cut: 0,
+            stance: None,
+        }
+    }
+
+    /// Whether the point's coupling acts on the floating root (the sky-hook of module `balance`).
+    pub fn acts_on_root(&self) -> bool {
+        self.root_dofs == 0 && self.stance.as_ref().is_none_or(|s| s.active.is_none())
+    }
+
+    /// The Jacobian the coupling acts through, at the point's position `x`: the point's own,
+    /// with [`ControlPoint::cut_root`] in balanced mode, or with a stance foot active the stance
+    /// leg's `J̃ = J_p − J_f@x` ([`Stance`]). Allocates nothing (the layouts are swapped).
+    pub fn update_jacobian(&mut self, model: &Model, kin: &Kinematics, x: &Vector3<f64>) {
+        let foot = self
+            .stance
+            .as_ref()
+            .and_then(|s| s.active.map(|f| s.feet[f]));
+        let want = foot.unwrap_or(self.link);
+        if self.jacobian.link != want {
+            if let Some(s) = self.stance.as_mut() {
+                if let Some(layout) = s.spare.iter_mut().find(|j| j.link == want) {
+                    std::mem::swap(layout, &mut self.jacobian);
+                }
+            }
+        }
+        kin.point_jacobian(model, x, &mut self.jacobian);
+        if foot.is_some() && self.jacobian.link == want {
+            // J̃ = J_p − J_f@x: the root columns cancel, the leg's are negated.
+            let n = self.jacobian.cols.len().min(6);
+            for k in 0..n {
+                self.root_cols[k] = self.jacobian.cols[k];
+                self.jacobian.cols[k] = Vec6::zeros();
+            }
+            self.root_cut = n;
+            for c in &mut self.jacobian.cols[n..] {
+                *c = -*c;
+            }
+        } else {
+            self.cut_root();
         }
     }
 
@@ -303,16 +386,22 @@ impl ControlPoint {
             self.root_cols[k] = *c;
             *c = Vec6::zeros();
         }
+        self.root_cut = self.root_dofs.min(self.jacobian.cols.len());
     }
 
-    /// `J_root ν_root`: the part of the point's twist its Jacobian cut (0 out of balanced mode).
+    /// `J ν − J̃ ν`: the part of the point's twist its coupling does not act through (0 out of
+    /// balanced mode): the cut root's `J_root ν_root`, or through a stance leg the stance foot's
+    /// twist at the point, `J_f@x ν`.
     pub fn root_twist(&self, nu: &[f64]) -> Vec6 {
         let mut t = Vec6::zeros();
-        for (c, &i) in self.root_cols[..self.root_dofs]
+        for (c, &i) in self.root_cols[..self.root_cut]
             .iter()
             .zip(&self.jacobian.v_indices)
         {
             t += c * nu[i];
+        }
+        if self.stance.as_ref().is_some_and(|s| s.active.is_some()) {
+            t -= self.jacobian.twist(nu);
         }
         t
     }

@@ -31,7 +31,7 @@ impl RestPostureStage {
             spec,
             jacobians: points
                 .iter()
-                .map(|p| PointJacobian::for_link(model, p.jacobian.link))
+                .map(|p| PointJacobian::for_link(model, p.link))
                 .collect(),
             j: Mat::zeros(m, model.nv),
             gram: Mat::zeros(m, m),
