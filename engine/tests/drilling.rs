@@ -350,3 +350,78 @@ fn a_hole_out_of_reach_is_flagged_and_the_joints_stay_in_range() {
         -r.figures.joint_limit_margin_deg
     );
 }
+
+/// With gravity the worker must stand on the feet: in balanced mode (the pelvis's coupling through
+/// the stance leg, the other points through the joints) the feet carry the body's weight throughout,
+/// no point is flagged, and the guides still straighten the drill. The redundant spine sags under
+/// gravity where no tracked point resists it, down to the thoracic limit (the margin figure).
+#[test]
+fn with_gravity_in_balanced_mode_the_feet_carry_the_worker() {
+    let m = default_manikin(1.75, 75.0).unwrap();
+    let q0 = standing_configuration(&m, 1.75);
+    let from = "# gravity = [0.0, 0.0, -9.81]";
+    let text = engine::scenario::drilling::DEFAULT_DRILLING_TOML;
+    assert!(text.contains(from));
+    let text = text.replacen(from, "gravity = [0.0, 0.0, -9.81]\nbalanced = true\n#", 1);
+    let s = DrillingScenario::from_toml_str(&text, "gravity.toml", None).unwrap();
+    assert!(s.gravity.is_some() && s.balanced);
+    let free = run(&m, &q0, &s, false).unwrap();
+    let guided = run(&m, &q0, &s, true).unwrap();
+    for (name, r) in [("unguided", &free), ("guided", &guided)] {
+        println!(
+            "gravity, balanced, {name}: {:?}; nearest limit {} at {:.2}°; balance {:?}",
+            r.figures, r.figures.joint_limit_nearest, r.figures.joint_limit_margin_deg, r.balance
+        );
+        assert!(
+            r.balance.weight_share_min > 0.99,
+            "{name}: the contacts carried only {} of the weight at one step",
+            r.balance.weight_share_min
+        );
+        assert!(
+            r.balance.com_inside_share > 0.999,
+            "{name}: the centre of mass left the feet's polygon"
+        );
+        assert!(
+            r.infeasible.is_empty(),
+            "{name}: reported infeasible: {:?}",
+            r.infeasible
+        );
+        assert!(
+            r.figures.joint_limit_margin_deg > -1.0,
+            "{name}: {} went {:.2}° past its limit",
+            r.figures.joint_limit_nearest,
+            -r.figures.joint_limit_margin_deg
+        );
+        assert!(
+            r.ledger_max_step_residual_relative < 1e-9,
+            "{name}: ledger residual {:e}",
+            r.ledger_max_step_residual_relative
+        );
+    }
+    let (f, g) = (&free.figures, &guided.figures);
+    assert!(
+        g.drill_angle_rms_deg * 5.0 <= f.drill_angle_rms_deg,
+        "with gravity the guides are not 5x better: {} vs {}",
+        g.drill_angle_rms_deg,
+        f.drill_angle_rms_deg
+    );
+    figure!(
+        "drilling.gravity_weight_share_min",
+        format!("{:.3}", guided.balance.weight_share_min)
+    );
+    figure!(
+        "drilling.gravity_angle_rms_off_deg",
+        format!("{:.2}°", f.drill_angle_rms_deg)
+    );
+    figure!(
+        "drilling.gravity_angle_rms_on_deg",
+        format!("{:.3}°", g.drill_angle_rms_deg)
+    );
+    figure!(
+        "drilling.gravity_limit_margin_on_deg",
+        format!(
+            "{:.1}° ({})",
+            g.joint_limit_margin_deg, g.joint_limit_nearest
+        )
+    );
+}

@@ -100,6 +100,9 @@ pub struct DrillingScenario {
     pub setup: DrillingSetup,
     /// Gravity in world axes (m/s², `gravity`); `None` when absent: no gravity.
     pub gravity: Option<Vector3<f64>>,
+    /// Balanced mode (`balanced`, default false: `StepConfig::balanced`): the tracked points act
+    /// through the joints, the pelvis through its stance leg, so the feet carry the body.
+    pub balanced: bool,
     /// The posture the operator starts in, over the standing one: one-axis joints by name and
     /// their angles (`start_joints_deg`, read in degrees, kept in radians), in name order.
     pub start_joints: Vec<(String, f64)>,
@@ -115,6 +118,8 @@ struct RawScenario {
     seed: Option<u64>,
     stand_x: Spanned<f64>,
     gravity: Option<Spanned<[f64; 3]>>,
+    #[serde(default)]
+    balanced: bool,
     #[serde(default)]
     start_joints_deg: std::collections::BTreeMap<String, Spanned<f64>>,
     contacts: Option<RawContacts>,
@@ -642,6 +647,7 @@ impl DrillingScenario {
             }),
             setup,
             gravity,
+            balanced: raw.balanced,
             start_joints,
             points,
         })

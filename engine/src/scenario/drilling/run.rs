@@ -106,6 +106,7 @@ pub fn step_config(
 ) -> Result<(Model, StepConfig), StepError> {
     let mut cfg = StepConfig::default_for(model);
     cfg.gravity = scenario.gravity;
+    cfg.balanced = scenario.balanced;
     if let Some(cs) = scenario.contacts {
         let mut cc = ConstraintConfig::with_scene(scenario.scene.clone());
         cc.collision.self_collision = cs.self_collision;
