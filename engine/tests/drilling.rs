@@ -425,3 +425,48 @@ fn with_gravity_in_balanced_mode_the_feet_carry_the_worker() {
         )
     );
 }
+
+/// Fig. 9 in balanced mode, with gravity: the hand leans on the table with nothing holding the body
+/// from the sky (the pelvis's coupling through its stance leg, the other points through the
+/// joints), the hand stays out of the table and the ledger closes. The figures say how much of the
+/// weight the contacts carried, in both modes, and how often the centre of mass stayed over the
+/// support: in balanced mode the leaning body tips.
+#[test]
+fn fig9_in_balanced_mode_nothing_holds_the_leaning_body_from_the_sky() {
+    let m = default_manikin(1.75, 75.0).unwrap();
+    let q0 = standing_configuration(&m, 1.75);
+    let scene = DrillingScenario::default_drilling().unwrap().scene;
+    let free = engine::scenario::drilling::lean_on_table_in(&m, &q0, &scene, false).unwrap();
+    let held = engine::scenario::drilling::lean_on_table_in(&m, &q0, &scene, true).unwrap();
+    println!(
+        "lean: default {:?}\nlean: balanced {:?}; clearance {:.4} m, ledger residual {:e}",
+        free.balance, held.balance, held.min_clearance_m, held.ledger_max_step_residual_relative
+    );
+    figure!(
+        "balance.lean_weight_share",
+        format!("{:.2}", free.balance.weight_share_mean)
+    );
+    figure!(
+        "balance.lean_weight_share_balanced",
+        format!("{:.2}", held.balance.weight_share_mean)
+    );
+    figure!(
+        "balance.lean_com_inside_balanced",
+        format!("{:.2}", held.balance.com_inside_share)
+    );
+    assert!(
+        free.balance.skyhook_force_max_n > 100.0,
+        "default mode: the springs hold the body ({} N at most)",
+        free.balance.skyhook_force_max_n
+    );
+    assert_eq!(
+        held.balance.skyhook_force_max_n, 0.0,
+        "balanced: a spring held the body from the sky"
+    );
+    assert!(
+        held.min_clearance_m > -1e-3,
+        "balanced: the hand entered the table by {} m",
+        -held.min_clearance_m
+    );
+    assert!(held.ledger_max_step_residual_relative < 1e-9);
+}

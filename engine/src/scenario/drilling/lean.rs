@@ -4,6 +4,7 @@
 use nalgebra::Vector3;
 
 use super::operator::smooth;
+use crate::balance::BalanceSummary;
 use crate::contact::constraints::ConstraintConfig;
 use crate::contact::scene::Scene;
 use crate::control::Target;
@@ -40,6 +41,8 @@ pub struct LeanRun {
     pub ledger_points: Vec<String>,
     /// The worst step's |residual| relative to that step's largest term.
     pub ledger_max_step_residual_relative: f64,
+    /// What held the manikin up over the run, every step (module `balance`).
+    pub balance: BalanceSummary,
 }
 
 /// The Fig. 9 hand path: from the right hand's start pose up to 20 cm over the table top and forward
@@ -126,6 +129,17 @@ pub fn lean_on_table(
 
 /// [`lean_on_table`] with the run's energy ledger.
 pub fn lean_on_table_run(model: &Model, q0: &[f64], scene: &Scene) -> Result<LeanRun, StepError> {
+    lean_on_table_in(model, q0, scene, false)
+}
+
+/// [`lean_on_table_run`], in balanced mode when `balanced` (`StepConfig::balanced`: the points act
+/// through the joints, the pelvis through its stance leg, so the feet and the table carry the body).
+pub fn lean_on_table_in(
+    model: &Model,
+    q0: &[f64],
+    scene: &Scene,
+    balanced: bool,
+) -> Result<LeanRun, StepError> {
     let (table_i, top_z) = scene
         .boxes
         .iter()
@@ -137,6 +151,7 @@ pub fn lean_on_table_run(model: &Model, q0: &[f64], scene: &Scene) -> Result<Lea
     cfg.constraints = Some(ConstraintConfig::with_scene(scene.clone()));
     cfg.q0 = Some(q0.to_vec());
     cfg.gravity = Some(Vector3::new(0.0, 0.0, -9.81));
+    cfg.balanced = balanced;
     let Some(rh) = cfg
         .control_points
         .iter()
@@ -157,10 +172,12 @@ pub fn lean_on_table_run(model: &Model, q0: &[f64], scene: &Scene) -> Result<Lea
     let mut samples = Vec::with_capacity(steps / 10 + 1);
     let mut min_clearance = f64::INFINITY;
     let mut ledger_worst = 0.0f64;
+    let mut balance = BalanceSummary::default();
     for k in 0..steps {
         let t = k as f64 * c.config().dt;
         targets[rh] = path.target(t);
         let out = c.step(&targets);
+        balance.add(&out.balance);
         let rel = out.ledger.residual.step.abs() / (out.ledger.largest_term_j + 1e-12);
         if rel.is_finite() {
             ledger_worst = ledger_worst.max(rel);
@@ -195,6 +212,7 @@ pub fn lean_on_table_run(model: &Model, q0: &[f64], scene: &Scene) -> Result<Lea
         ledger: c.outputs().ledger.clone(),
         ledger_points: c.point_names().to_vec(),
         ledger_max_step_residual_relative: ledger_worst,
+        balance,
     })
 }
 

@@ -39,7 +39,7 @@ pub use file::{
     ContactSettings, DrillingScenario, DrillingSetup, GuideSpec, PointSetup, ToolRole,
     CONTROL_POINTS, DEFAULT_DRILLING_TOML,
 };
-pub use lean::{lean_on_table, lean_on_table_run, LeanPath, LeanRun, LeanSample};
+pub use lean::{lean_on_table, lean_on_table_in, lean_on_table_run, LeanPath, LeanRun, LeanSample};
 pub use run::{
     run, step_config, DrillingRun, DrillingSample, InfeasibleInterval, PortEnergy, DURATION_S,
 };
