@@ -269,7 +269,7 @@ pub struct ControlPoint {
     pub spec: ControlPointSpec,
     /// The link the point is on (index into `Model::links`).
     pub link: usize,
-    /// The Jacobian the coupling acts through, `J̃` (module doc of [`ControlPoint::update_jacobian`]):
+    /// The Jacobian the coupling acts through, `J̃` ([`ControlPoint::update_jacobian`]):
     /// the point's own, its root columns cut in balanced mode, or a stance leg's.
     pub jacobian: PointJacobian,
     /// The leading columns of `jacobian` cut off in balanced mode (`StepConfig::balanced`): the
