@@ -61,8 +61,8 @@ pub struct StepConfig {
     /// Balanced mode: the tracked points act through the joints only, with no force on the
     /// floating root ([`ControlPoint::cut_root`]); a point on the root's own link (the pelvis, if
     /// it is tracked) acts through the loaded stance leg ([`crate::control::Stance`]), and on the
-    /// root only while neither foot is loaded. The manikin then stands on its contacts or falls; a point off
-    /// target while the contacts cannot carry the body is reported
+    /// root only while neither foot is loaded. The manikin then stands on its contacts or falls;
+    /// a point off target while the contacts cannot carry the body is reported
     /// [`Feasibility::BlockedByBalance`]. Off by default (the paper's springs act on every dof).
     pub balanced: bool,
 }
@@ -234,6 +234,19 @@ impl Controller {
         if !(config.dt.is_finite() && config.dt > 0.0) {
             return Err(StepError::BadDt(config.dt));
         }
+        // Balanced mode: the feet's links (of the points named for them), which a point on the
+        // root's own link (the pelvis) acts through ([`Stance`]) when the manikin has both.
+        let foot = |n: &str| {
+            config
+                .control_points
+                .iter()
+                .find(|p| p.name == n)
+                .and_then(|p| model.link_index(&p.link))
+        };
+        let feet = match (foot(NAMES[4]), foot(NAMES[5])) {
+            (Some(l), Some(r)) if config.balanced => Some([l, r]),
+            _ => None,
+        };
         let mut points = Vec::with_capacity(config.control_points.len());
         for s in &config.control_points {
             let link = model
@@ -246,38 +259,23 @@ impl Controller {
             if !ok(&s.stiffness) || !ok(&s.coupling_damping) {
                 return Err(StepError::BadGains(s.name.clone()));
             }
-            // Balanced mode cuts the floating root's columns of a point off the root's own link.
+            // Balanced mode cuts the floating root's columns of a point off the root's own link;
+            // a point on it goes through a stance leg.
             let chain = &model.support[link];
-            let root_dofs = match chain.first() {
-                Some(&j) if config.balanced && chain.len() > 1 => match model.joints[j].kind {
-                    crate::model::JointKind::Floating => 6,
-                    _ => 0,
-                },
-                _ => 0,
+            let floating = chain.first().is_some_and(|&j| {
+                matches!(model.joints[j].kind, crate::model::JointKind::Floating)
+            });
+            let root_dofs = if config.balanced && floating && chain.len() > 1 {
+                6
+            } else {
+                0
             };
-            points.push(ControlPoint::new(
-                s.clone(),
-                PointJacobian::for_link(&model, link),
-                root_dofs,
-            ));
-        }
-        // Balanced mode: the point on the root's own link (the pelvis) acts through a loaded
-        // stance leg when the manikin has both feet as control points ([`Stance`]).
-        if config.balanced {
-            let foot = |n: &str| points.iter().find(|p| p.spec.name == n).map(|p| p.link);
-            if let (Some(l), Some(r)) = (foot(NAMES[4]), foot(NAMES[5])) {
-                for p in points.iter_mut() {
-                    let chain = &model.support[p.link];
-                    let on_root = chain.len() == 1
-                        && matches!(
-                            model.joints[chain[0]].kind,
-                            crate::model::JointKind::Floating
-                        );
-                    if on_root {
-                        p.stance = Some(Stance::new(&model, [l, r]));
-                    }
-                }
+            let mut point =
+                ControlPoint::new(s.clone(), PointJacobian::for_link(&model, link), root_dofs);
+            if floating && chain.len() == 1 {
+                point.stance = feet.map(|f| Stance::new(&model, f));
             }
+            points.push(point);
         }
         let q = match &config.q0 {
             Some(q0) if q0.len() != model.nq => {

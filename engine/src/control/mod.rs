@@ -335,17 +335,21 @@ impl ControlPoint {
 
     /// Whether the point's coupling acts on the floating root (the sky-hook of module `balance`).
     pub fn acts_on_root(&self) -> bool {
-        self.root_dofs == 0 && self.stance.as_ref().is_none_or(|s| s.active.is_none())
+        self.root_dofs == 0 && self.stance_foot().is_none()
+    }
+
+    /// The link of the stance foot the coupling acts through this step ([`Stance`]), if any.
+    pub fn stance_foot(&self) -> Option<usize> {
+        self.stance
+            .as_ref()
+            .and_then(|s| s.active.map(|f| s.feet[f]))
     }
 
     /// The Jacobian the coupling acts through, at the point's position `x`: the point's own,
     /// with [`ControlPoint::cut_root`] in balanced mode, or with a stance foot active the stance
     /// leg's `J̃ = J_p − J_f@x` ([`Stance`]). Allocates nothing (the layouts are swapped).
     pub fn update_jacobian(&mut self, model: &Model, kin: &Kinematics, x: &Vector3<f64>) {
-        let foot = self
-            .stance
-            .as_ref()
-            .and_then(|s| s.active.map(|f| s.feet[f]));
+        let foot = self.stance_foot();
         let want = foot.unwrap_or(self.link);
         if self.jacobian.link != want {
             if let Some(s) = self.stance.as_mut() {
@@ -357,13 +361,8 @@ impl ControlPoint {
         kin.point_jacobian(model, x, &mut self.jacobian);
         if foot.is_some() && self.jacobian.link == want {
             // J̃ = J_p − J_f@x: the root columns cancel, the leg's are negated.
-            let n = self.jacobian.cols.len().min(6);
-            for k in 0..n {
-                self.root_cols[k] = self.jacobian.cols[k];
-                self.jacobian.cols[k] = Vec6::zeros();
-            }
-            self.root_cut = n;
-            for c in &mut self.jacobian.cols[n..] {
+            self.cut_leading(6);
+            for c in &mut self.jacobian.cols[self.root_cut..] {
                 *c = -*c;
             }
         } else {
@@ -376,17 +375,16 @@ impl ControlPoint {
     /// becomes the joint torques `J̃ᵀW` (no force on the floating root, no sky-hook) and its
     /// damper sees `J̃ν`, the point's velocity relative to the root's motion.
     pub fn cut_root(&mut self) {
-        for (k, c) in self
-            .jacobian
-            .cols
-            .iter_mut()
-            .take(self.root_dofs)
-            .enumerate()
-        {
+        self.cut_leading(self.root_dofs);
+    }
+
+    /// Keeps the first `n` (≤ 6) columns of `jacobian` in `root_cols` and zeroes them.
+    fn cut_leading(&mut self, n: usize) {
+        for (k, c) in self.jacobian.cols.iter_mut().take(n).enumerate() {
             self.root_cols[k] = *c;
             *c = Vec6::zeros();
         }
-        self.root_cut = self.root_dofs.min(self.jacobian.cols.len());
+        self.root_cut = n.min(self.jacobian.cols.len());
     }
 
     /// `J ν − J̃ ν`: the part of the point's twist its coupling does not act through (0 out of
@@ -400,7 +398,7 @@ impl ControlPoint {
         {
             t += c * nu[i];
         }
-        if self.stance.as_ref().is_some_and(|s| s.active.is_some()) {
+        if self.stance_foot().is_some() {
             t -= self.jacobian.twist(nu);
         }
         t

@@ -36,11 +36,12 @@ impl ConstraintStage {
         // rows of t₁ and t₂ with `w = 0` (no slip), whatever their warm values: a sticking force on
         // one direction leaves the other at a degenerate 0 that a set of positive multipliers
         // would miss. A negative component is the opposite direction's multiplier.
-        // A free component: the t₁ or t₂ row of a pressed contact whose slide is 0.
+        // A contact (its normal row) that sticks: pressed, its slide 0.
+        let sticks =
+            |s: &Self, normal: usize| positive(warm(s, normal)) && !positive(warm(s, normal + 5));
+        // A free component: the t₁ or t₂ row of a sticking contact.
         let free_component = |s: &Self, r: usize| match s.kinds[r] {
-            RowKind::Friction { normal, dir, .. } => {
-                dir % 2 == 0 && positive(warm(s, normal)) && !positive(warm(s, normal + 5))
-            }
+            RowKind::Friction { normal, dir, .. } => dir % 2 == 0 && sticks(s, normal),
             _ => false,
         };
         self.solved.clear();
@@ -53,9 +54,10 @@ impl ConstraintStage {
                 RowKind::Friction { normal, .. } => {
                     let component = free_component(self, r);
                     free |= component;
-                    let sticks = positive(warm(self, normal)) && !positive(warm(self, normal + 5));
                     component
-                        || (!sticks && positive(warm(self, normal)) && positive(warm(self, r)))
+                        || (!sticks(self, normal)
+                            && positive(warm(self, normal))
+                            && positive(warm(self, r)))
                 }
                 // An unloaded contact's slide is not solved for: it is its skin's tangential
                 // speed, set below.
@@ -143,12 +145,7 @@ impl ConstraintStage {
                 if self.position[r] == NOT_SOLVED && self.lambda_row[normal] == 0.0 {
                     let mut beta: f64 = 0.0;
                     for d in normal + 1..normal + 5 {
-                        let row = &self.n[d * nv..(d + 1) * nv];
-                        let mut v = 0.0;
-                        for &x in &self.support[d * nv..d * nv + self.support_len[d]] {
-                            v += row[x as usize] * nu[x as usize];
-                        }
-                        beta = beta.max(-v);
+                        beta = beta.max(-self.row_velocity(d, nu, 0.0));
                     }
                     self.lambda_row[r] = beta;
                 }
@@ -168,12 +165,7 @@ impl ConstraintStage {
                     self.mu[r] * self.lambda_row[normal] - pushed
                 }
                 kind => {
-                    let row = &self.n[r * nv..(r + 1) * nv];
-                    let mut w = self.bias[r];
-                    for &v in &self.support[r * nv..r * nv + self.support_len[r]] {
-                        let v = v as usize;
-                        w += row[v] * nu[v];
-                    }
+                    let mut w = self.row_velocity(r, nu, self.bias[r]);
                     // A direction's slack is its velocity plus the cone's slide `β`.
                     if let RowKind::Friction { normal, .. } = kind {
                         w += self.lambda_row[normal + 5];

@@ -517,6 +517,18 @@ impl ConstraintStage {
         self.tree(solver).is_some()
     }
 
+    /// `start + n_r ν`: row `r`'s velocity, summed over its support (the tree factor's path,
+    /// [`ConstraintStage::row_supports`]) in its order after `start`.
+    pub(super) fn row_velocity(&self, r: usize, nu: &[f64], start: f64) -> f64 {
+        let nv = self.nv;
+        let row = &self.n[r * nv..(r + 1) * nv];
+        let mut v = start;
+        for &i in &self.support[r * nv..r * nv + self.support_len[r]] {
+            v += row[i as usize] * nu[i as usize];
+        }
+        v
+    }
+
     /// The power of the constraint forces of the current RKMK stage on the velocity `nu`,
     /// `ν · f_c` with `f_c = Nᵀ λ = Σ λ_r n_rᵀ` over the rows its ν was corrected with (0 when none
     /// was), split into the friction rows' share and the rest's: the energy ledger's friction
@@ -528,17 +540,16 @@ impl ConstraintStage {
         let sparse = self.tree(solver).is_some();
         let mut p = ConstraintPower::default();
         for (&r, &l) in self.applied.iter().zip(&self.applied_lambda) {
-            let row = &self.n[r * nv..(r + 1) * nv];
-            let mut v = 0.0;
-            if sparse {
-                for &i in &self.support[r * nv..r * nv + self.support_len[r]] {
-                    v += row[i as usize] * nu[i as usize];
-                }
+            let v = if sparse {
+                self.row_velocity(r, nu, 0.0)
             } else {
+                let row = &self.n[r * nv..(r + 1) * nv];
+                let mut v = 0.0;
                 for (a, b) in row.iter().zip(nu) {
                     v += a * b;
                 }
-            }
+                v
+            };
             match self.kinds[r] {
                 RowKind::Friction { .. } => p.friction += l * v,
                 _ => p.contacts += l * v,

@@ -3,8 +3,9 @@
 //! tools held in grasp frames (a pistol-grip drill, a lamp with a turned head), joint limits and
 //! self-collision on. The operator's hands bring the tools from there along a scripted path with
 //! seeded tremor and drift: the drill (right hand, tool frame at the bit tip) turns to the hole's
-//! axis on its way to a stand-off, enters the wall's marked hole, drills 3 cm and withdraws. Run with guides off (the hands track the operator) and on (a prismatic guide along the
-//! hole's axis with fixed orientation for the drill, an aiming guide at the hole for the lamp).
+//! axis on its way to a stand-off, enters the wall's marked hole, drills 3 cm and withdraws. Run
+//! with guides off (the hands track the operator) and on (a prismatic guide along the hole's axis
+//! with fixed orientation for the drill, an aiming guide at the hole for the lamp).
 //!
 //! Free-hand motion model (why these numbers): physiological hand tremor is 8-12 Hz with amplitudes of
 //! a few tenths of a millimetre (Elble & Koller, "Tremor", 1990), so three sines of 0.3 mm in that
@@ -14,8 +15,8 @@
 //!
 //! The scenario file (TOML; the embedded default is `default_drilling.toml`, whose comments document
 //! every key) declares the hole, the start posture, and per control point its tool (frame and grasp,
-//! skin), its target's weight, its coupling gains and its guides: kind (prismatic: origin, axis, fixed orientation, optional end stops; aiming: aim
-//! point and tool axis; fixed point), the operator coupling's gains, the object's damping, the
+//! skin), its target's weight, its coupling gains and its guides: kind (prismatic: origin, axis,
+//! fixed orientation, optional end stops; aiming: aim point and tool axis; fixed point), the operator coupling's gains, the object's damping, the
 //! engage/release times and the ramp. A point's guides compose in order: each takes the previous
 //! one's output as its operator's target, so a released guide passes its input through and a chain
 //! of guides engaged one after another hands over without a jump. With a `[contacts]` table the run

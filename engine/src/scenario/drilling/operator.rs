@@ -114,7 +114,8 @@ fn drill_path(setup: &DrillingSetup, start: Vector3<f64>, t: f64) -> (Vector3<f6
     }
 }
 
-/// A turn from `a` to `b` over [t0, t1], smooth: the orientation and its angular velocity (world).
+/// A turn from `a` to `b` over [t0, t1], smooth: the orientation and its angular velocity (world);
+/// `a` before `t0`, `b` after `t1`, at rest ([`smooth`] clamps).
 fn turn(
     a: &UnitQuaternion<f64>,
     b: &UnitQuaternion<f64>,
@@ -165,14 +166,7 @@ impl Operator {
     /// orientation to the ideal one on the way to the stand-off.
     fn drill(&self, t: f64) -> (Pose, Vector3<f64>, Vector3<f64>) {
         let (p, v) = drill_path(&self.setup, self.drill_start.translation.vector, t);
-        let (r, w) = turn(
-            &self.drill_start.rotation,
-            &self.ideal,
-            t.min(ALIGNED_S),
-            0.0,
-            ALIGNED_S,
-        );
-        let w = if t < ALIGNED_S { w } else { Vector3::zeros() };
+        let (r, w) = turn(&self.drill_start.rotation, &self.ideal, t, 0.0, ALIGNED_S);
         (Pose::from_parts(p.into(), r), v, w)
     }
 
@@ -183,19 +177,14 @@ impl Operator {
         let (r, w) = turn(
             &self.lamp_start.rotation,
             &self.lamp_ideal,
-            t.min(LAMP_PLACE_S),
+            t,
             0.0,
             LAMP_PLACE_S,
         );
-        let moving = t < LAMP_PLACE_S;
         (
             Pose::from_parts((a + (self.lamp_pos - a) * s).into(), r),
-            if moving {
-                (self.lamp_pos - a) * (ds / LAMP_PLACE_S)
-            } else {
-                Vector3::zeros()
-            },
-            if moving { w } else { Vector3::zeros() },
+            (self.lamp_pos - a) * (ds / LAMP_PLACE_S),
+            w,
         )
     }
 

@@ -191,7 +191,12 @@ pub fn run(
         })
         .collect();
     let names: Vec<String> = cfg.control_points.iter().map(|c| c.name.clone()).collect();
-    let cps = cfg.control_points.clone();
+    // The joints that carry the tools, for the joint-limit margin: those on the chains from the
+    // root to the drill's and the lamp's links.
+    let arms = tool_chains(
+        &m,
+        &[&cfg.control_points[rh].link, &cfg.control_points[lh].link],
+    );
     let mut c = Controller::new(m, cfg)?;
     let np = c.point_names().len();
     let holds: Vec<Target> = (0..np)
@@ -245,9 +250,7 @@ pub fn run(
     let mut last_tip: Option<(f64, f64)> = None;
     let mut ledger_worst = 0.0f64;
     let mut guide_figures = GuideInjection::default();
-    // The nearest joint limit over the run, (gap, joint, bound), among the joints that carry the
-    // tools: those on the chains from the root to the drill's and the lamp's links.
-    let arms = tool_chains(c.model(), &[cps[rh].link.as_str(), cps[lh].link.as_str()]);
+    // The nearest joint limit over the run among `arms`: (gap, joint, bound).
     let mut nearest: Option<(f64, usize, u8)> = None;
     let mut balance = BalanceSummary::default();
     for k in 0..steps {
@@ -389,17 +392,13 @@ pub fn run(
     })
 }
 
-/// Marks the joints (indexed like `model.joints`) on the chains from the root to each of `links`.
+/// Marks the joints (indexed like `model.joints`) on the chains from the root to each of `links`
+/// (`Model::support`).
 fn tool_chains(model: &Model, links: &[&str]) -> Vec<bool> {
     let mut on = vec![false; model.joints.len()];
-    for name in links {
-        let mut link = model.link_index(name);
-        while let Some(l) = link {
-            let Some(j) = model.links[l].parent_joint else {
-                break;
-            };
+    for l in links.iter().filter_map(|name| model.link_index(name)) {
+        for &j in &model.support[l] {
             on[j] = true;
-            link = Some(model.joints[j].parent_link);
         }
     }
     on
