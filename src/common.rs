@@ -275,8 +275,10 @@ pub fn energy_ledger_json(
         "joint_damping": {"dissipated_j": l.joint_damping_dissipated.total},
         "friction": {"dissipated_j": l.friction_dissipated.total},
         "gravity": {"stored_j": l.gravity_stored.total},
+        "tone": {"stored_j": l.tone_stored.total},
         "contacts": injected(&l.contacts),
         "weight_ramps": injected(&l.weight_ramps),
         "rest_posture": injected(&l.rest_posture),
+        "root_actuation": injected(&l.root_actuation),
     })
 }

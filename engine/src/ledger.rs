@@ -20,13 +20,13 @@
 //! - **damper dissipated** `(ξ_t − V)ᵀ wB_c (ξ_t − V) ≥ 0`;
 //!
 //! so that `W·V = supplied − spring − damper` exactly. On the manikin's side, eq. 10 solves
-//! `H ν_free = Σ Jᵀ(wK e + wB_c ξ_t) + Γ_g + Γ_int` with `H = B_a + Σ JᵀwB_cJ` (eq. 2 and 10; `B_a`
-//! diagonal, `Γ_g` gravity's torque, `Γ_int` the projected rest posture of eq. 12-14), and the
+//! `H ν_free = Σ Jᵀ(wK e + wB_c ξ_t) + Γ_g + Γ_t + Γ_int` with `H = B_a + Σ JᵀwB_cJ` (eq. 2 and 10; `B_a`
+//! diagonal, `Γ_g` gravity's torque, `Γ_t` the postural tone's, `Γ_int` the projected rest posture of eq. 12-14), and the
 //! constraint stage adds `Δν = A Nᵀλ` (§II-B.2), `A = H⁻¹`: the constraint force is `f_c = Nᵀλ`
 //! (the rows and multipliers the stage's ν was corrected with, [`crate::contact::constraints::ConstraintStage::power`]), and
-//! `H ν = H ν_free + f_c` gives `B_a ν = Σ JᵀW + Γ_g + Γ_int + f_c`, hence
+//! `H ν = H ν_free + f_c` gives `B_a ν = Σ JᵀW + Γ_g + Γ_t + Γ_int + f_c`, hence
 //!
-//! `Σ W·V = νᵀB_aν − ν·Γ_g − ν·Γ_int − ν·f_c`
+//! `Σ W·V = νᵀB_aν − ν·Γ_g − ν·Γ_t − ν·Γ_int − ν·f_c`
 //!
 //! and the ledger's manikin and non-passive terms:
 //! - **joint damping dissipated** `νᵀB_aν ≥ 0` (eq. 2);
@@ -37,6 +37,8 @@
 //!   floating root has no lower bound). `Γ_g` is evaluated at each stage by the function eq. 10's
 //!   solver uses (`control::add_gravity_torque`); its independent check is the test that gravity's
 //!   stored energy equals the potential's change;
+//! - **tone stored** `−ν·Γ_t`, the rate of the postural tone's potential `U_t`
+//!   (`control::PosturalTone`, unprojected: a joint spring), checked against `U_t`'s change;
 //! - **contacts injected** `ν·f_c` and **rest posture injected** `ν·Γ_int` (and the weight ramps
 //!   above): neither is passive by
 //!   construction (the contact push-out, `(g − push_out_gap)/Δt` below the dead band, does positive work; the
@@ -55,7 +57,7 @@
 //! Sign convention: `injected` is the energy an element put INTO the system (`ν·Γ_int`, `ν·f_c`);
 //! `created ≥ 0`, `absorbed ≥ 0` and `injected = created − absorbed`. Then
 //! `residual = supplied + injected − Δstored − dissipated` with `supplied = Σ_i W·ξ_t`,
-//! `Δstored = Σ_i spring + gravity`, `dissipated = Σ_i damper + νᵀB_aν + friction`, and the residual is the
+//! `Δstored = Σ_i spring + gravity + tone`, `dissipated = Σ_i damper + νᵀB_aν + friction`, and the residual is the
 //! eq. 10 solve's rounding, `ν·(rhs − Hν_free)`.
 //!
 //! # Not covered
@@ -113,6 +115,9 @@ pub struct PointLedger {
     /// spring's potential when its weight changes (mocap fades, a point switched on or off).
     /// Counted as injected and as spring stored (the potential did change), so it closes.
     pub weight_ramp: Injected,
+    /// Balanced mode: this point's share of [`EnergyLedger::root_actuation`], `∫ −(wKe)·J_root
+    /// ν_root`, so that per point `supplied = spring + damper + ∫ W·Ṽ − root_actuation`.
+    pub root_actuation: Injected,
     /// The weight of the last step (the ramp's `w_{k−1}`).
     last_weight: f64,
 }
@@ -153,6 +158,9 @@ pub struct EnergyLedger {
     pub joint_damping_dissipated: Energy,
     /// `∫ −ν·Γ_g`: gravity's potential, relative to the start.
     pub gravity_stored: Energy,
+    /// `∫ −ν·Γ_t`: the postural tone's potential `U_t` (`control::PosturalTone`), relative to the
+    /// start.
+    pub tone_stored: Energy,
     /// `∫ ν·f_c` with `f_c = Nᵀλ`: the constraint stage (contacts, self-collision, joint limits),
     /// but for the friction rows.
     pub contacts: Injected,
@@ -169,7 +177,7 @@ pub struct EnergyLedger {
     pub root_actuation: Injected,
     /// `Σ_i supplied`.
     pub supplied: Energy,
-    /// `Σ_i spring_stored + gravity_stored`.
+    /// `Σ_i spring_stored + gravity_stored + tone_stored`.
     pub stored: Energy,
     /// `Σ_i damper_dissipated + joint_damping_dissipated + friction_dissipated`.
     pub dissipated: Energy,
@@ -203,11 +211,15 @@ impl EnergyLedger {
             p.weight_ramp.net.step = 0.0;
             p.weight_ramp.created.step = 0.0;
             p.weight_ramp.absorbed.step = 0.0;
+            p.root_actuation.net.step = 0.0;
+            p.root_actuation.created.step = 0.0;
+            p.root_actuation.absorbed.step = 0.0;
         }
         for e in [
             &mut self.joint_damping_dissipated,
             &mut self.friction_dissipated,
             &mut self.gravity_stored,
+            &mut self.tone_stored,
             &mut self.contacts.net,
             &mut self.contacts.created,
             &mut self.contacts.absorbed,
@@ -240,6 +252,7 @@ impl EnergyLedger {
                 largest = largest.max(e.step.abs());
             }
             p.weight_ramp.commit(ok);
+            p.root_actuation.commit(ok);
             supplied += p.supplied.step;
             spring += p.spring_stored.step;
             damper += p.damper_dissipated.step;
@@ -247,6 +260,7 @@ impl EnergyLedger {
         self.joint_damping_dissipated.commit(ok);
         self.friction_dissipated.commit(ok);
         self.gravity_stored.commit(ok);
+        self.tone_stored.commit(ok);
         self.contacts.commit(ok);
         self.rest_posture.commit(ok);
         self.weight_ramps.commit(ok);
@@ -255,6 +269,7 @@ impl EnergyLedger {
             &self.joint_damping_dissipated,
             &self.friction_dissipated,
             &self.gravity_stored,
+            &self.tone_stored,
             &self.contacts.net,
             &self.contacts.created,
             &self.contacts.absorbed,
@@ -269,7 +284,7 @@ impl EnergyLedger {
             largest = largest.max(e.step.abs());
         }
         self.supplied.step = supplied;
-        self.stored.step = spring + self.gravity_stored.step;
+        self.stored.step = spring + self.gravity_stored.step + self.tone_stored.step;
         self.dissipated.step =
             damper + self.joint_damping_dissipated.step + self.friction_dissipated.step;
         self.injected.step = self.contacts.net.step
@@ -314,7 +329,10 @@ pub(crate) struct Stage<'a> {
     /// `ν · f_c`, the constraint forces' power at this stage ([`crate::contact::constraints::ConstraintStage::power`]), when the
     /// stage's ν was corrected.
     pub contact_power: Option<crate::contact::constraints::ConstraintPower>,
-    pub internal: Option<&'a [f64]>,
+    /// `Γ_int`: the projected rest posture's torque (eq. 12-14), when on.
+    pub rest: Option<&'a [f64]>,
+    /// `Γ_t`: the postural tone's torque, when on.
+    pub tone: Option<&'a [f64]>,
     pub joint_damping: &'a [f64],
     pub gravity: Option<Vector3<f64>>,
     /// `Δt` times the stage's RK weight (1/6, 2/6, 2/6, 1/6).
@@ -381,7 +399,11 @@ impl LedgerScratch {
             let v_root = cp.root_twist(nu);
             pl.spring_stored.add(h * ke.dot(&(d - v_root)));
             pl.damper_dissipated.add(h * d.dot(&bd));
-            root_actuation -= h * ke.dot(&v_root);
+            let cut = -h * ke.dot(&v_root);
+            if cut != 0.0 {
+                pl.root_actuation.add(cut);
+                root_actuation += cut;
+            }
         }
         if root_actuation != 0.0 {
             ledger.root_actuation.add(root_actuation);
@@ -400,9 +422,13 @@ impl LedgerScratch {
             let p: f64 = nu.iter().zip(&self.tau_g).map(|(a, b)| a * b).sum();
             ledger.gravity_stored.add(-h * p);
         }
-        if let Some(t) = s.internal {
+        if let Some(t) = s.rest {
             let p: f64 = nu.iter().zip(t).map(|(a, b)| a * b).sum();
             ledger.rest_posture.add(h * p);
+        }
+        if let Some(t) = s.tone {
+            let p: f64 = nu.iter().zip(t).map(|(a, b)| a * b).sum();
+            ledger.tone_stored.add(-h * p);
         }
         if ledger_ramps != 0.0 {
             ledger.weight_ramps.add(ledger_ramps);

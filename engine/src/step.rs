@@ -55,6 +55,9 @@ pub struct StepConfig {
     pub constraints: Option<ConstraintConfig>,
     /// The projected rest-posture potential of eq. 12-14; `None` (the paper's default) for none.
     pub rest_posture: Option<crate::control::RestPosture>,
+    /// Postural tone: a passive joint stiffness about a posture at chosen joints (the trunk's, for
+    /// a worker who stands under gravity), unprojected, booked as stored; `None` for none.
+    pub postural_tone: Option<crate::control::PosturalTone>,
     /// The prioritised external tasks of eq. 3 (first-priority points by name, the others projected
     /// into their null space); `None` (the paper's default) for the plain eq. 10 solve.
     pub priority: Option<crate::control::TaskPriority>,
@@ -105,6 +108,7 @@ impl StepConfig {
             q0: None,
             constraints: None,
             rest_posture: None,
+            postural_tone: None,
             priority: None,
             balanced: false,
         }
@@ -152,6 +156,10 @@ pub enum StepError {
     /// one-axis (revolute or prismatic) joint.
     #[error("the initial posture names joint `{0}`, which is not a one-axis joint of the manikin")]
     UnknownJoint(String),
+    /// The postural tone's stiffness is not one finite, non-negative value per joint, or its
+    /// posture has the wrong length.
+    #[error("the postural tone needs a finite, non-negative stiffness per joint and a posture of {0} entries")]
+    BadTone(usize),
 }
 
 /// What one control point did during the step.
@@ -217,6 +225,9 @@ pub struct Controller {
     stage_states: [Vec<PointState>; 4],
     constraints: Option<ConstraintStage>,
     rest: Option<crate::control::RestPostureStage>,
+    tone: Option<crate::control::ToneStage>,
+    /// The tone's and the rest posture's torques summed, when both are on.
+    internal_sum: Vec<f64>,
     priority: Option<crate::control::PriorityStage>,
     /// ν at the first stage of the last step.
     nu0: Vec<f64>,
@@ -306,6 +317,19 @@ impl Controller {
             .rest_posture
             .clone()
             .map(|r| crate::control::RestPostureStage::new(&model, &points, r));
+        let tone = match &config.postural_tone {
+            None => None,
+            Some(t) => {
+                let ok = t.stiffness.len() == model.joints.len()
+                    && t.stiffness.iter().all(|k| k.is_finite() && *k >= 0.0)
+                    && t.q_rest.len() == model.nq
+                    && t.q_rest.iter().all(|x| x.is_finite());
+                if !ok {
+                    return Err(StepError::BadTone(model.nq));
+                }
+                Some(crate::control::ToneStage::new(&model, t.clone()))
+            }
+        };
         let priority = match &config.priority {
             None => None,
             Some(tp) => {
@@ -330,6 +354,8 @@ impl Controller {
         };
         let mut c = Controller {
             rest,
+            tone,
+            internal_sum: vec![0.0; model.nv],
             priority,
             nu0: vec![0.0; model.nv],
             kin: Kinematics::new(&model),
@@ -522,6 +548,8 @@ impl Controller {
             config,
             constraints,
             rest,
+            tone,
+            internal_sum,
             priority,
             nu0,
             ledger_scratch,
@@ -546,9 +574,20 @@ impl Controller {
             if stage == 0 {
                 outputs.link_poses.copy_from_slice(&kin.link_poses);
             }
-            let internal = match rest.as_mut() {
+            let rest_tau = match rest.as_mut() {
                 Some(r) => Some(r.torque(model, kin, qs, points, targets, &solver.joint_damping)),
                 None => None,
+            };
+            let tone_tau = tone.as_mut().map(|t| t.torque(model, qs));
+            // Eq. 10's internal torque: the projected rest posture, the tone, or their sum.
+            let internal = match (rest_tau, tone_tau) {
+                (Some(r), Some(t)) => {
+                    for ((s, a), b) in internal_sum.iter_mut().zip(r).zip(t) {
+                        *s = a + b;
+                    }
+                    Some(&internal_sum[..])
+                }
+                (r, t) => r.or(t),
             };
             let states = &mut stage_states[stage];
             let solved = match priority.as_mut() {
@@ -614,7 +653,8 @@ impl Controller {
                         Some(cs) if corrected => Some(cs.power(solver, nu)),
                         _ => None,
                     },
-                    internal,
+                    rest: rest_tau,
+                    tone: tone_tau,
                     joint_damping: &solver.joint_damping,
                     gravity: solver.gravity,
                     weight: dt * [1.0, 2.0, 2.0, 1.0][stage] / 6.0,

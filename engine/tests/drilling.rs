@@ -77,6 +77,42 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
             r.infeasible
         );
     }
+    // A worker standing under gravity (the default scenario: gravity, balanced mode, the trunk's
+    // tone): the feet carry the body at every step, its centre of mass stays over them, and the
+    // tone's stored energy is its potential's change (the state function, not the power form).
+    assert!(scenario.gravity.is_some() && scenario.balanced && scenario.tone.is_some());
+    for (name, r) in [("unguided", &free), ("guided", &guided)] {
+        println!("{name}: balance {:?}", r.balance);
+        assert!(
+            r.balance.weight_share_min > 0.99,
+            "{name}: the contacts carried only {} of the weight at one step",
+            r.balance.weight_share_min
+        );
+        assert!(
+            r.balance.com_inside_share > 0.999,
+            "{name}: the centre of mass left the feet's polygon"
+        );
+        let [u0, u1] = r.tone_potential_j;
+        let tone = r.ledger.tone_stored.total;
+        println!("{name}: tone stored {tone:.6} J, its potential {u0:.6} -> {u1:.6} J");
+        assert!(
+            u1 - u0 > 1e-3 && (tone - (u1 - u0)).abs() < 1e-3 * (u1 - u0),
+            "{name}: the tone stored {tone} J, its potential changed by {} J",
+            u1 - u0
+        );
+    }
+    figure!(
+        "drilling.tip_axis_off_mm",
+        format!("{:.1} mm", f.drill_tip_axis_distance_max_m * 1e3)
+    );
+    figure!(
+        "drilling.tip_axis_on_mm",
+        format!("{:.1} mm", g.drill_tip_axis_distance_max_m * 1e3)
+    );
+    figure!(
+        "drilling.weight_share_min",
+        format!("{:.3}", guided.balance.weight_share_min)
+    );
     figure!(
         "drilling.lamp_aim_rms_off_deg",
         format!("{:.2}°", f.lamp_aim_error_rms_deg)
@@ -90,21 +126,28 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
         "guided drill angle RMS {} deg",
         g.drill_angle_rms_deg
     );
+    // Under gravity the arm's weight hangs on the hand's spring (nothing else holds it in eq. 10's
+    // first-order body), which sags the bit off the guide's axis by ~2 mm: the guided advantage is
+    // smaller than the weightless run's (0.012° against 1.79°), and the assertions say so.
     assert!(
-        g.drill_angle_rms_deg * 10.0 <= f.drill_angle_rms_deg,
-        "not 10x better: {} vs {}",
+        g.drill_angle_rms_deg * 5.0 <= f.drill_angle_rms_deg,
+        "not 5x better: {} vs {}",
         g.drill_angle_rms_deg,
         f.drill_angle_rms_deg
     );
     assert!(
-        g.drill_tip_axis_distance_max_m <= 1e-3,
-        "tip off the axis by {} m",
-        g.drill_tip_axis_distance_max_m
+        g.drill_tip_axis_distance_max_m <= 2.5e-3
+            && g.drill_tip_axis_distance_max_m * 2.0 <= f.drill_tip_axis_distance_max_m,
+        "tip off the axis by {} m (free-hand {} m)",
+        g.drill_tip_axis_distance_max_m,
+        f.drill_tip_axis_distance_max_m
     );
     assert!(
-        g.lamp_aim_error_rms_deg <= 1.0,
-        "lamp aim RMS {} deg",
-        g.lamp_aim_error_rms_deg
+        g.lamp_aim_error_rms_deg <= 1.5
+            && g.lamp_aim_error_rms_deg * 2.0 <= f.lamp_aim_error_rms_deg,
+        "lamp aim RMS {} deg (free-hand {} deg)",
+        g.lamp_aim_error_rms_deg,
+        f.lamp_aim_error_rms_deg
     );
     assert!(
         deepest > 0.02,
@@ -126,11 +169,14 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
         for (p, l) in r.ledger_points.iter().zip(&r.ledger.points) {
             let port = r.ports.iter().find(|q| &q.point == p).unwrap();
             let stored = l.spring_potential_j - l.spring_potential_start_j;
-            let accounted = stored + l.damper_dissipated.total + port.final_j;
+            // Balanced mode: the part of the spring's work the root's motion did, which the
+            // body's joints do not receive (the ledger's root actuation, per point).
+            let cut = l.root_actuation.net.total;
+            let accounted = stored + l.damper_dissipated.total + port.final_j - cut;
             let tolerance = SPRING_TOLERANCE_J + 1e-4 * l.spring_potential_start_j;
             println!(
                 "{name} {p}: supplied {:.4} J = potential change {stored:.4} + damper {:.4} + \
-                 port {:.4} (off by {:.2e} J)",
+                 port {:.4} - root actuation {cut:.4} (off by {:.2e} J)",
                 l.supplied.total,
                 l.damper_dissipated.total,
                 port.final_j,
@@ -225,9 +271,10 @@ fn guides_make_the_drill_straight_and_the_lamp_aimed() {
         g.guide_delivered_j
     );
     assert!(
-        g.hole_position_error_m <= 1e-3,
-        "the bit entered the wall {} m off the hole",
-        g.hole_position_error_m
+        g.hole_position_error_m <= 2.5e-3 && g.hole_position_error_m < f.hole_position_error_m,
+        "the bit entered the wall {} m off the hole (free-hand {} m)",
+        g.hole_position_error_m,
+        f.hole_position_error_m
     );
 }
 
@@ -351,74 +398,38 @@ fn a_hole_out_of_reach_is_flagged_and_the_joints_stay_in_range() {
     );
 }
 
-/// With gravity the worker must stand on the feet: in balanced mode (the pelvis's coupling through
-/// the stance leg, the other points through the joints) the feet carry the body's weight throughout,
-/// no point is flagged, and the guides still straighten the drill. The redundant spine sags under
-/// gravity where no tracked point resists it, down to the thoracic limit (the margin figure).
+/// The trunk's tone is what holds the spine: the default scenario without it (gravity and balanced
+/// mode still on) lets the spine, which no tracked point holds, sag under gravity to its thoracic
+/// limit. The feet still carry the body; the guides still straighten the drill.
 #[test]
-fn with_gravity_in_balanced_mode_the_feet_carry_the_worker() {
+fn without_the_postural_tone_the_spine_sags_to_its_limit() {
     let m = default_manikin(1.75, 75.0).unwrap();
     let q0 = standing_configuration(&m, 1.75);
-    let from = "# gravity = [0.0, 0.0, -9.81]";
     let text = engine::scenario::drilling::DEFAULT_DRILLING_TOML;
-    assert!(text.contains(from));
-    let text = text.replacen(from, "gravity = [0.0, 0.0, -9.81]\nbalanced = true\n#", 1);
-    let s = DrillingScenario::from_toml_str(&text, "gravity.toml", None).unwrap();
-    assert!(s.gravity.is_some() && s.balanced);
-    let free = run(&m, &q0, &s, false).unwrap();
+    let line = text.lines().find(|l| l.starts_with("tone = ")).unwrap();
+    let s =
+        DrillingScenario::from_toml_str(&text.replacen(line, "", 1), "no-tone.toml", None).unwrap();
+    assert!(s.gravity.is_some() && s.balanced && s.tone.is_none());
     let guided = run(&m, &q0, &s, true).unwrap();
-    for (name, r) in [("unguided", &free), ("guided", &guided)] {
-        println!(
-            "gravity, balanced, {name}: {:?}; nearest limit {} at {:.2}°; balance {:?}",
-            r.figures, r.figures.joint_limit_nearest, r.figures.joint_limit_margin_deg, r.balance
-        );
-        assert!(
-            r.balance.weight_share_min > 0.99,
-            "{name}: the contacts carried only {} of the weight at one step",
-            r.balance.weight_share_min
-        );
-        assert!(
-            r.balance.com_inside_share > 0.999,
-            "{name}: the centre of mass left the feet's polygon"
-        );
-        assert!(
-            r.infeasible.is_empty(),
-            "{name}: reported infeasible: {:?}",
-            r.infeasible
-        );
-        assert!(
-            r.figures.joint_limit_margin_deg > -1.0,
-            "{name}: {} went {:.2}° past its limit",
-            r.figures.joint_limit_nearest,
-            -r.figures.joint_limit_margin_deg
-        );
-        assert!(
-            r.ledger_max_step_residual_relative < 1e-9,
-            "{name}: ledger residual {:e}",
-            r.ledger_max_step_residual_relative
-        );
-    }
-    let (f, g) = (&free.figures, &guided.figures);
+    let g = &guided.figures;
+    println!(
+        "no tone, guided: {g:?}; nearest limit {} at {:.2}°; balance {:?}",
+        g.joint_limit_nearest, g.joint_limit_margin_deg, guided.balance
+    );
     assert!(
-        g.drill_angle_rms_deg * 5.0 <= f.drill_angle_rms_deg,
-        "with gravity the guides are not 5x better: {} vs {}",
-        g.drill_angle_rms_deg,
-        f.drill_angle_rms_deg
+        guided.balance.weight_share_min > 0.99,
+        "the contacts carried only {} of the weight at one step",
+        guided.balance.weight_share_min
     );
-    figure!(
-        "drilling.gravity_weight_share_min",
-        format!("{:.3}", guided.balance.weight_share_min)
+    assert!(
+        g.joint_limit_margin_deg < 0.5 && g.joint_limit_nearest.starts_with("thoracic"),
+        "without the tone the spine stayed {:.2}° from its limit ({})",
+        g.joint_limit_margin_deg,
+        g.joint_limit_nearest
     );
+    assert_eq!(guided.ledger.tone_stored.total, 0.0);
     figure!(
-        "drilling.gravity_angle_rms_off_deg",
-        format!("{:.2}°", f.drill_angle_rms_deg)
-    );
-    figure!(
-        "drilling.gravity_angle_rms_on_deg",
-        format!("{:.3}°", g.drill_angle_rms_deg)
-    );
-    figure!(
-        "drilling.gravity_limit_margin_on_deg",
+        "drilling.no_tone_limit_margin_on_deg",
         format!(
             "{:.1}° ({})",
             g.joint_limit_margin_deg, g.joint_limit_nearest

@@ -179,13 +179,23 @@ fn prioritized_tasks_allocate_nothing() {
 /// Jacobian layouts swapped in as the stance foot changes) and the tick still allocates nothing.
 /// The pelvis sways side to side over the feet, so the load moves from foot to foot.
 #[test]
-fn balanced_mode_through_a_stance_leg_allocates_nothing() {
+fn balanced_mode_through_a_stance_leg_with_a_trunk_tone_allocates_nothing() {
     let model = default_manikin(1.75, 75.0).unwrap();
     let q0 = standing_configuration(&model, 1.75);
     let mut config = StepConfig::default_with_constraints(&model);
-    config.q0 = Some(q0);
     config.gravity = Some(nalgebra::Vector3::new(0.0, 0.0, -9.81));
     config.balanced = true;
+    // The drilling worker's trunk tone too (its torque is written into preallocated storage).
+    config.postural_tone = Some(
+        engine::control::PosturalTone::on_joints(
+            &model,
+            &["lumbar", "thoracic", "neck"],
+            100.0,
+            q0.clone(),
+        )
+        .unwrap(),
+    );
+    config.q0 = Some(q0);
     let mut c = Controller::new(model, config).unwrap();
     let n = c.point_names().len();
     let start: Vec<Isometry3<f64>> = (0..n).map(|i| c.point_pose(i)).collect();

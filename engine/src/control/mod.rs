@@ -158,6 +158,50 @@ pub struct RestPosture {
     pub projection: NullSpaceProjection,
 }
 
+/// Postural tone: a passive stiffness about a posture at chosen joints, the resting tone of the
+/// muscles that holds a standing trunk up against gravity where no tracked point does.
+/// `U_t = ½ Σ_j k_j |q_j ⊖ q_rest,j|²` (scalar joints by difference, spherical joints by their log
+/// map, as eq. 12's `U`). Its torque `Γ_t = −∇U_t` enters eq. 10's right side **unprojected**, so
+/// it is the gradient of a potential: it stores and returns energy and creates none, and the
+/// ledger books it as stored (`EnergyLedger::tone_stored`), audited against `potential`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PosturalTone {
+    /// `k_j` for each of `Model::joints` (N·m/rad; N/m for a prismatic joint); 0 for none.
+    pub stiffness: Vec<f64>,
+    /// The posture it holds, laid out as `q` (`Model::nq` entries).
+    pub q_rest: Vec<f64>,
+}
+
+impl PosturalTone {
+    /// Stiffness `k` at the named joints (any kind but the floating root and fixed joints), about
+    /// `q_rest`. An unknown name, or one of a joint with no dof, is refused.
+    pub fn on_joints(
+        model: &Model,
+        joints: &[&str],
+        k: f64,
+        q_rest: Vec<f64>,
+    ) -> Result<PosturalTone, String> {
+        let mut stiffness = vec![0.0; model.joints.len()];
+        for name in joints {
+            let j = model
+                .joints
+                .iter()
+                .position(|j| j.name == *name)
+                .filter(|&j| {
+                    !matches!(model.joints[j].kind, JointKind::Fixed | JointKind::Floating)
+                })
+                .ok_or_else(|| name.to_string())?;
+            stiffness[j] = k;
+        }
+        Ok(PosturalTone { stiffness, q_rest })
+    }
+
+    /// `U_t` at `q` (J): the energy the tone stores there.
+    pub fn potential(&self, model: &Model, q: &[f64]) -> f64 {
+        posture_gradient(model, q, &self.q_rest, |j| self.stiffness[j], None)
+    }
+}
+
 /// The diagonal joint damping `B_a`, built once from the model.
 pub fn joint_damping(model: &Model, spec: &JointDampingSpec) -> Vec<f64> {
     let mut kin = Kinematics::new(model);

@@ -3,6 +3,75 @@
 
 use super::*;
 
+/// `U = ½ Σ_j k_j |q_j ⊖ q_rest,j|²` over the joints with one or three rotational dofs or one
+/// prismatic one (scalar joints by difference, spherical joints by their log map: `Γ = −k log(R_restᵀR)`
+/// is the exact gradient in the body-fixed angular velocity, since `dexp⁻ᵀ(e) e = e`; the floating
+/// root is free), with `k_j = k(j)` for joint `j`. Returns `U`; with `gamma`, writes `Γ = −∇U`
+/// (zero at the root's and fixed joints' dofs). The rest posture (eq. 12) and the postural tone
+/// share it.
+pub(crate) fn posture_gradient(
+    model: &Model,
+    q: &[f64],
+    q_rest: &[f64],
+    k: impl Fn(usize) -> f64,
+    mut gamma: Option<&mut [f64]>,
+) -> f64 {
+    if let Some(g) = gamma.as_deref_mut() {
+        g.fill(0.0);
+    }
+    let mut u = 0.0;
+    for (j, jt) in model.joints.iter().enumerate() {
+        let (qi, vi) = (jt.q_index, jt.v_index);
+        let kj = k(j);
+        let (e, dofs) = match jt.kind {
+            JointKind::Spherical => {
+                let r = crate::model::quat_at(q, qi);
+                let r0 = crate::model::quat_at(q_rest, qi);
+                (crate::math::so3_log(&(r0.inverse() * r)), 3)
+            }
+            JointKind::Revolute { .. }
+            | JointKind::Continuous { .. }
+            | JointKind::Prismatic { .. } => (Vector3::new(q[qi] - q_rest[qi], 0.0, 0.0), 1),
+            JointKind::Fixed | JointKind::Floating => continue,
+        };
+        u += 0.5 * kj * e.norm_squared();
+        if let Some(g) = gamma.as_deref_mut() {
+            for a in 0..dofs {
+                g[vi + a] = -kj * e[a];
+            }
+        }
+    }
+    u
+}
+
+/// The postural tone's torque `Γ_t = −∇U_t` ([`PosturalTone`]), unprojected; storage sized once.
+pub struct ToneStage {
+    spec: PosturalTone,
+    tau: Vec<f64>,
+}
+
+impl ToneStage {
+    /// Sized for `model`.
+    pub fn new(model: &Model, spec: PosturalTone) -> ToneStage {
+        ToneStage {
+            spec,
+            tau: vec![0.0; model.nv],
+        }
+    }
+
+    /// `Γ_t` at the configuration `q`.
+    pub fn torque(&mut self, model: &Model, q: &[f64]) -> &[f64] {
+        posture_gradient(
+            model,
+            q,
+            &self.spec.q_rest,
+            |j| self.spec.stiffness[j],
+            Some(&mut self.tau),
+        );
+        &self.tau
+    }
+}
+
 /// The projected rest-posture potential of eq. 12-14 inside the tick: `Γ_int = α Π₁ᵀ(-∇U)` with
 /// `U = ½ k |q ⊖ q_rest|²` (scalar joints by difference, spherical joints by their log map; the
 /// floating root is free) and `Π₁` the projector of [`NullSpaceProjection`] built from the active
@@ -54,26 +123,7 @@ impl RestPostureStage {
     ) -> &[f64] {
         let k = self.spec.stiffness;
         // Γ = -∇U (eq. 12).
-        self.gamma.fill(0.0);
-        for jt in &model.joints {
-            let (qi, vi) = (jt.q_index, jt.v_index);
-            match jt.kind {
-                JointKind::Spherical => {
-                    let r = crate::model::quat_at(q, qi);
-                    let r0 = crate::model::quat_at(&self.spec.q_rest, qi);
-                    let e = crate::math::so3_log(&(r0.inverse() * r));
-                    for a in 0..3 {
-                        self.gamma[vi + a] = -k * e[a];
-                    }
-                }
-                JointKind::Revolute { .. }
-                | JointKind::Continuous { .. }
-                | JointKind::Prismatic { .. } => {
-                    self.gamma[vi] = -k * (q[qi] - self.spec.q_rest[qi]);
-                }
-                JointKind::Fixed | JointKind::Floating => {}
-            }
-        }
+        posture_gradient(model, q, &self.spec.q_rest, |_| k, Some(&mut self.gamma));
         // J of the active points; an inactive point's rows stay zero and get an identity block.
         self.j.fill(0.0);
         for (p, ((cp, tg), jac)) in points

@@ -280,9 +280,10 @@ mod tests {
             assert!(r["infeasible_intervals"][run].is_array(), "{run}");
         }
         assert!(num(&r["guided"], "drill_angle_rms_deg") <= 0.5);
-        assert!(num(&r, "drill_tip_axis_distance_max_m") <= 1e-3);
-        assert!(num(&r, "hole_position_error_m") <= 1e-3);
-        assert!(num(&r, "lamp_aim_error_rms_deg") <= 1.0);
+        // Under gravity the arm's weight sags the hand ~2 mm off the guide (the drilling test).
+        assert!(num(&r, "drill_tip_axis_distance_max_m") <= 2.5e-3);
+        assert!(num(&r, "hole_position_error_m") <= 2.5e-3);
+        assert!(num(&r, "lamp_aim_error_rms_deg") <= 1.5);
         assert!(num(&r, "hand_table_min_clearance_m") > -1e-3);
         assert!(num(&r, "port_energy_min_j") > -1e-6);
         assert!(num(&r["drill_wall_push"], "drill_wall_min_gap_m") > -1e-3);

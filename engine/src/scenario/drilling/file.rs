@@ -103,11 +103,31 @@ pub struct DrillingScenario {
     /// Balanced mode (`balanced`, default false: `StepConfig::balanced`): the tracked points act
     /// through the joints, the pelvis through its stance leg, so the feet carry the body.
     pub balanced: bool,
+    /// Postural tone (`[tone]`: `stiffness` in N·m/rad at the named `joints`): a passive stiffness
+    /// about the start posture (`control::PosturalTone`), the trunk's muscle tone that holds it up
+    /// under gravity; `None` when absent.
+    pub tone: Option<ToneSettings>,
     /// The posture the operator starts in, over the standing one: one-axis joints by name and
     /// their angles (`start_joints_deg`, read in degrees, kept in radians), in name order.
     pub start_joints: Vec<(String, f64)>,
     /// The declared control points, in file order.
     pub points: Vec<PointSetup>,
+}
+
+/// The scenario's postural tone (`[tone]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ToneSettings {
+    /// `k` (N·m/rad), the same at each named joint.
+    pub stiffness: f64,
+    /// The joints it holds, by name (checked against the manikin by `run::step_config`).
+    pub joints: Vec<String>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawTone {
+    stiffness: Spanned<f64>,
+    joints: Vec<String>,
 }
 
 #[derive(Deserialize)]
@@ -122,6 +142,7 @@ struct RawScenario {
     balanced: bool,
     #[serde(default)]
     start_joints_deg: std::collections::BTreeMap<String, Spanned<f64>>,
+    tone: Option<RawTone>,
     contacts: Option<RawContacts>,
     hole: RawHole,
     #[serde(default, rename = "point")]
@@ -516,6 +537,13 @@ impl DrillingScenario {
             .as_ref()
             .map(|g| c.vec3(g, "gravity"))
             .transpose()?;
+        let tone = match &raw.tone {
+            None => None,
+            Some(t) => Some(ToneSettings {
+                stiffness: c.positive(&t.stiffness, "tone.stiffness")?,
+                joints: t.joints.clone(),
+            }),
+        };
         let start_joints = raw
             .start_joints_deg
             .iter()
@@ -648,6 +676,7 @@ impl DrillingScenario {
             setup,
             gravity,
             balanced: raw.balanced,
+            tone,
             start_joints,
             points,
         })
@@ -761,8 +790,14 @@ mod tests {
                 "finite",
             ),
             (
-                "stand_x = 0.20",
-                "stand_x = 0.20\ngravity = [0.0, 0.0, nan]",
+                "tone = { stiffness = 100.0",
+                "tone = { stiffness = -100.0",
+                "tone.stiffness",
+                "> 0",
+            ),
+            (
+                "gravity = [0.0, 0.0, -9.81]",
+                "gravity = [0.0, 0.0, nan]",
                 "gravity",
                 "finite",
             ),

@@ -37,8 +37,8 @@ mod wall_push;
 
 pub use figures::DrillingFigures;
 pub use file::{
-    ContactSettings, DrillingScenario, DrillingSetup, GuideSpec, PointSetup, ToolRole,
-    CONTROL_POINTS, DEFAULT_DRILLING_TOML,
+    ContactSettings, DrillingScenario, DrillingSetup, GuideSpec, PointSetup, ToneSettings,
+    ToolRole, CONTROL_POINTS, DEFAULT_DRILLING_TOML,
 };
 pub use lean::{lean_on_table, lean_on_table_in, lean_on_table_run, LeanPath, LeanRun, LeanSample};
 pub use run::{

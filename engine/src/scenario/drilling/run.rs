@@ -70,6 +70,9 @@ pub struct DrillingRun {
     pub guide_energies: Vec<(String, &'static str, GuideEnergy)>,
     /// What held the manikin up over the run, every step (module `balance`).
     pub balance: BalanceSummary,
+    /// The postural tone's potential `U_t` at the start and at the end of the run (J; zeros
+    /// without a tone): the state function the ledger's `tone_stored` is audited against.
+    pub tone_potential_j: [f64; 2],
 }
 
 /// An interval during which a control point was reported infeasible (constraints on).
@@ -128,6 +131,13 @@ pub fn step_config(
         if let Some(x) = q.get_mut(j.q_index) {
             *x += scenario.setup.stand_x;
         }
+    }
+    if let Some(t) = &scenario.tone {
+        let names: Vec<&str> = t.joints.iter().map(String::as_str).collect();
+        cfg.postural_tone = Some(
+            crate::control::PosturalTone::on_joints(model, &names, t.stiffness, q.clone())
+                .map_err(StepError::UnknownJoint)?,
+        );
     }
     cfg.q0 = Some(q);
     let mut m = model.clone();
@@ -364,7 +374,15 @@ pub fn run(
         );
     }
     guide_figures.write(&mut figures);
+    let tone_potential_j = match &c.config().postural_tone {
+        Some(t) => {
+            let q0 = c.config().q0.as_deref().unwrap_or(&t.q_rest);
+            [t.potential(c.model(), q0), t.potential(c.model(), c.q())]
+        }
+        None => [0.0; 2],
+    };
     Ok(DrillingRun {
+        tone_potential_j,
         guided,
         samples,
         figures,
@@ -497,6 +515,22 @@ mod tests {
     use super::*;
     use crate::scenario::drilling::DEFAULT_DRILLING_TOML;
     use nalgebra::UnitQuaternion;
+
+    #[test]
+    fn a_joint_the_manikin_does_not_have_is_refused_by_name() {
+        let m = crate::model::anthropometry::default_manikin(1.75, 75.0).unwrap();
+        let q0 = crate::model::anthropometry::standing_configuration(&m, 1.75);
+        for (from, to, name) in [
+            ("right_elbow = 90.0", "right_elbw = 90.0", "right_elbw"),
+            ("\"thoracic\", \"neck\"", "\"thoracic\", \"nek\"", "nek"),
+        ] {
+            assert!(DEFAULT_DRILLING_TOML.contains(from), "{from}");
+            let text = DEFAULT_DRILLING_TOML.replacen(from, to, 1);
+            let s = DrillingScenario::from_toml_str(&text, "s.toml", None).unwrap();
+            let e = step_config(&m, &q0, &s).map(|_| ()).unwrap_err();
+            assert_eq!(e, StepError::UnknownJoint(name.into()), "{e}");
+        }
+    }
 
     #[test]
     fn a_points_guides_compose_in_order_without_a_jump() {
