@@ -60,12 +60,14 @@
 //! `Δstored = Σ_i spring + gravity + tone`, `dissipated = Σ_i damper + νᵀB_aν + friction`, and the residual is the
 //! eq. 10 solve's rounding, `ν·(rhs − Hν_free)`.
 //!
-//! # Not covered
-//! The prioritised tasks of eq. 3 (`StepConfig::priority`) replace eq. 10's solve by a two-level
-//! one whose level-1 velocity is internal to `control::PriorityStage`; its work on the manikin is not
-//! split out. With it on, [`EnergyLedger::covers_priority`] is false and the residual then holds the
-//! eq. 3 stage's net injected energy, not rounding. A step whose solve failed (`nonfinite`, the
-//! configuration held) records zero for every term.
+//! # Eq. 3's priority
+//! The prioritised tasks of eq. 3 (`StepConfig::priority`) replace eq. 10's velocity by eq. 3's
+//! `ν_p` (blended with eq. 10's `ν₀` by the energy tank's `γ`). The body's balance then has one
+//! more generalized force, `B_a ν = Σ JᵀW + Γ + f_c + γf_p`, with `f_p = −B_a X A₁⁻¹ J₁ B⁻¹J₂ᵀW₂`
+//! computed by the priority stage from its own factors (`control::PriorityStage::force`), and
+//! **priority injected** `ν·γf_p` is booked by name like the contacts' term; the residual stays
+//! rounding ([`EnergyLedger::covers_priority`] is true). A step whose solve failed (`nonfinite`,
+//! the configuration held) records zero for every term.
 
 use nalgebra::Vector3;
 
@@ -169,6 +171,10 @@ pub struct EnergyLedger {
     pub friction_dissipated: Energy,
     /// `∫ ν·Γ_int`: the projected rest posture of eq. 12-14.
     pub rest_posture: Injected,
+    /// `∫ ν·γf_p`: eq. 3's projection (`StepConfig::priority`), the work of the force
+    /// `f_p = B_a ν_p − Σ JᵀW − Γ` by which the prioritised velocity departs from eq. 10's balance
+    /// (paid from the energy tank when there is one, `control::EnergyTank`).
+    pub priority: Injected,
     /// `Σ_i weight_ramp`: the control points' weight ramps.
     pub weight_ramps: Injected,
     /// Balanced mode (`StepConfig::balanced`): `∫ −(wKe)·J_root ν_root`, the work of the springs'
@@ -181,14 +187,15 @@ pub struct EnergyLedger {
     pub stored: Energy,
     /// `Σ_i damper_dissipated + joint_damping_dissipated + friction_dissipated`.
     pub dissipated: Energy,
-    /// `contacts.net + rest_posture.net + weight_ramps.net + root_actuation.net`.
+    /// `contacts.net + rest_posture.net + priority.net + weight_ramps.net + root_actuation.net`.
     pub injected: Energy,
     /// `supplied + injected − stored − dissipated` (rounding, unless `covers_priority` is false).
     pub residual: Energy,
     /// The largest |term| of this step among every element's energy, created and absorbed parts
     /// included (J): the scale the residual is relative to.
     pub largest_term_j: f64,
-    /// False when eq. 3's priority stage is on: its work is then in `residual` (module doc).
+    /// Whether the ledger books eq. 3's priority stage (its `priority` term, module doc): true
+    /// since the stage reports its projection force; kept for the reports' readers.
     pub covers_priority: bool,
 }
 
@@ -226,6 +233,9 @@ impl EnergyLedger {
             &mut self.rest_posture.net,
             &mut self.rest_posture.created,
             &mut self.rest_posture.absorbed,
+            &mut self.priority.net,
+            &mut self.priority.created,
+            &mut self.priority.absorbed,
             &mut self.weight_ramps.net,
             &mut self.weight_ramps.created,
             &mut self.weight_ramps.absorbed,
@@ -263,6 +273,7 @@ impl EnergyLedger {
         self.tone_stored.commit(ok);
         self.contacts.commit(ok);
         self.rest_posture.commit(ok);
+        self.priority.commit(ok);
         self.weight_ramps.commit(ok);
         self.root_actuation.commit(ok);
         for e in [
@@ -276,6 +287,8 @@ impl EnergyLedger {
             &self.rest_posture.net,
             &self.rest_posture.created,
             &self.rest_posture.absorbed,
+            &self.priority.created,
+            &self.priority.absorbed,
             &self.weight_ramps.created,
             &self.weight_ramps.absorbed,
             &self.root_actuation.created,
@@ -289,6 +302,7 @@ impl EnergyLedger {
             damper + self.joint_damping_dissipated.step + self.friction_dissipated.step;
         self.injected.step = self.contacts.net.step
             + self.rest_posture.net.step
+            + self.priority.net.step
             + self.weight_ramps.net.step
             + self.root_actuation.net.step;
         self.residual.step =
@@ -333,6 +347,8 @@ pub(crate) struct Stage<'a> {
     pub rest: Option<&'a [f64]>,
     /// `Γ_t`: the postural tone's torque, when on.
     pub tone: Option<&'a [f64]>,
+    /// `γ f_p`: eq. 3's projection force this stage (`control::PriorityStage::force`), when on.
+    pub priority: Option<&'a [f64]>,
     pub joint_damping: &'a [f64],
     pub gravity: Option<Vector3<f64>>,
     /// `Δt` times the stage's RK weight (1/6, 2/6, 2/6, 1/6).
@@ -425,6 +441,10 @@ impl LedgerScratch {
         if let Some(t) = s.rest {
             let p: f64 = nu.iter().zip(t).map(|(a, b)| a * b).sum();
             ledger.rest_posture.add(h * p);
+        }
+        if let Some(f) = s.priority {
+            let p: f64 = nu.iter().zip(f).map(|(a, b)| a * b).sum();
+            ledger.priority.add(h * p);
         }
         if let Some(t) = s.tone {
             let p: f64 = nu.iter().zip(t).map(|(a, b)| a * b).sum();

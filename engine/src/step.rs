@@ -160,6 +160,9 @@ pub enum StepError {
     /// posture has the wrong length.
     #[error("the postural tone needs a finite, non-negative stiffness per joint and a posture of {0} entries")]
     BadTone(usize),
+    /// The priority's energy tank has a value out of range ([`crate::control::EnergyTank::is_valid`]).
+    #[error("the priority's energy tank needs finite levels with 0 <= floor <= initial <= capacity, a fill share in [0, 1] and a positive rise")]
+    BadTank,
 }
 
 /// What one control point did during the step.
@@ -203,6 +206,8 @@ pub struct StepOutputs {
     pub constraints: ConstraintReport,
     /// Every element's energy in this step and since the start (module `ledger`).
     pub ledger: EnergyLedger,
+    /// The priority stage's blend and tank after the step (`on` false without a priority).
+    pub priority: crate::control::PriorityReport,
     /// What holds the manikin up at the step's start: the sky-hook wrench of the control points,
     /// the contacts' share of the weight, the centre of mass against the support (module `balance`).
     pub balance: BalanceReport,
@@ -228,6 +233,8 @@ pub struct Controller {
     tone: Option<crate::control::ToneStage>,
     /// The tone's and the rest posture's torques summed, when both are on.
     internal_sum: Vec<f64>,
+    /// Eq. 10's unprojected velocity, the other end of the priority tank's blend.
+    nu_plain: Vec<f64>,
     priority: Option<crate::control::PriorityStage>,
     /// ν at the first stage of the last step.
     nu0: Vec<f64>,
@@ -344,18 +351,26 @@ impl Controller {
                         first.push(i);
                     }
                 }
+                if tp.tank.is_some_and(|t| !t.is_valid()) {
+                    return Err(StepError::BadTank);
+                }
                 Some(crate::control::PriorityStage::new(
                     &model,
                     np,
                     first,
                     tp.projection,
+                    tp.tank,
                 ))
             }
         };
+        let priority_report = priority
+            .as_ref()
+            .map_or_else(Default::default, |p| p.report());
         let mut c = Controller {
             rest,
             tone,
             internal_sum: vec![0.0; model.nv],
+            nu_plain: vec![0.0; model.nv],
             priority,
             nu0: vec![0.0; model.nv],
             kin: Kinematics::new(&model),
@@ -379,7 +394,8 @@ impl Controller {
                 rejected_targets: 0,
                 step_index: 0,
                 constraints: ConstraintReport::default(),
-                ledger: EnergyLedger::new(np, config.priority.is_none()),
+                ledger: EnergyLedger::new(np, true),
+                priority: priority_report,
                 balance: BalanceReport::default(),
             },
             ledger_scratch: LedgerScratch::new(&model),
@@ -550,6 +566,7 @@ impl Controller {
             rest,
             tone,
             internal_sum,
+            nu_plain,
             priority,
             nu0,
             ledger_scratch,
@@ -595,7 +612,18 @@ impl Controller {
                     .solve(
                         solver, model, kin, points, targets, tau, states, internal, nu,
                     )
-                    .map(|()| Eq10Solution::Velocity),
+                    .and_then(|()| {
+                        if ps.has_tank() {
+                            // Eq. 10 unprojected: the blend's other end. Solved last, so the
+                            // constraint stage's factor is the whole `H` and the projection's
+                            // force stays exactly `γ f_p` after its correction.
+                            solver.solve(
+                                model, kin, points, targets, tau, states, internal, nu_plain,
+                            )?;
+                            ps.blend(stage == 0, dt, nu, nu_plain);
+                        }
+                        Ok(Eq10Solution::Velocity)
+                    }),
                 None => solver
                     .solve_half(model, kin, points, targets, tau, states, internal, nu)
                     .and_then(|s| {
@@ -630,7 +658,7 @@ impl Controller {
             }
             // The ports see the final motion: twist and wrench from the corrected ν (eq. 10 set them
             // from ν_free, or not at all when half solved).
-            if (corrected || given == Eq10Solution::Half)
+            if (corrected || given == Eq10Solution::Half || priority.is_some())
                 && port_wrenches(points, targets, states, nu).is_err()
             {
                 ok_stage = false;
@@ -655,6 +683,7 @@ impl Controller {
                     },
                     rest: rest_tau,
                     tone: tone_tau,
+                    priority: priority.as_ref().map(|p| p.force()),
                     joint_damping: &solver.joint_damping,
                     gravity: solver.gravity,
                     weight: dt * [1.0, 2.0, 2.0, 1.0][stage] / 6.0,
@@ -667,6 +696,11 @@ impl Controller {
             q.copy_from_slice(q_prev);
         }
         outputs.ledger.end_step(!failed);
+        if let Some(ps) = priority.as_mut() {
+            let l = &outputs.ledger;
+            ps.book(l.dissipated.step, l.priority.net.step);
+            outputs.priority = ps.report();
+        }
         !failed
     }
 

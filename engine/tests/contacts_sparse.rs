@@ -151,6 +151,7 @@ fn with_the_task_priority_the_sparse_stage_follows_the_dense_one() {
         config.priority = Some(TaskPriority {
             first: vec!["left_foot".into()],
             projection: NullSpaceProjection::Weighted,
+            tank: None,
         });
         config.q0 = Some(c.q().to_vec());
         c = Controller::new(c.model().clone(), config).unwrap();

@@ -138,10 +138,11 @@ fn rest_posture_moves_in_the_null_space_and_allocates_nothing() {
 }
 
 /// The prioritised tasks of eq. 3 as a step option: 1000 steps with the right hand first and the
-/// other points projected into its null space, gravity on, allocate nothing.
+/// other points projected into its null space, gravity on, the energy tank blending, allocate
+/// nothing.
 #[test]
-fn prioritized_tasks_allocate_nothing() {
-    use engine::control::{NullSpaceProjection, TaskPriority};
+fn prioritized_tasks_with_their_tank_allocate_nothing() {
+    use engine::control::{EnergyTank, NullSpaceProjection, TaskPriority};
     let model = default_manikin(1.75, 75.0).unwrap();
     let mut config = StepConfig::default_for(&model);
     config.q0 = Some(standing_configuration(&model, 1.75));
@@ -149,11 +150,20 @@ fn prioritized_tasks_allocate_nothing() {
     config.priority = Some(TaskPriority {
         first: vec!["right_hand".into()],
         projection: NullSpaceProjection::Weighted,
+        // A small tank, so that the blend is exercised (checked below).
+        tank: Some(EnergyTank {
+            initial_j: 0.02,
+            floor_j: 0.01,
+            capacity_j: 0.02,
+            fill_share: 0.01,
+            ..EnergyTank::default()
+        }),
     });
     let mut c = Controller::new(model, config).unwrap();
     let np = c.point_names().len();
     let start: Vec<Isometry3<f64>> = (0..np).map(|i| c.point_pose(i)).collect();
     let mut targets: Vec<Target> = start.iter().map(|p| Target::hold(*p)).collect();
+    let mut gamma_min = 1.0f64;
     let before = counts();
     for k in 0..1000 {
         let d = 0.05 * (k as f64 * 1e-2).sin();
@@ -165,6 +175,7 @@ fn prioritized_tasks_allocate_nothing() {
         }
         let out = c.step(&targets);
         assert!(!out.nonfinite);
+        gamma_min = gamma_min.min(out.priority.gamma);
     }
     let after = counts();
     assert_eq!(
@@ -172,6 +183,7 @@ fn prioritized_tasks_allocate_nothing() {
         0,
         "allocations during 1000 prioritised steps"
     );
+    assert!(gamma_min < 1.0, "the tank never blended (γ ≥ {gamma_min})");
     assert!(c.outputs().points.iter().all(|p| p.energy_j.is_finite()));
 }
 

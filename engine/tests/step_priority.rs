@@ -11,7 +11,7 @@
 
 mod oracle;
 
-use engine::control::{ControlPointSpec, NullSpaceProjection, TaskPriority};
+use engine::control::{ControlPointSpec, EnergyTank, NullSpaceProjection, TaskPriority};
 use engine::kinematics::{Kinematics, PointJacobian};
 use engine::math::Vec6;
 use engine::model::anthropometry::{default_manikin, standing_configuration};
@@ -21,7 +21,11 @@ use faer::Mat;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use oracle::projections::{prioritized_velocity, stack, Projector};
 
-fn check_against_dense(first: &[&str], projection: NullSpaceProjection) -> f64 {
+fn check_against_dense(
+    first: &[&str],
+    projection: NullSpaceProjection,
+    tank: Option<EnergyTank>,
+) -> f64 {
     let m = default_manikin(1.75, 75.0).unwrap();
     let q0 = standing_configuration(&m, 1.75);
     let mut cfg = StepConfig::default_for(&m);
@@ -29,6 +33,7 @@ fn check_against_dense(first: &[&str], projection: NullSpaceProjection) -> f64 {
     cfg.priority = Some(TaskPriority {
         first: first.iter().map(|s| s.to_string()).collect(),
         projection,
+        tank,
     });
     let mut c = Controller::new(m.clone(), cfg.clone()).unwrap();
     let np = c.point_names().len();
@@ -51,6 +56,18 @@ fn check_against_dense(first: &[&str], projection: NullSpaceProjection) -> f64 {
         .collect();
     let out = c.step(&targets).clone();
     assert!(!out.nonfinite);
+    // Feasible targets: the tank pays the projection, the hierarchy stays exact (γ = 1), and the
+    // ledger books the projection's work and closes.
+    assert_eq!(out.priority.gamma, 1.0);
+    let l = &out.ledger;
+    assert!(l.covers_priority);
+    assert!(
+        l.residual.step.abs() <= 1e-9 * l.largest_term_j,
+        "residual {:e} J against {:e} J (priority {:e} J)",
+        l.residual.step,
+        l.largest_term_j,
+        l.priority.net.step
+    );
     // The dense operator at the configuration the step started from, fed the reported wrenches.
     let mut kin = Kinematics::new(&m);
     kin.forward(&m, &q0);
@@ -140,7 +157,9 @@ fn eq3_option_matches_the_dense_operator() {
             NullSpaceProjection::MoorePenrose,
         ),
     ] {
-        let rel = check_against_dense(first, proj);
+        let rel = check_against_dense(first, proj, None);
+        let with_tank = check_against_dense(first, proj, Some(EnergyTank::default()));
+        assert_eq!(rel, with_tank, "a full tank changed the step");
         println!("first {first:?}, {proj:?}: |ν_step - ν_dense| / |ν_dense| = {rel:.2e}");
         // Eq. 14's Gram matrix J₁B⁻²J₁ᵀ is the worst conditioned (about 5e5 at a hand, 2e3 for
         // J₁B⁻¹J₁ᵀ, 7 for J₁J₁ᵀ): the step's regularisation (1e-12 of the diagonal) moves ν by
@@ -160,6 +179,7 @@ fn unknown_priority_point_is_refused() {
     cfg.priority = Some(TaskPriority {
         first: vec!["tail".into()],
         projection: NullSpaceProjection::Weighted,
+        tank: None,
     });
     assert!(matches!(
         Controller::new(m, cfg),
@@ -189,6 +209,7 @@ fn eq3_to_8_through_the_step_supplies_negative_energy_without_bound() {
     cfg.priority = Some(TaskPriority {
         first: vec!["task1".into()],
         projection: NullSpaceProjection::Weighted,
+        tank: None,
     });
     let mut c = Controller::new(m, cfg).unwrap();
     let w2: Vector3<f64> = Vector3::new(0.0, 10.0, 20.0);
@@ -231,4 +252,158 @@ fn eq3_to_8_through_the_step_supplies_negative_energy_without_bound() {
             "per-second energy {d} vs first second {first}"
         );
     }
+}
+
+/// Eq. 3-8's two ports (as above) for `seconds`, with `tank`: the ports' energy `∫ Σ W·V` at each
+/// whole second, the lowest tank level and γ, the floor events, and the ledger's worst step residual
+/// relative to its largest term.
+struct Eq7Run {
+    /// (t, ∫ Σ W·V) at each whole second.
+    log: Vec<(f64, f64)>,
+    energy_min_j: f64,
+    tank_min_j: f64,
+    gamma_min: f64,
+    floor_events: u64,
+    residual_max_relative: f64,
+    priority_created_j: f64,
+}
+
+fn eq7_run(seconds: usize, tank: Option<EnergyTank>) -> Eq7Run {
+    let m = default_manikin(1.75, 75.0).unwrap();
+    let k = 1000.0;
+    let spring = |name: &str| ControlPointSpec {
+        name: name.into(),
+        link: "right_hand".into(),
+        offset: Pose::identity(),
+        stiffness: Vec6::new(k, k, k, 0.0, 0.0, 0.0),
+        coupling_damping: Vec6::zeros(),
+    };
+    let mut cfg = StepConfig::default_for(&m);
+    cfg.q0 = Some(standing_configuration(&m, 1.75));
+    cfg.control_points = vec![spring("task1"), spring("task2")];
+    cfg.priority = Some(TaskPriority {
+        first: vec!["task1".into()],
+        projection: NullSpaceProjection::Weighted,
+        tank,
+    });
+    let mut c = Controller::new(m, cfg).unwrap();
+    let w2: Vector3<f64> = Vector3::new(0.0, 10.0, 20.0);
+    let w1 = -w2 * 0.5;
+    let mut r = Eq7Run {
+        log: vec![],
+        energy_min_j: 0.0,
+        tank_min_j: f64::INFINITY,
+        gamma_min: 1.0,
+        floor_events: 0,
+        residual_max_relative: 0.0,
+        priority_created_j: 0.0,
+    };
+    for step in 1..=seconds * 1000 {
+        let p = c.point_pose(0);
+        let at = |w: Vector3<f64>| {
+            Target::hold(Isometry3::from_parts(
+                Translation3::from(p.translation.vector + w / k),
+                p.rotation,
+            ))
+        };
+        let out = c.step(&[at(w1), at(w2)]);
+        assert!(!out.nonfinite);
+        let e: f64 = out.points.iter().map(|p| p.energy_j).sum();
+        r.energy_min_j = r.energy_min_j.min(e);
+        if tank.is_some() {
+            r.tank_min_j = r.tank_min_j.min(out.priority.tank_j);
+        }
+        r.gamma_min = r.gamma_min.min(out.priority.gamma);
+        r.floor_events = out.priority.floor_events;
+        let l = &out.ledger;
+        assert!(l.covers_priority);
+        if l.largest_term_j > 0.0 {
+            r.residual_max_relative = r
+                .residual_max_relative
+                .max(l.residual.step.abs() / l.largest_term_j);
+        }
+        r.priority_created_j = l.priority.created.total;
+        if step % 1000 == 0 {
+            r.log.push((step as f64 * 1e-3, e));
+        }
+    }
+    r
+}
+
+/// The paper's open problem, closed with an energy tank (`EnergyTank`, after Dietrich et al.
+/// 2017): the same eq. 7 ports that draw energy from the manikin without bound (above) now pay the
+/// projection's work from a tank that a share of the dissipation fills. Over 60 s the ports'
+/// energy never falls below `−(S₀ + T₀)` (S₀: the springs' constant storage here, ½|W|²/k each;
+/// T₀: the tank's initial level), the tank never empties, the hierarchy is blended out at its floor
+/// (counted), and the ledger books the projection by name and closes every step. Without the tank
+/// the same run falls past that bound within seconds.
+#[test]
+fn eq7_with_an_energy_tank_stays_passive_over_a_minute() {
+    let tank = EnergyTank::default();
+    let k = 1000.0;
+    let s0 = 0.5 * (Vector3::<f64>::new(0.0, 10.0, 20.0).norm_squared() * 1.25) / k;
+    let bound = -(s0 + tank.initial_j);
+    let with = eq7_run(60, Some(tank));
+    for &(t, e) in with.log.iter().step_by(10) {
+        println!("tank: t = {t:.0} s, ports' energy {e:.4} J (bound {bound:.4} J)");
+    }
+    println!(
+        "tank: lowest energy {:.4} J, lowest level {:.4} J, γ down to {:.3}, {} floor events, \
+         priority created {:.4} J, worst residual {:.1e}",
+        with.energy_min_j,
+        with.tank_min_j,
+        with.gamma_min,
+        with.floor_events,
+        with.priority_created_j,
+        with.residual_max_relative
+    );
+    assert!(
+        with.energy_min_j >= bound,
+        "with the tank the ports drew {} J, past −(S₀ + T₀) = {bound} J",
+        with.energy_min_j
+    );
+    assert!(
+        with.tank_min_j >= 0.0,
+        "the tank fell to {} J",
+        with.tank_min_j
+    );
+    assert!(
+        with.floor_events >= 1 && with.gamma_min < 0.5,
+        "the tank never reached its floor ({} events, γ ≥ {})",
+        with.floor_events,
+        with.gamma_min
+    );
+    assert!(
+        with.residual_max_relative <= 1e-9,
+        "ledger residual {:e} of a step's largest term",
+        with.residual_max_relative
+    );
+    assert!(
+        with.priority_created_j > 0.0,
+        "the projection's work was not booked"
+    );
+    let without = eq7_run(10, None);
+    println!(
+        "no tank: the ports' energy {:.4} J after 10 s (bound {bound:.4} J)",
+        without.log.last().unwrap().1
+    );
+    assert!(
+        without.energy_min_j < bound,
+        "without the tank the ports drew only {} J",
+        without.energy_min_j
+    );
+    assert!(without.residual_max_relative <= 1e-9);
+    testkit::figure!(
+        "priority.eq7_tank_energy_min_j",
+        format!("{:.3} J", with.energy_min_j)
+    );
+    testkit::figure!("priority.eq7_tank_bound_j", format!("{bound:.3} J"));
+    testkit::figure!(
+        "priority.eq7_tank_floor_events",
+        format!("{}", with.floor_events)
+    );
+    testkit::figure!(
+        "priority.eq7_no_tank_energy_10s_j",
+        format!("{:.2} J", without.log.last().unwrap().1)
+    );
 }

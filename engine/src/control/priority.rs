@@ -16,6 +16,84 @@ pub struct TaskPriority {
     pub first: Vec<String>,
     /// Which projector `Π₁` the second level goes through.
     pub projection: NullSpaceProjection,
+    /// The energy tank that pays the projection's work ([`EnergyTank`]); `None`: the hierarchy is
+    /// always exact and nothing bounds what the projection puts in (the paper's negative result).
+    pub tank: Option<EnergyTank>,
+}
+
+/// An energy tank for the priority stage, after Dietrich, Wu, Bussmann, Ott and Albu-Schäffer,
+/// "Passive hierarchical impedance control via energy tanks" (RA-L 2017): the projection's power
+/// `ν·f_p` (the ledger's `priority`) is paid from a tank `T` that a share `fill_share` of each
+/// step's dissipation fills, up to `capacity_j`. When paying would take `T` below `floor_j`, the
+/// hierarchy is blended out for the step: the velocity is `ν = γ ν_p + (1 − γ) ν₀` between eq. 3's
+/// `ν_p` and eq. 10's unprojected `ν₀`, with the largest `γ ∈ [0, 1]` the tank can pay. Because
+/// eq. 10's balance is affine in `ν`, the projection's force is then exactly `γ f_p`, so the
+/// blend is `Π_γ = γΠ + (1 − γ)I` applied to the whole solve rather than to one projector: at
+/// `γ = 0` the step is eq. 10 itself (passive, no projection force), at `γ = 1` eq. 3 exactly.
+/// `γ` falls as fast as the tank needs and rises back by at most `gamma_rise_per_s` per second.
+/// With the tank, `∫ supplied ≥ −(S₀ + T₀)` (module `ledger`): the manikin never gives the ports
+/// more than its initial storage and the tank's initial level.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EnergyTank {
+    /// `T₀` (J).
+    pub initial_j: f64,
+    /// The level below which the projection is not paid (J).
+    pub floor_j: f64,
+    /// The most the tank holds (J): dissipation beyond it is not stored.
+    pub capacity_j: f64,
+    /// The share of each step's dissipation (joint damping, dampers, friction) put in the tank,
+    /// in [0, 1].
+    pub fill_share: f64,
+    /// How fast γ may return to 1 (1/s).
+    pub gamma_rise_per_s: f64,
+}
+
+impl Default for EnergyTank {
+    /// 1 J to start, a 0.1 J floor, 2 J at most, half the dissipation, γ back to 1 in 0.2 s.
+    fn default() -> Self {
+        EnergyTank {
+            initial_j: 1.0,
+            floor_j: 0.1,
+            capacity_j: 2.0,
+            fill_share: 0.5,
+            gamma_rise_per_s: 5.0,
+        }
+    }
+}
+
+impl EnergyTank {
+    /// Whether every value is finite and in range (levels ≥ 0, floor ≤ initial ≤ capacity, share in
+    /// [0, 1], rise > 0).
+    pub fn is_valid(&self) -> bool {
+        let f = [
+            self.initial_j,
+            self.floor_j,
+            self.capacity_j,
+            self.fill_share,
+            self.gamma_rise_per_s,
+        ];
+        f.iter().all(|x| x.is_finite())
+            && self.floor_j >= 0.0
+            && self.floor_j <= self.initial_j
+            && self.initial_j <= self.capacity_j
+            && (0.0..=1.0).contains(&self.fill_share)
+            && self.gamma_rise_per_s > 0.0
+    }
+}
+
+/// The priority stage's state at the end of a step, in `StepOutputs::priority`.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PriorityReport {
+    /// Whether the priority stage is on.
+    pub on: bool,
+    /// This step's blend γ (1: the hierarchy exact; 0: eq. 10 unprojected).
+    pub gamma: f64,
+    /// The tank's level after the step (J); 0 without a tank.
+    pub tank_j: f64,
+    /// Times the tank reached its floor (γ limited after a step that was not).
+    pub floor_events: u64,
+    /// Steps in which the tank limited γ below what its rise allowed.
+    pub floor_steps: u64,
 }
 
 /// Eq. 3 inside the tick, in storage sized at construction (`Par::Seq`, one column at a time, no
@@ -48,6 +126,14 @@ pub struct PriorityStage {
     /// I + B₂J₂M, LU-factored in place, and the right side / W₂.
     lu: Mat<f64>,
     w2: Vec<f64>,
+    /// The projection's force `f_p = B_a ν_p − Σ JᵀW − Γ = −B_a X A₁⁻¹ J₁ y` with `y = B⁻¹J₂ᵀW₂`
+    /// (then times the step's γ), and `y`.
+    force: Vec<f64>,
+    y: Vec<f64>,
+    /// The tank and the step's blend.
+    tank: Option<EnergyTank>,
+    report: PriorityReport,
+    limited: bool,
     stack: MemBuffer,
 }
 
@@ -59,6 +145,7 @@ impl PriorityStage {
         n_points: usize,
         first: Vec<usize>,
         projection: NullSpaceProjection,
+        tank: Option<EnergyTank>,
     ) -> PriorityStage {
         let second: Vec<usize> = (0..n_points).filter(|i| !first.contains(i)).collect();
         let (m1, m2, n) = (6 * first.len(), 6 * second.len(), model.nv);
@@ -77,7 +164,97 @@ impl PriorityStage {
             col: vec![0.0; n],
             lu: Mat::zeros(m2, m2),
             w2: vec![0.0; m2],
+            force: vec![0.0; n],
+            y: vec![0.0; n],
+            tank,
+            report: PriorityReport {
+                on: true,
+                gamma: 1.0,
+                tank_j: tank.map_or(0.0, |t| t.initial_j),
+                ..PriorityReport::default()
+            },
+            limited: false,
             stack: MemBuffer::new(req),
+        }
+    }
+
+    /// Whether a tank may blend the hierarchy out (then the step also needs eq. 10's `ν₀`).
+    pub fn has_tank(&self) -> bool {
+        self.tank.is_some()
+    }
+
+    /// The projection's force this stage, `γ f_p` (generalized, `nv`): its power `ν·γf_p` is the
+    /// ledger's `priority`.
+    pub fn force(&self) -> &[f64] {
+        &self.force
+    }
+
+    /// The state after the last step.
+    pub fn report(&self) -> PriorityReport {
+        self.report
+    }
+
+    /// The tank's blend of one stage: `ν = γ ν_p + (1 − γ) ν₀` (`nu` holds `ν_p` and receives `ν`)
+    /// and the force scaled to `γ f_p`. At the first stage (`choose`) γ is chosen for the step:
+    /// the largest value, no more than the last step's plus the rise, whose projection work this
+    /// step, `Δt ν(γ)·γf_p = Δt (γ²(a − b) + γb)` with `a = ν_p·f_p`, `b = ν₀·f_p` (its first
+    /// stage's estimate), leaves the tank at or above its floor.
+    pub fn blend(&mut self, choose: bool, dt: f64, nu: &mut [f64], nu_plain: &[f64]) {
+        let Some(tank) = self.tank else {
+            return;
+        };
+        if choose {
+            let dot = |v: &[f64]| -> f64 { v.iter().zip(&self.force).map(|(a, b)| a * b).sum() };
+            let (a, b) = (dot(nu), dot(nu_plain));
+            let work = |g: f64| dt * (g * g * (a - b) + g * b);
+            let budget = self.report.tank_j - tank.floor_j;
+            let top = (self.report.gamma + tank.gamma_rise_per_s * dt).min(1.0);
+            let gamma = if work(top) <= budget {
+                top
+            } else if budget <= 0.0 {
+                0.0
+            } else {
+                // work(0) = 0 ≤ budget < work(top): bisect for a crossing, keep the paid end.
+                let (mut lo, mut hi) = (0.0, top);
+                for _ in 0..50 {
+                    let mid = 0.5 * (lo + hi);
+                    if work(mid) <= budget {
+                        lo = mid;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                lo
+            };
+            let limited = gamma < top;
+            if limited {
+                self.report.floor_steps += 1;
+                if !self.limited {
+                    self.report.floor_events += 1;
+                }
+            }
+            self.limited = limited;
+            self.report.gamma = gamma;
+        }
+        let g = self.report.gamma;
+        if g < 1.0 {
+            for (v, v0) in nu.iter_mut().zip(nu_plain) {
+                *v = g * *v + (1.0 - g) * v0;
+            }
+            for f in &mut self.force {
+                *f *= g;
+            }
+        }
+    }
+
+    /// Books the step in the tank: `T ← min(T + σ·dissipated − priority, capacity)`, from the
+    /// ledger's step energies (zero for a failed step).
+    pub fn book(&mut self, dissipated_j: f64, priority_j: f64) {
+        if let Some(tank) = self.tank {
+            let t = self.report.tank_j + tank.fill_share * dissipated_j - priority_j;
+            if t.is_finite() {
+                self.report.tank_j = t.min(tank.capacity_j);
+            }
         }
     }
 
@@ -229,6 +406,41 @@ impl PriorityStage {
                 s += self.m2[(i, d)] * w;
             }
             *v += s;
+        }
+        // The projection's force f_p = B_a(Π y − y) = −B_a X A₁⁻¹ J₁ y, y = B⁻¹J₂ᵀW₂: with level 1's
+        // balance `B_a ν₁ = J₁ᵀW₁ + Γ` (W₁ at q', since J₁Π = 0), `B_a q' − Σ JᵀW − Γ = f_p`.
+        self.y.fill(0.0);
+        for (c, &p) in self.second.iter().enumerate() {
+            if weight(p) <= 0.0 {
+                continue;
+            }
+            let jac = &points[p].jacobian;
+            for (jc, &i) in jac.cols.iter().zip(&jac.v_indices) {
+                let mut s = 0.0;
+                for r in 0..6 {
+                    s += jc[r] * self.w2[6 * c + r];
+                }
+                self.y[i] += s / solver.joint_damping[i];
+            }
+        }
+        self.force.fill(0.0);
+        if m1 > 0 {
+            for a in 0..m1 {
+                let mut s = 0.0;
+                for i in 0..n {
+                    s += self.j1[(a, i)] * self.y[i];
+                }
+                self.s1[(a, 0)] = s;
+            }
+            let stack = MemStack::new(&mut self.stack);
+            solve::solve_in_place(self.a1.as_ref(), self.s1.as_mut(), Par::Seq, stack);
+            for i in 0..n {
+                let mut s = 0.0;
+                for a in 0..m1 {
+                    s += self.x1[(i, a)] * self.s1[(a, 0)];
+                }
+                self.force[i] = -solver.joint_damping[i] * s;
+            }
         }
         port_wrenches(points, targets, states, nu)
     }
