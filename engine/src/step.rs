@@ -340,24 +340,33 @@ impl Controller {
         let priority = match &config.priority {
             None => None,
             Some(tp) => {
-                let mut first = Vec::with_capacity(tp.first.len());
-                for name in &tp.first {
-                    let i = config
-                        .control_points
-                        .iter()
-                        .position(|p| &p.name == name)
-                        .ok_or_else(|| StepError::UnknownPriorityPoint(name.clone()))?;
-                    if !first.contains(&i) {
-                        first.push(i);
+                // Point indices per named level (a point named twice stays in its first level),
+                // then every point not named as the last level.
+                let mut named = vec![false; np];
+                let mut levels = Vec::with_capacity(tp.levels.len() + 1);
+                for names in &tp.levels {
+                    let mut level = Vec::with_capacity(names.len());
+                    for name in names {
+                        let i = config
+                            .control_points
+                            .iter()
+                            .position(|p| &p.name == name)
+                            .ok_or_else(|| StepError::UnknownPriorityPoint(name.clone()))?;
+                        if !named[i] {
+                            named[i] = true;
+                            level.push(i);
+                        }
                     }
+                    levels.push(level);
                 }
+                levels.push((0..np).filter(|&i| !named[i]).collect());
                 if tp.tank.is_some_and(|t| !t.is_valid()) {
                     return Err(StepError::BadTank);
                 }
                 Some(crate::control::PriorityStage::new(
                     &model,
                     np,
-                    first,
+                    levels,
                     tp.projection,
                     tp.tank,
                 ))
@@ -613,15 +622,12 @@ impl Controller {
                         solver, model, kin, points, targets, tau, states, internal, nu,
                     )
                     .and_then(|()| {
-                        if ps.has_tank() {
-                            // Eq. 10 unprojected: the blend's other end. Solved last, so the
-                            // constraint stage's factor is the whole `H` and the projection's
-                            // force stays exactly `γ f_p` after its correction.
-                            solver.solve(
-                                model, kin, points, targets, tau, states, internal, nu_plain,
-                            )?;
-                            ps.blend(stage == 0, dt, nu, nu_plain);
-                        }
+                        // Eq. 10 unprojected: the tank's blend's other end. Solved last, so the
+                        // constraint stage's factor is the whole `H` and the projection's force
+                        // stays exactly `γ f_p` after its correction (the ledger's `priority`).
+                        solver
+                            .solve(model, kin, points, targets, tau, states, internal, nu_plain)?;
+                        ps.blend(stage == 0, dt, nu, nu_plain);
                         Ok(Eq10Solution::Velocity)
                     }),
                 None => solver

@@ -149,7 +149,7 @@ fn with_the_task_priority_the_sparse_stage_follows_the_dense_one() {
         let mut c = controller(fast);
         let mut config = c.config().clone();
         config.priority = Some(TaskPriority {
-            first: vec!["left_foot".into()],
+            levels: vec![vec!["left_foot".into()]],
             projection: NullSpaceProjection::Weighted,
             tank: None,
         });

@@ -148,7 +148,7 @@ fn prioritized_tasks_with_their_tank_allocate_nothing() {
     config.q0 = Some(standing_configuration(&model, 1.75));
     config.gravity = Some(nalgebra::Vector3::new(0.0, 0.0, -9.81));
     config.priority = Some(TaskPriority {
-        first: vec!["right_hand".into()],
+        levels: vec![vec!["right_hand".into()]],
         projection: NullSpaceProjection::Weighted,
         // A small tank, so that the blend is exercised (checked below).
         tank: Some(EnergyTank {

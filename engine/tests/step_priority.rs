@@ -31,7 +31,7 @@ fn check_against_dense(
     let mut cfg = StepConfig::default_for(&m);
     cfg.q0 = Some(q0.clone());
     cfg.priority = Some(TaskPriority {
-        first: first.iter().map(|s| s.to_string()).collect(),
+        levels: vec![first.iter().map(|s| s.to_string()).collect()],
         projection,
         tank,
     });
@@ -177,7 +177,7 @@ fn unknown_priority_point_is_refused() {
     let m = default_manikin(1.75, 75.0).unwrap();
     let mut cfg = StepConfig::default_for(&m);
     cfg.priority = Some(TaskPriority {
-        first: vec!["tail".into()],
+        levels: vec![vec!["tail".into()]],
         projection: NullSpaceProjection::Weighted,
         tank: None,
     });
@@ -207,7 +207,7 @@ fn eq3_to_8_through_the_step_supplies_negative_energy_without_bound() {
     cfg.q0 = Some(standing_configuration(&m, 1.75));
     cfg.control_points = vec![spring("task1"), spring("task2")];
     cfg.priority = Some(TaskPriority {
-        first: vec!["task1".into()],
+        levels: vec![vec!["task1".into()]],
         projection: NullSpaceProjection::Weighted,
         tank: None,
     });
@@ -282,7 +282,7 @@ fn eq7_run(seconds: usize, tank: Option<EnergyTank>) -> Eq7Run {
     cfg.q0 = Some(standing_configuration(&m, 1.75));
     cfg.control_points = vec![spring("task1"), spring("task2")];
     cfg.priority = Some(TaskPriority {
-        first: vec!["task1".into()],
+        levels: vec![vec!["task1".into()]],
         projection: NullSpaceProjection::Weighted,
         tank,
     });
@@ -405,5 +405,107 @@ fn eq7_with_an_energy_tank_stays_passive_over_a_minute() {
     testkit::figure!(
         "priority.eq7_no_tank_energy_10s_j",
         format!("{:.2} J", without.log.last().unwrap().1)
+    );
+}
+
+/// Three levels, strictly (the feet, then pelvis and head, then hands): every level moves
+/// as if the levels below it were absent. One step from the standing posture with every target
+/// pulled away from its point in conflicting directions, against the same step with the hands
+/// switched off, and with only the feet on: the feet's twists equal the feet-alone step's, and the
+/// pelvis's and head's equal the step without the hands, to rounding. The ledger books the
+/// projection and closes.
+#[test]
+fn three_levels_each_moves_as_if_the_levels_below_were_absent() {
+    let m = default_manikin(1.75, 75.0).unwrap();
+    let mut cfg = StepConfig::default_for(&m);
+    cfg.q0 = Some(standing_configuration(&m, 1.75));
+    cfg.priority = Some(TaskPriority {
+        levels: vec![
+            vec!["left_foot".into(), "right_foot".into()],
+            vec!["pelvis".into(), "head".into()],
+        ],
+        projection: NullSpaceProjection::Weighted,
+        tank: None,
+    });
+    let names: Vec<String> = cfg.control_points.iter().map(|p| p.name.clone()).collect();
+    let level = |n: &str| match n {
+        "left_foot" | "right_foot" => 1,
+        "pelvis" | "head" => 2,
+        _ => 3,
+    };
+    let pulls = |n: &str| match n {
+        "left_hand" | "right_hand" => Vector3::new(0.2, 0.0, 0.5),
+        "pelvis" => Vector3::new(0.0, 0.05, -0.1),
+        "head" => Vector3::new(0.1, 0.0, 0.0),
+        _ => Vector3::new(0.0, 0.02, 0.01),
+    };
+    // One step with the points of the levels up to `upto` on.
+    let step = |upto: usize| {
+        let mut c = Controller::new(m.clone(), cfg.clone()).unwrap();
+        let targets: Vec<Target> = names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| {
+                if level(n) > upto {
+                    return Target::off();
+                }
+                let p = c.point_pose(i);
+                Target::hold(Isometry3::from_parts(
+                    Translation3::from(p.translation.vector + pulls(n)),
+                    p.rotation,
+                ))
+            })
+            .collect();
+        c.step(&targets).clone()
+    };
+    let (all, two, one) = (step(3), step(2), step(1));
+    assert!(!all.nonfinite);
+    for (i, n) in names.iter().enumerate() {
+        let against = match level(n) {
+            1 => &one,
+            2 => &two,
+            _ => continue,
+        };
+        let (a, b) = (all.points[i].twist, against.points[i].twist);
+        let d = (a - b).norm();
+        println!(
+            "{n}: twist {:.4} (alone above: {:.4}), differs by {d:.1e}",
+            a.norm(),
+            b.norm()
+        );
+        assert!(
+            d < 1e-9 * (1.0 + b.norm()),
+            "{n}: the levels below moved it by {d}"
+        );
+    }
+    // The hands are held back: the strict hierarchy lets them move less than without it.
+    let mut plain = cfg.clone();
+    plain.priority = None;
+    let mut c = Controller::new(m.clone(), plain).unwrap();
+    let targets: Vec<Target> = names
+        .iter()
+        .enumerate()
+        .map(|(i, n)| {
+            let p = c.point_pose(i);
+            Target::hold(Isometry3::from_parts(
+                Translation3::from(p.translation.vector + pulls(n)),
+                p.rotation,
+            ))
+        })
+        .collect();
+    let soft = c.step(&targets).clone();
+    let foot = names.iter().position(|n| n == "left_foot").unwrap();
+    println!(
+        "left foot's speed: {:.4} m/s with priorities, {:.4} m/s with eq. 10's soft weighting",
+        all.points[foot].twist.fixed_rows::<3>(0).norm(),
+        soft.points[foot].twist.fixed_rows::<3>(0).norm()
+    );
+    let l = &all.ledger;
+    assert!(
+        l.residual.step.abs() <= 1e-9 * l.largest_term_j && l.priority.net.step != 0.0,
+        "residual {:e} J against {:e} J, priority {:e} J",
+        l.residual.step,
+        l.largest_term_j,
+        l.priority.net.step
     );
 }

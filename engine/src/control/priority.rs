@@ -1,19 +1,23 @@
-//! The eq. 3 stage: prioritised external tasks, the second level acting through `Π₁B_a⁻¹J₂ᵀ`, its
-//! small system solved by a hand-written pivoted elimination (no allocation).
+//! The eq. 3 stage: prioritised external tasks, each level after the first acting through
+//! `Π_<ℓB_a⁻¹J_ℓᵀ` (the null space of every level above), its small system solved by a
+//! hand-written pivoted elimination (no allocation); the projection's force and the energy tank
+//! that pays its work.
 
 use super::*;
 
-/// The prioritised external tasks of eq. 3 as an option of the tick: the control points named in
-/// `first` form the first-priority task (J₁), the others the second (J₂), projected into the null
-/// space of the first: `q' = B⁻¹J₁ᵀW₁ + Π₁B⁻¹J₂ᵀW₂` with `B = B_a` and `Π₁ = I - J₁⁺J₁`
+/// The prioritised external tasks of eq. 3 as an option of the tick. With two levels the control
+/// points named first form the first-priority task (J₁), the others the second (J₂), projected
+/// into the null space of the first (more levels nest the same way, [`PriorityStage`]): `q' = B⁻¹J₁ᵀW₁ + Π₁B⁻¹J₂ᵀW₂` with `B = B_a` and `Π₁ = I - J₁⁺J₁`
 /// (Moore-Penrose or `B⁻¹`-weighted), or with eq. 14 as printed on the second task's torque,
 /// `q' = B⁻¹J₁ᵀW₁ + B⁻¹Π₁ᵀJ₂ᵀW₂`. Each is `Π y = y - X(J₁X)⁻¹J₁y` on `y = B⁻¹J₂ᵀW₂` with
 /// `X = J₁ᵀ`, `B⁻¹J₁ᵀ` or `B⁻²J₁ᵀ`, so `J₁Π = 0` for all three. Off by default, as in the paper,
 /// which shows that it can break passivity (eq. 3-8).
 #[derive(Debug, Clone, PartialEq)]
 pub struct TaskPriority {
-    /// Names of the first-priority control points.
-    pub first: Vec<String>,
+    /// The control points of each level, highest first, by name; every point not named forms one
+    /// more level, the last (e.g. `[[left_foot, right_foot], [pelvis, head]]`: feet, then pelvis and
+    /// head, then the hands).
+    pub levels: Vec<Vec<String>>,
     /// Which projector `Π₁` the second level goes through.
     pub projection: NullSpaceProjection,
     /// The energy tank that pays the projection's work ([`EnergyTank`]); `None`: the hierarchy is
@@ -96,38 +100,44 @@ pub struct PriorityReport {
     pub floor_steps: u64,
 }
 
-/// Eq. 3 inside the tick, in storage sized at construction (`Par::Seq`, one column at a time, no
-/// allocation per call). The coupling damping stays implicit at both levels, as in eq. 10:
-/// - level 1: `(B_a + J₁ᵀB₁J₁) ν₁ = J₁ᵀ(K₁e₁ + B₁v₁_d) + Γ` (eq. 10 with the first-priority points
+/// Eq. 3 inside the tick, generalised to any number of levels, in storage sized at construction
+/// (`Par::Seq`, one column at a time, no allocation per call). The coupling damping stays implicit
+/// at every level, as in eq. 10:
+/// - level 1: `(B_a + J₁ᵀB₁J₁) ν₁ = J₁ᵀ(K₁e₁ + B₁v₁_d) + Γ` (eq. 10 with the first level's points
 ///   only; `Γ` is gravity and the internal torque), so `ν₁ = B_a⁻¹(J₁ᵀW₁ + Γ)` with `W₁` the wrench
-///   at the final velocity (`J₁Π₁ = 0`, so `J₁q' = J₁ν₁`);
-/// - level 2: with `M = Π₁B_a⁻¹J₂ᵀ`, `W₂ = K₂e₂ + B₂(v₂_d - J₂q')` and `q' = ν₁ + M W₂` give
-///   `(I + B₂J₂M) W₂ = K₂e₂ + B₂(v₂_d - J₂ν₁)`, a small (6·n₂)² system solved by LU with partial
-///   pivoting.
+///   at the final velocity (every later level moves in the null space of `J₁`);
+/// - level ℓ ≥ 2: with `J_<ℓ` the levels above it stacked, `Π_<ℓ y = y − X_<ℓ(J_<ℓX_<ℓ)⁻¹J_<ℓ y`
+///   and `M_ℓ = Π_<ℓB_a⁻¹J_ℓᵀ`, the velocity so far `ν_<ℓ` and `q' = ν_<ℓ + M_ℓW_ℓ + …` give
+///   `(I + B_ℓJ_ℓM_ℓ) W_ℓ = K_ℓe_ℓ + B_ℓ(v_ℓ_d − J_ℓν_<ℓ)`, a small (6·n_ℓ)² system solved by LU
+///   with partial pivoting. `J_kM_ℓ = 0` for every `k < ℓ`, so no level disturbs the ones above.
 ///
-/// The constraint stage, when on, still sees the mobility of eq. 10's first level.
+/// The Gram matrices `J_<ℓX_<ℓ` are the leading blocks of one matrix (the levels' rows stacked in
+/// order), so one Cholesky factorisation serves every level (a leading block's factor is the
+/// leading block of the factor). The projection's force, `f_p = B_a q' − Σ JᵀW − Γ =
+/// Σ_ℓ B_a(Π_<ℓ − I)y_ℓ = −Σ_ℓ B_a X_<ℓ(J_<ℓX_<ℓ)⁻¹J_<ℓ y_ℓ` with `y_ℓ = B_a⁻¹J_ℓᵀW_ℓ`, is kept
+/// for the ledger and the tank ([`PriorityStage::force`]).
 pub struct PriorityStage {
     projection: NullSpaceProjection,
-    /// Point indices of each level.
-    first: Vec<usize>,
-    second: Vec<usize>,
-    /// The targets of level 1: the second level's switched off.
+    /// Point indices of each level, highest first (no empty level).
+    levels: Vec<Vec<usize>>,
+    /// The first row of each level in the stacked Jacobian (and one past the last).
+    rows: Vec<usize>,
+    /// The targets of level 1: the other levels' switched off.
     level1: Vec<Target>,
-    /// Stacked J₁ (6·n₁ x nv) and X = J₁ᵀ, B⁻¹J₁ᵀ or B⁻²J₁ᵀ (nv x 6·n₁).
-    j1: Mat<f64>,
-    x1: Mat<f64>,
-    /// J₁X, factored by Cholesky.
-    a1: Mat<f64>,
-    /// A 6·n₁ column.
-    s1: Mat<f64>,
-    /// M = Π₁B⁻¹J₂ᵀ (nv x 6·n₂), its columns one at a time in `col`.
-    m2: Mat<f64>,
+    /// Every level but the last, stacked (6·n_upper x nv), and X = J ᵀ, B⁻¹Jᵀ or B⁻²Jᵀ.
+    j: Mat<f64>,
+    x: Mat<f64>,
+    /// J X, factored by Cholesky; its leading blocks are the levels' Gram matrices.
+    a: Mat<f64>,
+    /// A column of `rows` entries.
+    s: Mat<f64>,
+    /// M_ℓ = Π_<ℓB⁻¹J_ℓᵀ for the levels after the first, side by side (nv x 6·n_lower).
+    m: Mat<f64>,
     col: Vec<f64>,
-    /// I + B₂J₂M, LU-factored in place, and the right side / W₂.
-    lu: Mat<f64>,
-    w2: Vec<f64>,
-    /// The projection's force `f_p = B_a ν_p − Σ JᵀW − Γ = −B_a X A₁⁻¹ J₁ y` with `y = B⁻¹J₂ᵀW₂`
-    /// (then times the step's γ), and `y`.
+    /// Per level after the first: I + B_ℓJ_ℓM_ℓ, LU-factored in place, and its right side / W_ℓ.
+    lu: Vec<Mat<f64>>,
+    w: Vec<Vec<f64>>,
+    /// The projection's force `f_p` (then times the step's γ), and `y`.
     force: Vec<f64>,
     y: Vec<f64>,
     /// The tank and the step's blend.
@@ -138,32 +148,46 @@ pub struct PriorityStage {
 }
 
 impl PriorityStage {
-    /// Sized for `model` with `first` (point indices) at the first level, the other points at the
-    /// second.
+    /// Sized for `model` with `levels` (point indices, highest first; empty levels are dropped).
     pub fn new(
         model: &Model,
         n_points: usize,
-        first: Vec<usize>,
+        levels: Vec<Vec<usize>>,
         projection: NullSpaceProjection,
         tank: Option<EnergyTank>,
     ) -> PriorityStage {
-        let second: Vec<usize> = (0..n_points).filter(|i| !first.contains(i)).collect();
-        let (m1, m2, n) = (6 * first.len(), 6 * second.len(), model.nv);
-        let req = factor::cholesky_in_place_scratch::<f64>(m1, Par::Seq, Default::default())
-            .or(solve::solve_in_place_scratch::<f64>(m1, 1, Par::Seq));
+        let levels: Vec<Vec<usize>> = levels.into_iter().filter(|l| !l.is_empty()).collect();
+        let mut rows = vec![0];
+        for l in &levels {
+            rows.push(rows[rows.len() - 1] + 6 * l.len());
+        }
+        let n = model.nv;
+        // The stacked Jacobian needs every level but the last (the last defines no projector).
+        let upper = rows[levels.len().saturating_sub(1)];
+        let lower = rows[levels.len()] - rows[1.min(levels.len())];
+        let req = factor::cholesky_in_place_scratch::<f64>(upper, Par::Seq, Default::default())
+            .or(solve::solve_in_place_scratch::<f64>(upper, 1, Par::Seq));
         PriorityStage {
             projection,
-            first,
-            second,
+            lu: levels
+                .iter()
+                .skip(1)
+                .map(|l| Mat::zeros(6 * l.len(), 6 * l.len()))
+                .collect(),
+            w: levels
+                .iter()
+                .skip(1)
+                .map(|l| vec![0.0; 6 * l.len()])
+                .collect(),
+            levels,
+            rows,
             level1: vec![Target::off(); n_points],
-            j1: Mat::zeros(m1, n),
-            x1: Mat::zeros(n, m1),
-            a1: Mat::zeros(m1, m1),
-            s1: Mat::zeros(m1, 1),
-            m2: Mat::zeros(n, m2),
+            j: Mat::zeros(upper, n),
+            x: Mat::zeros(n, upper),
+            a: Mat::zeros(upper, upper),
+            s: Mat::zeros(upper, 1),
+            m: Mat::zeros(n, lower),
             col: vec![0.0; n],
-            lu: Mat::zeros(m2, m2),
-            w2: vec![0.0; m2],
             force: vec![0.0; n],
             y: vec![0.0; n],
             tank,
@@ -176,11 +200,6 @@ impl PriorityStage {
             limited: false,
             stack: MemBuffer::new(req),
         }
-    }
-
-    /// Whether a tank may blend the hierarchy out (then the step also needs eq. 10's `ν₀`).
-    pub fn has_tank(&self) -> bool {
-        self.tank.is_some()
     }
 
     /// The projection's force this stage, `γ f_p` (generalized, `nv`): its power `ν·γf_p` is the
@@ -274,61 +293,71 @@ impl PriorityStage {
         nu: &mut [f64],
     ) -> Result<(), SolveError> {
         let n = model.nv;
-        // Level 1: eq. 10 with the first-priority points only (fills every point's Jacobian,
-        // pose and error).
+        // Level 1: eq. 10 with the first level's points only (fills every point's Jacobian, pose
+        // and error).
         for (l, t) in self.level1.iter_mut().zip(targets) {
             *l = *t;
         }
-        for &p in &self.second {
-            if let Some(l) = self.level1.get_mut(p) {
-                l.weight = 0.0;
+        for level in self.levels.iter().skip(1) {
+            for &p in level {
+                if let Some(l) = self.level1.get_mut(p) {
+                    l.weight = 0.0;
+                }
             }
         }
         solver.solve(model, kin, points, &self.level1, tau, states, extra_tau, nu)?;
+        self.force.fill(0.0);
         let weight = |p: usize| targets.get(p).map_or(0.0, |t| t.weight);
-        // J₁ and X; a switched-off first-priority point imposes nothing (zero rows).
-        self.j1.fill(0.0);
-        self.x1.fill(0.0);
-        for (a, &p) in self.first.iter().enumerate() {
-            if weight(p) <= 0.0 {
-                continue;
+        // The stacked J and X of every level but the last; a switched-off point imposes nothing
+        // (zero rows).
+        self.j.fill(0.0);
+        self.x.fill(0.0);
+        let upper = self.j.nrows();
+        for (lvl, level) in self.levels.iter().enumerate() {
+            if self.rows[lvl] >= upper {
+                break;
             }
-            let jac = &points[p].jacobian;
-            for (c, &i) in jac.cols.iter().zip(&jac.v_indices) {
-                let b_inv = 1.0 / solver.joint_damping[i];
-                let w = match self.projection {
-                    NullSpaceProjection::MoorePenrose => 1.0,
-                    NullSpaceProjection::Weighted => b_inv,
-                    NullSpaceProjection::PaperEq14 => b_inv * b_inv,
-                };
-                for r in 0..6 {
-                    self.j1[(6 * a + r, i)] = c[r];
-                    self.x1[(i, 6 * a + r)] = w * c[r];
+            for (a, &p) in level.iter().enumerate() {
+                if weight(p) <= 0.0 {
+                    continue;
+                }
+                let row = self.rows[lvl] + 6 * a;
+                let jac = &points[p].jacobian;
+                for (c, &i) in jac.cols.iter().zip(&jac.v_indices) {
+                    let b_inv = 1.0 / solver.joint_damping[i];
+                    let w = match self.projection {
+                        NullSpaceProjection::MoorePenrose => 1.0,
+                        NullSpaceProjection::Weighted => b_inv,
+                        NullSpaceProjection::PaperEq14 => b_inv * b_inv,
+                    };
+                    for r in 0..6 {
+                        self.j[(row + r, i)] = c[r];
+                        self.x[(i, row + r)] = w * c[r];
+                    }
                 }
             }
         }
-        // A₁ = J₁X (lower half), identity on the rows of inactive points, a tiny regularisation for
+        // A = J X (lower half), identity on the rows of inactive points, a tiny regularisation for
         // singular postures (as in the rest-posture stage); a posture where it does not suffice
         // fails the factorisation and the step holds the configuration (`nonfinite`).
-        let m1 = self.j1.nrows();
-        for a in 0..m1 {
+        for a in 0..upper {
             for b in 0..=a {
                 let mut g = 0.0;
                 for i in 0..n {
-                    g += self.j1[(a, i)] * self.x1[(i, b)];
+                    g += self.j[(a, i)] * self.x[(i, b)];
                 }
-                self.a1[(a, b)] = g;
+                self.a[(a, b)] = g;
             }
-            if self.a1[(a, a)] == 0.0 {
-                self.a1[(a, a)] = 1.0;
+            if self.a[(a, a)] == 0.0 {
+                self.a[(a, a)] = 1.0;
             }
             // Relative to the entry: weighted entries span orders of magnitude (1/B_a ~ 1e-3..10).
-            self.a1[(a, a)] *= 1.0 + 1e-12;
+            self.a[(a, a)] *= 1.0 + 1e-12;
         }
-        if m1 > 0 {
+        if upper > 0 {
             let stack = MemStack::new(&mut self.stack);
             factor::cholesky_in_place(
-                self.a1.as_mut(),
+                self.a.as_mut(),
                 Default::default(),
                 Par::Seq,
                 stack,
@@ -336,114 +365,139 @@ impl PriorityStage {
             )
             .map_err(|_| SolveError::NonFinite)?;
         }
-        // M = Π₁B⁻¹J₂ᵀ column by column: Π₁y = y - X A₁⁻¹ J₁ y.
-        self.m2.fill(0.0);
-        for (c, &p) in self.second.iter().enumerate() {
-            if weight(p) <= 0.0 {
-                continue;
+        for lvl in 1..self.levels.len() {
+            // J_<ℓ: the leading rows; M_ℓ's columns start where the level's rows do, less level 1's.
+            let above = self.rows[lvl];
+            let col0 = self.rows[lvl] - self.rows[1];
+            let level = &self.levels[lvl];
+            // M_ℓ = Π_<ℓB⁻¹J_ℓᵀ column by column: Π_<ℓy = y − X A⁻¹ J y on the leading block.
+            for (c, &p) in level.iter().enumerate() {
+                for r in 0..6 {
+                    self.col.fill(0.0);
+                    if weight(p) > 0.0 {
+                        let jac = &points[p].jacobian;
+                        for (jc, &i) in jac.cols.iter().zip(&jac.v_indices) {
+                            self.col[i] = jc[r] / solver.joint_damping[i];
+                        }
+                        gram_solve(
+                            &self.j,
+                            &self.a,
+                            &mut self.s,
+                            &mut self.stack,
+                            above,
+                            &self.col,
+                        );
+                        for i in 0..n {
+                            let mut s = 0.0;
+                            for a in 0..above {
+                                s += self.x[(i, a)] * self.s[(a, 0)];
+                            }
+                            self.col[i] -= s;
+                        }
+                    }
+                    for i in 0..n {
+                        self.m[(i, col0 + 6 * c + r)] = self.col[i];
+                    }
+                }
             }
-            for r in 0..6 {
-                self.col.fill(0.0);
+            // (I + B_ℓJ_ℓM_ℓ) W_ℓ = K_ℓe_ℓ + B_ℓ(v_ℓ_d − J_ℓν_<ℓ).
+            let lu = &mut self.lu[lvl - 1];
+            let w = &mut self.w[lvl - 1];
+            let size = lu.nrows();
+            for (c, &p) in level.iter().enumerate() {
+                let wt = weight(p);
+                let cp = &points[p];
+                let (k, b) = (cp.spec.stiffness * wt, cp.spec.coupling_damping * wt);
+                let active = wt > 0.0;
+                let v = cp.jacobian.twist(nu);
+                for r in 0..6 {
+                    let row = 6 * c + r;
+                    for d in 0..size {
+                        let mut s = 0.0;
+                        if active {
+                            for (jc, &i) in cp.jacobian.cols.iter().zip(&cp.jacobian.v_indices) {
+                                s += jc[r] * self.m[(i, col0 + d)];
+                            }
+                        }
+                        lu[(row, d)] = b[r] * s + if row == d { 1.0 } else { 0.0 };
+                    }
+                    w[row] = if active {
+                        k[r] * states[p].error[r] + b[r] * (targets[p].twist[r] - v[r])
+                    } else {
+                        0.0
+                    };
+                }
+            }
+            lu_solve_in_place(lu, w).ok_or(SolveError::NonFinite)?;
+            // q' += M_ℓ W_ℓ.
+            for (i, v) in nu.iter_mut().enumerate().take(n) {
+                let mut s = 0.0;
+                for (d, wd) in w.iter().enumerate() {
+                    s += self.m[(i, col0 + d)] * wd;
+                }
+                *v += s;
+            }
+            // The level's share of the projection's force, B_a(Π_<ℓ y − y) = −B_a X A⁻¹ J y with
+            // y = B⁻¹J_ℓᵀW_ℓ: with level 1's balance `B_a ν₁ = J₁ᵀW₁ + Γ` (W₁ at q', since
+            // J₁M_ℓ = 0), `B_a q' − Σ JᵀW − Γ = Σ_ℓ` of these.
+            self.y.fill(0.0);
+            for (c, &p) in level.iter().enumerate() {
+                if weight(p) <= 0.0 {
+                    continue;
+                }
                 let jac = &points[p].jacobian;
                 for (jc, &i) in jac.cols.iter().zip(&jac.v_indices) {
-                    self.col[i] = jc[r] / solver.joint_damping[i];
-                }
-                if m1 > 0 {
-                    for a in 0..m1 {
-                        let mut s = 0.0;
-                        for i in 0..n {
-                            s += self.j1[(a, i)] * self.col[i];
-                        }
-                        self.s1[(a, 0)] = s;
-                    }
-                    let stack = MemStack::new(&mut self.stack);
-                    solve::solve_in_place(self.a1.as_ref(), self.s1.as_mut(), Par::Seq, stack);
-                    for i in 0..n {
-                        let mut s = 0.0;
-                        for a in 0..m1 {
-                            s += self.x1[(i, a)] * self.s1[(a, 0)];
-                        }
-                        self.col[i] -= s;
-                    }
-                }
-                for i in 0..n {
-                    self.m2[(i, 6 * c + r)] = self.col[i];
-                }
-            }
-        }
-        // (I + B₂J₂M) W₂ = K₂e₂ + B₂(v₂_d - J₂ν₁).
-        let m2 = self.lu.nrows();
-        for (c, &p) in self.second.iter().enumerate() {
-            let wt = weight(p);
-            let cp = &points[p];
-            let (k, b) = (cp.spec.stiffness * wt, cp.spec.coupling_damping * wt);
-            let active = wt > 0.0;
-            let v1 = cp.jacobian.twist(nu);
-            for r in 0..6 {
-                let row = 6 * c + r;
-                for d in 0..m2 {
                     let mut s = 0.0;
-                    if active {
-                        for (jc, &i) in cp.jacobian.cols.iter().zip(&cp.jacobian.v_indices) {
-                            s += jc[r] * self.m2[(i, d)];
-                        }
+                    for r in 0..6 {
+                        s += jc[r] * w[6 * c + r];
                     }
-                    self.lu[(row, d)] = b[r] * s + if row == d { 1.0 } else { 0.0 };
+                    self.y[i] += s / solver.joint_damping[i];
                 }
-                self.w2[row] = if active {
-                    let tg = &targets[p];
-                    k[r] * states[p].error[r] + b[r] * (tg.twist[r] - v1[r])
-                } else {
-                    0.0
-                };
             }
-        }
-        lu_solve_in_place(&mut self.lu, &mut self.w2).ok_or(SolveError::NonFinite)?;
-        // q' = ν₁ + M W₂.
-        for (i, v) in nu.iter_mut().enumerate().take(n) {
-            let mut s = 0.0;
-            for (d, w) in self.w2.iter().enumerate() {
-                s += self.m2[(i, d)] * w;
-            }
-            *v += s;
-        }
-        // The projection's force f_p = B_a(Π y − y) = −B_a X A₁⁻¹ J₁ y, y = B⁻¹J₂ᵀW₂: with level 1's
-        // balance `B_a ν₁ = J₁ᵀW₁ + Γ` (W₁ at q', since J₁Π = 0), `B_a q' − Σ JᵀW − Γ = f_p`.
-        self.y.fill(0.0);
-        for (c, &p) in self.second.iter().enumerate() {
-            if weight(p) <= 0.0 {
-                continue;
-            }
-            let jac = &points[p].jacobian;
-            for (jc, &i) in jac.cols.iter().zip(&jac.v_indices) {
-                let mut s = 0.0;
-                for r in 0..6 {
-                    s += jc[r] * self.w2[6 * c + r];
-                }
-                self.y[i] += s / solver.joint_damping[i];
-            }
-        }
-        self.force.fill(0.0);
-        if m1 > 0 {
-            for a in 0..m1 {
-                let mut s = 0.0;
-                for i in 0..n {
-                    s += self.j1[(a, i)] * self.y[i];
-                }
-                self.s1[(a, 0)] = s;
-            }
-            let stack = MemStack::new(&mut self.stack);
-            solve::solve_in_place(self.a1.as_ref(), self.s1.as_mut(), Par::Seq, stack);
+            gram_solve(
+                &self.j,
+                &self.a,
+                &mut self.s,
+                &mut self.stack,
+                above,
+                &self.y,
+            );
             for i in 0..n {
                 let mut s = 0.0;
-                for a in 0..m1 {
-                    s += self.x1[(i, a)] * self.s1[(a, 0)];
+                for a in 0..above {
+                    s += self.x[(i, a)] * self.s[(a, 0)];
                 }
-                self.force[i] = -solver.joint_damping[i] * s;
+                self.force[i] -= solver.joint_damping[i] * s;
             }
         }
         port_wrenches(points, targets, states, nu)
     }
+}
+
+/// `s[..m] = A_m⁻¹ J_m v` with `A_m` the leading `m x m` block of the factored Gram matrix `a` and
+/// `J_m` the leading `m` rows of `j`.
+fn gram_solve(
+    j: &Mat<f64>,
+    a: &Mat<f64>,
+    s: &mut Mat<f64>,
+    stack: &mut MemBuffer,
+    m: usize,
+    v: &[f64],
+) {
+    for r in 0..m {
+        let mut acc = 0.0;
+        for (i, vi) in v.iter().enumerate() {
+            acc += j[(r, i)] * vi;
+        }
+        s[(r, 0)] = acc;
+    }
+    let stack = MemStack::new(stack);
+    solve::solve_in_place(
+        a.as_ref().submatrix(0, 0, m, m),
+        s.as_mut().subrows_mut(0, m),
+        Par::Seq,
+        stack,
+    );
 }
 
 /// Solves `A x = b` in place by Gaussian elimination with partial pivoting (`A` is overwritten);
