@@ -279,6 +279,7 @@ pub fn energy_ledger_json(
         "contacts": injected(&l.contacts),
         "weight_ramps": injected(&l.weight_ramps),
         "rest_posture": injected(&l.rest_posture),
+        "priority": injected(&l.priority),
         "root_actuation": injected(&l.root_actuation),
     })
 }

@@ -100,6 +100,38 @@ pub struct Args {
     /// on the floating root but the pelvis's, so the manikin stands on its feet or falls.
     #[arg(long)]
     pub balanced: bool,
+    /// Strict priorities between the tracked points (eq. 3 with three levels: the feet, then the
+    /// pelvis and the head, then the hands), their projection paid from an energy tank so the
+    /// replay stays passive: `on`, or `off` (the default), eq. 10's soft weighting. Across
+    /// statures they hold the feet where out-of-reach hands would drag them; on the walk they
+    /// follow the feet less closely than the soft weighting (docs/guide/mathematics.md).
+    #[arg(long, value_enum, default_value_t = PriorityMode::Off)]
+    pub priority: PriorityMode,
+}
+
+/// `replay --priority`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PriorityMode {
+    /// Strict levels with their energy tank.
+    On,
+    /// Eq. 10's soft weighting (every point at once, by its gains).
+    Off,
+}
+
+/// The replay's priority levels among `specs`: the feet, then the pelvis and the head; the other
+/// points (the hands) form the last level. Only the points present are named.
+fn priority_levels(specs: &[engine::control::ControlPointSpec]) -> Vec<Vec<String>> {
+    let present = |names: &[&str]| -> Vec<String> {
+        names
+            .iter()
+            .filter(|n| specs.iter().any(|s| s.name == **n))
+            .map(|n| n.to_string())
+            .collect()
+    };
+    vec![
+        present(&["left_foot", "right_foot"]),
+        present(&["pelvis", "head"]),
+    ]
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -392,9 +424,39 @@ fn replay_controller(
         config.gravity = Some(nalgebra::Vector3::new(0.0, 0.0, -9.81));
     }
     config.balanced = a.balanced;
+    if a.priority == PriorityMode::On {
+        config.priority = Some(engine::control::TaskPriority {
+            levels: priority_levels(&config.control_points),
+            projection: engine::control::NullSpaceProjection::Weighted,
+            tank: Some(engine::control::EnergyTank::default()),
+        });
+    }
     let dt = config.dt;
     let ctl = Controller::new(model, config).map_err(|e| bad_input(e.to_string()))?;
     Ok((ctl, dt))
+}
+
+/// A report's `priority`: the levels, and the tank's blend over the run (`null` when off).
+fn priority_json(
+    config: &StepConfig,
+    last: &engine::control::PriorityReport,
+    gamma_min: f64,
+    gamma_mean: f64,
+    tank_min_j: f64,
+) -> Value {
+    let Some(tp) = &config.priority else {
+        return Value::Null;
+    };
+    json!({
+        "levels": tp.levels,
+        "tank": tp.tank.map(|t| json!({"initial_j": t.initial_j, "floor_j": t.floor_j, "capacity_j": t.capacity_j, "fill_share": t.fill_share})),
+        "gamma_min": gamma_min,
+        "gamma_mean": gamma_mean,
+        "tank_min_j": if tank_min_j.is_finite() { tank_min_j } else { 0.0 },
+        "tank_end_j": last.tank_j,
+        "floor_events": last.floor_events,
+        "floor_steps": last.floor_steps,
+    })
 }
 
 /// A report's `balance` (`engine::balance::BalanceSummary`): what held the manikin up.
@@ -469,6 +531,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut ledger_worst: f64 = 0.0;
     let mut nonfinite = 0u64;
     let mut balance = engine::balance::BalanceSummary::default();
+    // The priority's blend and tank over the run: γ's least and mean, the tank's least level.
+    let (mut gamma_min, mut gamma_sum, mut tank_min) = (1.0f64, 0.0f64, f64::INFINITY);
     let mut skate = [(0.0f64, 0u64); 2];
     // Per foot, its spring's horizontal force over its cone's hold at each sliding step.
     let mut drag: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
@@ -569,6 +633,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             continue;
         }
         balance.add(&out.balance);
+        gamma_min = gamma_min.min(out.priority.gamma);
+        gamma_sum += out.priority.gamma;
+        tank_min = tank_min.min(out.priority.tank_j);
         let tm = t - lead;
         for (k, p) in out.points.iter().enumerate() {
             let s = &mut stats[k];
@@ -702,6 +769,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "foot_skate_drag": drag_j,
         "friction": !a.no_contacts && !a.no_friction,
         "balance": balance_json(&balance),
+        "priority": priority_json(ctl.config(), &ctl.outputs().priority, gamma_min, gamma_sum / balance.steps.max(1) as f64, tank_min),
         "wall_time_s": wall_s,
         "real_time_factor": if wall_s > 0.0 { steps as f64 * dt / wall_s } else { 0.0 },
     });

@@ -2,8 +2,8 @@
 //! (`anthropometry::default_manikin(1.50, ..)`): the hands are anchored to the world (they move by
 //! the actor's own displacements, unscaled, from their start), so they rise out of the small
 //! manikin's reach. The hands must be
-//! flagged infeasible ("reach") for the interval the geometry predicts, and the feet keep tracking
-//! because they outrank the hands (20 kN/m against 1 kN/m).
+//! flagged infeasible ("reach") for the interval the geometry predicts, and the feet keep tracking:
+//! by the gains alone (20 kN/m against 1 kN/m), and to rounding with `--priority on` (feet first).
 
 #![allow(clippy::unwrap_used)] // tests: a panic is a failure report
 
@@ -81,9 +81,42 @@ fn hands_up_bvh() -> String {
     s
 }
 
+/// With the strict hierarchy (`--priority on`: feet, then pelvis and head, then hands, with its
+/// energy tank) the feet stay within 1 mm of their targets while the hands are flagged, where
+/// eq. 10's soft weighting (the default) lets the hands' pull drag them.
 #[test]
 fn a_tall_actors_hands_up_are_infeasible_for_a_short_manikin_and_the_feet_hold() {
-    hands_up(&[], "reach");
+    let (strict, r) = hands_up(&["--priority", "on"], "reach");
+    let (soft, _) = hands_up(&[], "reach");
+    eprintln!(
+        "feet's largest error: {:.3} mm with priorities, {:.3} mm with the soft weighting; priority {}",
+        strict * 1e3,
+        soft * 1e3,
+        r["priority"]
+    );
+    assert!(strict < 1e-3, "with priorities the feet strayed {strict} m");
+    assert!(
+        soft > strict,
+        "the soft weighting held the feet better: {soft} m"
+    );
+    assert!(r["priority"]["levels"].is_array(), "{}", r["priority"]);
+    let l = &r["energy_ledger"];
+    assert!(
+        l["max_step_residual_relative"].as_f64().unwrap() <= 1e-9,
+        "the ledger does not close with the priority on: {l}"
+    );
+    testkit::figure!(
+        "replay.hands_up_feet_error_priority_mm",
+        format!("{:.3} mm", strict * 1e3)
+    );
+    testkit::figure!(
+        "replay.hands_up_feet_error_soft_mm",
+        format!("{:.1} mm", soft * 1e3)
+    );
+    testkit::figure!(
+        "replay.hands_up_tank_floor_events",
+        format!("{}", r["priority"]["floor_events"])
+    );
 }
 
 /// With the joint-limit rows on, the straight arm is held by the elbow's extension limit: the
@@ -93,7 +126,9 @@ fn with_joint_limits_the_hands_up_are_infeasible_by_a_joint_limit() {
     hands_up(&["--joint-limits"], "joint_limit");
 }
 
-fn hands_up(extra: &[&str], reason: &str) {
+/// The feet's largest error (m) and the report.
+
+fn hands_up(extra: &[&str], reason: &str) -> (f64, Value) {
     let dir = std::env::temp_dir().join(format!(
         "manikin-replay-feas-{}-{reason}",
         std::process::id()
@@ -176,13 +211,76 @@ fn hands_up(extra: &[&str], reason: &str) {
             .all(|i| i["point"] == "left_hand" || i["point"] == "right_hand"),
         "{intervals:?}"
     );
+    let mut feet = 0.0f64;
     for foot in ["left_foot", "right_foot"] {
         let m = r["control_points"][foot]["max_error_m"].as_f64().unwrap();
         eprintln!("{foot}: max error {m:.4} m");
         assert!(m < 0.01, "{foot}: max error {m}");
+        feet = feet.max(m);
     }
     let hand_max = r["control_points"]["left_hand"]["max_error_m"]
         .as_f64()
         .unwrap();
     assert!(hand_max > 0.2, "{hand_max}");
+    (feet, r)
+}
+
+/// The embedded walk with `--priority on` against the default: the ledger books the projection
+/// and closes, the tank never empties, and the report says what the hierarchy costs on a motion
+/// whose targets are all reachable: the feet, at the first level, follow their (foot-locked)
+/// targets less closely than with the soft weighting, which is why it is not replay's default.
+#[test]
+fn on_the_walk_the_priorities_close_the_ledger_and_their_cost_is_reported() {
+    let dir = std::env::temp_dir().join(format!("manikin-replay-walk-prio-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let run = |extra: &[&str]| -> Value {
+        let report = dir.join(format!("walk{}.json", extra.len()));
+        let out = Command::new(env!("CARGO_BIN_EXE_manikin"))
+            .args(["replay", "--report"])
+            .arg(&report)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap()
+    };
+    let strict = run(&["--priority", "on"]);
+    let soft = run(&[]);
+    let _ = std::fs::remove_dir_all(&dir);
+    let f = |r: &Value, k: &str| r["control_points"][k]["rms_error_m"].as_f64().unwrap();
+    let p = &strict["priority"];
+    eprintln!(
+        "walk: left foot rms {:.2} mm with priorities, {:.2} mm soft; priority {p}; ledger priority {}",
+        f(&strict, "left_foot") * 1e3,
+        f(&soft, "left_foot") * 1e3,
+        strict["energy_ledger"]["priority"]
+    );
+    assert!(soft["priority"].is_null());
+    assert_eq!(strict["nonfinite_outputs"], 0);
+    assert!(
+        strict["energy_ledger"]["max_step_residual_relative"]
+            .as_f64()
+            .unwrap()
+            <= 1e-9
+    );
+    assert!(p["tank_min_j"].as_f64().unwrap() >= 0.0, "{p}");
+    assert!(
+        strict["energy_ledger"]["priority"]["absorbed_j"]
+            .as_f64()
+            .unwrap()
+            > 0.0,
+        "the projection's work was not booked"
+    );
+    testkit::figure!(
+        "replay.walk_left_foot_rms_priority_mm",
+        format!("{:.1} mm", f(&strict, "left_foot") * 1e3)
+    );
+    testkit::figure!(
+        "replay.walk_left_foot_rms_soft_mm",
+        format!("{:.1} mm", f(&soft, "left_foot") * 1e3)
+    );
 }

@@ -140,6 +140,8 @@ pub struct PriorityStage {
     /// The projection's force `f_p` (then times the step's γ), and `y`.
     force: Vec<f64>,
     y: Vec<f64>,
+    /// Each level's velocity increment `M_ℓW_ℓ` (column ℓ; column 0 unused), nv x levels.
+    inc: Mat<f64>,
     /// The tank and the step's blend.
     tank: Option<EnergyTank>,
     report: PriorityReport,
@@ -167,6 +169,7 @@ impl PriorityStage {
         let lower = rows[levels.len()] - rows[1.min(levels.len())];
         let req = factor::cholesky_in_place_scratch::<f64>(upper, Par::Seq, Default::default())
             .or(solve::solve_in_place_scratch::<f64>(upper, 1, Par::Seq));
+        let n_levels = levels.len();
         PriorityStage {
             projection,
             lu: levels
@@ -190,6 +193,7 @@ impl PriorityStage {
             col: vec![0.0; n],
             force: vec![0.0; n],
             y: vec![0.0; n],
+            inc: Mat::zeros(n, n_levels),
             tank,
             report: PriorityReport {
                 on: true,
@@ -435,6 +439,7 @@ impl PriorityStage {
                 for (d, wd) in w.iter().enumerate() {
                     s += self.m[(i, col0 + d)] * wd;
                 }
+                self.inc[(i, lvl)] = s;
                 *v += s;
             }
             // The level's share of the projection's force, B_a(Π_<ℓ y − y) = −B_a X A⁻¹ J y with
@@ -468,6 +473,31 @@ impl PriorityStage {
                     s += self.x[(i, a)] * self.s[(a, 0)];
                 }
                 self.force[i] -= solver.joint_damping[i] * s;
+            }
+        }
+        // What the regularisation leaks: a level's wrench was solved at the velocity of the levels
+        // down to it, and the later levels move its point by `J_ℓ d_ℓ`, `d_ℓ = Σ_{k>ℓ} M_kW_k`
+        // (zero but for the Gram matrices' 1e-12 regularisation). At the final velocity its
+        // damper then pulls `B_ℓJ_ℓd_ℓ` less, which the body's balance shows as a force too:
+        // `f_p += Σ_ℓ J_ℓᵀB_ℓJ_ℓ d_ℓ`, so `f_p = B_a q' − Σ JᵀW(q') − Γ` holds to rounding.
+        self.col.fill(0.0);
+        for lvl in (0..self.levels.len()).rev() {
+            if lvl + 1 < self.levels.len() {
+                for &p in &self.levels[lvl] {
+                    let wt = weight(p);
+                    if wt <= 0.0 {
+                        continue;
+                    }
+                    let cp = &points[p];
+                    let bv = (cp.spec.coupling_damping * wt)
+                        .component_mul(&cp.jacobian.twist(&self.col));
+                    cp.jacobian.add_transpose_times(&bv, &mut self.force);
+                }
+            }
+            if lvl >= 1 {
+                for i in 0..n {
+                    self.col[i] += self.inc[(i, lvl)];
+                }
             }
         }
         port_wrenches(points, targets, states, nu)
