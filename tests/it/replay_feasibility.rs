@@ -126,8 +126,8 @@ fn with_joint_limits_the_hands_up_are_infeasible_by_a_joint_limit() {
     hands_up(&["--joint-limits"], "joint_limit");
 }
 
-/// The feet's largest error (m) and the report.
-
+/// Replays the hands-up clip with `extra` flags and checks the hands' flags (`reason`); returns the
+/// feet's largest error (m) and the report.
 fn hands_up(extra: &[&str], reason: &str) -> (f64, Value) {
     let dir = std::env::temp_dir().join(format!(
         "manikin-replay-feas-{}-{reason}",
