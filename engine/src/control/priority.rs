@@ -100,53 +100,61 @@ pub struct PriorityReport {
     pub floor_steps: u64,
 }
 
-/// Eq. 3 inside the tick, generalised to any number of levels, in storage sized at construction
-/// (`Par::Seq`, one column at a time, no allocation per call). The coupling damping stays implicit
-/// at every level, as in eq. 10:
+/// Eq. 3 inside the tick, with any number of levels, in task space: every product is one of the
+/// points' sparse Jacobians (their chains), and the dense work is on matrices of the levels' rows
+/// (at most 6 per point), in storage sized at construction (no allocation per call). The coupling
+/// damping stays implicit at every level, as in eq. 10:
 /// - level 1: `(B_a + J₁ᵀB₁J₁) ν₁ = J₁ᵀ(K₁e₁ + B₁v₁_d) + Γ` (eq. 10 with the first level's points
 ///   only; `Γ` is gravity and the internal torque), so `ν₁ = B_a⁻¹(J₁ᵀW₁ + Γ)` with `W₁` the wrench
 ///   at the final velocity (every later level moves in the null space of `J₁`);
-/// - level ℓ ≥ 2: with `J_<ℓ` the levels above it stacked, `Π_<ℓ y = y − X_<ℓ(J_<ℓX_<ℓ)⁻¹J_<ℓ y`
-///   and `M_ℓ = Π_<ℓB_a⁻¹J_ℓᵀ`, the velocity so far `ν_<ℓ` and `q' = ν_<ℓ + M_ℓW_ℓ + …` give
-///   `(I + B_ℓJ_ℓM_ℓ) W_ℓ = K_ℓe_ℓ + B_ℓ(v_ℓ_d − J_ℓν_<ℓ)`, a small (6·n_ℓ)² system solved by LU
-///   with partial pivoting. `J_kM_ℓ = 0` for every `k < ℓ`, so no level disturbs the ones above.
+/// - level ℓ ≥ 2: with `J_<ℓ` the levels above it stacked, the projector `Π_<ℓ y = y − D J_<ℓᵀ
+///   A⁻¹ J_<ℓ y` (`A = J_<ℓ D J_<ℓᵀ`; `D = I`, `B_a⁻¹` or `B_a⁻²` for Moore-Penrose, the weighted
+///   form or eq. 14 as printed) on `y = B_a⁻¹J_ℓᵀW_ℓ`, and the velocity so far `ν_<ℓ`:
+///   `(I + B_ℓ(S − E Z)) W_ℓ = K_ℓe_ℓ + B_ℓ(v_ℓ_d − J_ℓν_<ℓ)` with `S = J_ℓB_a⁻¹J_ℓᵀ`,
+///   `C = J_<ℓB_a⁻¹J_ℓᵀ`, `E = J_ℓ D J_<ℓᵀ` and `Z = A⁻¹C` (so `J_ℓΠ_<ℓB_a⁻¹J_ℓᵀ = S − EZ`), a
+///   small (6·n_ℓ)² system solved by LU with partial pivoting; then, with `z = Z W_ℓ`,
+///   `ν += B_a⁻¹J_ℓᵀW_ℓ − D J_<ℓᵀ z`. `J_kΠ_<ℓ = 0` for every `k < ℓ`, so no level disturbs the
+///   ones above.
 ///
-/// The Gram matrices `J_<ℓX_<ℓ` are the leading blocks of one matrix (the levels' rows stacked in
-/// order), so one Cholesky factorisation serves every level (a leading block's factor is the
-/// leading block of the factor). The projection's force, `f_p = B_a q' − Σ JᵀW − Γ =
-/// Σ_ℓ B_a(Π_<ℓ − I)y_ℓ = −Σ_ℓ B_a X_<ℓ(J_<ℓX_<ℓ)⁻¹J_<ℓ y_ℓ` with `y_ℓ = B_a⁻¹J_ℓᵀW_ℓ`, is kept
-/// for the ledger and the tank ([`PriorityStage::force`]).
+/// A point's blocks `J_p W J_qᵀ` (W diagonal) sum over the dofs the two chains share, the common
+/// prefix of their root-first support chains. The Gram matrices `A` of the levels are the leading
+/// blocks of one matrix (the levels' rows stacked in order), so one Cholesky factorisation serves
+/// every level (a leading block's factor is the leading block of the factor). The projection's
+/// force, `f_p = B_a q' − Σ JᵀW − Γ = Σ_ℓ B_a(Π_<ℓ − I)y_ℓ = −Σ_ℓ B_a D J_<ℓᵀ z_ℓ`, is kept for
+/// the ledger and the tank ([`PriorityStage::force`]).
 pub struct PriorityStage {
     projection: NullSpaceProjection,
     /// Point indices of each level, highest first (no empty level).
     levels: Vec<Vec<usize>>,
-    /// The first row of each level in the stacked Jacobian (and one past the last).
+    /// The first row of each level in the stacked rows (and one past the last).
     rows: Vec<usize>,
     /// The targets of level 1: the other levels' switched off.
     level1: Vec<Target>,
-    /// Every level but the last, stacked (6·n_upper x nv), and X = J ᵀ, B⁻¹Jᵀ or B⁻²Jᵀ.
-    j: Mat<f64>,
-    x: Mat<f64>,
-    /// J X, factored by Cholesky; its leading blocks are the levels' Gram matrices.
-    a: Mat<f64>,
-    /// A column of `rows` entries.
-    s: Mat<f64>,
-    /// M_ℓ = Π_<ℓB⁻¹J_ℓᵀ for the levels after the first, side by side (nv x 6·n_lower).
-    m: Mat<f64>,
-    col: Vec<f64>,
-    /// Per level after the first: I + B_ℓJ_ℓM_ℓ, LU-factored in place, and its right side / W_ℓ.
-    lu: Vec<Mat<f64>>,
+    /// Per dof: `B_a⁻¹` and the projector's `D`.
+    b_inv: Vec<f64>,
+    d: Vec<f64>,
+    /// `A` (upper x upper, row-major), factored in place (lower triangle).
+    a: Vec<f64>,
+    /// `C`, then `Z = A⁻¹C` in place (upper x widest, row-major), `E` (widest x upper), and the
+    /// level's system (widest², row-major).
+    c: Vec<f64>,
+    e: Vec<f64>,
+    lu: Vec<f64>,
+    /// Per level after the first: its right side / `W_ℓ`.
     w: Vec<Vec<f64>>,
-    /// The projection's force `f_p` (then times the step's γ), and `y`.
+    /// `z = Z W_ℓ` (upper).
+    zw: Vec<f64>,
+    /// The projection's force `f_p` (then times the step's γ), and a dof-sized scratch.
     force: Vec<f64>,
-    y: Vec<f64>,
-    /// Each level's velocity increment `M_ℓW_ℓ` (column ℓ; column 0 unused), nv x levels.
-    inc: Mat<f64>,
+    col: Vec<f64>,
+    /// `J_<ℓᵀ z` (dof-sized).
+    jz: Vec<f64>,
+    /// Each level's velocity increment (dof-major: `inc[i * levels + ℓ]`; level 0 unused).
+    inc: Vec<f64>,
     /// The tank and the step's blend.
     tank: Option<EnergyTank>,
     report: PriorityReport,
     limited: bool,
-    stack: MemBuffer,
 }
 
 impl PriorityStage {
@@ -164,36 +172,35 @@ impl PriorityStage {
             rows.push(rows[rows.len() - 1] + 6 * l.len());
         }
         let n = model.nv;
-        // The stacked Jacobian needs every level but the last (the last defines no projector).
+        // The stacked rows of every level but the last (the last defines no projector).
         let upper = rows[levels.len().saturating_sub(1)];
-        let lower = rows[levels.len()] - rows[1.min(levels.len())];
-        let req = factor::cholesky_in_place_scratch::<f64>(upper, Par::Seq, Default::default())
-            .or(solve::solve_in_place_scratch::<f64>(upper, 1, Par::Seq));
-        let n_levels = levels.len();
+        let widest = levels
+            .iter()
+            .skip(1)
+            .map(|l| 6 * l.len())
+            .max()
+            .unwrap_or(0);
         PriorityStage {
             projection,
-            lu: levels
-                .iter()
-                .skip(1)
-                .map(|l| Mat::zeros(6 * l.len(), 6 * l.len()))
-                .collect(),
             w: levels
                 .iter()
                 .skip(1)
                 .map(|l| vec![0.0; 6 * l.len()])
                 .collect(),
+            inc: vec![0.0; n * levels.len()],
             levels,
             rows,
             level1: vec![Target::off(); n_points],
-            j: Mat::zeros(upper, n),
-            x: Mat::zeros(n, upper),
-            a: Mat::zeros(upper, upper),
-            s: Mat::zeros(upper, 1),
-            m: Mat::zeros(n, lower),
-            col: vec![0.0; n],
+            b_inv: vec![0.0; n],
+            d: vec![0.0; n],
+            a: vec![0.0; upper * upper],
+            c: vec![0.0; upper * widest],
+            e: vec![0.0; widest * upper],
+            lu: vec![0.0; widest * widest],
+            zw: vec![0.0; upper],
             force: vec![0.0; n],
-            y: vec![0.0; n],
-            inc: Mat::zeros(n, n_levels),
+            col: vec![0.0; n],
+            jz: vec![0.0; n],
             tank,
             report: PriorityReport {
                 on: true,
@@ -202,7 +209,6 @@ impl PriorityStage {
                 ..PriorityReport::default()
             },
             limited: false,
-            stack: MemBuffer::new(req),
         }
     }
 
@@ -297,6 +303,7 @@ impl PriorityStage {
         nu: &mut [f64],
     ) -> Result<(), SolveError> {
         let n = model.nv;
+        let nl = self.levels.len();
         // Level 1: eq. 10 with the first level's points only (fills every point's Jacobian, pose
         // and error).
         for (l, t) in self.level1.iter_mut().zip(targets) {
@@ -311,180 +318,174 @@ impl PriorityStage {
         }
         solver.solve(model, kin, points, &self.level1, tau, states, extra_tau, nu)?;
         self.force.fill(0.0);
-        let weight = |p: usize| targets.get(p).map_or(0.0, |t| t.weight);
-        // The stacked J and X of every level but the last; a switched-off point imposes nothing
-        // (zero rows).
-        self.j.fill(0.0);
-        self.x.fill(0.0);
-        let upper = self.j.nrows();
-        for (lvl, level) in self.levels.iter().enumerate() {
-            if self.rows[lvl] >= upper {
-                break;
+        self.inc.fill(0.0);
+        if nl < 2 {
+            return port_wrenches(points, targets, states, nu);
+        }
+        for (i, &b) in solver.joint_damping.iter().enumerate().take(n) {
+            let bi = 1.0 / b;
+            self.b_inv[i] = bi;
+            self.d[i] = match self.projection {
+                NullSpaceProjection::MoorePenrose => 1.0,
+                NullSpaceProjection::Weighted => bi,
+                NullSpaceProjection::PaperEq14 => bi * bi,
+            };
+        }
+        let active = |p: usize| targets.get(p).is_some_and(|t| t.weight > 0.0);
+        let upper = self.rows[nl - 1];
+        // A = J D Jᵀ over the stacked rows (lower triangle): identity on an inactive point's rows,
+        // a tiny regularisation for singular postures (relative: weighted entries span orders of
+        // magnitude). A posture where it does not suffice fails the factorisation and the step
+        // holds the configuration (`nonfinite`).
+        self.a.fill(0.0);
+        let upper_points = || {
+            self.levels[..nl - 1]
+                .iter()
+                .flatten()
+                .enumerate()
+                .map(|(k, &p)| (6 * k, p))
+        };
+        for (ra, pa) in upper_points() {
+            for (rb, pb) in upper_points().take_while(|&(rb, _)| rb <= ra) {
+                if active(pa) && active(pb) {
+                    chain_block(
+                        &points[pa].jacobian,
+                        &points[pb].jacobian,
+                        &self.d,
+                        &mut self.a,
+                        upper,
+                        ra,
+                        rb,
+                    );
+                }
             }
-            for (a, &p) in level.iter().enumerate() {
-                if weight(p) <= 0.0 {
+        }
+        for r in 0..upper {
+            let diag = &mut self.a[r * upper + r];
+            if *diag == 0.0 {
+                *diag = 1.0;
+            }
+            *diag *= 1.0 + 1e-12;
+        }
+        cholesky_in_place(&mut self.a, upper).ok_or(SolveError::NonFinite)?;
+        for lvl in 1..nl {
+            let above = self.rows[lvl];
+            let width = 6 * self.levels[lvl].len();
+            let level = &self.levels[lvl];
+            let above_points = || {
+                self.levels[..lvl]
+                    .iter()
+                    .flatten()
+                    .enumerate()
+                    .map(|(k, &p)| (6 * k, p))
+            };
+            // C = J_<ℓB⁻¹J_ℓᵀ (above x width), E = J_ℓDJ_<ℓᵀ (width x above), and the system
+            // starts as S = J_ℓB⁻¹J_ℓᵀ.
+            self.c[..above * width].fill(0.0);
+            self.e[..width * above].fill(0.0);
+            self.lu[..width * width].fill(0.0);
+            for (c, &q) in level.iter().enumerate() {
+                if !active(q) {
                     continue;
                 }
-                let row = self.rows[lvl] + 6 * a;
-                let jac = &points[p].jacobian;
-                for (c, &i) in jac.cols.iter().zip(&jac.v_indices) {
-                    let b_inv = 1.0 / solver.joint_damping[i];
-                    let w = match self.projection {
-                        NullSpaceProjection::MoorePenrose => 1.0,
-                        NullSpaceProjection::Weighted => b_inv,
-                        NullSpaceProjection::PaperEq14 => b_inv * b_inv,
-                    };
-                    for r in 0..6 {
-                        self.j[(row + r, i)] = c[r];
-                        self.x[(i, row + r)] = w * c[r];
+                let jq = &points[q].jacobian;
+                for (ra, pa) in above_points() {
+                    if active(pa) {
+                        let ja = &points[pa].jacobian;
+                        chain_block(ja, jq, &self.b_inv, &mut self.c, width, ra, 6 * c);
+                        chain_block(jq, ja, &self.d, &mut self.e, above, 6 * c, ra);
                     }
                 }
-            }
-        }
-        // A = J X (lower half), identity on the rows of inactive points, a tiny regularisation for
-        // singular postures (as in the rest-posture stage); a posture where it does not suffice
-        // fails the factorisation and the step holds the configuration (`nonfinite`).
-        for a in 0..upper {
-            for b in 0..=a {
-                let mut g = 0.0;
-                for i in 0..n {
-                    g += self.j[(a, i)] * self.x[(i, b)];
-                }
-                self.a[(a, b)] = g;
-            }
-            if self.a[(a, a)] == 0.0 {
-                self.a[(a, a)] = 1.0;
-            }
-            // Relative to the entry: weighted entries span orders of magnitude (1/B_a ~ 1e-3..10).
-            self.a[(a, a)] *= 1.0 + 1e-12;
-        }
-        if upper > 0 {
-            let stack = MemStack::new(&mut self.stack);
-            factor::cholesky_in_place(
-                self.a.as_mut(),
-                Default::default(),
-                Par::Seq,
-                stack,
-                Default::default(),
-            )
-            .map_err(|_| SolveError::NonFinite)?;
-        }
-        for lvl in 1..self.levels.len() {
-            // J_<ℓ: the leading rows; M_ℓ's columns start where the level's rows do, less level 1's.
-            let above = self.rows[lvl];
-            let col0 = self.rows[lvl] - self.rows[1];
-            let level = &self.levels[lvl];
-            // M_ℓ = Π_<ℓB⁻¹J_ℓᵀ column by column: Π_<ℓy = y − X A⁻¹ J y on the leading block.
-            for (c, &p) in level.iter().enumerate() {
-                for r in 0..6 {
-                    self.col.fill(0.0);
-                    if weight(p) > 0.0 {
-                        let jac = &points[p].jacobian;
-                        for (jc, &i) in jac.cols.iter().zip(&jac.v_indices) {
-                            self.col[i] = jc[r] / solver.joint_damping[i];
-                        }
-                        gram_solve(
-                            &self.j,
-                            &self.a,
-                            &mut self.s,
-                            &mut self.stack,
-                            above,
-                            &self.col,
+                for (c2, &q2) in level.iter().enumerate() {
+                    if active(q2) {
+                        chain_block(
+                            jq,
+                            &points[q2].jacobian,
+                            &self.b_inv,
+                            &mut self.lu,
+                            width,
+                            6 * c,
+                            6 * c2,
                         );
-                        for i in 0..n {
-                            let mut s = 0.0;
-                            for a in 0..above {
-                                s += self.x[(i, a)] * self.s[(a, 0)];
-                            }
-                            self.col[i] -= s;
-                        }
-                    }
-                    for i in 0..n {
-                        self.m[(i, col0 + 6 * c + r)] = self.col[i];
                     }
                 }
             }
-            // (I + B_ℓJ_ℓM_ℓ) W_ℓ = K_ℓe_ℓ + B_ℓ(v_ℓ_d − J_ℓν_<ℓ).
-            let lu = &mut self.lu[lvl - 1];
+            // Z = A⁻¹C on the leading block, column by column, in place.
+            for col in 0..width {
+                cholesky_solve_strided(&self.a, upper, above, &mut self.c, width, col);
+            }
+            // I + B_ℓ(S − E Z), and its right side K_ℓe_ℓ + B_ℓ(v_ℓ_d − J_ℓν_<ℓ).
             let w = &mut self.w[lvl - 1];
-            let size = lu.nrows();
-            for (c, &p) in level.iter().enumerate() {
-                let wt = weight(p);
-                let cp = &points[p];
+            for (c, &q) in level.iter().enumerate() {
+                let wt = targets.get(q).map_or(0.0, |t| t.weight);
+                let cp = &points[q];
                 let (k, b) = (cp.spec.stiffness * wt, cp.spec.coupling_damping * wt);
-                let active = wt > 0.0;
+                let on = wt > 0.0;
                 let v = cp.jacobian.twist(nu);
                 for r in 0..6 {
                     let row = 6 * c + r;
-                    for d in 0..size {
-                        let mut s = 0.0;
-                        if active {
-                            for (jc, &i) in cp.jacobian.cols.iter().zip(&cp.jacobian.v_indices) {
-                                s += jc[r] * self.m[(i, col0 + d)];
-                            }
+                    for col in 0..width {
+                        let mut ez = 0.0;
+                        for a in 0..above {
+                            ez += self.e[row * above + a] * self.c[a * width + col];
                         }
-                        lu[(row, d)] = b[r] * s + if row == d { 1.0 } else { 0.0 };
+                        let s = self.lu[row * width + col] - ez;
+                        self.lu[row * width + col] =
+                            if on { b[r] * s } else { 0.0 } + if row == col { 1.0 } else { 0.0 };
                     }
-                    w[row] = if active {
-                        k[r] * states[p].error[r] + b[r] * (targets[p].twist[r] - v[r])
+                    w[row] = if on {
+                        k[r] * states[q].error[r] + b[r] * (targets[q].twist[r] - v[r])
                     } else {
                         0.0
                     };
                 }
             }
-            lu_solve_in_place(lu, w).ok_or(SolveError::NonFinite)?;
-            // q' += M_ℓ W_ℓ.
-            for (i, v) in nu.iter_mut().enumerate().take(n) {
+            lu_solve_in_place(&mut self.lu[..width * width], width, w)
+                .ok_or(SolveError::NonFinite)?;
+            // z = Z W_ℓ; the level's increment B⁻¹J_ℓᵀW_ℓ − D J_<ℓᵀ z, and its share of the
+            // projection's force, −B_a D J_<ℓᵀ z.
+            for a in 0..above {
                 let mut s = 0.0;
-                for (d, wd) in w.iter().enumerate() {
-                    s += self.m[(i, col0 + d)] * wd;
+                for (col, wc) in w.iter().enumerate() {
+                    s += self.c[a * width + col] * wc;
                 }
-                self.inc[(i, lvl)] = s;
-                *v += s;
+                self.zw[a] = s;
             }
-            // The level's share of the projection's force, B_a(Π_<ℓ y − y) = −B_a X A⁻¹ J y with
-            // y = B⁻¹J_ℓᵀW_ℓ: with level 1's balance `B_a ν₁ = J₁ᵀW₁ + Γ` (W₁ at q', since
-            // J₁M_ℓ = 0), `B_a q' − Σ JᵀW − Γ = Σ_ℓ` of these.
-            self.y.fill(0.0);
-            for (c, &p) in level.iter().enumerate() {
-                if weight(p) <= 0.0 {
-                    continue;
-                }
-                let jac = &points[p].jacobian;
-                for (jc, &i) in jac.cols.iter().zip(&jac.v_indices) {
-                    let mut s = 0.0;
-                    for r in 0..6 {
-                        s += jc[r] * w[6 * c + r];
-                    }
-                    self.y[i] += s / solver.joint_damping[i];
+            self.col.fill(0.0);
+            for (c, &q) in level.iter().enumerate() {
+                if active(q) {
+                    let wq = Vec6::from_column_slice(&w[6 * c..6 * c + 6]);
+                    points[q].jacobian.add_transpose_times(&wq, &mut self.col);
                 }
             }
-            gram_solve(
-                &self.j,
-                &self.a,
-                &mut self.s,
-                &mut self.stack,
-                above,
-                &self.y,
-            );
             for i in 0..n {
-                let mut s = 0.0;
-                for a in 0..above {
-                    s += self.x[(i, a)] * self.s[(a, 0)];
+                self.col[i] *= self.b_inv[i];
+            }
+            self.jz.fill(0.0);
+            for (ra, pa) in above_points() {
+                if active(pa) {
+                    let za = Vec6::from_column_slice(&self.zw[ra..ra + 6]);
+                    points[pa].jacobian.add_transpose_times(&za, &mut self.jz);
                 }
-                self.force[i] -= solver.joint_damping[i] * s;
+            }
+            for (i, v) in nu.iter_mut().enumerate().take(n) {
+                let djz = self.d[i] * self.jz[i];
+                let dv = self.col[i] - djz;
+                self.inc[i * nl + lvl] = dv;
+                *v += dv;
+                self.force[i] -= solver.joint_damping[i] * djz;
             }
         }
         // What the regularisation leaks: a level's wrench was solved at the velocity of the levels
-        // down to it, and the later levels move its point by `J_ℓ d_ℓ`, `d_ℓ = Σ_{k>ℓ} M_kW_k`
-        // (zero but for the Gram matrices' 1e-12 regularisation). At the final velocity its
-        // damper then pulls `B_ℓJ_ℓd_ℓ` less, which the body's balance shows as a force too:
+        // down to it, and the later levels move its point by `J_ℓ d_ℓ`, `d_ℓ = Σ_{k>ℓ}` of their
+        // increments (zero but for the Gram matrices' 1e-12 regularisation). At the final velocity
+        // its damper then pulls `B_ℓJ_ℓd_ℓ` less, which the body's balance shows as a force too:
         // `f_p += Σ_ℓ J_ℓᵀB_ℓJ_ℓ d_ℓ`, so `f_p = B_a q' − Σ JᵀW(q') − Γ` holds to rounding.
         self.col.fill(0.0);
-        for lvl in (0..self.levels.len()).rev() {
-            if lvl + 1 < self.levels.len() {
+        for lvl in (0..nl).rev() {
+            if lvl + 1 < nl {
                 for &p in &self.levels[lvl] {
-                    let wt = weight(p);
+                    let wt = targets.get(p).map_or(0.0, |t| t.weight);
                     if wt <= 0.0 {
                         continue;
                     }
@@ -496,7 +497,7 @@ impl PriorityStage {
             }
             if lvl >= 1 {
                 for i in 0..n {
-                    self.col[i] += self.inc[(i, lvl)];
+                    self.col[i] += self.inc[i * nl + lvl];
                 }
             }
         }
@@ -504,60 +505,110 @@ impl PriorityStage {
     }
 }
 
-/// `s[..m] = A_m⁻¹ J_m v` with `A_m` the leading `m x m` block of the factored Gram matrix `a` and
-/// `J_m` the leading `m` rows of `j`.
-fn gram_solve(
-    j: &Mat<f64>,
-    a: &Mat<f64>,
-    s: &mut Mat<f64>,
-    stack: &mut MemBuffer,
-    m: usize,
-    v: &[f64],
+/// Adds `J_p diag(w) J_qᵀ` (6 x 6) into the row-major `out` (row stride `stride`) at `(r0, c0)`:
+/// the sum over the dofs the two chains share, the common prefix of their root-first support
+/// chains (two paths from the root of a tree agree until they part, and share nothing after).
+fn chain_block(
+    jp: &PointJacobian,
+    jq: &PointJacobian,
+    w: &[f64],
+    out: &mut [f64],
+    stride: usize,
+    r0: usize,
+    c0: usize,
 ) {
-    for r in 0..m {
-        let mut acc = 0.0;
-        for (i, vi) in v.iter().enumerate() {
-            acc += j[(r, i)] * vi;
+    for ((cp, cq), (&ip, &iq)) in jp
+        .cols
+        .iter()
+        .zip(&jq.cols)
+        .zip(jp.v_indices.iter().zip(&jq.v_indices))
+    {
+        if ip != iq {
+            break;
         }
-        s[(r, 0)] = acc;
+        let wi = w[ip];
+        for r in 0..6 {
+            let a = wi * cp[r];
+            if a == 0.0 {
+                continue;
+            }
+            let row = &mut out[(r0 + r) * stride + c0..(r0 + r) * stride + c0 + 6];
+            for (o, c) in row.iter_mut().zip(cq.iter()) {
+                *o += a * c;
+            }
+        }
     }
-    let stack = MemStack::new(stack);
-    solve::solve_in_place(
-        a.as_ref().submatrix(0, 0, m, m),
-        s.as_mut().subrows_mut(0, m),
-        Par::Seq,
-        stack,
-    );
 }
 
-/// Solves `A x = b` in place by Gaussian elimination with partial pivoting (`A` is overwritten);
-/// `None` when a pivot is zero or not finite. For the small systems of [`PriorityStage`].
-fn lu_solve_in_place(a: &mut Mat<f64>, b: &mut [f64]) -> Option<()> {
-    let n = a.nrows();
+/// `A = LLᵀ` in place on the lower triangle of the row-major `n x n` `a`; `None` when a pivot is
+/// not positive and finite. A leading block's factor is the leading block of the factor.
+fn cholesky_in_place(a: &mut [f64], n: usize) -> Option<()> {
+    for j in 0..n {
+        let mut s = a[j * n + j];
+        for k in 0..j {
+            s -= a[j * n + k] * a[j * n + k];
+        }
+        if !(s > 0.0 && s.is_finite()) {
+            return None;
+        }
+        let l = s.sqrt();
+        a[j * n + j] = l;
+        for i in j + 1..n {
+            let mut s = a[i * n + j];
+            for k in 0..j {
+                s -= a[i * n + k] * a[j * n + k];
+            }
+            a[i * n + j] = s / l;
+        }
+    }
+    Some(())
+}
+
+/// Solves `L_m L_mᵀ x = b` for the leading `m x m` block of the factor in `a` (row stride `n`), on
+/// column `col` of the row-major `x` (row stride `stride`), in place.
+fn cholesky_solve_strided(a: &[f64], n: usize, m: usize, x: &mut [f64], stride: usize, col: usize) {
+    for i in 0..m {
+        let mut s = x[i * stride + col];
+        for k in 0..i {
+            s -= a[i * n + k] * x[k * stride + col];
+        }
+        x[i * stride + col] = s / a[i * n + i];
+    }
+    for i in (0..m).rev() {
+        let mut s = x[i * stride + col];
+        for k in i + 1..m {
+            s -= a[k * n + i] * x[k * stride + col];
+        }
+        x[i * stride + col] = s / a[i * n + i];
+    }
+}
+
+/// Solves `A x = b` in place for the row-major `n x n` `a` by Gaussian elimination with partial
+/// pivoting (`a` is overwritten); `None` when a pivot is zero or not finite. For the small systems
+/// of [`PriorityStage`].
+fn lu_solve_in_place(a: &mut [f64], n: usize, b: &mut [f64]) -> Option<()> {
     for k in 0..n {
         let mut piv = k;
         for r in k + 1..n {
-            if a[(r, k)].abs() > a[(piv, k)].abs() {
+            if a[r * n + k].abs() > a[piv * n + k].abs() {
                 piv = r;
             }
         }
-        let p = a[(piv, k)];
+        let p = a[piv * n + k];
         if !(p != 0.0 && p.is_finite()) {
             return None;
         }
         if piv != k {
             for c in 0..n {
-                let t = a[(k, c)];
-                a[(k, c)] = a[(piv, c)];
-                a[(piv, c)] = t;
+                a.swap(k * n + c, piv * n + c);
             }
             b.swap(k, piv);
         }
         for r in k + 1..n {
-            let f = a[(r, k)] / p;
+            let f = a[r * n + k] / p;
             if f != 0.0 {
                 for c in k..n {
-                    a[(r, c)] -= f * a[(k, c)];
+                    a[r * n + c] -= f * a[k * n + c];
                 }
                 b[r] -= f * b[k];
             }
@@ -566,9 +617,9 @@ fn lu_solve_in_place(a: &mut Mat<f64>, b: &mut [f64]) -> Option<()> {
     for k in (0..n).rev() {
         let mut s = b[k];
         for c in k + 1..n {
-            s -= a[(k, c)] * b[c];
+            s -= a[k * n + c] * b[c];
         }
-        b[k] = s / a[(k, k)];
+        b[k] = s / a[k * n + k];
     }
     Some(())
 }

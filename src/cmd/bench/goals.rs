@@ -191,6 +191,19 @@ fn step_goals(steps: &[report::StepCost], mujoco: Option<&MujocoStep>) -> Vec<Go
             ));
         }
     }
+    // Issue 33: three priority levels with their tank against the free step.
+    let prio = row(StepCase::Priority, StagePath::Current).and_then(|r| r.instructions_per_step);
+    if let (Some(p), Some(f)) = (prio, free_ins) {
+        if f > 0.0 {
+            goals.push(Goal::new(
+                "instructions per step, three priority levels / free step".into(),
+                p / f,
+                2.0,
+                "×",
+                "callgrind; eq. 3 with its energy tank, no constraint stage".into(),
+            ));
+        }
+    }
     let clear = |path| row(StepCase::Clear, path).map_or(f64::NAN, |r| r.time_us.p50 - free_p50);
     goals.push(Goal::new(
         "stage on, nothing near: p50 above the free step's".into(),

@@ -390,6 +390,7 @@ fn measure_steps(
     let mut contact_scaling = Vec::new();
     let cases = [
         (StepCase::Free, StagePath::Current),
+        (StepCase::Priority, StagePath::Current),
         (StepCase::Clear, StagePath::Current),
         (StepCase::Clear, StagePath::Former),
         (StepCase::Contacts(16), StagePath::Current),

@@ -54,14 +54,19 @@ pub(super) enum StepCase {
     Clear,
     /// This many contacts (the capacity; the gap margin is widened until that many are found).
     Contacts(usize),
+    /// No constraint stage, eq. 3 with three levels (the left foot, then the pelvis and the head,
+    /// then the hands) and its energy tank.
+    Priority,
 }
 
 impl StepCase {
-    /// The `--contacts` value of the callgrind role: 0 free, `usize::MAX` clear.
+    /// The `--contacts` value of the callgrind role: 0 free, `usize::MAX` clear, `usize::MAX - 1`
+    /// the priority levels.
     pub(super) fn code(self) -> usize {
         match self {
             StepCase::Free => 0,
             StepCase::Clear => usize::MAX,
+            StepCase::Priority => usize::MAX - 1,
             StepCase::Contacts(n) => n,
         }
     }
@@ -70,6 +75,7 @@ impl StepCase {
         match code {
             0 => StepCase::Free,
             usize::MAX => StepCase::Clear,
+            c if c == usize::MAX - 1 => StepCase::Priority,
             n => StepCase::Contacts(n),
         }
     }
@@ -79,6 +85,7 @@ impl StepCase {
             StepCase::Free => "free step (no stage)".into(),
             StepCase::Clear => "stage on, nothing near".into(),
             StepCase::Contacts(n) => format!("{n} contacts"),
+            StepCase::Priority => "three priority levels, tank (no stage)".into(),
         }
     }
 }
@@ -106,6 +113,16 @@ pub(super) fn case_controller(
         let mut q0 = standing_configuration(&model, 1.75);
         match case {
             StepCase::Free => {}
+            StepCase::Priority => {
+                cfg.priority = Some(engine::control::TaskPriority {
+                    levels: vec![
+                        vec!["left_foot".into()],
+                        vec!["pelvis".into(), "head".into()],
+                    ],
+                    projection: engine::control::NullSpaceProjection::Weighted,
+                    tank: Some(engine::control::EnergyTank::default()),
+                });
+            }
             StepCase::Clear => {
                 // The root's z (q is [x, y, z, quaternion, ...]).
                 q0[2] += 0.5;
@@ -127,7 +144,7 @@ pub(super) fn case_controller(
         Controller::new(model, cfg).context("building the benchmark controller")
     };
     let contacts = match case {
-        StepCase::Free => return Ok((build(0.0)?, 0.0)),
+        StepCase::Free | StepCase::Priority => return Ok((build(0.0)?, 0.0)),
         StepCase::Clear => return Ok((build(CLEAR_MARGIN)?, CLEAR_MARGIN)),
         StepCase::Contacts(n) => n,
     };
