@@ -80,7 +80,7 @@ fn quick_bench_writes_its_report() {
     all_finite(&report, "bench");
     assert_eq!(report["quick"], Value::Bool(true));
     let steps = report["step"].as_array().unwrap();
-    assert_eq!(steps.len(), 7);
+    assert_eq!(steps.len(), 8);
     for (i, s) in steps.iter().enumerate() {
         for k in ["p50", "p99", "max"] {
             number(s, &format!("time_us.{k}"));
@@ -90,14 +90,15 @@ fn quick_bench_writes_its_report() {
         let ins = &s["instructions_per_step"];
         assert!(ins.is_null() || ins.as_f64().is_some(), "step.{i}: {ins}");
     }
-    // The step-cost table: free, then each case with its constraint stage and the former one.
-    for (i, c) in [0, 0, 0, 16, 16, 64, 64].iter().enumerate() {
+    // The step-cost table: free, then each case with its constraint stage and the former one,
+    // then the three priority levels (no stage).
+    for (i, c) in [0, 0, 0, 16, 16, 64, 64, 0].iter().enumerate() {
         assert_eq!(number(&report, &format!("step.{i}.contacts")), *c as f64);
     }
     let paths: Vec<&str> = steps.iter().map(|s| s["path"].as_str().unwrap()).collect();
     assert_eq!(
         paths,
-        ["current", "current", "former", "current", "former", "current", "former"]
+        ["current", "current", "former", "current", "former", "current", "former", "current"]
     );
     assert_eq!(steps[1]["case"], "stage on, nothing near");
     assert_eq!(

@@ -390,13 +390,13 @@ fn measure_steps(
     let mut contact_scaling = Vec::new();
     let cases = [
         (StepCase::Free, StagePath::Current),
-        (StepCase::Priority, StagePath::Current),
         (StepCase::Clear, StagePath::Current),
         (StepCase::Clear, StagePath::Former),
         (StepCase::Contacts(16), StagePath::Current),
         (StepCase::Contacts(16), StagePath::Former),
         (StepCase::Contacts(64), StagePath::Current),
         (StepCase::Contacts(64), StagePath::Former),
+        (StepCase::Priority, StagePath::Current),
     ];
     for (case, path) in cases {
         progress(&format!(
