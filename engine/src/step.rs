@@ -208,6 +208,9 @@ pub struct StepOutputs {
     pub ledger: EnergyLedger,
     /// The priority stage's blend and tank after the step (`on` false without a priority).
     pub priority: crate::control::PriorityReport,
+    /// The rest posture's `|(I − Π₁ᵀ)∇U| / |∇U|` at the step's start: the share of its gradient
+    /// the projection removes (paper eq. 15: 0 for a self-projective potential); 0 without one.
+    pub rest_projection_share: f64,
     /// What holds the manikin up at the step's start: the sky-hook wrench of the control points,
     /// the contacts' share of the weight, the centre of mass against the support (module `balance`).
     pub balance: BalanceReport,
@@ -405,6 +408,7 @@ impl Controller {
                 constraints: ConstraintReport::default(),
                 ledger: EnergyLedger::new(np, true),
                 priority: priority_report,
+                rest_projection_share: 0.0,
                 balance: BalanceReport::default(),
             },
             ledger_scratch: LedgerScratch::new(&model),
@@ -600,10 +604,17 @@ impl Controller {
             if stage == 0 {
                 outputs.link_poses.copy_from_slice(&kin.link_poses);
             }
-            let rest_tau = match rest.as_mut() {
-                Some(r) => Some(r.torque(model, kin, qs, points, targets, &solver.joint_damping)),
+            let rest_stage = match rest.as_mut() {
+                Some(r) => {
+                    r.torque(model, kin, qs, points, targets, &solver.joint_damping);
+                    Some(&*r)
+                }
                 None => None,
             };
+            if let (0, Some(r)) = (stage, rest_stage) {
+                outputs.rest_projection_share = r.removed_share();
+            }
+            let rest_tau = rest_stage.map(|r| r.last_torque());
             let tone_tau = tone.as_mut().map(|t| t.torque(model, qs));
             // Eq. 10's internal torque: the projected rest posture, the tone, or their sum.
             let internal = match (rest_tau, tone_tau) {

@@ -89,10 +89,12 @@ fn rest_posture_moves_in_the_null_space_and_allocates_nothing() {
         targets[hand] = Target::hold(c.point_pose(hand));
         let before = counts();
         let mut worst_hand = 0.0f64;
+        let mut share = 0.0;
         for _ in 0..2000 {
             let out = c.step(&targets);
             assert!(!out.nonfinite);
             worst_hand = worst_hand.max(out.points[hand].error_m);
+            share += out.rest_projection_share / 2000.0;
         }
         let allocs = counts().0 - before.0;
         let dist: f64 = model
@@ -102,15 +104,26 @@ fn rest_posture_moves_in_the_null_space_and_allocates_nothing() {
             .map(|j| (c.q()[j.q_index] - q_rest[j.q_index]).powi(2))
             .sum::<f64>()
             .sqrt();
-        (dist, worst_hand, allocs)
+        (dist, worst_hand, allocs, share)
     };
-    let (d_off, _, _) = run(0.0, NullSpaceProjection::Weighted);
+    let (d_off, _, _, _) = run(0.0, NullSpaceProjection::Weighted);
     // About ten times what each achieves (1.9e-13 m and 3.5e-14 m).
     for (projection, bound) in [
         (NullSpaceProjection::Weighted, 2e-12),
         (NullSpaceProjection::PaperEq14, 5e-13),
     ] {
-        let (d_on, hand_err, allocs) = run(1.0, projection);
+        let (d_on, hand_err, allocs, share) = run(1.0, projection);
+        // Eq. 15: the share of the rest gradient the projection removes, every step. With the
+        // right hand held it is far from 0, so the rest potential is not self-projective here
+        // and the projection does work.
+        println!("{projection:?}: |(I − Π₁ᵀ)∇U| / |∇U| = {share:.3} on average");
+        assert!(
+            share > 0.01 && share.is_finite(),
+            "{projection:?}: the projection removed {share} of the gradient"
+        );
+        if projection == NullSpaceProjection::Weighted {
+            testkit::figure!("rest.eq15_removed_share", format!("{share:.2}"));
+        }
         println!(
             "{projection:?}: distance to rest {d_off:.4} (alpha 0) -> {d_on:.4} (alpha 1); hand error \
              max {hand_err:.2e} m"
@@ -125,7 +138,7 @@ fn rest_posture_moves_in_the_null_space_and_allocates_nothing() {
             "{projection:?}: the internal potential moved the held hand by {hand_err} m"
         );
     }
-    let (d_mp, hand_mp, _) = run(1.0, NullSpaceProjection::MoorePenrose);
+    let (d_mp, hand_mp, _, _) = run(1.0, NullSpaceProjection::MoorePenrose);
     println!("MoorePenrose: distance to rest {d_mp:.4}; hand error max {hand_mp:.2e} m");
     figure!(
         "claims.rest_moore_penrose_hand_mm",

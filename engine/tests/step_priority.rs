@@ -194,26 +194,8 @@ fn unknown_priority_point_is_refused() {
 /// `(W₁ + W₂)·A W₁ = -¼ W₂ᵀAW₂` is negative and constant: the energy falls without bound.
 #[test]
 fn eq3_to_8_through_the_step_supplies_negative_energy_without_bound() {
-    let m = default_manikin(1.75, 75.0).unwrap();
-    let k = 1000.0;
-    let spring = |name: &str| ControlPointSpec {
-        name: name.into(),
-        link: "right_hand".into(),
-        offset: Pose::identity(),
-        stiffness: Vec6::new(k, k, k, 0.0, 0.0, 0.0),
-        coupling_damping: Vec6::zeros(),
-    };
-    let mut cfg = StepConfig::default_for(&m);
-    cfg.q0 = Some(standing_configuration(&m, 1.75));
-    cfg.control_points = vec![spring("task1"), spring("task2")];
-    cfg.priority = Some(TaskPriority {
-        levels: vec![vec!["task1".into()]],
-        projection: NullSpaceProjection::Weighted,
-        tank: None,
-    });
-    let mut c = Controller::new(m, cfg).unwrap();
-    let w2: Vector3<f64> = Vector3::new(0.0, 10.0, 20.0);
-    let w1 = -w2 * 0.5;
+    let (mut c, w1, w2) = eq7_controller(None);
+    let k = EQ7_K;
     let b_root_max = c.joint_damping()[..3].iter().cloned().fold(0.0, f64::max);
     // A = J B⁻¹ Jᵀ ≥ I / b_root, so the power stays below -|W₁|² / b_root (as in projections.rs).
     let rate_bound = -w1.norm_squared() / b_root_max;
@@ -268,9 +250,15 @@ struct Eq7Run {
     priority_created_j: f64,
 }
 
-fn eq7_run(seconds: usize, tank: Option<EnergyTank>) -> Eq7Run {
+/// The ports' springs' stiffness in eq. 7's construction (N/m).
+const EQ7_K: f64 = 1000.0;
+
+/// Eq. 7's construction through the step: two pure translational springs on the right hand at the
+/// same frame (J₂ = J₁), `task1` first, with `tank`; and the wrenches W₁ = −W₂/2, W₂ they pull with
+/// when their targets are re-placed at `W / k` every step.
+fn eq7_controller(tank: Option<EnergyTank>) -> (Controller, Vector3<f64>, Vector3<f64>) {
     let m = default_manikin(1.75, 75.0).unwrap();
-    let k = 1000.0;
+    let k = EQ7_K;
     let spring = |name: &str| ControlPointSpec {
         name: name.into(),
         link: "right_hand".into(),
@@ -286,9 +274,13 @@ fn eq7_run(seconds: usize, tank: Option<EnergyTank>) -> Eq7Run {
         projection: NullSpaceProjection::Weighted,
         tank,
     });
-    let mut c = Controller::new(m, cfg).unwrap();
     let w2: Vector3<f64> = Vector3::new(0.0, 10.0, 20.0);
-    let w1 = -w2 * 0.5;
+    (Controller::new(m, cfg).unwrap(), -w2 * 0.5, w2)
+}
+
+fn eq7_run(seconds: usize, tank: Option<EnergyTank>) -> Eq7Run {
+    let (mut c, w1, w2) = eq7_controller(tank);
+    let k = EQ7_K;
     let mut r = Eq7Run {
         log: vec![],
         energy_min_j: 0.0,
@@ -340,7 +332,7 @@ fn eq7_run(seconds: usize, tank: Option<EnergyTank>) -> Eq7Run {
 #[test]
 fn eq7_with_an_energy_tank_stays_passive_over_a_minute() {
     let tank = EnergyTank::default();
-    let k = 1000.0;
+    let k = EQ7_K;
     let s0 = 0.5 * (Vector3::<f64>::new(0.0, 10.0, 20.0).norm_squared() * 1.25) / k;
     let bound = -(s0 + tank.initial_j);
     let with = eq7_run(60, Some(tank));

@@ -155,7 +155,7 @@ unsafe impl Raw for AvatarState {
 }
 // SAFETY: as above.
 unsafe impl Raw for Diagnostics {
-    const TYPE_NAME: &'static str = "manikin.Diagnostics.v3";
+    const TYPE_NAME: &'static str = "manikin.Diagnostics.v4";
 }
 
 /// The stored bytes of `v`: its valid prefix.

@@ -42,6 +42,7 @@ pub fn diagnostics_json(d: &Diagnostics) -> Value {
         "device_seq": d.device_seq,
         "mocap_seq": d.mocap_seq,
         "port_energy_j": d.port_energy_j,
+        "priority": {"gamma": d.priority_gamma, "tank_j": d.priority_tank_j, "floor_events": d.priority_floor_events},
         "allocations_since_start": if d.allocations_since_start == u64::MAX { Value::Null } else { d.allocations_since_start.into() },
         "pool_allocations_since_start": if d.pool_allocations_since_start == u64::MAX { Value::Null } else { d.pool_allocations_since_start.into() },
         "pool_exhausted": d.pool_exhausted,
@@ -189,6 +190,10 @@ pub fn step_settings_json(c: &StepConfig) -> Value {
     json!({
         "gravity": c.gravity.is_some(),
         "balanced": c.balanced,
+        "priority": c.priority.as_ref().map(|p| json!({
+            "levels": p.levels,
+            "tank": p.tank.map(|t| json!({"initial_j": t.initial_j, "floor_j": t.floor_j, "capacity_j": t.capacity_j, "fill_share": t.fill_share})),
+        })),
         "joint_damping_rate_per_s": c.joint_damping.rate_per_s,
         "control_points": c.control_points.iter().map(|p| json!({
             "name": p.name,

@@ -67,10 +67,11 @@ mod tests {
             6 * 8 + 4 * 4 + 8 * size_of::<PointState>() + 64 * 56
         );
         // 4 u64, 2 u32, 2 f64, 3 u64, 2 Percentiles, u64, RejectCounts, 8 u64 (v3: the pool's
-        // two), 6 f64, 7 u64, 4 u8, u32.
+        // two), 6 f64, 7 u64 (v4: the priority's γ, tank and floor events, 2 f64 and a u64 among
+        // them), 4 u8, u32.
         assert_eq!(
             size_of::<Diagnostics>(),
-            32 + 8 + 16 + 24 + 64 + 8 + 40 + 64 + 48 + 56 + 4 + 4
+            32 + 8 + 16 + 24 + 64 + 8 + 40 + 64 + 48 + 56 + 24 + 4 + 4
         );
     }
 

@@ -668,7 +668,7 @@ impl ServiceConfigText {
 #[cfg_attr(
     feature = "ipc",
     derive(ZeroCopySend),
-    type_name("manikin.Diagnostics.v3")
+    type_name("manikin.Diagnostics.v4")
 )]
 pub struct Diagnostics {
     /// Sequence number, +1 per sample of this session.
@@ -735,6 +735,13 @@ pub struct Diagnostics {
     pub passivity_alpha_max: f64,
     /// Device samples on which the passivity controller acted.
     pub passivity_activations: u64,
+    /// Eq. 3's priority blend γ of the last step (1: the hierarchy exact, 0: eq. 10 unprojected;
+    /// 1 without priorities).
+    pub priority_gamma: f64,
+    /// The priority's energy tank after the last step (J; 0 without one).
+    pub priority_tank_j: f64,
+    /// Times the tank reached its floor since the start.
+    pub priority_floor_events: u64,
     /// Commands clamped to the device's force or torque limit.
     pub saturated_commands: u64,
     /// Commands whose change was rate-limited.
@@ -803,7 +810,7 @@ mod tests {
         );
         assert_eq!(
             (size_of::<Diagnostics>(), align_of::<Diagnostics>()),
-            (368, 8)
+            (392, 8)
         );
     }
 
@@ -828,7 +835,7 @@ mod tests {
                 "manikin.DeviceState.v1",
                 "manikin.WrenchCommand.v3",
                 "manikin.AvatarState.v1",
-                "manikin.Diagnostics.v3",
+                "manikin.Diagnostics.v4",
             ]
         );
         for n in names {

@@ -53,6 +53,11 @@ fn bad_configs_are_refused_and_a_good_one_sets_the_step() {
             "`feasibility`: error_m and error_rad must be positive",
         ),
         (
+            "priority.json",
+            r#"{"priority": {"levels": [["left_foot"], ["left_elbow"]]}}"#,
+            "`priority.levels`: `left_elbow` is not a control point",
+        ),
+        (
             "flag_key.json",
             "{\n  \"rate_hz\": 500,\n  \"max_jump_m\": -0.1\n}",
             ":3: `max_jump_m` (--max-jump-m): -0.1: must be a positive number",
@@ -79,7 +84,8 @@ fn bad_configs_are_refused_and_a_good_one_sets_the_step() {
         "good.json",
         r#"{"points": {"left_foot": {"stiffness_scale": 2, "damping_scale": 3}},
             "gravity": true, "joint_limits": false, "self_collision": false,
-            "feasibility": {"error_m": 0.05, "error_rad": 0.4, "after_ms": 250}}"#,
+            "feasibility": {"error_m": 0.05, "error_rad": 0.4, "after_ms": 250},
+            "priority": {"levels": [["left_foot", "right_foot"], ["pelvis", "head"]]}}"#,
     );
     let (code, out, err) = serve(
         &prefix,
@@ -89,6 +95,12 @@ fn bad_configs_are_refused_and_a_good_one_sets_the_step() {
     let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
     let step = &summary["step"];
     assert_eq!(step["gravity"], true);
+    // The priority levels with their tank, and the tank's level in the service's Diagnostics.
+    assert_eq!(step["priority"]["levels"][1][0], "pelvis", "{step}");
+    assert_eq!(step["priority"]["tank"]["initial_j"], 1.0, "{step}");
+    let p = &summary["priority"];
+    let (gamma, tank) = (p["gamma"].as_f64().unwrap(), p["tank_j"].as_f64().unwrap());
+    assert!((0.0..=1.0).contains(&gamma) && tank > 0.0, "{p}");
     let c = &step["constraints"];
     assert_eq!(c["joint_limits"], false);
     assert_eq!(c["self_collision"], false);

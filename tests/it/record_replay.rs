@@ -24,7 +24,7 @@ const RAW: [(&str, &str); 5] = [
     ("/manikin/raw/device_state", "manikin.DeviceState.v1"),
     ("/manikin/raw/wrench_command", "manikin.WrenchCommand.v3"),
     ("/manikin/raw/avatar_state", "manikin.AvatarState.v1"),
-    ("/manikin/raw/diagnostics", "manikin.Diagnostics.v3"),
+    ("/manikin/raw/diagnostics", "manikin.Diagnostics.v4"),
 ];
 
 fn out_dir(test: &str) -> PathBuf {

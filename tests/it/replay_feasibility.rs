@@ -126,6 +126,23 @@ fn with_joint_limits_the_hands_up_are_infeasible_by_a_joint_limit() {
     hands_up(&["--joint-limits"], "joint_limit");
 }
 
+/// Runs `manikin replay` with `args` and `--report report`, and reads the report back.
+fn replay(args: &[std::ffi::OsString], report: &std::path::Path) -> Value {
+    let out = Command::new(env!("CARGO_BIN_EXE_manikin"))
+        .arg("replay")
+        .args(args)
+        .arg("--report")
+        .arg(report)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(&std::fs::read_to_string(report).unwrap()).unwrap()
+}
+
 /// Replays the hands-up clip with `extra` flags and checks the hands' flags (`reason`); returns the
 /// feet's largest error (m) and the report.
 fn hands_up(extra: &[&str], reason: &str) -> (f64, Value) {
@@ -142,23 +159,14 @@ fn hands_up(extra: &[&str], reason: &str) -> (f64, Value) {
         r#"{"points": {"left_hand": {"anchor": "world"}, "right_hand": {"anchor": "world"}}}"#,
     )
     .unwrap();
-    let report = dir.join("report.json");
-    let out = Command::new(env!("CARGO_BIN_EXE_manikin"))
-        .args(["replay", "--stature", "1.5", "--motion"])
-        .arg(&motion)
-        .arg("--config")
-        .arg(&config)
-        .arg("--report")
-        .arg(&report)
-        .args(extra)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let r: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let mut args: Vec<std::ffi::OsString> = ["--stature", "1.5", "--motion"].map(Into::into).into();
+    args.extend([
+        motion.into_os_string(),
+        "--config".into(),
+        config.into_os_string(),
+    ]);
+    args.extend(extra.iter().map(Into::into));
+    let r = replay(&args, &dir.join("report.json"));
     let _ = std::fs::remove_dir_all(&dir);
     assert_eq!(r["nonfinite_outputs"], 0);
 
@@ -234,19 +242,8 @@ fn on_the_walk_the_priorities_close_the_ledger_and_their_cost_is_reported() {
     let dir = std::env::temp_dir().join(format!("manikin-replay-walk-prio-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let run = |extra: &[&str]| -> Value {
-        let report = dir.join(format!("walk{}.json", extra.len()));
-        let out = Command::new(env!("CARGO_BIN_EXE_manikin"))
-            .args(["replay", "--report"])
-            .arg(&report)
-            .args(extra)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap()
+        let args: Vec<std::ffi::OsString> = extra.iter().map(Into::into).collect();
+        replay(&args, &dir.join(format!("walk{}.json", extra.len())))
     };
     let strict = run(&["--priority", "on"]);
     let soft = run(&[]);

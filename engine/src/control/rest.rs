@@ -87,10 +87,24 @@ pub struct RestPostureStage {
     rhs: Mat<f64>,
     gamma: Vec<f64>,
     tau: Vec<f64>,
+    /// `|(I − Π₁ᵀ)∇U| / |∇U|` at the last call: how far the rest potential is from eq. 15's
+    /// self-projective ones (0: the projection removes nothing, and the projected potential is a
+    /// potential).
+    removed_share: f64,
     stack: MemBuffer,
 }
 
 impl RestPostureStage {
+    /// The torque of the last [`Self::torque`].
+    pub fn last_torque(&self) -> &[f64] {
+        &self.tau
+    }
+
+    /// `|(I − Π₁ᵀ)∇U| / |∇U|` at the last [`Self::torque`] (eq. 15 holds where it is 0).
+    pub fn removed_share(&self) -> f64 {
+        self.removed_share
+    }
+
     /// Sized for `model` and the links of `points`.
     pub fn new(model: &Model, points: &[ControlPoint], spec: RestPosture) -> RestPostureStage {
         let m = 6 * points.len();
@@ -107,6 +121,7 @@ impl RestPostureStage {
             rhs: Mat::zeros(m, 1),
             gamma: vec![0.0; model.nv],
             tau: vec![0.0; model.nv],
+            removed_share: 0.0,
             stack: MemBuffer::new(req),
         }
     }
@@ -192,15 +207,24 @@ impl RestPostureStage {
             return &self.tau;
         }
         solve::solve_in_place(self.gram.as_ref(), self.rhs.as_mut(), Par::Seq, stack);
-        // Π₁ᵀΓ = Γ - Y Jᵀ (J X Jᵀ)⁻¹ J Z Γ, scaled by α.
+        // Π₁ᵀΓ = Γ - Y Jᵀ (J X Jᵀ)⁻¹ J Z Γ, scaled by α; and the share of Γ the projection removes.
+        let (mut removed, mut whole) = (0.0, 0.0);
         for i in 0..n {
             let mut s = 0.0;
             for a in 0..m {
                 s += self.j[(a, i)] * self.rhs[(a, 0)];
             }
-            let t = self.spec.alpha * (self.gamma[i] - weights(i).1 * s);
+            let r = weights(i).1 * s;
+            removed += r * r;
+            whole += self.gamma[i] * self.gamma[i];
+            let t = self.spec.alpha * (self.gamma[i] - r);
             self.tau[i] = if t.is_finite() { t } else { 0.0 };
         }
+        self.removed_share = if whole > 0.0 && removed.is_finite() {
+            (removed / whole).sqrt()
+        } else {
+            0.0
+        };
         &self.tau
     }
 }

@@ -71,6 +71,26 @@ pub struct StepSettings {
     /// When a point is reported infeasible (file only; with contacts).
     #[arg(skip)]
     pub feasibility: Option<FeasibilitySettings>,
+    /// Strict priorities between the tracked points (file only: `"priority": {"levels":
+    /// [["left_foot", "right_foot"], ["pelvis", "head"]], "tank": true}`; the points not named
+    /// form the last level; `tank`, default true, pays the projection from an energy tank).
+    #[arg(skip)]
+    pub priority: Option<PrioritySettings>,
+}
+
+/// Eq. 3's levels and whether an energy tank pays their projection (`engine::control`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PrioritySettings {
+    /// The control points of each level, highest first, by name.
+    pub levels: Vec<Vec<String>>,
+    /// Whether the projection is paid from an energy tank (default true).
+    #[serde(default = "yes")]
+    pub tank: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl StepSettings {
@@ -148,6 +168,24 @@ impl StepSettings {
             None => {}
         }
         config.balanced = self.balanced.unwrap_or(false);
+        if let Some(p) = &self.priority {
+            for n in p.levels.iter().flatten() {
+                if !names.contains(n) {
+                    return Err(refuse(
+                        "priority.levels",
+                        format!(
+                            "`{n}` is not a control point of this manikin (one of {})",
+                            names.join(", ")
+                        ),
+                    ));
+                }
+            }
+            config.priority = Some(engine::control::TaskPriority {
+                levels: p.levels.clone(),
+                projection: engine::control::NullSpaceProjection::Weighted,
+                tank: p.tank.then(engine::control::EnergyTank::default),
+            });
+        }
         config.constraints = scene.map(ConstraintConfig::with_scene);
         if let Some(c) = config.constraints.as_mut() {
             if let Some(j) = self.joint_limits {

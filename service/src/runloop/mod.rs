@@ -414,6 +414,14 @@ impl<C: Clock> Loop<C> {
         self.diagnostics_seq += 1;
         let (t, port) = (&self.tick, self.tick.port());
         let pool = POOL.stats();
+        // Eq. 3's blend and tank (γ = 1, no tank, without priorities).
+        let prio = match t.controller().outputs().priority {
+            p if p.on => p,
+            _ => engine::control::PriorityReport {
+                gamma: 1.0,
+                ..Default::default()
+            },
+        };
         let d = Diagnostics {
             seq: self.diagnostics_seq,
             timestamp_ns: now,
@@ -462,6 +470,9 @@ impl<C: Clock> Loop<C> {
             // The linear channel's, like the commands' `passivity_alpha`.
             passivity_alpha_max: port.controller.linear.max_alpha,
             passivity_activations: port.controller.activations,
+            priority_gamma: prio.gamma,
+            priority_tank_j: prio.tank_j,
+            priority_floor_events: prio.floor_events,
             saturated_commands: port.stats.saturated,
             rate_limited_commands: port.stats.rate_limited,
             // Implausible states (finite but out of the guard's bounds) have no field of their own.

@@ -286,6 +286,9 @@ pub fn frame_json(l: &Latest, calibration: &Isometry3<f64>) -> Value {
             "step_p99_us": d.step_time_us.p99,
             "device_connected": d.device_connected != 0,
             "mocap_connected": d.mocap_connected != 0,
+            "priority_gamma": d.priority_gamma,
+            "priority_tank_j": d.priority_tank_j,
+            "priority_floor_events": d.priority_floor_events,
         })
     });
     json!({

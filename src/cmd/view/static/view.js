@@ -380,13 +380,15 @@ function makeCanvas2D(init) {
   };
 }
 
-// ---- the strip chart of the port's E and α ---------------------------------------------------
-const strip = { t: [], e: [], a: [], span: 10 };
+// ---- the strip chart of the port's E and α, and the priority's tank --------------------------
+const strip = { t: [], e: [], a: [], k: [], span: 10 };
 function stripAdd(f) {
   if (!f.port) return;
   const t = f.timestamp_ns * 1e-9;
+  const d = f.diagnostics;
   strip.t.push(t); strip.e.push(f.port.energy_j); strip.a.push(f.port.alpha);
-  while (strip.t.length && strip.t[0] < t - strip.span) { strip.t.shift(); strip.e.shift(); strip.a.shift(); }
+  strip.k.push(d ? d.priority_tank_j : 0);
+  while (strip.t.length && strip.t[0] < t - strip.span) { strip.t.shift(); strip.e.shift(); strip.a.shift(); strip.k.shift(); }
 }
 function stripDraw() {
   const c = chart.getContext("2d"), W = chart.width, H = chart.height, pad = 24;
@@ -394,7 +396,8 @@ function stripDraw() {
   c.font = "11px monospace";
   const n = strip.t.length;
   c.fillStyle = "#ccc";
-  c.fillText(`port energy E (J) ${n ? strip.e[n - 1].toExponential(2) : "-"}   α (N·s/m) ${n ? strip.a[n - 1].toFixed(2) : "-"}   last ${strip.span} s`, 6, 13);
+  const tank = n && strip.k[n - 1] > 0 ? `   tank (J) ${strip.k[n - 1].toFixed(3)}` : "";
+  c.fillText(`port energy E (J) ${n ? strip.e[n - 1].toExponential(2) : "-"}   α (N·s/m) ${n ? strip.a[n - 1].toFixed(2) : "-"}${tank}   last ${strip.span} s`, 6, 13);
   if (n < 2) return;
   const t1 = strip.t[n - 1], t0 = t1 - strip.span;
   const trace = (ys, color, top, bottom) => {
@@ -409,6 +412,8 @@ function stripDraw() {
   };
   trace(strip.e, "#60a0ff", 20, 82);
   trace(strip.a, "#ffa040", 90, H - 6);
+  // The priority's energy tank (J), drawn over E's band when the service runs priorities.
+  if (strip.k.some((v) => v > 0)) trace(strip.k, "#60e080", 20, 82);
 }
 
 // ---- the HUD -----------------------------------------------------------------------------------
@@ -422,6 +427,7 @@ function hudText(f) {
     lines.push(`seq ${f.seq}  step ${f.step_index}  drawn ${state.fps.toFixed(0)} fps`);
     const d = f.diagnostics;
     if (d) lines.push(`service ${d.tick_rate_hz.toFixed(0)} Hz  late p99 ${d.lateness_p99_us.toFixed(0)} us  step p99 ${d.step_p99_us.toFixed(0)} us  overruns ${d.overruns}  device ${d.device_connected ? "on" : "off"}  mocap ${d.mocap_connected ? "on" : "off"}`);
+    if (d && d.priority_tank_j > 0) lines.push(`priority γ ${d.priority_gamma.toFixed(2)}  tank ${d.priority_tank_j.toFixed(3)} J  floor events ${d.priority_floor_events}`);
     for (const p of f.points) {
       const cls = p.infeasible ? "bad" : p.error_m > 0.05 ? "warn" : "ok";
       lines.push(`<span class="${cls}">${(p.name || "point " + p.id).padEnd(11)} ${p.active ? (1e3 * p.error_m).toFixed(1).padStart(6) + " mm" : "   off   "}${p.infeasible ? "  infeasible: " + p.infeasible : ""}${p.held ? "  held" : ""}</span>`);
