@@ -195,20 +195,12 @@ fn unknown_priority_point_is_refused() {
 #[test]
 fn eq3_to_8_through_the_step_supplies_negative_energy_without_bound() {
     let (mut c, w1, w2) = eq7_controller(None);
-    let k = EQ7_K;
     let b_root_max = c.joint_damping()[..3].iter().cloned().fold(0.0, f64::max);
     // A = J B⁻¹ Jᵀ ≥ I / b_root, so the power stays below -|W₁|² / b_root (as in projections.rs).
     let rate_bound = -w1.norm_squared() / b_root_max;
     let mut log: Vec<(f64, f64)> = vec![];
     for step in 1..=4000 {
-        let p = c.point_pose(0);
-        let at = |w: Vector3<f64>| {
-            Target::hold(Isometry3::from_parts(
-                Translation3::from(p.translation.vector + w / k),
-                p.rotation,
-            ))
-        };
-        let out = c.step(&[at(w1), at(w2)]);
+        let out = c.step(&eq7_targets(&c, w1, w2));
         assert!(!out.nonfinite);
         if step % 1000 == 0 {
             let e: f64 = out.points.iter().map(|p| p.energy_j).sum();
@@ -278,9 +270,21 @@ fn eq7_controller(tank: Option<EnergyTank>) -> (Controller, Vector3<f64>, Vector
     (Controller::new(m, cfg).unwrap(), -w2 * 0.5, w2)
 }
 
+/// Eq. 7's two targets for the next step: each `W / k` ahead of the hand, so that the springs pull
+/// with `W₁` and `W₂` whatever the hand did.
+fn eq7_targets(c: &Controller, w1: Vector3<f64>, w2: Vector3<f64>) -> [Target; 2] {
+    let p = c.point_pose(0);
+    let at = |w: Vector3<f64>| {
+        Target::hold(Isometry3::from_parts(
+            Translation3::from(p.translation.vector + w / EQ7_K),
+            p.rotation,
+        ))
+    };
+    [at(w1), at(w2)]
+}
+
 fn eq7_run(seconds: usize, tank: Option<EnergyTank>) -> Eq7Run {
     let (mut c, w1, w2) = eq7_controller(tank);
-    let k = EQ7_K;
     let mut r = Eq7Run {
         log: vec![],
         energy_min_j: 0.0,
@@ -291,14 +295,7 @@ fn eq7_run(seconds: usize, tank: Option<EnergyTank>) -> Eq7Run {
         priority_created_j: 0.0,
     };
     for step in 1..=seconds * 1000 {
-        let p = c.point_pose(0);
-        let at = |w: Vector3<f64>| {
-            Target::hold(Isometry3::from_parts(
-                Translation3::from(p.translation.vector + w / k),
-                p.rotation,
-            ))
-        };
-        let out = c.step(&[at(w1), at(w2)]);
+        let out = c.step(&eq7_targets(&c, w1, w2));
         assert!(!out.nonfinite);
         let e: f64 = out.points.iter().map(|p| p.energy_j).sum();
         r.energy_min_j = r.energy_min_j.min(e);
