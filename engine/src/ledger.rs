@@ -189,7 +189,7 @@ pub struct EnergyLedger {
     pub dissipated: Energy,
     /// `contacts.net + rest_posture.net + priority.net + weight_ramps.net + root_actuation.net`.
     pub injected: Energy,
-    /// `supplied + injected − stored − dissipated` (rounding, unless `covers_priority` is false).
+    /// `supplied + injected − stored − dissipated`: the solves' rounding.
     pub residual: Energy,
     /// The largest |term| of this step among every element's energy, created and absorbed parts
     /// included (J): the scale the residual is relative to.
@@ -201,10 +201,10 @@ pub struct EnergyLedger {
 
 impl EnergyLedger {
     /// Sized for `n_points` control points, every total zero.
-    pub fn new(n_points: usize, covers_priority: bool) -> EnergyLedger {
+    pub fn new(n_points: usize) -> EnergyLedger {
         EnergyLedger {
             points: vec![PointLedger::default(); n_points],
-            covers_priority,
+            covers_priority: true,
             ..EnergyLedger::default()
         }
     }

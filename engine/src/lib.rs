@@ -12,6 +12,7 @@
 pub mod balance;
 pub mod contact;
 pub mod control;
+pub(crate) mod dense;
 pub mod file_error;
 pub mod guides;
 pub mod haptic;

@@ -372,6 +372,7 @@ impl Controller {
                     levels,
                     tp.projection,
                     tp.tank,
+                    &solver.joint_damping,
                 ))
             }
         };
@@ -406,7 +407,7 @@ impl Controller {
                 rejected_targets: 0,
                 step_index: 0,
                 constraints: ConstraintReport::default(),
-                ledger: EnergyLedger::new(np, true),
+                ledger: EnergyLedger::new(np),
                 priority: priority_report,
                 rest_projection_share: 0.0,
                 balance: BalanceReport::default(),

@@ -1,9 +1,10 @@
 //! The eq. 3 stage: prioritised external tasks, each level after the first acting through
-//! `Π_<ℓB_a⁻¹J_ℓᵀ` (the null space of every level above), its small system solved by a
-//! hand-written pivoted elimination (no allocation); the projection's force and the energy tank
-//! that pays its work.
+//! `Π_<ℓB_a⁻¹J_ℓᵀ` (the null space of every level above), its small systems solved by the crate's
+//! dense kernels (`crate::dense`: LU with partial pivoting, Cholesky; no allocation); the
+//! projection's force and the energy tank that pays its work.
 
 use super::*;
+use crate::dense::{cholesky_factor, cholesky_solve_leading, lu_factor, lu_solve};
 
 /// The prioritised external tasks of eq. 3 as an option of the tick. With two levels the control
 /// points named first form the first-priority task (J₁), the others the second (J₂), projected
@@ -112,7 +113,7 @@ pub struct PriorityReport {
 ///   form or eq. 14 as printed) on `y = B_a⁻¹J_ℓᵀW_ℓ`, and the velocity so far `ν_<ℓ`:
 ///   `(I + B_ℓ(S − E Z)) W_ℓ = K_ℓe_ℓ + B_ℓ(v_ℓ_d − J_ℓν_<ℓ)` with `S = J_ℓB_a⁻¹J_ℓᵀ`,
 ///   `C = J_<ℓB_a⁻¹J_ℓᵀ`, `E = J_ℓ D J_<ℓᵀ` and `Z = A⁻¹C` (so `J_ℓΠ_<ℓB_a⁻¹J_ℓᵀ = S − EZ`), a
-///   small (6·n_ℓ)² system solved by LU with partial pivoting; then, with `z = Z W_ℓ`,
+///   small (6·n_ℓ)² system solved by LU with partial pivoting (`crate::dense`); then, with `z = Z W_ℓ`,
 ///   `ν += B_a⁻¹J_ℓᵀW_ℓ − D J_<ℓᵀ z`. `J_kΠ_<ℓ = 0` for every `k < ℓ`, so no level disturbs the
 ///   ones above.
 ///
@@ -123,14 +124,13 @@ pub struct PriorityReport {
 /// force, `f_p = B_a q' − Σ JᵀW − Γ = Σ_ℓ B_a(Π_<ℓ − I)y_ℓ = −Σ_ℓ B_a D J_<ℓᵀ z_ℓ`, is kept for
 /// the ledger and the tank ([`PriorityStage::force`]).
 pub struct PriorityStage {
-    projection: NullSpaceProjection,
     /// Point indices of each level, highest first (no empty level).
     levels: Vec<Vec<usize>>,
     /// The first row of each level in the stacked rows (and one past the last).
     rows: Vec<usize>,
     /// The targets of level 1: the other levels' switched off.
     level1: Vec<Target>,
-    /// Per dof: `B_a⁻¹` and the projector's `D`.
+    /// Per dof: `B_a⁻¹` and the projector's `D` (fixed with `B_a`).
     b_inv: Vec<f64>,
     d: Vec<f64>,
     /// `A` (upper x upper, row-major), factored in place (lower triangle).
@@ -142,8 +142,11 @@ pub struct PriorityStage {
     lu: Vec<f64>,
     /// Per level after the first: its right side / `W_ℓ`.
     w: Vec<Vec<f64>>,
-    /// `z = Z W_ℓ` (upper).
+    /// `z = Z W_ℓ` (upper), a column of `C` on its way to `Z`; the solves' output (the longer of
+    /// upper and widest) and the LU's row permutation (widest).
     zw: Vec<f64>,
+    zcol: Vec<f64>,
+    perm: Vec<usize>,
     /// The projection's force `f_p` (then times the step's γ), and a dof-sized scratch.
     force: Vec<f64>,
     col: Vec<f64>,
@@ -158,13 +161,15 @@ pub struct PriorityStage {
 }
 
 impl PriorityStage {
-    /// Sized for `model` with `levels` (point indices, highest first; empty levels are dropped).
+    /// Sized for `model` with `levels` (point indices, highest first; empty levels are dropped) and
+    /// the joint damping `B_a` the controller's eq. 10 uses.
     pub fn new(
         model: &Model,
         n_points: usize,
         levels: Vec<Vec<usize>>,
         projection: NullSpaceProjection,
         tank: Option<EnergyTank>,
+        joint_damping: &[f64],
     ) -> PriorityStage {
         let levels: Vec<Vec<usize>> = levels.into_iter().filter(|l| !l.is_empty()).collect();
         let mut rows = vec![0];
@@ -181,7 +186,6 @@ impl PriorityStage {
             .max()
             .unwrap_or(0);
         PriorityStage {
-            projection,
             w: levels
                 .iter()
                 .skip(1)
@@ -191,13 +195,22 @@ impl PriorityStage {
             levels,
             rows,
             level1: vec![Target::off(); n_points],
-            b_inv: vec![0.0; n],
-            d: vec![0.0; n],
+            b_inv: joint_damping.iter().map(|b| 1.0 / b).collect(),
+            d: joint_damping
+                .iter()
+                .map(|b| match projection {
+                    NullSpaceProjection::MoorePenrose => 1.0,
+                    NullSpaceProjection::Weighted => 1.0 / b,
+                    NullSpaceProjection::PaperEq14 => (1.0 / b) * (1.0 / b),
+                })
+                .collect(),
             a: vec![0.0; upper * upper],
             c: vec![0.0; upper * widest],
             e: vec![0.0; widest * upper],
             lu: vec![0.0; widest * widest],
             zw: vec![0.0; upper],
+            zcol: vec![0.0; upper.max(widest)],
+            perm: vec![0; widest],
             force: vec![0.0; n],
             col: vec![0.0; n],
             jz: vec![0.0; n],
@@ -322,15 +335,6 @@ impl PriorityStage {
         if nl < 2 {
             return port_wrenches(points, targets, states, nu);
         }
-        for (i, &b) in solver.joint_damping.iter().enumerate().take(n) {
-            let bi = 1.0 / b;
-            self.b_inv[i] = bi;
-            self.d[i] = match self.projection {
-                NullSpaceProjection::MoorePenrose => 1.0,
-                NullSpaceProjection::Weighted => bi,
-                NullSpaceProjection::PaperEq14 => bi * bi,
-            };
-        }
         let active = |p: usize| targets.get(p).is_some_and(|t| t.weight > 0.0);
         let upper = self.rows[nl - 1];
         // A = J D Jᵀ over the stacked rows (lower triangle): identity on an inactive point's rows,
@@ -367,7 +371,9 @@ impl PriorityStage {
             }
             *diag *= 1.0 + 1e-12;
         }
-        cholesky_in_place(&mut self.a, upper).ok_or(SolveError::NonFinite)?;
+        if !cholesky_factor(&mut self.a, upper) {
+            return Err(SolveError::NonFinite);
+        }
         for lvl in 1..nl {
             let above = self.rows[lvl];
             let width = 6 * self.levels[lvl].len();
@@ -412,7 +418,13 @@ impl PriorityStage {
             }
             // Z = A⁻¹C on the leading block, column by column, in place.
             for col in 0..width {
-                cholesky_solve_strided(&self.a, upper, above, &mut self.c, width, col);
+                for a in 0..above {
+                    self.zw[a] = self.c[a * width + col];
+                }
+                cholesky_solve_leading(&self.a, upper, above, &self.zw, &mut self.zcol);
+                for a in 0..above {
+                    self.c[a * width + col] = self.zcol[a];
+                }
             }
             // I + B_ℓ(S − E Z), and its right side K_ℓe_ℓ + B_ℓ(v_ℓ_d − J_ℓν_<ℓ).
             let w = &mut self.w[lvl - 1];
@@ -440,8 +452,15 @@ impl PriorityStage {
                     };
                 }
             }
-            lu_solve_in_place(&mut self.lu[..width * width], width, w)
-                .ok_or(SolveError::NonFinite)?;
+            if !lu_factor(
+                &mut self.lu[..width * width],
+                &mut self.perm[..width],
+                width,
+            ) {
+                return Err(SolveError::NonFinite);
+            }
+            lu_solve(&self.lu, &self.perm, width, w, &mut self.zcol[..width]);
+            w.copy_from_slice(&self.zcol[..width]);
             // z = Z W_ℓ; the level's increment B⁻¹J_ℓᵀW_ℓ − D J_<ℓᵀ z, and its share of the
             // projection's force, −B_a D J_<ℓᵀ z.
             for a in 0..above {
@@ -538,88 +557,4 @@ fn chain_block(
             }
         }
     }
-}
-
-/// `A = LLᵀ` in place on the lower triangle of the row-major `n x n` `a`; `None` when a pivot is
-/// not positive and finite. A leading block's factor is the leading block of the factor.
-fn cholesky_in_place(a: &mut [f64], n: usize) -> Option<()> {
-    for j in 0..n {
-        let mut s = a[j * n + j];
-        for k in 0..j {
-            s -= a[j * n + k] * a[j * n + k];
-        }
-        if !(s > 0.0 && s.is_finite()) {
-            return None;
-        }
-        let l = s.sqrt();
-        a[j * n + j] = l;
-        for i in j + 1..n {
-            let mut s = a[i * n + j];
-            for k in 0..j {
-                s -= a[i * n + k] * a[j * n + k];
-            }
-            a[i * n + j] = s / l;
-        }
-    }
-    Some(())
-}
-
-/// Solves `L_m L_mᵀ x = b` for the leading `m x m` block of the factor in `a` (row stride `n`), on
-/// column `col` of the row-major `x` (row stride `stride`), in place.
-fn cholesky_solve_strided(a: &[f64], n: usize, m: usize, x: &mut [f64], stride: usize, col: usize) {
-    for i in 0..m {
-        let mut s = x[i * stride + col];
-        for k in 0..i {
-            s -= a[i * n + k] * x[k * stride + col];
-        }
-        x[i * stride + col] = s / a[i * n + i];
-    }
-    for i in (0..m).rev() {
-        let mut s = x[i * stride + col];
-        for k in i + 1..m {
-            s -= a[k * n + i] * x[k * stride + col];
-        }
-        x[i * stride + col] = s / a[i * n + i];
-    }
-}
-
-/// Solves `A x = b` in place for the row-major `n x n` `a` by Gaussian elimination with partial
-/// pivoting (`a` is overwritten); `None` when a pivot is zero or not finite. For the small systems
-/// of [`PriorityStage`].
-fn lu_solve_in_place(a: &mut [f64], n: usize, b: &mut [f64]) -> Option<()> {
-    for k in 0..n {
-        let mut piv = k;
-        for r in k + 1..n {
-            if a[r * n + k].abs() > a[piv * n + k].abs() {
-                piv = r;
-            }
-        }
-        let p = a[piv * n + k];
-        if !(p != 0.0 && p.is_finite()) {
-            return None;
-        }
-        if piv != k {
-            for c in 0..n {
-                a.swap(k * n + c, piv * n + c);
-            }
-            b.swap(k, piv);
-        }
-        for r in k + 1..n {
-            let f = a[r * n + k] / p;
-            if f != 0.0 {
-                for c in k..n {
-                    a[r * n + c] -= f * a[k * n + c];
-                }
-                b[r] -= f * b[k];
-            }
-        }
-    }
-    for k in (0..n).rev() {
-        let mut s = b[k];
-        for c in k + 1..n {
-            s -= a[k * n + c] * b[c];
-        }
-        b[k] = s / a[k * n + k];
-    }
-    Some(())
 }

@@ -28,10 +28,9 @@
 //! Cost: every pivot is O(n²); the number of pivots is capped by [`LcpSettings::max_iterations`], and
 //! the polish is O(|S|³). All workspace is allocated by [`LcpSolver::new`]; `solve` never allocates.
 
-mod dense;
 mod warm;
 
-use dense::*;
+use crate::dense::*;
 
 /// How a call to [`LcpSolver::solve`] ended. Whatever the status, `z` and `w` are finite on return.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

@@ -1,8 +1,9 @@
-//! Small dense kernels of the solver: residuals, compensated dot products, and the LU and Cholesky
-//! factorisations of the active set's block.
+//! Small dense kernels: residuals, compensated dot products, LU with partial pivoting and Cholesky,
+//! on row-major slices, allocation-free. The LCP solver's active-set blocks and the priority
+//! stage's level systems use them.
 
 /// `w = M z + q` with compensated dot products, over the columns in `support` (all when `None`).
-pub(super) fn residual(m: &[f64], q: &[f64], z: &[f64], w: &mut [f64], support: Option<&[usize]>) {
+pub(crate) fn residual(m: &[f64], q: &[f64], z: &[f64], w: &mut [f64], support: Option<&[usize]>) {
     let n = q.len();
     for i in 0..n {
         let row = &m[i * n..(i + 1) * n];
@@ -15,7 +16,7 @@ pub(super) fn residual(m: &[f64], q: &[f64], z: &[f64], w: &mut [f64], support: 
 
 /// `init + Σ a_k b_k` in twice the working precision (algorithm Dot2 of Ogita, Rump and Oishi,
 /// 2005): error-free products by fused multiply-add, error-free sums by TwoSum.
-pub(super) fn dot2(init: f64, terms: impl Iterator<Item = (f64, f64)>) -> f64 {
+pub(crate) fn dot2(init: f64, terms: impl Iterator<Item = (f64, f64)>) -> f64 {
     let mut s = init;
     let mut c = 0.0;
     for (a, b) in terms {
@@ -30,13 +31,13 @@ pub(super) fn dot2(init: f64, terms: impl Iterator<Item = (f64, f64)>) -> f64 {
     s + c
 }
 
-pub(super) fn max_abs(v: &[f64]) -> f64 {
+pub(crate) fn max_abs(v: &[f64]) -> f64 {
     v.iter().fold(0.0f64, |a, x| a.max(x.abs()))
 }
 
 /// In-place LU factorisation with partial pivoting of the k×k row-major `a`; `perm[i]` is the
 /// original row of row i. False if a pivot is zero or negligible against the matrix's scale.
-pub(super) fn lu_factor(a: &mut [f64], perm: &mut [usize], k: usize) -> bool {
+pub(crate) fn lu_factor(a: &mut [f64], perm: &mut [usize], k: usize) -> bool {
     let scale = max_abs(a);
     if scale == 0.0 {
         return false;
@@ -78,25 +79,55 @@ pub(super) fn lu_factor(a: &mut [f64], perm: &mut [usize], k: usize) -> bool {
 }
 
 /// Solves `L Lᵀ x = b` for the k×k row-major lower factor `l`.
-pub(super) fn cholesky_solve(l: &[f64], k: usize, b: &[f64], x: &mut [f64]) {
+pub(crate) fn cholesky_solve(l: &[f64], k: usize, b: &[f64], x: &mut [f64]) {
+    cholesky_solve_leading(l, k, k, b, x);
+}
+
+/// Solves `L Lᵀ x = b` for the leading `k x k` block of the row-major lower factor `l` whose rows
+/// are `stride` long (a leading block's factor is the leading block of the factor).
+pub(crate) fn cholesky_solve_leading(l: &[f64], stride: usize, k: usize, b: &[f64], x: &mut [f64]) {
     for i in 0..k {
         let mut s = b[i];
         for j in 0..i {
-            s -= l[i * k + j] * x[j];
+            s -= l[i * stride + j] * x[j];
         }
-        x[i] = s / l[i * k + i];
+        x[i] = s / l[i * stride + i];
     }
     for i in (0..k).rev() {
         let mut s = x[i];
         for j in i + 1..k {
-            s -= l[j * k + i] * x[j];
+            s -= l[j * stride + i] * x[j];
         }
-        x[i] = s / l[i * k + i];
+        x[i] = s / l[i * stride + i];
     }
 }
 
+/// `A = LLᵀ` in place on the lower triangle of the row-major `n x n` `a`; false when a pivot is
+/// not positive and finite.
+pub(crate) fn cholesky_factor(a: &mut [f64], n: usize) -> bool {
+    for j in 0..n {
+        let mut s = a[j * n + j];
+        for k in 0..j {
+            s -= a[j * n + k] * a[j * n + k];
+        }
+        if !(s > 0.0 && s.is_finite()) {
+            return false;
+        }
+        let l = s.sqrt();
+        a[j * n + j] = l;
+        for i in j + 1..n {
+            let mut s = a[i * n + j];
+            for k in 0..j {
+                s -= a[i * n + k] * a[j * n + k];
+            }
+            a[i * n + j] = s / l;
+        }
+    }
+    true
+}
+
 /// Solves `A x = b` from the factors of [`lu_factor`].
-pub(super) fn lu_solve(lu: &[f64], perm: &[usize], k: usize, b: &[f64], x: &mut [f64]) {
+pub(crate) fn lu_solve(lu: &[f64], perm: &[usize], k: usize, b: &[f64], x: &mut [f64]) {
     for i in 0..k {
         let mut s = b[perm[i]];
         for j in 0..i {
