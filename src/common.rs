@@ -276,6 +276,7 @@ pub fn energy_ledger_json(
         "friction": {"dissipated_j": l.friction_dissipated.total},
         "gravity": {"stored_j": l.gravity_stored.total},
         "tone": {"stored_j": l.tone_stored.total},
+        "rest": {"stored_j": l.rest_stored.total},
         "contacts": injected(&l.contacts),
         "weight_ramps": injected(&l.weight_ramps),
         "rest_posture": injected(&l.rest_posture),

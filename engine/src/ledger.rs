@@ -39,7 +39,10 @@
 //!   stored energy equals the potential's change;
 //! - **tone stored** `−ν·Γ_t`, the rate of the postural tone's potential `U_t`
 //!   (`control::PosturalTone`, unprojected: a joint spring), checked against `U_t`'s change;
-//! - **contacts injected** `ν·f_c` and **rest posture injected** `ν·Γ_int` (and the weight ramps
+//! - **rest stored** `−ν·αΓ`, the rate of eq. 12's potential `αU` unprojected, and **rest posture
+//!   injected** `ν·(Γ_int − αΓ) = −γα ν·(I − Π₁ᵀ)Γ`, the work of the projection alone (paid from
+//!   the rest posture's tank when it has one, `control::EnergyTank`);
+//! - **contacts injected** `ν·f_c` and the rest posture's projection (and the weight ramps
 //!   above): neither is passive by
 //!   construction (the contact push-out, `(g − push_out_gap)/Δt` below the dead band, does positive work; the
 //!   projected potential of eq. 12-14 is not the gradient of a potential in the projected space).
@@ -57,7 +60,7 @@
 //! Sign convention: `injected` is the energy an element put INTO the system (`ν·Γ_int`, `ν·f_c`);
 //! `created ≥ 0`, `absorbed ≥ 0` and `injected = created − absorbed`. Then
 //! `residual = supplied + injected − Δstored − dissipated` with `supplied = Σ_i W·ξ_t`,
-//! `Δstored = Σ_i spring + gravity + tone`, `dissipated = Σ_i damper + νᵀB_aν + friction`, and the residual is the
+//! `Δstored = Σ_i spring + gravity + tone + rest`, `dissipated = Σ_i damper + νᵀB_aν + friction`, and the residual is the
 //! eq. 10 solve's rounding, `ν·(rhs − Hν_free)`.
 //!
 //! # Eq. 3's priority
@@ -169,7 +172,11 @@ pub struct EnergyLedger {
     /// `∫ −ν·f_t` with `f_t = Dᵀλ_d` the friction rows' force: dissipated by Coulomb friction
     /// (`β Σ λ_d ≥ 0` at each stage's solution, `constraints`' module doc, "Friction").
     pub friction_dissipated: Energy,
-    /// `∫ ν·Γ_int`: the projected rest posture of eq. 12-14.
+    /// `∫ −ν·αΓ`: eq. 12's rest potential `αU`, unprojected, relative to the start.
+    pub rest_stored: Energy,
+    /// `∫ ν·(Γ_int − αΓ)`: the work of eq. 12-14's projection of the rest posture, the force
+    /// `−γα(I − Π₁ᵀ)Γ` by which `Γ_int` departs from the potential's torque (paid from the rest
+    /// posture's tank when it has one).
     pub rest_posture: Injected,
     /// `∫ ν·γf_p`: eq. 3's projection (`StepConfig::priority`), the work of the force
     /// `f_p = B_a ν_p − Σ JᵀW − Γ` by which the prioritised velocity departs from eq. 10's balance
@@ -183,7 +190,7 @@ pub struct EnergyLedger {
     pub root_actuation: Injected,
     /// `Σ_i supplied`.
     pub supplied: Energy,
-    /// `Σ_i spring_stored + gravity_stored + tone_stored`.
+    /// `Σ_i spring_stored + gravity_stored + tone_stored + rest_stored`.
     pub stored: Energy,
     /// `Σ_i damper_dissipated + joint_damping_dissipated + friction_dissipated`.
     pub dissipated: Energy,
@@ -227,6 +234,7 @@ impl EnergyLedger {
             &mut self.friction_dissipated,
             &mut self.gravity_stored,
             &mut self.tone_stored,
+            &mut self.rest_stored,
             &mut self.contacts.net,
             &mut self.contacts.created,
             &mut self.contacts.absorbed,
@@ -271,6 +279,7 @@ impl EnergyLedger {
         self.friction_dissipated.commit(ok);
         self.gravity_stored.commit(ok);
         self.tone_stored.commit(ok);
+        self.rest_stored.commit(ok);
         self.contacts.commit(ok);
         self.rest_posture.commit(ok);
         self.priority.commit(ok);
@@ -281,6 +290,7 @@ impl EnergyLedger {
             &self.friction_dissipated,
             &self.gravity_stored,
             &self.tone_stored,
+            &self.rest_stored,
             &self.contacts.net,
             &self.contacts.created,
             &self.contacts.absorbed,
@@ -297,7 +307,10 @@ impl EnergyLedger {
             largest = largest.max(e.step.abs());
         }
         self.supplied.step = supplied;
-        self.stored.step = spring + self.gravity_stored.step + self.tone_stored.step;
+        self.stored.step = spring
+            + self.gravity_stored.step
+            + self.tone_stored.step
+            + self.rest_stored.step;
         self.dissipated.step =
             damper + self.joint_damping_dissipated.step + self.friction_dissipated.step;
         self.injected.step = self.contacts.net.step
@@ -343,8 +356,9 @@ pub(crate) struct Stage<'a> {
     /// `ν · f_c`, the constraint forces' power at this stage ([`crate::contact::constraints::ConstraintStage::power`]), when the
     /// stage's ν was corrected.
     pub contact_power: Option<crate::contact::constraints::ConstraintPower>,
-    /// `Γ_int`: the projected rest posture's torque (eq. 12-14), when on.
-    pub rest: Option<&'a [f64]>,
+    /// The rest posture (eq. 12-14), when on: its potential's torque `αΓ` and its projection's
+    /// force `Γ_int − αΓ`.
+    pub rest: Option<(&'a [f64], &'a [f64])>,
     /// `Γ_t`: the postural tone's torque, when on.
     pub tone: Option<&'a [f64]>,
     /// `γ f_p`: eq. 3's projection force this stage (`control::PriorityStage::force`), when on.
@@ -438,8 +452,10 @@ impl LedgerScratch {
             let p: f64 = nu.iter().zip(&self.tau_g).map(|(a, b)| a * b).sum();
             ledger.gravity_stored.add(-h * p);
         }
-        if let Some(t) = s.rest {
-            let p: f64 = nu.iter().zip(t).map(|(a, b)| a * b).sum();
+        if let Some((potential, projection)) = s.rest {
+            let p: f64 = nu.iter().zip(potential).map(|(a, b)| a * b).sum();
+            ledger.rest_stored.add(-h * p);
+            let p: f64 = nu.iter().zip(projection).map(|(a, b)| a * b).sum();
             ledger.rest_posture.add(h * p);
         }
         if let Some(f) = s.priority {

@@ -160,9 +160,16 @@ pub enum StepError {
     /// posture has the wrong length.
     #[error("the postural tone needs a finite, non-negative stiffness per joint and a posture of {0} entries")]
     BadTone(usize),
-    /// The priority's energy tank has a value out of range ([`crate::control::EnergyTank::is_valid`]).
-    #[error("the priority's energy tank needs finite levels with 0 <= floor <= initial <= capacity, a fill share in [0, 1] and a positive rise")]
+    /// An energy tank (the priority's or the rest posture's) has a value out of range
+    /// ([`crate::control::EnergyTank::is_valid`]).
+    #[error("an energy tank needs finite levels with 0 <= floor <= initial <= capacity, a fill share in [0, 1] and a positive rise")]
     BadTank,
+    /// The priority's and the rest posture's tanks together take more than the step's dissipation.
+    #[error("the priority's and the rest posture's tanks share the step's dissipation: their fill shares sum to {0}, more than 1")]
+    TankShares(f64),
+    /// A task point of [`crate::control::RestPosture::task_points`] is not a control point.
+    #[error("the rest posture's task names `{0}`, which is not a control point")]
+    UnknownRestPoint(String),
 }
 
 /// What one control point did during the step.
@@ -208,6 +215,9 @@ pub struct StepOutputs {
     pub ledger: EnergyLedger,
     /// The priority stage's blend and tank after the step (`on` false without a priority).
     pub priority: crate::control::PriorityReport,
+    /// The rest posture's blend and tank after the step (`on` false without a rest posture; γ 1
+    /// without a tank).
+    pub rest_tank: crate::control::TankReport,
     /// The rest posture's `|(I − Π₁ᵀ)∇U| / |∇U|` at the step's start: the share of its gradient
     /// the projection removes (paper eq. 15: 0 for a self-projective potential); 0 without one.
     pub rest_projection_share: f64,
@@ -322,11 +332,26 @@ impl Controller {
                     want: model.nq,
                 });
             }
+            if r.tank.is_some_and(|t| !t.is_valid()) {
+                return Err(StepError::BadTank);
+            }
+            let shares = r.tank.map_or(0.0, |t| t.fill_share)
+                + config
+                    .priority
+                    .as_ref()
+                    .and_then(|p| p.tank)
+                    .map_or(0.0, |t| t.fill_share);
+            if shares > 1.0 {
+                return Err(StepError::TankShares(shares));
+            }
         }
-        let rest = config
-            .rest_posture
-            .clone()
-            .map(|r| crate::control::RestPostureStage::new(&model, &points, r));
+        let rest = match config.rest_posture.clone() {
+            None => None,
+            Some(r) => Some(
+                crate::control::RestPostureStage::new(&model, &points, r)
+                    .map_err(StepError::UnknownRestPoint)?,
+            ),
+        };
         let tone = match &config.postural_tone {
             None => None,
             Some(t) => {
@@ -379,6 +404,7 @@ impl Controller {
         let priority_report = priority
             .as_ref()
             .map_or_else(Default::default, |p| p.report());
+        let rest_tank = rest.as_ref().map_or_else(Default::default, |r| r.report());
         let mut c = Controller {
             rest,
             tone,
@@ -409,6 +435,7 @@ impl Controller {
                 constraints: ConstraintReport::default(),
                 ledger: EnergyLedger::new(np),
                 priority: priority_report,
+                rest_tank,
                 rest_projection_share: 0.0,
                 balance: BalanceReport::default(),
             },
@@ -605,9 +632,27 @@ impl Controller {
             if stage == 0 {
                 outputs.link_poses.copy_from_slice(&kin.link_poses);
             }
+            let tone_tau = tone.as_mut().map(|t| &*t.torque(model, qs));
+            let states = &mut stage_states[stage];
             let rest_stage = match rest.as_mut() {
                 Some(r) => {
                     r.torque(model, kin, qs, points, targets, &solver.joint_damping);
+                    if stage == 0 && r.has_tank() {
+                        // The tank's γ for the step, from eq. 10 with the whole projection and
+                        // without it (exact before the constraints: eq. 10 is affine in Γ_int).
+                        let mut probe = |g: f64, out: &mut [f64]| -> bool {
+                            r.set_gamma(g);
+                            let internal = internal_torque(r.last_torque(), tone_tau, internal_sum);
+                            solver
+                                .solve(model, kin, points, targets, tau, states, Some(internal), out)
+                                .is_ok()
+                        };
+                        if probe(1.0, nu) && probe(0.0, nu_plain) {
+                            r.choose(dt, nu, nu_plain);
+                        } else {
+                            r.set_gamma(0.0);
+                        }
+                    }
                     Some(&*r)
                 }
                 None => None,
@@ -616,18 +661,11 @@ impl Controller {
                 outputs.rest_projection_share = r.removed_share();
             }
             let rest_tau = rest_stage.map(|r| r.last_torque());
-            let tone_tau = tone.as_mut().map(|t| t.torque(model, qs));
             // Eq. 10's internal torque: the projected rest posture, the tone, or their sum.
             let internal = match (rest_tau, tone_tau) {
-                (Some(r), Some(t)) => {
-                    for ((s, a), b) in internal_sum.iter_mut().zip(r).zip(t) {
-                        *s = a + b;
-                    }
-                    Some(&internal_sum[..])
-                }
-                (r, t) => r.or(t),
+                (Some(r), t) => Some(internal_torque(r, t, internal_sum)),
+                (None, t) => t,
             };
-            let states = &mut stage_states[stage];
             let solved = match priority.as_mut() {
                 Some(ps) => ps
                     .solve(
@@ -699,7 +737,7 @@ impl Controller {
                         Some(cs) if corrected => Some(cs.power(solver, nu)),
                         _ => None,
                     },
-                    rest: rest_tau,
+                    rest: rest_stage.map(|r| (r.potential_torque(), r.force())),
                     tone: tone_tau,
                     priority: priority.as_ref().map(|p| p.force()),
                     joint_damping: &solver.joint_damping,
@@ -714,10 +752,14 @@ impl Controller {
             q.copy_from_slice(q_prev);
         }
         outputs.ledger.end_step(!failed);
+        let l = &outputs.ledger;
         if let Some(ps) = priority.as_mut() {
-            let l = &outputs.ledger;
             ps.book(l.dissipated.step, l.priority.net.step);
             outputs.priority = ps.report();
+        }
+        if let Some(r) = rest.as_mut() {
+            r.book(l.dissipated.step, l.rest_posture.net.step);
+            outputs.rest_tank = r.report();
         }
         !failed
     }
@@ -821,5 +863,18 @@ impl Controller {
         outputs.rejected_targets = rejected;
         outputs.step_index += 1;
         kin.forward(model, q);
+    }
+}
+
+/// Eq. 10's internal torque: the rest posture's, plus the tone's when it is on (summed in `sum`).
+fn internal_torque<'a>(rest: &'a [f64], tone: Option<&[f64]>, sum: &'a mut [f64]) -> &'a [f64] {
+    match tone {
+        None => rest,
+        Some(t) => {
+            for ((s, a), b) in sum.iter_mut().zip(rest).zip(t) {
+                *s = a + b;
+            }
+            sum
+        }
     }
 }

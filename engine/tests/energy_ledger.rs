@@ -61,6 +61,8 @@ fn controller_with(rest: bool, push_out_gap: Option<f64>) -> Controller {
             stiffness: 20.0,
             q_rest,
             projection: NullSpaceProjection::Weighted,
+            task_points: vec![],
+            tank: None,
         });
     }
     Controller::new(model, config).unwrap()
@@ -130,6 +132,7 @@ struct Identity {
     without_gravity: f64,
     without_contacts: f64,
     without_rest: f64,
+    without_rest_stored: f64,
 }
 
 fn relative(residual: f64, l: &EnergyLedger) -> f64 {
@@ -192,6 +195,9 @@ fn identity_run(rest: bool, steps: usize) -> (Identity, EnergyLedger) {
         r.without_rest = r
             .without_rest
             .max(relative(l.residual.step - l.rest_posture.net.step, l));
+        r.without_rest_stored = r
+            .without_rest_stored
+            .max(relative(l.residual.step + l.rest_stored.step, l));
     }
     (r, c.outputs().ledger.clone())
 }
@@ -266,6 +272,7 @@ fn the_ledger_closes_every_step_with_the_rest_posture() {
     );
     assert!(l.rest_posture.created.total > 0.0 || l.rest_posture.absorbed.total > 0.0);
     assert!(r.without_rest > 1e-3, "{}", r.without_rest);
+    assert!(r.without_rest_stored > 1e-3, "{}", r.without_rest_stored);
 }
 
 /// Gravity's stored energy is the potential's change: `∫ −ν·Γ_g` against `Σ m 9.81 (z(T) − z(0))`

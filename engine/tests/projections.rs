@@ -638,6 +638,164 @@ fn eq12_14_projected_potential_is_not_passive_at_a_second_port() {
     }
 }
 
+/// Eq. 12-14's second port through the real tick, and the tank that closes it. The same two ports
+/// as above (the right hand, whose task alone is `J₁`, and the left hand outside it), driven by the
+/// same worst wrenches at 1 rad/s (amplitude 0.5), pulled by stiff springs with no damper whose
+/// targets are re-placed every step `W/K` ahead of the hands: the projected rest posture
+/// (weighted, α = 1, k = 20) gives the ports energy back cycle after cycle, past −(U₀ + T₀), with
+/// no tank; with the rest posture's tank (`RestPosture::tank`, the defaults) the ports' energy
+/// stays above −(U₀ + T₀) over 20 cycles (U₀ = αU(q₀), T₀ the tank's initial level), the tank is
+/// blended out at its floor (counted), and the ledger books the projection's work by name (rest
+/// posture injected) beside the potential's storage and closes every step.
+#[test]
+fn eq12_14_the_rest_posture_tank_keeps_the_second_port_passive_in_the_tick() {
+    use engine::control::{ControlPointSpec, EnergyTank, NullSpaceProjection, RestPosture};
+    use engine::math::Vec6;
+    use engine::model::Pose;
+    use engine::step::{Controller, StepConfig, Target};
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+    let ports = ["right_hand", "left_hand"];
+    let omega = 1.0;
+    let (_, w) = port_map_min_eig(&ports, Some(Projector::Weighted), omega);
+    let amp = 0.5;
+    let period = 2.0 * std::f64::consts::PI / omega;
+    let wrench = |t: f64, port: usize| {
+        let (c, s) = ((omega * t).cos(), (omega * t).sin());
+        Vec6::from_fn(|i, _| amp * (w[6 * port + i] * c - w[12 + 6 * port + i] * s))
+    };
+    let (m, q_rest, _) = manikin();
+    let mut q0 = q_rest.clone();
+    for jt in &m.joints {
+        if jt.kind.is_scalar() {
+            q0[jt.q_index] += 0.02;
+        }
+    }
+    let u0 = potential(&m, &q0, &q_rest, 20.0);
+    const K: f64 = 100.0;
+    let cycles = 20;
+    let run = |tank: Option<EnergyTank>| {
+        let mut cfg = StepConfig::default_for(&m);
+        cfg.q0 = Some(q0.clone());
+        cfg.control_points = ports
+            .iter()
+            .map(|&link| ControlPointSpec {
+                name: link.into(),
+                link: link.into(),
+                offset: Pose::identity(),
+                stiffness: Vec6::repeat(K),
+                coupling_damping: Vec6::zeros(),
+            })
+            .collect();
+        cfg.rest_posture = Some(RestPosture {
+            alpha: 1.0,
+            stiffness: 20.0,
+            q_rest: q_rest.clone(),
+            projection: NullSpaceProjection::Weighted,
+            task_points: vec!["right_hand".into()],
+            tank,
+        });
+        let mut c = Controller::new(m.clone(), cfg).unwrap();
+        let dt = c.config().dt;
+        let steps = (cycles as f64 * period / dt).round() as usize;
+        let per_cycle = (period / dt).round() as usize;
+        let (mut lowest, mut at_cycle, mut worst_residual) = (0.0f64, vec![], 0.0f64);
+        let (mut tank_min, mut gamma_min) = (f64::INFINITY, 1.0f64);
+        let mut twists = [Vec6::zeros(); 2];
+        // Σ |ΔU| per step: the scale of the potential audit's quadrature error.
+        let mut variation = 0.0;
+        for k in 0..steps {
+            let t = k as f64 * dt;
+            let targets: Vec<Target> = (0..2)
+                .map(|i| {
+                    let p = c.point_pose(i);
+                    let wr = wrench(t, i);
+                    let f = nalgebra::Vector3::new(wr[0], wr[1], wr[2]) / K;
+                    let tau = nalgebra::Vector3::new(wr[3], wr[4], wr[5]) / K;
+                    let mut tg = Target::hold(Isometry3::from_parts(
+                        Translation3::from(p.translation.vector + f),
+                        UnitQuaternion::from_scaled_axis(tau) * p.rotation,
+                    ));
+                    tg.twist = twists[i];
+                    tg
+                })
+                .collect();
+            let u_before = potential(&m, c.q(), &q_rest, 20.0);
+            let out = c.step(&targets);
+            assert!(!out.nonfinite);
+            variation += (potential(&m, c.q(), &q_rest, 20.0) - u_before).abs();
+            let out = c.outputs();
+            for (tw, p) in twists.iter_mut().zip(&out.points) {
+                *tw = p.twist;
+            }
+            let e: f64 = out.points.iter().map(|p| p.energy_j).sum();
+            lowest = lowest.min(e);
+            if (k + 1) % per_cycle == 0 {
+                at_cycle.push(e);
+            }
+            let l = &out.ledger;
+            if l.largest_term_j > 0.0 {
+                worst_residual = worst_residual.max(l.residual.step.abs() / l.largest_term_j);
+            }
+            tank_min = tank_min.min(out.rest_tank.tank_j);
+            gamma_min = gamma_min.min(out.rest_tank.gamma);
+        }
+        let out = c.outputs();
+        let l = &out.ledger;
+        // The potential's storage is αU's change.
+        let u_end = potential(&m, c.q(), &q_rest, 20.0);
+        // (to the RK quadrature's error: the power form against the state function, at most 2 %
+        // of a step's change where the blended-out potential snaps the joints back in a few ms).
+        let audit = (l.rest_stored.total - (u_end - u0)).abs();
+        println!(
+            "rest stored {:.6} J, αU changed by {:.6} J (Σ|ΔU| {variation:.4} J)",
+            l.rest_stored.total,
+            u_end - u0
+        );
+        assert!(
+            audit <= 0.01 * variation,
+            "rest stored {} J, αU changed by {} J (Σ|ΔU| {variation} J)",
+            l.rest_stored.total,
+            u_end - u0
+        );
+        println!(
+            "tank {:?}: the ports' energy after each cycle {:?} J, lowest {lowest:.4} J; U₀ = {u0:.4} J; \
+             projection created {:.4} J, absorbed {:.4} J; tank min {tank_min:.4} J, γ min \
+             {gamma_min:.3}, {} floor events; worst residual {worst_residual:.1e}",
+            tank.map(|t| t.initial_j),
+            at_cycle
+                .iter()
+                .map(|e| (e * 1e3).round() / 1e3)
+                .collect::<Vec<_>>(),
+            l.rest_posture.created.total,
+            l.rest_posture.absorbed.total,
+            out.rest_tank.floor_events,
+        );
+        assert!(worst_residual <= 1e-9, "ledger residual {worst_residual:e}");
+        (lowest, tank_min, gamma_min, out.rest_tank.floor_events)
+    };
+    let tank = EnergyTank::default();
+    let bound = -(u0 + tank.initial_j);
+    let (without, _, _, _) = run(None);
+    assert!(
+        without < bound,
+        "without the tank the ports drew only {without} J (bound −(U₀ + T₀) = {bound} J)"
+    );
+    let (with, tank_min, gamma_min, events) = run(Some(tank));
+    assert!(
+        with >= bound,
+        "with the tank the ports drew {with} J, past −(U₀ + T₀) = {bound} J"
+    );
+    assert!(tank_min >= 0.0, "the tank fell to {tank_min} J");
+    assert!(
+        events >= 1 && gamma_min < 0.5,
+        "the tank never reached its floor ({events} events, γ ≥ {gamma_min})"
+    );
+    figure!("rest_tank.no_tank_energy_min_j", format!("{without:.3} J"));
+    figure!("rest_tank.energy_min_j", format!("{with:.3} J"));
+    figure!("rest_tank.bound_j", format!("{bound:.3} J"));
+    figure!("rest_tank.floor_events", format!("{events}"));
+}
+
 /// The tick's rest-posture stage (`StepConfig::rest_posture`) computes `α Π₁ᵀΓ` with the same
 /// projector as the dense operator, for each [`NullSpaceProjection`], with two held points (the
 /// right hand and the left foot) and a third switched off.
@@ -699,8 +857,11 @@ fn rest_posture_stage_is_the_dense_operator() {
                 stiffness: 20.0,
                 q_rest: q_rest.clone(),
                 projection,
+                task_points: vec![],
+                tank: None,
             },
-        );
+        )
+        .unwrap();
         let tau = stage.torque(&m, &kin, &q, &points, &targets, &b_diag);
         let dense = null_space_projector(j.as_ref(), b.as_ref(), kind).transpose()
             * &gamma

@@ -78,6 +78,8 @@ fn rest_posture_moves_in_the_null_space_and_allocates_nothing() {
             stiffness: 20.0,
             q_rest: q_rest.clone(),
             projection,
+            task_points: vec![],
+            tank: None,
         });
         let mut c = Controller::new(model.clone(), config).unwrap();
         let hand = c

@@ -28,11 +28,14 @@ use crate::model::{JointKind, Model, Pose};
 mod eq10;
 mod priority;
 mod rest;
+mod tank;
 mod tree_ltl;
 
 pub use eq10::*;
 pub use priority::*;
 pub use rest::*;
+pub use tank::{EnergyTank, PriorityReport, TankReport};
+pub(crate) use tank::Tank;
 pub use tree_ltl::*;
 
 /// A tracked point of the manikin (paper §II-A): a frame fixed on a link, pulled to its target by
@@ -156,6 +159,13 @@ pub struct RestPosture {
     pub q_rest: Vec<f64>,
     /// Which projector `Π₁` (eq. 14 as printed, its `B_a⁻¹`-weighted form, or Moore-Penrose).
     pub projection: NullSpaceProjection,
+    /// The control points whose tasks `J₁` stacks, by name; empty: every active point. A point
+    /// left out is a port outside `J₁`, where the projected potential is not passive (eq. 12-14's
+    /// second port).
+    pub task_points: Vec<String>,
+    /// The energy tank that pays the projection's work ([`EnergyTank`]: the torque is blended to
+    /// `αΓ − γα(I − Π₁ᵀ)Γ`); `None`: unpaid, as in the paper.
+    pub tank: Option<EnergyTank>,
 }
 
 /// Postural tone: a passive stiffness about a posture at chosen joints, the resting tone of the

@@ -26,81 +26,6 @@ pub struct TaskPriority {
     pub tank: Option<EnergyTank>,
 }
 
-/// An energy tank for the priority stage, after Dietrich, Wu, Bussmann, Ott and Albu-Schäffer,
-/// "Passive hierarchical impedance control via energy tanks" (RA-L 2017): the projection's power
-/// `ν·f_p` (the ledger's `priority`) is paid from a tank `T` that a share `fill_share` of each
-/// step's dissipation fills, up to `capacity_j`. When paying would take `T` below `floor_j`, the
-/// hierarchy is blended out for the step: the velocity is `ν = γ ν_p + (1 − γ) ν₀` between eq. 3's
-/// `ν_p` and eq. 10's unprojected `ν₀`, with the largest `γ ∈ [0, 1]` the tank can pay. Because
-/// eq. 10's balance is affine in `ν`, the projection's force is then exactly `γ f_p`, so the
-/// blend is `Π_γ = γΠ + (1 − γ)I` applied to the whole solve rather than to one projector: at
-/// `γ = 0` the step is eq. 10 itself (passive, no projection force), at `γ = 1` eq. 3 exactly.
-/// `γ` falls as fast as the tank needs and rises back by at most `gamma_rise_per_s` per second.
-/// With the tank, `∫ supplied ≥ −(S₀ + T₀)` (module `ledger`): the manikin never gives the ports
-/// more than its initial storage and the tank's initial level.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct EnergyTank {
-    /// `T₀` (J).
-    pub initial_j: f64,
-    /// The level below which the projection is not paid (J).
-    pub floor_j: f64,
-    /// The most the tank holds (J): dissipation beyond it is not stored.
-    pub capacity_j: f64,
-    /// The share of each step's dissipation (joint damping, dampers, friction) put in the tank,
-    /// in [0, 1].
-    pub fill_share: f64,
-    /// How fast γ may return to 1 (1/s).
-    pub gamma_rise_per_s: f64,
-}
-
-impl Default for EnergyTank {
-    /// 1 J to start, a 0.1 J floor, 2 J at most, half the dissipation, γ back to 1 in 0.2 s.
-    fn default() -> Self {
-        EnergyTank {
-            initial_j: 1.0,
-            floor_j: 0.1,
-            capacity_j: 2.0,
-            fill_share: 0.5,
-            gamma_rise_per_s: 5.0,
-        }
-    }
-}
-
-impl EnergyTank {
-    /// Whether every value is finite and in range (levels ≥ 0, floor ≤ initial ≤ capacity, share in
-    /// [0, 1], rise > 0).
-    pub fn is_valid(&self) -> bool {
-        let f = [
-            self.initial_j,
-            self.floor_j,
-            self.capacity_j,
-            self.fill_share,
-            self.gamma_rise_per_s,
-        ];
-        f.iter().all(|x| x.is_finite())
-            && self.floor_j >= 0.0
-            && self.floor_j <= self.initial_j
-            && self.initial_j <= self.capacity_j
-            && (0.0..=1.0).contains(&self.fill_share)
-            && self.gamma_rise_per_s > 0.0
-    }
-}
-
-/// The priority stage's state at the end of a step, in `StepOutputs::priority`.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct PriorityReport {
-    /// Whether the priority stage is on.
-    pub on: bool,
-    /// This step's blend γ (1: the hierarchy exact; 0: eq. 10 unprojected).
-    pub gamma: f64,
-    /// The tank's level after the step (J); 0 without a tank.
-    pub tank_j: f64,
-    /// Times the tank reached its floor (γ limited after a step that was not).
-    pub floor_events: u64,
-    /// Steps in which the tank limited γ below what its rise allowed.
-    pub floor_steps: u64,
-}
-
 /// Eq. 3 inside the tick, with any number of levels, in task space: every product is one of the
 /// points' sparse Jacobians (their chains), and the dense work is on matrices of the levels' rows
 /// (at most 6 per point), in storage sized at construction (no allocation per call). The coupling
@@ -155,9 +80,7 @@ pub struct PriorityStage {
     /// Each level's velocity increment (dof-major: `inc[i * levels + ℓ]`; level 0 unused).
     inc: Vec<f64>,
     /// The tank and the step's blend.
-    tank: Option<EnergyTank>,
-    report: PriorityReport,
-    limited: bool,
+    tank: Tank,
 }
 
 impl PriorityStage {
@@ -214,14 +137,7 @@ impl PriorityStage {
             force: vec![0.0; n],
             col: vec![0.0; n],
             jz: vec![0.0; n],
-            tank,
-            report: PriorityReport {
-                on: true,
-                gamma: 1.0,
-                tank_j: tank.map_or(0.0, |t| t.initial_j),
-                ..PriorityReport::default()
-            },
-            limited: false,
+            tank: Tank::new(tank),
         }
     }
 
@@ -233,52 +149,22 @@ impl PriorityStage {
 
     /// The state after the last step.
     pub fn report(&self) -> PriorityReport {
-        self.report
+        self.tank.report()
     }
 
     /// The tank's blend of one stage: `ν = γ ν_p + (1 − γ) ν₀` (`nu` holds `ν_p` and receives `ν`)
-    /// and the force scaled to `γ f_p`. At the first stage (`choose`) γ is chosen for the step:
-    /// the largest value, no more than the last step's plus the rise, whose projection work this
-    /// step, `Δt ν(γ)·γf_p = Δt (γ²(a − b) + γb)` with `a = ν_p·f_p`, `b = ν₀·f_p` (its first
-    /// stage's estimate), leaves the tank at or above its floor.
+    /// and the force scaled to `γ f_p`. At the first stage (`choose`) γ is chosen for the step
+    /// ([`EnergyTank`]) from `a = ν_p·f_p`, `b = ν₀·f_p`.
     pub fn blend(&mut self, choose: bool, dt: f64, nu: &mut [f64], nu_plain: &[f64]) {
-        let Some(tank) = self.tank else {
+        if !self.tank.is_some() {
             return;
-        };
+        }
         if choose {
             let dot = |v: &[f64]| -> f64 { v.iter().zip(&self.force).map(|(a, b)| a * b).sum() };
             let (a, b) = (dot(nu), dot(nu_plain));
-            let work = |g: f64| dt * (g * g * (a - b) + g * b);
-            let budget = self.report.tank_j - tank.floor_j;
-            let top = (self.report.gamma + tank.gamma_rise_per_s * dt).min(1.0);
-            let gamma = if work(top) <= budget {
-                top
-            } else if budget <= 0.0 {
-                0.0
-            } else {
-                // work(0) = 0 ≤ budget < work(top): bisect for a crossing, keep the paid end.
-                let (mut lo, mut hi) = (0.0, top);
-                for _ in 0..50 {
-                    let mid = 0.5 * (lo + hi);
-                    if work(mid) <= budget {
-                        lo = mid;
-                    } else {
-                        hi = mid;
-                    }
-                }
-                lo
-            };
-            let limited = gamma < top;
-            if limited {
-                self.report.floor_steps += 1;
-                if !self.limited {
-                    self.report.floor_events += 1;
-                }
-            }
-            self.limited = limited;
-            self.report.gamma = gamma;
+            self.tank.choose(dt, a, b);
         }
-        let g = self.report.gamma;
+        let g = self.tank.gamma();
         if g < 1.0 {
             for (v, v0) in nu.iter_mut().zip(nu_plain) {
                 *v = g * *v + (1.0 - g) * v0;
@@ -289,15 +175,9 @@ impl PriorityStage {
         }
     }
 
-    /// Books the step in the tank: `T ← min(T + σ·dissipated − priority, capacity)`, from the
-    /// ledger's step energies (zero for a failed step).
-    pub fn book(&mut self, dissipated_j: f64, priority_j: f64) {
-        if let Some(tank) = self.tank {
-            let t = self.report.tank_j + tank.fill_share * dissipated_j - priority_j;
-            if t.is_finite() {
-                self.report.tank_j = t.min(tank.capacity_j);
-            }
-        }
+    /// Books the step in the tank ([`Tank::book`]).
+    pub(crate) fn book(&mut self, dissipated_j: f64, priority_j: f64) {
+        self.tank.book(dissipated_j, priority_j);
     }
 
     /// Eq. 3's velocity at the poses in `kin` (same arguments as [`Eq10Solver::solve`]). `states`

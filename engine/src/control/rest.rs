@@ -77,16 +77,26 @@ impl ToneStage {
 /// floating root is free) and `Π₁` the projector of [`NullSpaceProjection`] built from the active
 /// control points' Jacobians `J`. All three are `Π₁ᵀΓ = Γ - Y Jᵀ(J X Jᵀ)⁻¹ J Z Γ` with diagonal
 /// `(X, Y, Z)`: `(I, I, I)` Moore-Penrose, `(B⁻¹, I, B⁻¹)` weighted, `(B⁻², B⁻¹, B⁻¹)` eq. 14 as
-/// printed. Storage sized once; `Par::Seq`; no allocation per call.
+/// printed. With a tank ([`EnergyTank`]) the torque is `Γ_int(γ) = αΓ − γα(I − Π₁ᵀ)Γ`, the
+/// unprojected potential's plus γ times the projection's force. Storage sized once; `Par::Seq`; no
+/// allocation per call.
 pub struct RestPostureStage {
     spec: RestPosture,
+    /// Per control point: whether its task is in `J₁` ([`RestPosture::task_points`]).
+    in_j1: Vec<bool>,
     jacobians: Vec<PointJacobian>,
     /// Stacked 6m x nv Jacobian, `B⁻¹`-weighted copy, the 6m x 6m Gram matrix and a 6m right side.
     j: Mat<f64>,
     gram: Mat<f64>,
     rhs: Mat<f64>,
     gamma: Vec<f64>,
+    /// `Y Jᵀ(J X Jᵀ)⁻¹ J Z Γ`: the part of `Γ` the projection removes.
+    removed: Vec<f64>,
+    /// `αΓ` (the potential's torque), `Γ_int(γ)` and the projection's force `Γ_int(γ) − αΓ`.
+    potential_tau: Vec<f64>,
     tau: Vec<f64>,
+    force: Vec<f64>,
+    tank: Tank,
     /// `|(I − Π₁ᵀ)∇U| / |∇U|` at the last call: how far the rest potential is from eq. 15's
     /// self-projective ones (0: the projection removes nothing, and the projected potential is a
     /// potential).
@@ -105,13 +115,79 @@ impl RestPostureStage {
         self.removed_share
     }
 
-    /// Sized for `model` and the links of `points`.
-    pub fn new(model: &Model, points: &[ControlPoint], spec: RestPosture) -> RestPostureStage {
+    /// The potential's torque `αΓ` of the last [`Self::torque`].
+    pub fn potential_torque(&self) -> &[f64] {
+        &self.potential_tau
+    }
+
+    /// The projection's force `Γ_int(γ) − αΓ = −γα(I − Π₁ᵀ)Γ` of the last [`Self::torque`] (its
+    /// power is the ledger's `rest_posture`).
+    pub fn force(&self) -> &[f64] {
+        &self.force
+    }
+
+    /// The blend and tank after the last step.
+    pub fn report(&self) -> TankReport {
+        self.tank.report()
+    }
+
+    /// Whether a tank pays the projection (then the step chooses γ, [`Self::choose`]).
+    pub fn has_tank(&self) -> bool {
+        self.tank.is_some()
+    }
+
+    /// Sets the blend `γ` of the last [`Self::torque`]: `Γ_int = α(Γ − γ·removed)`.
+    pub fn set_gamma(&mut self, gamma: f64) {
+        let alpha = self.spec.alpha;
+        for i in 0..self.tau.len() {
+            let f = -alpha * gamma * self.removed[i];
+            let t = self.potential_tau[i] + f;
+            let ok = t.is_finite();
+            self.tau[i] = if ok { t } else { 0.0 };
+            self.force[i] = if ok { f } else { 0.0 };
+        }
+    }
+
+    /// Chooses the step's γ from the velocities with the whole projection (`nu_full`, γ = 1) and
+    /// without it (`nu_none`, γ = 0), at the last [`Self::torque`]'s configuration, and sets it.
+    pub fn choose(&mut self, dt: f64, nu_full: &[f64], nu_none: &[f64]) {
+        let alpha = self.spec.alpha;
+        // f(1) = −α·removed.
+        let dot = |v: &[f64]| -> f64 {
+            -alpha * v.iter().zip(&self.removed).map(|(a, b)| a * b).sum::<f64>()
+        };
+        let (a, b) = (dot(nu_full), dot(nu_none));
+        let g = self.tank.choose(dt, a, b);
+        self.set_gamma(g);
+    }
+
+    /// Books the step in the tank ([`Tank::book`]): the dissipated and the projection's work.
+    pub(crate) fn book(&mut self, dissipated_j: f64, projection_j: f64) {
+        self.tank.book(dissipated_j, projection_j);
+    }
+
+    /// Sized for `model` and the links of `points`; a name of `spec.task_points` that is not one of
+    /// `points`' is the error.
+    pub fn new(
+        model: &Model,
+        points: &[ControlPoint],
+        spec: RestPosture,
+    ) -> Result<RestPostureStage, String> {
+        let mut in_j1 = vec![spec.task_points.is_empty(); points.len()];
+        for name in &spec.task_points {
+            let i = points
+                .iter()
+                .position(|p| &p.spec.name == name)
+                .ok_or_else(|| name.clone())?;
+            in_j1[i] = true;
+        }
         let m = 6 * points.len();
         let req = factor::cholesky_in_place_scratch::<f64>(m, Par::Seq, Default::default())
             .or(solve::solve_in_place_scratch::<f64>(m, 1, Par::Seq));
-        RestPostureStage {
+        let tank = Tank::new(spec.tank);
+        Ok(RestPostureStage {
             spec,
+            in_j1,
             jacobians: points
                 .iter()
                 .map(|p| PointJacobian::for_link(model, p.link))
@@ -120,13 +196,18 @@ impl RestPostureStage {
             gram: Mat::zeros(m, m),
             rhs: Mat::zeros(m, 1),
             gamma: vec![0.0; model.nv],
+            removed: vec![0.0; model.nv],
+            potential_tau: vec![0.0; model.nv],
             tau: vec![0.0; model.nv],
+            force: vec![0.0; model.nv],
+            tank,
             removed_share: 0.0,
             stack: MemBuffer::new(req),
-        }
+        })
     }
 
-    /// `α Π₁ᵀ Γ` at the configuration `q` (poses in `kin`), for the points active in `targets`.
+    /// `α Π_γᵀ Γ` at the configuration `q` (poses in `kin`), for the points of `J₁` active in
+    /// `targets`, with the blend γ of the step (1 without a tank).
     pub fn torque(
         &mut self,
         model: &Model,
@@ -147,7 +228,7 @@ impl RestPostureStage {
             .zip(self.jacobians.iter_mut())
             .enumerate()
         {
-            if tg.weight <= 0.0 {
+            if tg.weight <= 0.0 || !self.in_j1[p] {
                 continue;
             }
             let x = (kin.link_poses[jac.link] * cp.spec.offset)
@@ -204,6 +285,9 @@ impl RestPostureStage {
         .is_err()
         {
             self.tau.fill(0.0);
+            self.potential_tau.fill(0.0);
+            self.force.fill(0.0);
+            self.removed.fill(0.0);
             return &self.tau;
         }
         solve::solve_in_place(self.gram.as_ref(), self.rhs.as_mut(), Par::Seq, stack);
@@ -217,9 +301,15 @@ impl RestPostureStage {
             let r = weights(i).1 * s;
             removed += r * r;
             whole += self.gamma[i] * self.gamma[i];
-            let t = self.spec.alpha * (self.gamma[i] - r);
-            self.tau[i] = if t.is_finite() { t } else { 0.0 };
+            let ok = (self.spec.alpha * r).is_finite() && self.gamma[i].is_finite();
+            self.removed[i] = if ok { r } else { 0.0 };
+            self.potential_tau[i] = if ok {
+                self.spec.alpha * self.gamma[i]
+            } else {
+                0.0
+            };
         }
+        self.set_gamma(self.tank.gamma());
         self.removed_share = if whole > 0.0 && removed.is_finite() {
             (removed / whole).sqrt()
         } else {
