@@ -52,7 +52,8 @@ pub struct Args {
     /// {"threshold_m": 0.05, "min_duration_s": 0.25}, "lead_in_s": 1, "floor_clamp": true,
     /// "foot_lock": {"enabled": true, "engage_height_m": 0.005, "release_height_m": 0.02,
     /// "max_speed_m_per_s": 1.5, "max_drift_m": 0.1, "release_s": 0.2}, "cycles": 1, "units": "auto",
-    /// "map": {"pelvis": "Hips", ...}}.
+    /// "map": {"pelvis": "Hips", ...}, "priority": {"levels": [["left_foot", "right_foot", "pelvis"],
+    /// ["head"]]}}.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Joint map: a built-in (deepmimic, mocapbank, mixamo, cmu) or a file of `point = joint` lines.
@@ -100,26 +101,32 @@ pub struct Args {
     /// on the floating root but the pelvis's, so the manikin stands on its feet or falls.
     #[arg(long)]
     pub balanced: bool,
-    /// Strict priorities between the tracked points (eq. 3 with three levels: the feet, then the
-    /// pelvis and the head, then the hands), their projection paid from an energy tank so the
-    /// replay stays passive: `on`, or `off` (the default), eq. 10's soft weighting. Across
-    /// statures they hold the feet where out-of-reach hands would drag them; on the walk they
-    /// follow the feet less closely than the soft weighting (docs/guide/mathematics.md).
-    #[arg(long, value_enum, default_value_t = PriorityMode::Off)]
+    /// Strict priorities between the tracked points (eq. 3 with three levels: the feet and the
+    /// pelvis, then the head, then the hands; the configuration's `priority.levels` sets others),
+    /// their projection paid from an energy tank so the replay stays passive. `auto` (the
+    /// default): on when retargeting across statures (the manikin's legs more than 10 % longer or
+    /// shorter than the actor's), where they hold the feet that out-of-reach hands would drag;
+    /// `on`; `off`: eq. 10's soft weighting.
+    #[arg(long, value_enum, default_value_t = PriorityMode::Auto)]
     pub priority: PriorityMode,
 }
 
 /// `replay --priority`.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PriorityMode {
+    /// On across statures (leg scale outside [1/1.1, 1.1]), off otherwise.
+    Auto,
     /// Strict levels with their energy tank.
     On,
     /// Eq. 10's soft weighting (every point at once, by its gains).
     Off,
 }
 
-/// The replay's priority levels among `specs`: the feet, then the pelvis and the head; the other
-/// points (the hands) form the last level. Only the points present are named.
+/// `--priority auto` turns priorities on when the legs' scale is farther from 1 than this.
+const ACROSS_STATURES: f64 = 1.1;
+
+/// The replay's default priority levels among `specs`: the feet and the pelvis, then the head;
+/// the other points (the hands) form the last level. Only the points present are named.
 fn priority_levels(specs: &[engine::control::ControlPointSpec]) -> Vec<Vec<String>> {
     let present = |names: &[&str]| -> Vec<String> {
         names
@@ -129,8 +136,8 @@ fn priority_levels(specs: &[engine::control::ControlPointSpec]) -> Vec<Vec<Strin
             .collect()
     };
     vec![
-        present(&["left_foot", "right_foot"]),
-        present(&["pelvis", "head"]),
+        present(&["left_foot", "right_foot", "pelvis"]),
+        present(&["head"]),
     ]
 }
 
@@ -146,6 +153,15 @@ struct FileConfig {
     cycles: Option<u32>,
     units: Option<String>,
     map: Option<BTreeMap<String, String>>,
+    priority: Option<PrioritySettings>,
+}
+
+/// The configuration's `priority`: `{"levels": [["left_foot", "right_foot"], ["pelvis"]]}`, the
+/// points of each level, highest first (the points not named form the last level).
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PrioritySettings {
+    levels: Vec<Vec<String>>,
 }
 
 fn read_config(a: &Args) -> anyhow::Result<(RetargetConfig, FeasibilityConfig, FileConfig)> {
@@ -391,6 +407,7 @@ fn replay_controller(
     a: &Args,
     model: Model,
     points: &RetargetPoints,
+    levels: Option<Vec<Vec<String>>>,
 ) -> anyhow::Result<(Controller, f64)> {
     let q0 = match &a.manikin.urdf {
         None => a.manikin.initial_q(&model),
@@ -424,9 +441,9 @@ fn replay_controller(
         config.gravity = Some(nalgebra::Vector3::new(0.0, 0.0, -9.81));
     }
     config.balanced = a.balanced;
-    if a.priority == PriorityMode::On {
+    if let Some(levels) = levels {
         config.priority = Some(engine::control::TaskPriority {
-            levels: priority_levels(&config.control_points),
+            levels,
             projection: engine::control::NullSpaceProjection::Weighted,
             tank: Some(engine::control::EnergyTank::default()),
         });
@@ -443,11 +460,13 @@ fn priority_json(
     gamma_min: f64,
     gamma_mean: f64,
     tank_min_j: f64,
+    why: Option<&str>,
 ) -> Value {
     let Some(tp) = &config.priority else {
         return Value::Null;
     };
     json!({
+        "why": why,
         "levels": tp.levels,
         "tank": tp.tank.map(|t| json!({"initial_j": t.initial_j, "floor_j": t.floor_j, "capacity_j": t.capacity_j, "fill_share": t.fill_share})),
         "gamma_min": gamma_min,
@@ -504,8 +523,40 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 .join(", ")
         )));
     }
-    let (mut ctl, dt) = replay_controller(&a, model, &points)?;
+    let levels = match &fc.priority {
+        Some(p) => {
+            for name in p.levels.iter().flatten() {
+                if !points.specs.iter().any(|s| &s.name == name) {
+                    return Err(bad_input(format!(
+                        "{}: `priority.levels`: `{name}` is not a control point of the replay (one of {})",
+                        a.config.as_ref().map_or(String::from("--config"), |p| p.display().to_string()),
+                        points.specs.iter().map(|s| s.name.as_str()).collect::<Vec<_>>().join(", ")
+                    )));
+                }
+            }
+            p.levels.clone()
+        }
+        None => priority_levels(&points.specs),
+    };
+    let on = |why: &str| Some((levels.clone(), why.to_string()));
+    let (mut ctl, dt) = replay_controller(&a, model.clone(), &points, None)?;
     let rt = points.retarget(&ctl, &motion, rcfg.clone());
+    // Whether priorities are on, and why (the report's `priority.why`).
+    let across = rt.leg_scale > ACROSS_STATURES || rt.leg_scale < 1.0 / ACROSS_STATURES;
+    let priority = match a.priority {
+        PriorityMode::Off => None,
+        PriorityMode::On => on("--priority on"),
+        PriorityMode::Auto if across => on(&format!(
+            "--priority auto: across statures (leg scale {:.3})",
+            rt.leg_scale
+        )),
+        PriorityMode::Auto => None,
+    };
+    if let Some((levels, _)) = &priority {
+        // The same manikin standing the same way, with the levels: the retargeting is unchanged.
+        (ctl, _) = replay_controller(&a, model, &points, Some(levels.clone()))?;
+    }
+    let priority_why = priority.map(|(_, why)| why);
     let RetargetPoints {
         specs,
         index,
@@ -769,7 +820,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "foot_skate_drag": drag_j,
         "friction": !a.no_contacts && !a.no_friction,
         "balance": balance_json(&balance),
-        "priority": priority_json(ctl.config(), &ctl.outputs().priority, gamma_min, gamma_sum / balance.steps.max(1) as f64, tank_min),
+        "priority": priority_json(ctl.config(), &ctl.outputs().priority, gamma_min, gamma_sum / balance.steps.max(1) as f64, tank_min, priority_why.as_deref()),
         "wall_time_s": wall_s,
         "real_time_factor": if wall_s > 0.0 { steps as f64 * dt / wall_s } else { 0.0 },
     });

@@ -3,7 +3,8 @@
 //! the actor's own displacements, unscaled, from their start), so they rise out of the small
 //! manikin's reach. The hands must be
 //! flagged infeasible ("reach") for the interval the geometry predicts, and the feet keep tracking:
-//! by the gains alone (20 kN/m against 1 kN/m), and to rounding with `--priority on` (feet first).
+//! by the gains alone (20 kN/m against 1 kN/m, `--priority off`), and to rounding with the
+//! priorities (feet and pelvis first) that `--priority auto`, the default, turns on across statures.
 
 #![allow(clippy::unwrap_used)] // tests: a panic is a failure report
 
@@ -81,13 +82,20 @@ fn hands_up_bvh() -> String {
     s
 }
 
-/// With the strict hierarchy (`--priority on`: feet, then pelvis and head, then hands, with its
-/// energy tank) the feet stay within 1 mm of their targets while the hands are flagged, where
-/// eq. 10's soft weighting (the default) lets the hands' pull drag them.
+/// With the strict hierarchy (feet and pelvis, then head, then hands, with its energy tank), which
+/// the default `--priority auto` turns on across statures, the feet stay within 1 mm of their
+/// targets while the hands are flagged, where eq. 10's soft weighting (`--priority off`) lets the
+/// hands' pull drag them.
 #[test]
 fn a_tall_actors_hands_up_are_infeasible_for_a_short_manikin_and_the_feet_hold() {
-    let (strict, r) = hands_up(&["--priority", "on"], "reach");
-    let (soft, _) = hands_up(&[], "reach");
+    let (strict, r) = hands_up(&[], "reach");
+    let why = r["priority"]["why"].as_str().unwrap_or_default();
+    assert!(
+        why.contains("across statures"),
+        "--priority auto did not turn the priorities on: {}",
+        r["priority"]
+    );
+    let (soft, _) = hands_up(&["--priority", "off"], "reach");
     eprintln!(
         "feet's largest error: {:.3} mm with priorities, {:.3} mm with the soft weighting; priority {}",
         strict * 1e3,
@@ -233,10 +241,10 @@ fn hands_up(extra: &[&str], reason: &str) -> (f64, Value) {
     (feet, r)
 }
 
-/// The embedded walk with `--priority on` against the default: the ledger books the projection
-/// and closes, the tank never empties, and the report says what the hierarchy costs on a motion
-/// whose targets are all reachable: the feet, at the first level, follow their (foot-locked)
-/// targets less closely than with the soft weighting, which is why it is not replay's default.
+/// The embedded walk with `--priority on` against the default (`auto`, which leaves them off at
+/// the walk's own stature): the ledger books the projection and closes, the tank never empties,
+/// and with the pelvis in the first level beside the feet the feet follow their (foot-locked)
+/// targets as closely as the soft weighting has them (within 5 %), the head more closely.
 #[test]
 fn on_the_walk_the_priorities_close_the_ledger_and_their_cost_is_reported() {
     let dir = std::env::temp_dir().join(format!("manikin-replay-walk-prio-{}", std::process::id()));
@@ -256,8 +264,21 @@ fn on_the_walk_the_priorities_close_the_ledger_and_their_cost_is_reported() {
         f(&soft, "left_foot") * 1e3,
         strict["energy_ledger"]["priority"]
     );
-    assert!(soft["priority"].is_null());
+    assert!(
+        soft["priority"].is_null(),
+        "--priority auto turned them on at the walk's own stature: {}",
+        soft["priority"]
+    );
     assert_eq!(strict["nonfinite_outputs"], 0);
+    for foot in ["left_foot", "right_foot"] {
+        assert!(
+            f(&strict, foot) <= 1.05 * f(&soft, foot),
+            "{foot}: {} m RMS with priorities, {} m soft",
+            f(&strict, foot),
+            f(&soft, foot)
+        );
+    }
+    assert!(f(&strict, "head") < f(&soft, "head"));
     assert!(
         strict["energy_ledger"]["max_step_residual_relative"]
             .as_f64()
@@ -279,5 +300,27 @@ fn on_the_walk_the_priorities_close_the_ledger_and_their_cost_is_reported() {
     testkit::figure!(
         "replay.walk_left_foot_rms_soft_mm",
         format!("{:.1} mm", f(&soft, "left_foot") * 1e3)
+    );
+}
+
+/// A priority level that names no control point of the replay is refused with the file and key.
+#[test]
+fn a_priority_level_naming_no_point_is_refused() {
+    let dir = std::env::temp_dir().join(format!("manikin-replay-prio-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = dir.join("config.json");
+    std::fs::write(&config, r#"{"priority": {"levels": [["left_foot", "nose"]]}}"#).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_manikin"))
+        .args(["replay", "--priority", "on", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains(config.to_str().unwrap())
+            && err.contains("`priority.levels`: `nose` is not a control point"),
+        "{err}"
     );
 }
