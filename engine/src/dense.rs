@@ -86,13 +86,26 @@ pub(crate) fn cholesky_solve(l: &[f64], k: usize, b: &[f64], x: &mut [f64]) {
 /// Solves `L Lᵀ x = b` for the leading `k x k` block of the row-major lower factor `l` whose rows
 /// are `stride` long (a leading block's factor is the leading block of the factor).
 pub(crate) fn cholesky_solve_leading(l: &[f64], stride: usize, k: usize, b: &[f64], x: &mut [f64]) {
+    forward_leading(l, stride, k, b, x);
+    backward_leading_in_place(l, stride, k, x);
+}
+
+/// Solves `L x = b` for the leading `k x k` block of the row-major lower factor `l` (rows `stride`
+/// long).
+pub(crate) fn forward_leading(l: &[f64], stride: usize, k: usize, b: &[f64], x: &mut [f64]) {
     for i in 0..k {
+        let row = &l[i * stride..i * stride + i];
         let mut s = b[i];
-        for j in 0..i {
-            s -= l[i * stride + j] * x[j];
+        for (lij, xj) in row.iter().zip(&x[..i]) {
+            s -= lij * xj;
         }
         x[i] = s / l[i * stride + i];
     }
+}
+
+/// Solves `Lᵀ x = b` in place (`x` holds `b`) for the leading `k x k` block of the row-major lower
+/// factor `l` (rows `stride` long).
+pub(crate) fn backward_leading_in_place(l: &[f64], stride: usize, k: usize, x: &mut [f64]) {
     for i in (0..k).rev() {
         let mut s = x[i];
         for j in i + 1..k {

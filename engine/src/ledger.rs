@@ -307,10 +307,8 @@ impl EnergyLedger {
             largest = largest.max(e.step.abs());
         }
         self.supplied.step = supplied;
-        self.stored.step = spring
-            + self.gravity_stored.step
-            + self.tone_stored.step
-            + self.rest_stored.step;
+        self.stored.step =
+            spring + self.gravity_stored.step + self.tone_stored.step + self.rest_stored.step;
         self.dissipated.step =
             damper + self.joint_damping_dissipated.step + self.friction_dissipated.step;
         self.injected.step = self.contacts.net.step

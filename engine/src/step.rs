@@ -393,7 +393,6 @@ impl Controller {
                 }
                 Some(crate::control::PriorityStage::new(
                     &model,
-                    np,
                     levels,
                     tp.projection,
                     tp.tank,
@@ -644,7 +643,16 @@ impl Controller {
                             r.set_gamma(g);
                             let internal = internal_torque(r.last_torque(), tone_tau, internal_sum);
                             solver
-                                .solve(model, kin, points, targets, tau, states, Some(internal), out)
+                                .solve(
+                                    model,
+                                    kin,
+                                    points,
+                                    targets,
+                                    tau,
+                                    states,
+                                    Some(internal),
+                                    out,
+                                )
                                 .is_ok()
                         };
                         if probe(1.0, nu) && probe(0.0, nu_plain) {
@@ -672,12 +680,17 @@ impl Controller {
                         solver, model, kin, points, targets, tau, states, internal, nu,
                     )
                     .and_then(|()| {
-                        // Eq. 10 unprojected: the tank's blend's other end. Solved last, so the
-                        // constraint stage's factor is the whole `H` and the projection's force
-                        // stays exactly `γ f_p` after its correction (the ledger's `priority`).
-                        solver
-                            .solve(model, kin, points, targets, tau, states, internal, nu_plain)?;
-                        ps.blend(stage == 0, dt, nu, nu_plain);
+                        // Eq. 10 unprojected: the tank's blend's other end, when the blend needs
+                        // it, and always before a constraint stage, whose factor must be the whole
+                        // `H` so the projection's force stays exactly `γ f_p` after its correction
+                        // (the ledger's `priority`).
+                        let first = stage == 0;
+                        if ps.needs_unprojected(first, dt, nu) || constraints.is_some() {
+                            solver.solve(
+                                model, kin, points, targets, tau, states, internal, nu_plain,
+                            )?;
+                            ps.blend(first, dt, nu, nu_plain);
+                        }
                         Ok(Eq10Solution::Velocity)
                     }),
                 None => solver

@@ -309,7 +309,11 @@ fn a_priority_level_naming_no_point_is_refused() {
     let dir = std::env::temp_dir().join(format!("manikin-replay-prio-bad-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let config = dir.join("config.json");
-    std::fs::write(&config, r#"{"priority": {"levels": [["left_foot", "nose"]]}}"#).unwrap();
+    std::fs::write(
+        &config,
+        r#"{"priority": {"levels": [["left_foot", "nose"]]}}"#,
+    )
+    .unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_manikin"))
         .args(["replay", "--priority", "on", "--config"])
         .arg(&config)

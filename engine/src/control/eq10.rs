@@ -131,6 +131,41 @@ impl Eq10Solver {
         port_wrenches(points, targets, states, nu)
     }
 
+    /// What every solve of eq. 10 starts with, without its matrix: each point's Jacobian
+    /// (`ControlPoint::update_jacobian`), pose and error (eq. 9) into `states`, and returns the
+    /// generalized torque `Γ = Γ_g + extra_tau` (gravity and the internal torque). For the
+    /// priority stage's task-space first level.
+    #[allow(clippy::too_many_arguments)]
+    pub fn prepare(
+        &mut self,
+        model: &Model,
+        kin: &Kinematics,
+        points: &mut [ControlPoint],
+        targets: &[Target],
+        tau: f64,
+        states: &mut [PointState],
+        extra_tau: Option<&[f64]>,
+    ) -> &[f64] {
+        for ((cp, tg), st) in points.iter_mut().zip(targets).zip(states.iter_mut()) {
+            let pose = kin.link_poses[cp.link] * cp.spec.offset;
+            let x = pose.translation.vector;
+            cp.update_jacobian(model, kin, &x);
+            let (x_d, r_d) = tg.advanced(tau);
+            st.pose = pose;
+            st.error = pose_error(&x, &pose.rotation, &x_d, &r_d);
+        }
+        self.rhs.fill(0.0);
+        if let Some(g) = self.gravity {
+            self.add_gravity(model, kin, &g);
+        }
+        if let Some(t) = extra_tau {
+            for (r, x) in self.rhs.iter_mut().zip(t) {
+                *r += x;
+            }
+        }
+        &self.rhs
+    }
+
     /// [`Self::solve`] up to its last triangular solve, for the constraint stage. With the tree
     /// factor `H = LᵀL`, writes `u = L⁻ᵀ r` (r eq. 10's right side) into `nu` and returns
     /// [`Eq10Solution::Half`]: `ν_free = L⁻¹ u` is not formed, the constraint stage forms

@@ -34,8 +34,8 @@ mod tree_ltl;
 pub use eq10::*;
 pub use priority::*;
 pub use rest::*;
-pub use tank::{EnergyTank, PriorityReport, TankReport};
 pub(crate) use tank::Tank;
+pub use tank::{EnergyTank, PriorityReport, TankReport};
 pub use tree_ltl::*;
 
 /// A tracked point of the manikin (paper §II-A): a frame fixed on a link, pulled to its target by

@@ -4,7 +4,10 @@
 //! projection's force and the energy tank that pays its work.
 
 use super::*;
-use crate::dense::{cholesky_factor, cholesky_solve_leading, lu_factor, lu_solve};
+use crate::dense::{
+    backward_leading_in_place, cholesky_factor, cholesky_solve_leading, forward_leading, lu_factor,
+    lu_solve,
+};
 
 /// The prioritised external tasks of eq. 3 as an option of the tick. With two levels the control
 /// points named first form the first-priority task (J₁), the others the second (J₂), projected
@@ -32,7 +35,9 @@ pub struct TaskPriority {
 /// damping stays implicit at every level, as in eq. 10:
 /// - level 1: `(B_a + J₁ᵀB₁J₁) ν₁ = J₁ᵀ(K₁e₁ + B₁v₁_d) + Γ` (eq. 10 with the first level's points
 ///   only; `Γ` is gravity and the internal torque), so `ν₁ = B_a⁻¹(J₁ᵀW₁ + Γ)` with `W₁` the wrench
-///   at the final velocity (every later level moves in the null space of `J₁`);
+///   at the final velocity (every later level moves in the null space of `J₁`), solved in task
+///   space: `(I + B₁S₁)W₁ = K₁e₁ + B₁(v₁_d − J₁B_a⁻¹Γ)` with `S₁ = J₁B_a⁻¹J₁ᵀ` (the Woodbury
+///   identity: a (6·n₁)² LU, not eq. 10's factor);
 /// - level ℓ ≥ 2: with `J_<ℓ` the levels above it stacked, the projector `Π_<ℓ y = y − D J_<ℓᵀ
 ///   A⁻¹ J_<ℓ y` (`A = J_<ℓ D J_<ℓᵀ`; `D = I`, `B_a⁻¹` or `B_a⁻²` for Moore-Penrose, the weighted
 ///   form or eq. 14 as printed) on `y = B_a⁻¹J_ℓᵀW_ℓ`, and the velocity so far `ν_<ℓ`:
@@ -45,7 +50,11 @@ pub struct TaskPriority {
 /// A point's blocks `J_p W J_qᵀ` (W diagonal) sum over the dofs the two chains share, the common
 /// prefix of their root-first support chains. The Gram matrices `A` of the levels are the leading
 /// blocks of one matrix (the levels' rows stacked in order), so one Cholesky factorisation serves
-/// every level (a leading block's factor is the leading block of the factor). The projection's
+/// every level (a leading block's factor is the leading block of the factor). With the weighted
+/// projector (`D = B_a⁻¹`) every block is one of `G = J B_a⁻¹ Jᵀ` over all the rows, `E = Cᵀ`, and
+/// `S − EZ = S − YᵀY` with `Y = L_<ℓ⁻¹C`, which for a level above the last is its block row of
+/// `A`'s factor already: one Cholesky factor of `G`'s leading rows holds every level's projected
+/// mobility (`weighted_level`). The projection's
 /// force, `f_p = B_a q' − Σ JᵀW − Γ = Σ_ℓ B_a(Π_<ℓ − I)y_ℓ = −Σ_ℓ B_a D J_<ℓᵀ z_ℓ`, is kept for
 /// the ledger and the tank ([`PriorityStage::force`]).
 pub struct PriorityStage {
@@ -53,8 +62,8 @@ pub struct PriorityStage {
     levels: Vec<Vec<usize>>,
     /// The first row of each level in the stacked rows (and one past the last).
     rows: Vec<usize>,
-    /// The targets of level 1: the other levels' switched off.
-    level1: Vec<Target>,
+    /// Level 1's right side (its rows).
+    w_first: Vec<f64>,
     /// Per dof: `B_a⁻¹` and the projector's `D` (fixed with `B_a`).
     b_inv: Vec<f64>,
     d: Vec<f64>,
@@ -79,8 +88,13 @@ pub struct PriorityStage {
     jz: Vec<f64>,
     /// Each level's velocity increment (dof-major: `inc[i * levels + ℓ]`; level 0 unused).
     inc: Vec<f64>,
-    /// The tank and the step's blend.
+    /// Whether the projector is the `B_a⁻¹`-weighted one (`D = B_a⁻¹`), and then the Gram matrix
+    /// `G = J B_a⁻¹ Jᵀ` of every level's rows (all x all, row-major, lower triangle).
+    weighted: bool,
+    g: Vec<f64>,
+    /// The tank and the step's blend; whether the step's γ = 1 was chosen without `ν₀`.
     tank: Tank,
+    full: bool,
 }
 
 impl PriorityStage {
@@ -88,7 +102,6 @@ impl PriorityStage {
     /// the joint damping `B_a` the controller's eq. 10 uses.
     pub fn new(
         model: &Model,
-        n_points: usize,
         levels: Vec<Vec<usize>>,
         projection: NullSpaceProjection,
         tank: Option<EnergyTank>,
@@ -102,12 +115,9 @@ impl PriorityStage {
         let n = model.nv;
         // The stacked rows of every level but the last (the last defines no projector).
         let upper = rows[levels.len().saturating_sub(1)];
-        let widest = levels
-            .iter()
-            .skip(1)
-            .map(|l| 6 * l.len())
-            .max()
-            .unwrap_or(0);
+        let widest = levels.iter().map(|l| 6 * l.len()).max().unwrap_or(0);
+        let first_width = rows.get(1).copied().unwrap_or(0);
+        let all = rows[levels.len()];
         PriorityStage {
             w: levels
                 .iter()
@@ -117,7 +127,7 @@ impl PriorityStage {
             inc: vec![0.0; n * levels.len()],
             levels,
             rows,
-            level1: vec![Target::off(); n_points],
+            w_first: vec![0.0; first_width],
             b_inv: joint_damping.iter().map(|b| 1.0 / b).collect(),
             d: joint_damping
                 .iter()
@@ -138,6 +148,13 @@ impl PriorityStage {
             col: vec![0.0; n],
             jz: vec![0.0; n],
             tank: Tank::new(tank),
+            full: false,
+            weighted: projection == NullSpaceProjection::Weighted,
+            g: if projection == NullSpaceProjection::Weighted {
+                vec![0.0; all * all]
+            } else {
+                vec![]
+            },
         }
     }
 
@@ -152,6 +169,22 @@ impl PriorityStage {
         self.tank.report()
     }
 
+    /// Whether this stage's blend ([`Self::blend`]) needs eq. 10's unprojected velocity `ν₀`
+    /// (`nu` holds `ν_p`). At the first stage (`choose`) it chooses γ = 1 when that needs no `ν₀`:
+    /// the rise allows it and the tank pays the whole projection, `Δt ν_p·f_p ≤` its budget.
+    /// Later stages need `ν₀` only while γ < 1; without a tank, never.
+    pub fn needs_unprojected(&mut self, choose: bool, dt: f64, nu: &[f64]) -> bool {
+        if !self.tank.is_some() {
+            return false;
+        }
+        if choose {
+            let a: f64 = nu.iter().zip(&self.force).map(|(a, b)| a * b).sum();
+            self.full = self.tank.choose_full(dt, a);
+            return !self.full;
+        }
+        self.tank.gamma() < 1.0
+    }
+
     /// The tank's blend of one stage: `ν = γ ν_p + (1 − γ) ν₀` (`nu` holds `ν_p` and receives `ν`)
     /// and the force scaled to `γ f_p`. At the first stage (`choose`) γ is chosen for the step
     /// ([`EnergyTank`]) from `a = ν_p·f_p`, `b = ν₀·f_p`.
@@ -159,7 +192,7 @@ impl PriorityStage {
         if !self.tank.is_some() {
             return;
         }
-        if choose {
+        if choose && !self.full {
             let dot = |v: &[f64]| -> f64 { v.iter().zip(&self.force).map(|(a, b)| a * b).sum() };
             let (a, b) = (dot(nu), dot(nu_plain));
             self.tank.choose(dt, a, b);
@@ -197,50 +230,130 @@ impl PriorityStage {
     ) -> Result<(), SolveError> {
         let n = model.nv;
         let nl = self.levels.len();
-        // Level 1: eq. 10 with the first level's points only (fills every point's Jacobian, pose
-        // and error).
-        for (l, t) in self.level1.iter_mut().zip(targets) {
-            *l = *t;
+        let active = |p: usize| targets.get(p).is_some_and(|t| t.weight > 0.0);
+        // Level 1: eq. 10 with the first level's points only, `(B_a + J₁ᵀB₁J₁)ν₁ = J₁ᵀ(K₁e₁ +
+        // B₁v_d) + Γ`, in task space (the Woodbury identity): with `y₀ = B_a⁻¹Γ` and
+        // `S₁ = J₁B_a⁻¹J₁ᵀ`, `(I + B₁S₁)W₁ = K₁e₁ + B₁(v_d − J₁y₀)` and `ν₁ = y₀ + B_a⁻¹J₁ᵀW₁`:
+        // a (6·n₁)² system instead of eq. 10's factor. `prepare` sets every point's Jacobian,
+        // pose and error.
+        let gamma = solver.prepare(model, kin, points, targets, tau, states, extra_tau);
+        let Some(nu) = nu.get_mut(..n) else {
+            return Err(SolveError::NonFinite);
+        };
+        for ((v, g), bi) in nu.iter_mut().zip(gamma).zip(&self.b_inv) {
+            *v = bi * g;
         }
-        for level in self.levels.iter().skip(1) {
-            for &p in level {
-                if let Some(l) = self.level1.get_mut(p) {
-                    l.weight = 0.0;
+        self.force.fill(0.0);
+        self.inc.fill(0.0);
+        if self.weighted && nl > 0 {
+            self.gram_all(points, targets);
+        }
+        let Some(first) = self.levels.first() else {
+            return port_wrenches(points, targets, states, nu);
+        };
+        let width = self.rows[1];
+        if self.weighted {
+            // The projector's `D` is `B_a⁻¹`: every block the levels need is one of the Gram
+            // matrix `G = J B_a⁻¹ Jᵀ` of all the points, S₁ its leading block.
+            let big = self.rows[nl];
+            for i in 0..width {
+                for j in 0..width {
+                    self.lu[i * width + j] = self.g[i.max(j) * big + i.min(j)];
+                }
+            }
+        } else {
+            self.lu[..width * width].fill(0.0);
+            for (c, &q) in first.iter().enumerate() {
+                for (c2, &q2) in first.iter().enumerate() {
+                    if active(q) && active(q2) {
+                        chain_block(
+                            &points[q].jacobian,
+                            &points[q2].jacobian,
+                            &self.b_inv,
+                            &mut self.lu,
+                            width,
+                            6 * c,
+                            6 * c2,
+                        );
+                    }
                 }
             }
         }
-        solver.solve(model, kin, points, &self.level1, tau, states, extra_tau, nu)?;
-        self.force.fill(0.0);
-        self.inc.fill(0.0);
+        let w = &mut self.w_first;
+        for (c, &q) in first.iter().enumerate() {
+            let wt = targets.get(q).map_or(0.0, |t| t.weight);
+            let cp = &points[q];
+            let (k, b) = (cp.spec.stiffness * wt, cp.spec.coupling_damping * wt);
+            let on = wt > 0.0;
+            let v = cp.jacobian.twist(nu);
+            for r in 0..6 {
+                let row = 6 * c + r;
+                for col in 0..width {
+                    let s = self.lu[row * width + col];
+                    self.lu[row * width + col] =
+                        if on { b[r] * s } else { 0.0 } + if row == col { 1.0 } else { 0.0 };
+                }
+                w[row] = if on {
+                    k[r] * states[q].error[r] + b[r] * (targets[q].twist[r] - v[r])
+                } else {
+                    0.0
+                };
+            }
+        }
+        if !lu_factor(
+            &mut self.lu[..width * width],
+            &mut self.perm[..width],
+            width,
+        ) {
+            return Err(SolveError::NonFinite);
+        }
+        lu_solve(&self.lu, &self.perm, width, w, &mut self.zcol[..width]);
+        self.col.fill(0.0);
+        for (c, &q) in first.iter().enumerate() {
+            if active(q) {
+                let wq = Vec6::from_column_slice(&self.zcol[6 * c..6 * c + 6]);
+                points[q].jacobian.add_transpose_times(&wq, &mut self.col);
+            }
+        }
+        for ((v, c), bi) in nu.iter_mut().zip(&self.col).zip(&self.b_inv) {
+            *v += bi * c;
+        }
         if nl < 2 {
             return port_wrenches(points, targets, states, nu);
         }
-        let active = |p: usize| targets.get(p).is_some_and(|t| t.weight > 0.0);
         let upper = self.rows[nl - 1];
         // A = J D Jᵀ over the stacked rows (lower triangle): identity on an inactive point's rows,
         // a tiny regularisation for singular postures (relative: weighted entries span orders of
         // magnitude). A posture where it does not suffice fails the factorisation and the step
         // holds the configuration (`nonfinite`).
         self.a.fill(0.0);
-        let upper_points = || {
-            self.levels[..nl - 1]
-                .iter()
-                .flatten()
-                .enumerate()
-                .map(|(k, &p)| (6 * k, p))
-        };
-        for (ra, pa) in upper_points() {
-            for (rb, pb) in upper_points().take_while(|&(rb, _)| rb <= ra) {
-                if active(pa) && active(pb) {
-                    chain_block(
-                        &points[pa].jacobian,
-                        &points[pb].jacobian,
-                        &self.d,
-                        &mut self.a,
-                        upper,
-                        ra,
-                        rb,
-                    );
+        if self.weighted {
+            let big = self.rows[nl];
+            for i in 0..upper {
+                self.a[i * upper..i * upper + i + 1]
+                    .copy_from_slice(&self.g[i * big..i * big + i + 1]);
+            }
+        } else {
+            let upper_points = || {
+                self.levels[..nl - 1]
+                    .iter()
+                    .flatten()
+                    .enumerate()
+                    .map(|(k, &p)| (6 * k, p))
+            };
+            for (ra, pa) in upper_points() {
+                for (rb, pb) in upper_points().take_while(|&(rb, _)| rb <= ra) {
+                    if active(pa) && active(pb) {
+                        chain_block(
+                            &points[pa].jacobian,
+                            &points[pb].jacobian,
+                            &self.d,
+                            &mut self.a,
+                            upper,
+                            ra,
+                            rb,
+                        );
+                    }
                 }
             }
         }
@@ -257,6 +370,103 @@ impl PriorityStage {
         for lvl in 1..nl {
             let above = self.rows[lvl];
             let width = 6 * self.levels[lvl].len();
+            if self.weighted {
+                self.weighted_level(lvl, points, targets, states, nu)?;
+            } else {
+                let level = &self.levels[lvl];
+                let above_points = || {
+                    self.levels[..lvl]
+                        .iter()
+                        .flatten()
+                        .enumerate()
+                        .map(|(k, &p)| (6 * k, p))
+                };
+                // C = J_<ℓB⁻¹J_ℓᵀ (above x width), E = J_ℓDJ_<ℓᵀ (width x above), and the system
+                // starts as S = J_ℓB⁻¹J_ℓᵀ.
+                self.c[..above * width].fill(0.0);
+                self.e[..width * above].fill(0.0);
+                self.lu[..width * width].fill(0.0);
+                for (c, &q) in level.iter().enumerate() {
+                    if !active(q) {
+                        continue;
+                    }
+                    let jq = &points[q].jacobian;
+                    for (ra, pa) in above_points() {
+                        if active(pa) {
+                            let ja = &points[pa].jacobian;
+                            chain_block(ja, jq, &self.b_inv, &mut self.c, width, ra, 6 * c);
+                            chain_block(jq, ja, &self.d, &mut self.e, above, 6 * c, ra);
+                        }
+                    }
+                    for (c2, &q2) in level.iter().enumerate() {
+                        if active(q2) {
+                            chain_block(
+                                jq,
+                                &points[q2].jacobian,
+                                &self.b_inv,
+                                &mut self.lu,
+                                width,
+                                6 * c,
+                                6 * c2,
+                            );
+                        }
+                    }
+                }
+                // Z = A⁻¹C on the leading block, column by column, in place.
+                for col in 0..width {
+                    for a in 0..above {
+                        self.zw[a] = self.c[a * width + col];
+                    }
+                    cholesky_solve_leading(&self.a, upper, above, &self.zw, &mut self.zcol);
+                    for a in 0..above {
+                        self.c[a * width + col] = self.zcol[a];
+                    }
+                }
+                // I + B_ℓ(S − E Z), and its right side K_ℓe_ℓ + B_ℓ(v_ℓ_d − J_ℓν_<ℓ).
+                let w = &mut self.w[lvl - 1];
+                for (c, &q) in level.iter().enumerate() {
+                    let wt = targets.get(q).map_or(0.0, |t| t.weight);
+                    let cp = &points[q];
+                    let (k, b) = (cp.spec.stiffness * wt, cp.spec.coupling_damping * wt);
+                    let on = wt > 0.0;
+                    let v = cp.jacobian.twist(nu);
+                    for r in 0..6 {
+                        let row = 6 * c + r;
+                        for col in 0..width {
+                            let mut ez = 0.0;
+                            for a in 0..above {
+                                ez += self.e[row * above + a] * self.c[a * width + col];
+                            }
+                            let s = self.lu[row * width + col] - ez;
+                            self.lu[row * width + col] = if on { b[r] * s } else { 0.0 }
+                                + if row == col { 1.0 } else { 0.0 };
+                        }
+                        w[row] = if on {
+                            k[r] * states[q].error[r] + b[r] * (targets[q].twist[r] - v[r])
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+                if !lu_factor(
+                    &mut self.lu[..width * width],
+                    &mut self.perm[..width],
+                    width,
+                ) {
+                    return Err(SolveError::NonFinite);
+                }
+                lu_solve(&self.lu, &self.perm, width, w, &mut self.zcol[..width]);
+                w.copy_from_slice(&self.zcol[..width]);
+                // z = Z W_ℓ; the level's increment B⁻¹J_ℓᵀW_ℓ − D J_<ℓᵀ z, and its share of the
+                // projection's force, −B_a D J_<ℓᵀ z.
+                for a in 0..above {
+                    let mut s = 0.0;
+                    for (col, wc) in w.iter().enumerate() {
+                        s += self.c[a * width + col] * wc;
+                    }
+                    self.zw[a] = s;
+                }
+            }
             let level = &self.levels[lvl];
             let above_points = || {
                 self.levels[..lvl]
@@ -265,91 +475,7 @@ impl PriorityStage {
                     .enumerate()
                     .map(|(k, &p)| (6 * k, p))
             };
-            // C = J_<ℓB⁻¹J_ℓᵀ (above x width), E = J_ℓDJ_<ℓᵀ (width x above), and the system
-            // starts as S = J_ℓB⁻¹J_ℓᵀ.
-            self.c[..above * width].fill(0.0);
-            self.e[..width * above].fill(0.0);
-            self.lu[..width * width].fill(0.0);
-            for (c, &q) in level.iter().enumerate() {
-                if !active(q) {
-                    continue;
-                }
-                let jq = &points[q].jacobian;
-                for (ra, pa) in above_points() {
-                    if active(pa) {
-                        let ja = &points[pa].jacobian;
-                        chain_block(ja, jq, &self.b_inv, &mut self.c, width, ra, 6 * c);
-                        chain_block(jq, ja, &self.d, &mut self.e, above, 6 * c, ra);
-                    }
-                }
-                for (c2, &q2) in level.iter().enumerate() {
-                    if active(q2) {
-                        chain_block(
-                            jq,
-                            &points[q2].jacobian,
-                            &self.b_inv,
-                            &mut self.lu,
-                            width,
-                            6 * c,
-                            6 * c2,
-                        );
-                    }
-                }
-            }
-            // Z = A⁻¹C on the leading block, column by column, in place.
-            for col in 0..width {
-                for a in 0..above {
-                    self.zw[a] = self.c[a * width + col];
-                }
-                cholesky_solve_leading(&self.a, upper, above, &self.zw, &mut self.zcol);
-                for a in 0..above {
-                    self.c[a * width + col] = self.zcol[a];
-                }
-            }
-            // I + B_ℓ(S − E Z), and its right side K_ℓe_ℓ + B_ℓ(v_ℓ_d − J_ℓν_<ℓ).
-            let w = &mut self.w[lvl - 1];
-            for (c, &q) in level.iter().enumerate() {
-                let wt = targets.get(q).map_or(0.0, |t| t.weight);
-                let cp = &points[q];
-                let (k, b) = (cp.spec.stiffness * wt, cp.spec.coupling_damping * wt);
-                let on = wt > 0.0;
-                let v = cp.jacobian.twist(nu);
-                for r in 0..6 {
-                    let row = 6 * c + r;
-                    for col in 0..width {
-                        let mut ez = 0.0;
-                        for a in 0..above {
-                            ez += self.e[row * above + a] * self.c[a * width + col];
-                        }
-                        let s = self.lu[row * width + col] - ez;
-                        self.lu[row * width + col] =
-                            if on { b[r] * s } else { 0.0 } + if row == col { 1.0 } else { 0.0 };
-                    }
-                    w[row] = if on {
-                        k[r] * states[q].error[r] + b[r] * (targets[q].twist[r] - v[r])
-                    } else {
-                        0.0
-                    };
-                }
-            }
-            if !lu_factor(
-                &mut self.lu[..width * width],
-                &mut self.perm[..width],
-                width,
-            ) {
-                return Err(SolveError::NonFinite);
-            }
-            lu_solve(&self.lu, &self.perm, width, w, &mut self.zcol[..width]);
-            w.copy_from_slice(&self.zcol[..width]);
-            // z = Z W_ℓ; the level's increment B⁻¹J_ℓᵀW_ℓ − D J_<ℓᵀ z, and its share of the
-            // projection's force, −B_a D J_<ℓᵀ z.
-            for a in 0..above {
-                let mut s = 0.0;
-                for (col, wc) in w.iter().enumerate() {
-                    s += self.c[a * width + col] * wc;
-                }
-                self.zw[a] = s;
-            }
+            let w = &self.w[lvl - 1];
             self.col.fill(0.0);
             for (c, &q) in level.iter().enumerate() {
                 if active(q) {
@@ -401,6 +527,116 @@ impl PriorityStage {
             }
         }
         port_wrenches(points, targets, states, nu)
+    }
+}
+
+impl PriorityStage {
+    /// `G = J B_a⁻¹ Jᵀ` over every level's rows (lower triangle, full diagonal blocks; an inactive
+    /// point's rows stay zero).
+    fn gram_all(&mut self, points: &[ControlPoint], targets: &[Target]) {
+        let big = self.rows[self.levels.len()];
+        self.g.fill(0.0);
+        let active = |p: usize| targets.get(p).is_some_and(|t| t.weight > 0.0);
+        let all = || {
+            self.levels
+                .iter()
+                .flatten()
+                .enumerate()
+                .map(|(k, &p)| (6 * k, p))
+        };
+        for (ra, pa) in all() {
+            for (rb, pb) in all().take_while(|&(rb, _)| rb <= ra) {
+                if active(pa) && active(pb) {
+                    chain_block(
+                        &points[pa].jacobian,
+                        &points[pb].jacobian,
+                        &self.b_inv,
+                        &mut self.g,
+                        big,
+                        ra,
+                        rb,
+                    );
+                }
+            }
+        }
+    }
+
+    /// Level `lvl` ≥ 2 with the weighted projector, from `G` and the factor `A = LLᵀ` of its
+    /// leading rows (in `a`): `C = J_<ℓB⁻¹J_ℓᵀ` is a block of `G` and `E = Cᵀ`, so with
+    /// `Y = L_<ℓ⁻¹C` the projected mobility is `S − EZ = S − YᵀY` (for a level above the last, `Yᵀ`
+    /// is its block row of `L` already: the block Cholesky factor of `G` holds every level's
+    /// Schur complement), and `z = Z W_ℓ = L_<ℓ⁻ᵀ(Y W_ℓ)`. Leaves `W_ℓ` in `w[lvl − 1]`, `z` in `zw`.
+    fn weighted_level(
+        &mut self,
+        lvl: usize,
+        points: &[ControlPoint],
+        targets: &[Target],
+        states: &[PointState],
+        nu: &[f64],
+    ) -> Result<(), SolveError> {
+        let nl = self.levels.len();
+        let (r0, width) = (self.rows[lvl], 6 * self.levels[lvl].len());
+        let (big, upper) = (self.rows[nl], self.rows[nl - 1]);
+        // Yᵀ (width x r0, row-major, in `e`): a row per row of the level.
+        for col in 0..width {
+            let r = r0 + col;
+            let yt = &mut self.e[col * r0..(col + 1) * r0];
+            if lvl + 1 < nl {
+                yt.copy_from_slice(&self.a[r * upper..r * upper + r0]);
+            } else {
+                forward_leading(&self.a, upper, r0, &self.g[r * big..r * big + r0], yt);
+            }
+        }
+        // S − YᵀY (symmetric: the lower triangle, mirrored), in `lu`.
+        for row in 0..width {
+            let yr = &self.e[row * r0..(row + 1) * r0];
+            for col in 0..=row {
+                let yc = &self.e[col * r0..(col + 1) * r0];
+                let yy: f64 = yr.iter().zip(yc).map(|(a, b)| a * b).sum();
+                let s = self.g[(r0 + row) * big + r0 + col] - yy;
+                self.lu[row * width + col] = s;
+                self.lu[col * width + row] = s;
+            }
+        }
+        // I + B_ℓ(S − YᵀY), and its right side K_ℓe_ℓ + B_ℓ(v_ℓ_d − J_ℓν_<ℓ).
+        let w = &mut self.w[lvl - 1];
+        for (c, &q) in self.levels[lvl].iter().enumerate() {
+            let wt = targets.get(q).map_or(0.0, |t| t.weight);
+            let cp = &points[q];
+            let (k, b) = (cp.spec.stiffness * wt, cp.spec.coupling_damping * wt);
+            let on = wt > 0.0;
+            let v = cp.jacobian.twist(nu);
+            for r in 0..6 {
+                let row = 6 * c + r;
+                let lu_row = &mut self.lu[row * width..(row + 1) * width];
+                for (col, x) in lu_row.iter_mut().enumerate() {
+                    *x = if on { b[r] * *x } else { 0.0 } + if row == col { 1.0 } else { 0.0 };
+                }
+                w[row] = if on {
+                    k[r] * states[q].error[r] + b[r] * (targets[q].twist[r] - v[r])
+                } else {
+                    0.0
+                };
+            }
+        }
+        if !lu_factor(
+            &mut self.lu[..width * width],
+            &mut self.perm[..width],
+            width,
+        ) {
+            return Err(SolveError::NonFinite);
+        }
+        lu_solve(&self.lu, &self.perm, width, w, &mut self.zcol[..width]);
+        w.copy_from_slice(&self.zcol[..width]);
+        let zw = &mut self.zw[..r0];
+        zw.fill(0.0);
+        for (col, wc) in w.iter().enumerate() {
+            for (z, y) in zw.iter_mut().zip(&self.e[col * r0..(col + 1) * r0]) {
+                *z += y * wc;
+            }
+        }
+        backward_leading_in_place(&self.a, upper, r0, zw);
+        Ok(())
     }
 }
 

@@ -163,6 +163,22 @@ impl Tank {
         gamma
     }
 
+    /// Chooses γ = 1 for the step when it can be chosen without `b` ([`Self::choose`]): when the
+    /// rise allows 1 and the tank pays the whole projection, `Δt a ≤` its budget. Returns whether
+    /// it did (else nothing changed).
+    pub(crate) fn choose_full(&mut self, dt: f64, a: f64) -> bool {
+        let Some(tank) = self.spec else {
+            return true;
+        };
+        let top = (self.report.gamma + tank.gamma_rise_per_s * dt).min(1.0);
+        if top < 1.0 || dt * a > self.report.tank_j - tank.floor_j {
+            return false;
+        }
+        self.limited = false;
+        self.report.gamma = 1.0;
+        true
+    }
+
     /// Books the step: `T ← min(T + σ·dissipated − work, capacity)`, from the ledger's step
     /// energies (zero for a failed step).
     pub(crate) fn book(&mut self, dissipated_j: f64, work_j: f64) {
