@@ -24,6 +24,8 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use serde::Serialize;
 use service::config::ServiceConfig;
+
+use crate::foxglove;
 use shm_types::ipc::clock::monotonic_ns;
 use shm_types::ipc::signal::termination_requested;
 use shm_types::{
@@ -45,6 +47,20 @@ pub struct Options {
     pub prefix: String,
     /// Print nothing on standard error but losses.
     pub quiet: bool,
+    /// How the file's chunks are compressed.
+    pub compression: Compression,
+}
+
+/// `record --compression`: the MCAP chunks' compression.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Compression {
+    /// Zstandard (the `mcap` crate's `zstd` feature): a tenth of the size or less, read by every
+    /// MCAP reader.
+    #[default]
+    Zstd,
+    /// None: the chunks as written.
+    None,
 }
 
 /// One channel's counts: samples, and samples lost by seq gaps, per publisher session.
@@ -156,6 +172,15 @@ impl<T: Raw + core::fmt::Debug + ZeroCopySend + 'static> Channel<T> {
 
     /// Writes every waiting sample; returns how many.
     fn drain<W: Write + Seek>(&mut self, writer: &mut mcap::Writer<W>) -> anyhow::Result<usize> {
+        self.drain_with(writer, |_, _, _| Ok(()))
+    }
+
+    /// [`Self::drain`], and `also(writer, sample, log_time)` after each sample is written.
+    fn drain_with<W: Write + Seek>(
+        &mut self,
+        writer: &mut mcap::Writer<W>,
+        mut also: impl FnMut(&mut mcap::Writer<W>, &T, u64) -> anyhow::Result<()>,
+    ) -> anyhow::Result<usize> {
         let mut n = 0;
         loop {
             let sample = match self.subscriber.receive() {
@@ -184,6 +209,7 @@ impl<T: Raw + core::fmt::Debug + ZeroCopySend + 'static> Channel<T> {
                 },
                 &view,
             )?;
+            also(writer, &v, log_time)?;
             n += 1;
         }
     }
@@ -236,12 +262,95 @@ fn model_description(c: &ServiceConfig) -> String {
     }
 }
 
-/// The first configuration the recorder received: its JSON, the manikin it names, and what could
-/// not be stored with it.
+/// The first configuration the recorder received: its JSON, the manikin it names, what could not
+/// be stored with it, and the 3-D view's links (`foxglove`).
 struct Recorded {
     text: Option<String>,
     model: Option<String>,
     problems: Vec<String>,
+    scene3d: Option<Scene3d>,
+}
+
+/// The links Foxglove's 3-D panel draws, and their transforms' channel.
+struct Scene3d {
+    links: Vec<String>,
+    tf_id: u16,
+}
+
+impl Scene3d {
+    /// From the manikin and scene of the service's configuration `c` (built as `serve` builds
+    /// them): the SceneUpdate written once now, the FrameTransforms channel opened.
+    fn start<W: Write + Seek>(
+        writer: &mut mcap::Writer<W>,
+        c: &ServiceConfig,
+    ) -> anyhow::Result<Result<Scene3d, String>> {
+        let built = match c.build() {
+            Ok(b) => b,
+            Err(e) => return Ok(Err(format!("the 3-D view's manikin: {e}"))),
+        };
+        let ctl = &built.controller;
+        let model = ctl.model();
+        let scene = ctl.config().constraints.as_ref().map(|cc| &cc.scene);
+        let now = monotonic_ns();
+        let update = foxglove::scene_update(model, scene, now);
+        let schema = writer.add_schema(
+            "foxglove.SceneUpdate",
+            "jsonschema",
+            foxglove::schema("foxglove.SceneUpdate", &update)
+                .to_string()
+                .as_bytes(),
+        )?;
+        let scene_id =
+            writer.add_channel(schema, foxglove::SCENE_TOPIC, "json", &BTreeMap::new())?;
+        writer.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: scene_id,
+                sequence: 1,
+                log_time: now,
+                publish_time: now,
+            },
+            &serde_json::to_vec(&update)?,
+        )?;
+        let links: Vec<String> = model.links.iter().map(|l| l.name.clone()).collect();
+        let example = AvatarState {
+            link_count: 1,
+            ..AvatarState::default()
+        };
+        let tf_schema = writer.add_schema(
+            "foxglove.FrameTransforms",
+            "jsonschema",
+            foxglove::schema(
+                "foxglove.FrameTransforms",
+                &foxglove::frame_transforms(&example, &links),
+            )
+            .to_string()
+            .as_bytes(),
+        )?;
+        let tf_id = writer.add_channel(tf_schema, foxglove::TF_TOPIC, "json", &BTreeMap::new())?;
+        Ok(Ok(Scene3d { links, tf_id }))
+    }
+
+    /// The links' transforms of every `TF_EVERY`th AvatarState.
+    fn write<W: Write + Seek>(
+        &self,
+        writer: &mut mcap::Writer<W>,
+        a: &AvatarState,
+        log_time: u64,
+    ) -> anyhow::Result<()> {
+        if a.seq % foxglove::TF_EVERY != 1 {
+            return Ok(());
+        }
+        writer.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: self.tf_id,
+                sequence: (a.seq / foxglove::TF_EVERY) as u32,
+                log_time,
+                publish_time: a.timestamp_ns,
+            },
+            &serde_json::to_vec(&foxglove::frame_transforms(a, &self.links))?,
+        )?;
+        Ok(())
+    }
 }
 
 /// Reads the service's configuration `c` once and attaches the files it names (its URDF and its
@@ -255,6 +364,7 @@ fn first_configuration<W: Write + Seek>(
         text: c.text().map(str::to_string),
         model: None,
         problems: Vec::new(),
+        scene3d: None,
     };
     match r.text.as_deref() {
         None => r
@@ -264,6 +374,10 @@ fn first_configuration<W: Write + Seek>(
             Err(e) => r.problems.push(e.to_string()),
             Ok(c) => {
                 r.model = Some(model_description(&c));
+                match Scene3d::start(writer, &c)? {
+                    Ok(s) => r.scene3d = Some(s),
+                    Err(p) => r.problems.push(p),
+                }
                 let files = [
                     (c.manikin.urdf.as_ref(), "model.urdf", "application/xml"),
                     (c.scene.as_ref(), "scene.toml", "application/toml"),
@@ -297,7 +411,10 @@ pub fn record(a: &Options) -> anyhow::Result<RecordSummary> {
     let file = std::fs::File::create(&a.out)
         .map_err(|e| bad_input(format!("cannot create {}: {e}", a.out.display())))?;
     let mut writer = mcap::WriteOptions::new()
-        .compression(None)
+        .compression(match a.compression {
+            Compression::Zstd => Some(mcap::Compression::Zstd),
+            Compression::None => None,
+        })
         .library(concat!("manikin record ", env!("CARGO_PKG_VERSION")))
         .create(BufWriter::with_capacity(1 << 20, file))
         .context("starting the MCAP file")?;
@@ -360,7 +477,12 @@ pub fn record(a: &Options) -> anyhow::Result<RecordSummary> {
         let n = mocap.drain(&mut writer)?
             + device.drain(&mut writer)?
             + command.drain(&mut writer)?
-            + avatar.drain(&mut writer)?
+            + avatar.drain_with(&mut writer, |w, a, log_time| {
+                match config.as_ref().and_then(|c| c.scene3d.as_ref()) {
+                    Some(s) => s.write(w, a, log_time),
+                    None => Ok(()),
+                }
+            })?
             + diagnostics.drain(&mut writer)?;
         while let Ok(Some(sample)) = config_subscriber.receive() {
             let c: ServiceConfigText = *sample.payload();

@@ -24,6 +24,9 @@ pub struct Args {
     /// Print nothing but the summary.
     #[arg(long)]
     pub quiet: bool,
+    /// The chunks' compression: zstd (default) or none.
+    #[arg(long, value_enum, default_value_t = recorder::Compression::Zstd)]
+    pub compression: recorder::Compression,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -33,6 +36,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         duration: a.duration,
         prefix: a.prefix,
         quiet: a.quiet,
+        compression: a.compression,
     })?;
     let text = serde_json::to_string_pretty(&summary)?;
     if let Some(path) = &a.summary {

@@ -75,6 +75,13 @@ fn a_soak_of_every_process_keeps_its_books() {
     assert!(u("ticks") as f64 >= SOAK_S * 100.0, "ticks: {}", s["ticks"]);
     assert_eq!(s["recorder"]["lost"], 0, "the recorder lost samples");
     assert!(s["recorder"]["samples"].as_u64().unwrap() > u("ticks"));
+    // The soak's recording replays bit for bit, and the replay's peak memory is reported.
+    assert_eq!(
+        s["recorder"]["replay_verdict"], "identical",
+        "{}",
+        s["recorder"]
+    );
+    assert!(s["recorder"]["replay_rss_max_kb"].as_u64().unwrap() > 0);
     assert!(u("viewer_frames") > 0, "the viewer streamed no frame");
     assert!(u("diagnostics_samples") as f64 >= SOAK_S * 0.5);
     // The hand's work on the manikin and the observer's E are reported under their own names;

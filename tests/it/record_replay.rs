@@ -143,11 +143,21 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
             "{view}"
         );
     }
-    assert_eq!(topics.len(), 10, "{topics:?}");
+    // The five services' raw and JSON channels, and Foxglove's 3-D view (the links' transforms,
+    // the skins and the scene).
+    assert_eq!(topics.len(), 12, "{topics:?}");
+    assert_eq!(
+        topics["/manikin/foxglove/tf"].1, "foxglove.FrameTransforms",
+        "{topics:?}"
+    );
+    assert_eq!(topics["/manikin/foxglove/scene"].1, "foxglove.SceneUpdate");
     let mut seqs: BTreeMap<String, Vec<(u64, u64)>> = BTreeMap::new();
     let mut view_counts: BTreeMap<String, u64> = BTreeMap::new();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
+        if m.channel.topic.starts_with("/manikin/foxglove/") {
+            continue;
+        }
         if m.channel.message_encoding == "json" {
             let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
             assert!(v["seq"].as_u64().is_some(), "{}", m.channel.topic);
@@ -177,6 +187,101 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
         }
     }
     assert!(seqs["/manikin/raw/avatar_state"].len() as u64 >= TICKS);
+
+    // Read back by a reader this project did not write: Foxglove's Python `mcap` package (with
+    // `zstandard` for the compressed chunks; `.ci/run` installs it). The same channels, schemas and
+    // counts, zstd chunks, and one decoded value of each channel.
+    let theirs = third_party_read(&file);
+    assert_eq!(
+        theirs["compression"],
+        serde_json::json!(["zstd"]),
+        "{theirs}"
+    );
+    let channels = theirs["channels"].as_object().unwrap();
+    assert_eq!(channels.len(), topics.len(), "{theirs}");
+    for (topic, (enc, schema, schema_enc)) in &topics {
+        let c = &channels[topic];
+        assert_eq!(
+            (
+                c["message_encoding"].as_str().unwrap(),
+                c["schema"].as_str().unwrap(),
+                c["schema_encoding"].as_str().unwrap()
+            ),
+            (enc.as_str(), schema.as_str(), schema_enc.as_str()),
+            "{topic}"
+        );
+        assert_eq!(c["count"], theirs["counted"][topic], "{topic}: statistics");
+        if topic.contains("/foxglove/") {
+            continue;
+        }
+        let name = topic.rsplit('/').next().unwrap();
+        let samples = summary["channels"][name]["samples"].as_u64().unwrap();
+        assert_eq!(c["count"].as_u64(), Some(samples), "{topic}: statistics");
+        assert_eq!(theirs["counted"][topic].as_u64(), Some(samples), "{topic}");
+        let first = &theirs["first"][topic];
+        if topic.contains("/raw/") {
+            // The raw bytes' first word is the sample's seq, the same as its JSON view's.
+            let view = &theirs["first"][&topic.replace("/raw", "")];
+            assert_eq!(first["seq"], view["seq"], "{topic}: {first} {view}");
+            assert!(first["bytes"].as_u64().unwrap() > 8, "{topic}");
+        }
+    }
+    let first = |t: &str| &theirs["first"][t];
+    assert_eq!(first("/manikin/wrench_command")["seq"], 1);
+    assert!(first("/manikin/wrench_command")["wrench"]
+        .as_array()
+        .is_some_and(|w| w.len() == 6 && w.iter().all(|x| x.as_f64().is_some_and(f64::is_finite))));
+    let hand = &first("/manikin/avatar_state")["points"]["right_hand"]["pose"]["position"];
+    assert_eq!(hand.as_array().map(|p| p.len()), Some(3), "{hand}");
+    assert!(first("/manikin/device_state")["pose"].is_object());
+    assert!(first("/manikin/mocap_frame")["seq"].as_u64().is_some());
+    assert!(first("/manikin/diagnostics")["ticks"].as_u64().is_some());
+    // Foxglove's 3-D view: the links' transforms at 50 Hz of the ticks (from the moment the
+    // configuration arrived), world to every link, unit rotations; one scene update with the
+    // skins in their links' frames and the scene in `world`.
+    let avatars = summary["channels"]["avatar_state"]["samples"]
+        .as_u64()
+        .unwrap();
+    let tfs = theirs["counted"]["/manikin/foxglove/tf"].as_u64().unwrap();
+    assert!(
+        tfs * 20 <= avatars + 20 && tfs * 20 + 1000 >= avatars,
+        "{tfs} transforms for {avatars} avatar states"
+    );
+    let tf = first("/manikin/foxglove/tf")["transforms"]
+        .as_array()
+        .unwrap();
+    assert_eq!(
+        tf.len() as u64,
+        first("/manikin/avatar_state")["link_count"]
+            .as_u64()
+            .unwrap()
+    );
+    let mut frames = BTreeSet::new();
+    for t in tf {
+        assert_eq!(t["parent_frame_id"], "world", "{t}");
+        frames.insert(t["child_frame_id"].as_str().unwrap().to_string());
+        let r = &t["rotation"];
+        let n: f64 = ["x", "y", "z", "w"]
+            .iter()
+            .map(|k| r[*k].as_f64().unwrap().powi(2))
+            .sum();
+        assert!((n - 1.0).abs() < 1e-9, "{t}");
+    }
+    assert_eq!(frames.len(), tf.len(), "link names repeat: {frames:?}");
+    assert_eq!(theirs["counted"]["/manikin/foxglove/scene"], 1);
+    let entities = first("/manikin/foxglove/scene")["entities"]
+        .as_array()
+        .unwrap();
+    let skins = entities.iter().filter(|e| e["frame_id"] != "world").count();
+    assert!(skins >= 15, "{skins} skinned links");
+    for e in entities.iter().filter(|e| e["frame_id"] != "world") {
+        assert!(frames.contains(e["frame_id"].as_str().unwrap()), "{e}");
+    }
+    // (serve here has no contact stage, so no scene: `foxglove::tests` draws the workshop's.)
+    assert!(
+        entities.iter().all(|e| e["frame_id"] != "world"),
+        "{entities:?}"
+    );
 
     // The replay reproduces every command and avatar state bit for bit.
     let report = dir.join("replay.json");
@@ -316,4 +421,40 @@ fn perturb_one_consumed_device_state(bytes: &[u8], out: &Path) -> (PathBuf, u64)
     }
     w.finish().unwrap();
     (out.to_path_buf(), tick)
+}
+
+/// The recording as Foxglove's Python `mcap` reader sees it: per channel its encodings, schema and
+/// the summary's count; the messages counted by iterating; the first message of each channel
+/// (decoded for JSON, its length and first word for the raw bytes); the chunks' compressions.
+fn third_party_read(file: &Path) -> serde_json::Value {
+    const READ: &str = r#"
+import json, sys
+from mcap.reader import make_reader
+out = {"channels": {}, "first": {}, "counted": {}}
+with open(sys.argv[1], "rb") as f:
+    r = make_reader(f)
+    s = r.get_summary()
+    for cid, ch in s.channels.items():
+        sc = s.schemas[ch.schema_id]
+        out["channels"][ch.topic] = {"message_encoding": ch.message_encoding, "schema": sc.name,
+            "schema_encoding": sc.encoding, "count": s.statistics.channel_message_counts.get(cid, 0)}
+    out["compression"] = sorted({c.compression for c in s.chunk_indexes})
+    for sc, ch, m in r.iter_messages():
+        out["counted"][ch.topic] = out["counted"].get(ch.topic, 0) + 1
+        if ch.topic not in out["first"]:
+            out["first"][ch.topic] = (json.loads(m.data) if ch.message_encoding == "json"
+                else {"bytes": len(m.data), "seq": int.from_bytes(m.data[:8], "little")})
+print(json.dumps(out))
+"#;
+    let out = std::process::Command::new("python3")
+        .args(["-c", READ])
+        .arg(file)
+        .output()
+        .expect("python3 (with the `mcap` package: pip install mcap) reads the recording");
+    assert!(
+        out.status.success(),
+        "the Python mcap reader failed (pip install mcap): {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
 }

@@ -41,6 +41,38 @@ pub(super) struct SoakRecorder {
     /// Samples lost (seq gaps), all channels.
     pub lost: u64,
     pub bytes: u64,
+    /// `replay --mcap` of the file: its verdict, wall time (s) and highest resident set (kB,
+    /// sampled every 10 ms).
+    pub replay_verdict: String,
+    pub replay_s: f64,
+    pub replay_rss_max_kb: u64,
+}
+
+/// Runs `manikin replay --mcap FILE` to its end; returns the report's verdict, the wall time and
+/// the highest resident set seen.
+fn replay_recording(file: &Path, report: &Path) -> anyhow::Result<(String, f64, u64)> {
+    let t0 = Instant::now();
+    let mut child = std::process::Command::new(super::exe()?)
+        .args(["replay", "--mcap"])
+        .arg(file)
+        .arg("--report")
+        .arg(report)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .context("starting manikin replay --mcap")?;
+    let mut rss = 0;
+    while child.try_wait()?.is_none() {
+        rss = rss.max(super::system::proc_rss_kb(child.id()).unwrap_or(0));
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    let verdict = std::fs::read_to_string(report)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["verdict"].as_str().map(str::to_string))
+        .unwrap_or_else(|| "no report".into());
+    Ok((verdict, wall, rss))
 }
 
 /// The figures of one soak (`soak.json`).
@@ -308,6 +340,9 @@ pub(super) fn soak(
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or_default();
+    progress("  soak: replaying the recording");
+    let (replay_verdict, replay_s, replay_rss_max_kb) =
+        replay_recording(&mcap, &work.join("soak-replay.json"))?;
     let _ = std::fs::remove_file(&mcap);
     let u = |v: &serde_json::Value, k: &str| v.get(k).and_then(|x| x.as_u64());
     let recorder = SoakRecorder {
@@ -317,6 +352,9 @@ pub(super) fn soak(
             .map_or(0, |c| c.values().filter_map(|v| u(v, "samples")).sum()),
         lost: u(&record, "lost").unwrap_or(u64::MAX),
         bytes: u(&record, "bytes").unwrap_or(0),
+        replay_verdict,
+        replay_s,
+        replay_rss_max_kb,
     };
     let processes = pids
         .iter()
@@ -380,7 +418,7 @@ pub(super) fn soak_markdown(s: &Soak) -> String {
         );
     }
     m += &format!(
-        "\n| figure | value |\n|---|---|\n| ticks (rate) | {} ({:.1} Hz) |\n| late ticks (> ¼ period) / overruns | {} / {} |\n| the loop's calls to the system allocator after start-up | {} |\n| allocations served by the loop's pool / pool exhausted / high water (B) | {} / {} / {} |\n| non-finite outputs / saturated commands | {} / {} |\n| device | {} |\n| the hand's work ∫W·V on the manikin, min / max over 1 Hz samples (J) | {:.4} / {:.4} |\n| passivity observer's E, lowest of the 1 Hz samples / lowest every tick (J) | {:.4} / {} |\n| passivity controller's activations / commands | {} / {} |\n| recorder: samples / lost / MB | {} / {} / {:.0} |\n| viewer frames over the WebSocket | {} |\n",
+        "\n| figure | value |\n|---|---|\n| ticks (rate) | {} ({:.1} Hz) |\n| late ticks (> ¼ period) / overruns | {} / {} |\n| the loop's calls to the system allocator after start-up | {} |\n| allocations served by the loop's pool / pool exhausted / high water (B) | {} / {} / {} |\n| non-finite outputs / saturated commands | {} / {} |\n| device | {} |\n| the hand's work ∫W·V on the manikin, min / max over 1 Hz samples (J) | {:.4} / {:.4} |\n| passivity observer's E, lowest of the 1 Hz samples / lowest every tick (J) | {:.4} / {} |\n| passivity controller's activations / commands | {} / {} |\n| recorder (zstd chunks): samples / lost / MB (per minute) | {} / {} / {:.0} ({:.1}) |\n| `replay --mcap` of the recording: verdict / wall time (× real time) / highest RSS | {} / {:.1} s ({:.1}×) / {:.0} MB |\n| viewer frames over the WebSocket | {} |\n",
         opt(s.ticks),
         s.tick_rate_hz.unwrap_or(0.0),
         opt(s.late_ticks),
@@ -406,6 +444,11 @@ pub(super) fn soak_markdown(s: &Soak) -> String {
         s.recorder.samples,
         s.recorder.lost,
         s.recorder.bytes as f64 / 1e6,
+        s.recorder.bytes as f64 / 1e6 * 60.0 / s.seconds.max(1e-9),
+        s.recorder.replay_verdict,
+        s.recorder.replay_s,
+        s.seconds / s.recorder.replay_s.max(1e-9),
+        s.recorder.replay_rss_max_kb as f64 / 1024.0,
         s.viewer_frames,
     );
     m
