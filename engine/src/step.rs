@@ -631,7 +631,7 @@ impl Controller {
             if stage == 0 {
                 outputs.link_poses.copy_from_slice(&kin.link_poses);
             }
-            let tone_tau = tone.as_mut().map(|t| &*t.torque(model, qs));
+            let tone_tau = tone.as_mut().map(|t| t.torque(model, qs));
             let states = &mut stage_states[stage];
             let rest_stage = match rest.as_mut() {
                 Some(r) => {

@@ -346,12 +346,26 @@ pub struct RawSample<'a> {
     pub data: Cow<'a, [u8]>,
 }
 
-/// A recording read back: the whole file, its metadata and attachments, and its raw samples.
+/// The channel of the service's configuration as a message (`manikin.ServiceConfig`, JSON), written
+/// when it arrives, so that a file the recorder did not finish still holds it.
+pub const CONFIG_TOPIC: &str = "/manikin/service_config";
+
+/// A recording read back: its summary (channels, metadata and attachment indexes) read from the
+/// file's end, and its messages streamed from the file in order, never the whole file in memory.
 pub struct Recording {
-    /// The file's bytes.
-    pub bytes: Vec<u8>,
     /// Its path, for messages.
     pub path: String,
+    file: std::path::PathBuf,
+    /// `None` when the file has no closing magic (the recorder did not finish it).
+    summary: Option<mcap::Summary>,
+}
+
+/// What the stream of a recording gives, in file order.
+pub enum Item {
+    /// A raw sample of one of the five services.
+    Raw(RawSample<'static>),
+    /// The service's configuration (the [`CONFIG_TOPIC`] message's JSON).
+    Config(String),
 }
 
 /// Why a file is not a readable recording: the message names the file and what is wrong.
@@ -359,107 +373,249 @@ fn refuse(path: &str, what: impl std::fmt::Display) -> anyhow::Error {
     bad_input(format!("{path}: {what}"))
 }
 
+const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+
+/// The summary section of `f` (size `size`), by Foxglove's sans-io summary reader.
+fn read_summary(f: &mut std::fs::File, size: u64) -> mcap::McapResult<Option<mcap::Summary>> {
+    use std::io::{Read, Seek};
+    let mut r = mcap::sans_io::SummaryReader::new_with_options(
+        mcap::sans_io::SummaryReaderOptions::default().with_file_size(size),
+    );
+    while let Some(event) = r.next_event() {
+        match event? {
+            mcap::sans_io::SummaryReadEvent::ReadRequest(n) => {
+                let buf = r.insert(n);
+                let got = f.read(buf)?;
+                r.notify_read(got);
+            }
+            mcap::sans_io::SummaryReadEvent::SeekRequest(to) => {
+                let pos = f.seek(to)?;
+                r.notify_seeked(pos);
+            }
+        }
+    }
+    Ok(r.finish())
+}
+
 impl Recording {
-    /// Reads `path` whole (a missing or unreadable file is bad input).
+    /// Opens `path` and reads its summary (a missing or unreadable file, or one that is not MCAP,
+    /// is bad input). A file without its closing magic (the recorder killed) opens with no
+    /// summary: [`Self::finished`] is false and its messages read up to where it ends.
     pub fn open(path: &Path) -> anyhow::Result<Recording> {
+        use std::io::{Read, Seek, SeekFrom};
         let name = path.display().to_string();
-        let bytes =
-            std::fs::read(path).map_err(|e| refuse(&name, format_args!("cannot read: {e}")))?;
-        const MAGIC: &[u8] = b"\x89MCAP0\r\n";
-        if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
+        let cannot = |e: std::io::Error| refuse(&name, format_args!("cannot read: {e}"));
+        let mut f = std::fs::File::open(path).map_err(cannot)?;
+        let size = f.metadata().map_err(cannot)?.len();
+        let mut head = [0u8; 8];
+        if size < 8 || f.read_exact(&mut head).is_err() || head != MAGIC {
             return Err(refuse(
                 &name,
                 "not an MCAP file (it does not start with the MCAP magic bytes)",
             ));
         }
-        if bytes.len() < 2 * MAGIC.len() || &bytes[bytes.len() - MAGIC.len()..] != MAGIC {
-            return Err(refuse(
-                &name,
-                format_args!(
-                    "truncated MCAP file ({} bytes, no closing magic: was the recorder killed \
-                     before it finished?)",
-                    bytes.len()
-                ),
-            ));
-        }
-        Ok(Recording { bytes, path: name })
+        let mut tail = [0u8; 8];
+        let finished = size >= 16
+            && f.seek(SeekFrom::End(-8)).is_ok()
+            && f.read_exact(&mut tail).is_ok()
+            && tail == MAGIC;
+        let summary = if finished {
+            match read_summary(&mut f, size) {
+                Ok(Some(s)) => Some(s),
+                Ok(None) => return Err(refuse(&name, "the MCAP file has no summary section")),
+                Err(e) => {
+                    return Err(refuse(
+                        &name,
+                        format_args!("corrupt MCAP summary section: {e}"),
+                    ))
+                }
+            }
+        } else {
+            None
+        };
+        Ok(Recording {
+            path: name,
+            file: path.to_path_buf(),
+            summary,
+        })
     }
 
-    /// The summary section (channels, statistics, indexes of attachments and metadata).
-    fn summary(&self) -> anyhow::Result<mcap::Summary> {
-        match mcap::Summary::read(&self.bytes) {
-            Ok(Some(s)) => Ok(s),
-            Ok(None) => Err(refuse(&self.path, "the MCAP file has no summary section")),
+    /// Whether the recorder finished the file (its summary and closing magic are there).
+    pub fn finished(&self) -> bool {
+        self.summary.is_some()
+    }
+
+    /// The record at `offset`, `length` bytes long (opcode, length, body), parsed.
+    fn record_at(&self, offset: u64, length: u64) -> anyhow::Result<(u8, Vec<u8>)> {
+        use std::io::{Read, Seek, SeekFrom};
+        let bad = |e: &dyn std::fmt::Display| {
+            refuse(
+                &self.path,
+                format_args!("cannot read a record at byte {offset}: {e}"),
+            )
+        };
+        let mut f = std::fs::File::open(&self.file).map_err(|e| bad(&e))?;
+        f.seek(SeekFrom::Start(offset)).map_err(|e| bad(&e))?;
+        let mut buf = vec![0u8; usize::try_from(length).map_err(|e| bad(&e))?];
+        f.read_exact(&mut buf).map_err(|e| bad(&e))?;
+        if buf.len() < 9 {
+            return Err(bad(&"shorter than a record header"));
+        }
+        let body = buf.split_off(9);
+        Ok((buf[0], body))
+    }
+
+    /// The metadata record `name`, if present (none in an unfinished file).
+    pub fn metadata(&self, name: &str) -> anyhow::Result<Option<BTreeMap<String, String>>> {
+        let Some(summary) = &self.summary else {
+            return Ok(None);
+        };
+        let Some(index) = summary.metadata_indexes.iter().find(|i| i.name == name) else {
+            return Ok(None);
+        };
+        let (op, body) = self.record_at(index.offset, index.length)?;
+        match mcap::parse_record(op, &body) {
+            Ok(mcap::records::Record::Metadata(m)) => Ok(Some(m.metadata)),
+            Ok(_) => Err(refuse(
+                &self.path,
+                format_args!("metadata index {name:?} points at another record"),
+            )),
             Err(e) => Err(refuse(
                 &self.path,
-                format_args!("corrupt MCAP summary section: {e}"),
+                format_args!("corrupt metadata record {name:?}: {e}"),
             )),
         }
     }
 
-    /// The metadata record `name`, if present.
-    pub fn metadata(&self, name: &str) -> anyhow::Result<Option<BTreeMap<String, String>>> {
-        let summary = self.summary()?;
-        let Some(index) = summary.metadata_indexes.iter().find(|i| i.name == name) else {
-            return Ok(None);
-        };
-        let m = mcap::read::metadata(&self.bytes, index).map_err(|e| {
-            refuse(
-                &self.path,
-                format_args!("corrupt metadata record {name:?}: {e}"),
-            )
-        })?;
-        Ok(Some(m.metadata))
-    }
-
-    /// The attachments: `(name, bytes)`.
+    /// The attachments: `(name, bytes)` (none in an unfinished file).
     pub fn attachments(&self) -> anyhow::Result<Vec<(String, Vec<u8>)>> {
-        let summary = self.summary()?;
+        let Some(summary) = &self.summary else {
+            return Ok(Vec::new());
+        };
         summary
             .attachment_indexes
             .iter()
             .map(|index| {
-                mcap::read::attachment(&self.bytes, index)
-                    .map(|a| (a.name, a.data.into_owned()))
-                    .map_err(|e| {
-                        refuse(
-                            &self.path,
-                            format_args!("corrupt attachment {:?}: {e}", index.name),
-                        )
-                    })
+                let (op, body) = self.record_at(index.offset, index.length)?;
+                match mcap::parse_record(op, &body) {
+                    Ok(mcap::records::Record::Attachment { header, data, .. }) => {
+                        Ok((header.name, data.into_owned()))
+                    }
+                    Ok(_) => Err(refuse(
+                        &self.path,
+                        format_args!("attachment index {:?} points at another record", index.name),
+                    )),
+                    Err(e) => Err(refuse(
+                        &self.path,
+                        format_args!("corrupt attachment {:?}: {e}", index.name),
+                    )),
+                }
             })
             .collect()
     }
 
-    /// Every raw sample, in file order; a corrupt record or a sample whose bytes do not fit its
-    /// type is bad input naming the message.
-    pub fn raw_samples(&self) -> anyhow::Result<Vec<RawSample<'_>>> {
-        // Chunk CRCs checked: a flipped bit is refused, never read as a different sample.
-        let stream = mcap::MessageStream::new_with_options(
-            &self.bytes,
-            mcap::read::Options::ValidateChunkCrcs.into(),
+    /// The raw samples and the configuration messages, streamed from the file in order (chunk
+    /// CRCs checked: a flipped bit is refused, never read as a different sample). An error names
+    /// the message after which the file stopped being readable.
+    pub fn items(&self) -> anyhow::Result<Items> {
+        let f = std::fs::File::open(&self.file)
+            .map_err(|e| refuse(&self.path, format_args!("cannot read: {e}")))?;
+        // A chunk's CRC is checked before any of its messages is given: a chunk the recorder did
+        // not finish gives none.
+        let options =
+            mcap::sans_io::LinearReaderOptions::default().with_prevalidate_chunk_crcs(true);
+        Ok(Items {
+            reader: mcap::io::MessageReader::new_with_options(
+                std::io::BufReader::with_capacity(1 << 20, f),
+                options,
+            ),
+            path: self.path.clone(),
+            read: 0,
+            unfinished: !self.finished(),
+            ended_early: false,
+        })
+    }
+
+    /// Decodes a raw sample of type `T` (message `i` for the error).
+    pub fn decode<T: Raw>(&self, s: &RawSample<'_>, i: usize) -> anyhow::Result<T> {
+        decode(&self.path, s, i)
+    }
+}
+
+fn decode<T: Raw>(path: &str, s: &RawSample<'_>, i: usize) -> anyhow::Result<T> {
+    from_raw::<T>(&s.data).ok_or_else(|| {
+        refuse(
+            path,
+            format_args!(
+                "message {i} on {}: {} bytes do not make a {}",
+                s.service.raw_topic(),
+                s.data.len(),
+                s.service.type_name()
+            ),
         )
-        .map_err(|e| refuse(&self.path, format_args!("not a readable MCAP file: {e}")))?;
-        let mut out = Vec::new();
-        for (i, m) in stream.enumerate() {
-            let m = m.map_err(|e| {
-                refuse(
-                    &self.path,
-                    format_args!("corrupt or truncated after {i} messages: {e}"),
-                )
-            })?;
+    })
+}
+
+/// The stream of [`Recording::items`].
+pub struct Items {
+    reader: mcap::io::MessageReader<std::io::BufReader<std::fs::File>>,
+    path: String,
+    read: usize,
+    unfinished: bool,
+    ended_early: bool,
+}
+
+impl Items {
+    /// Messages read so far.
+    pub fn messages_read(&self) -> usize {
+        self.read
+    }
+
+    /// Whether the stream ended where an unfinished file does, inside a record or chunk (the
+    /// recorder killed): every complete chunk before was read.
+    pub fn ended_early(&self) -> bool {
+        self.ended_early
+    }
+}
+
+impl Iterator for Items {
+    type Item = anyhow::Result<Item>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        loop {
+            let m = match self.reader.next()? {
+                Ok(m) => m,
+                Err(mcap::McapError::UnexpectedEof | mcap::McapError::UnexpectedEoc)
+                    if self.unfinished =>
+                {
+                    self.ended_early = true;
+                    return None;
+                }
+                Err(e) => {
+                    return Some(Err(refuse(
+                        &self.path,
+                        format_args!("corrupt or truncated after {} messages: {e}", self.read),
+                    )))
+                }
+            };
+            self.read += 1;
+            if m.channel.topic == CONFIG_TOPIC {
+                return Some(Ok(Item::Config(
+                    String::from_utf8_lossy(&m.data).into_owned(),
+                )));
+            }
             if m.channel.message_encoding != RAW_ENCODING {
                 continue;
             }
-            let service = Service::of_raw_topic(&m.channel.topic).ok_or_else(|| {
-                refuse(
+            let Some(service) = Service::of_raw_topic(&m.channel.topic) else {
+                return Some(Err(refuse(
                     &self.path,
                     format_args!("raw channel {:?} is not a manikin service", m.channel.topic),
-                )
-            })?;
+                )));
+            };
             if let Some(schema) = &m.channel.schema {
                 if schema.name != service.type_name() {
-                    return Err(refuse(
+                    return Some(Err(refuse(
                         &self.path,
                         format_args!(
                             "channel {} holds {} samples; this build reads {}",
@@ -467,30 +623,14 @@ impl Recording {
                             schema.name,
                             service.type_name()
                         ),
-                    ));
+                    )));
                 }
             }
-            out.push(RawSample {
+            return Some(Ok(Item::Raw(RawSample {
                 service,
                 data: m.data,
-            });
+            })));
         }
-        Ok(out)
-    }
-
-    /// Decodes a raw sample of type `T` (message `i` for the error).
-    pub fn decode<T: Raw>(&self, s: &RawSample<'_>, i: usize) -> anyhow::Result<T> {
-        from_raw::<T>(&s.data).ok_or_else(|| {
-            refuse(
-                &self.path,
-                format_args!(
-                    "message {i} on {}: {} bytes do not make a {}",
-                    s.service.raw_topic(),
-                    s.data.len(),
-                    s.service.type_name()
-                ),
-            )
-        })
     }
 }
 

@@ -366,6 +366,32 @@ fn first_configuration<W: Write + Seek>(
         problems: Vec::new(),
         scene3d: None,
     };
+    if let Some(text) = r.text.as_deref() {
+        // As a message too, now: a file the recorder does not finish still holds it (the
+        // metadata is written at the end).
+        let value: serde_json::Value = serde_json::from_str(text).unwrap_or_default();
+        let mut schema = recording::schema_of(&value);
+        if let Some(o) = schema.as_object_mut() {
+            o.insert("title".into(), "manikin.ServiceConfig".into());
+        }
+        let schema_id = writer.add_schema(
+            "manikin.ServiceConfig",
+            "jsonschema",
+            schema.to_string().as_bytes(),
+        )?;
+        let id =
+            writer.add_channel(schema_id, recording::CONFIG_TOPIC, "json", &BTreeMap::new())?;
+        let now = monotonic_ns();
+        writer.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: id,
+                sequence: 1,
+                log_time: now,
+                publish_time: now,
+            },
+            text.as_bytes(),
+        )?;
+    }
     match r.text.as_deref() {
         None => r
             .problems

@@ -192,26 +192,45 @@ fn first_difference(
         })
 }
 
-/// The service's configuration the recording stores, with the attached files written to `dir`
-/// and named instead of the paths the service read (so the replay does not depend on files that
-/// may have changed since).
+/// The service's configuration the recording stores (its metadata, or in a file the recorder did
+/// not finish the first [`recording::CONFIG_TOPIC`] message), with the attached files written to
+/// `dir` and named instead of the paths the service read (so the replay does not depend on files
+/// that may have changed since).
 fn recorded_config(rec: &Recording, dir: &Path) -> anyhow::Result<ServiceConfig> {
-    let meta = rec.metadata(recording::METADATA_NAME)?.ok_or_else(|| {
-        bad_input(format!(
-            "{}: no {:?} metadata: not a recording of `manikin record`",
-            rec.path,
-            recording::METADATA_NAME
-        ))
-    })?;
-    let text = meta.get("config").ok_or_else(|| {
-        bad_input(format!(
-            "{}: no service configuration in the recording (no service ran while it recorded, \
-             or an older recorder made it)",
-            rec.path
-        ))
-    })?;
+    let text = match rec.metadata(recording::METADATA_NAME)? {
+        Some(meta) => meta.get("config").cloned().ok_or_else(|| {
+            bad_input(format!(
+                "{}: no service configuration in the recording (no service ran while it \
+                 recorded, or an older recorder made it)",
+                rec.path
+            ))
+        })?,
+        None if rec.finished() => {
+            return Err(bad_input(format!(
+                "{}: no {:?} metadata: not a recording of `manikin record`",
+                rec.path,
+                recording::METADATA_NAME
+            )))
+        }
+        None => {
+            let mut found = None;
+            for item in rec.items()? {
+                if let recording::Item::Config(text) = item? {
+                    found = Some(text);
+                    break;
+                }
+            }
+            found.ok_or_else(|| {
+                bad_input(format!(
+                    "{}: the recorder did not finish this file, and no service configuration \
+                     reached it before it stopped",
+                    rec.path
+                ))
+            })?
+        }
+    };
     let mut c =
-        ServiceConfig::from_json(&format!("{}: the recorded configuration", rec.path), text)?;
+        ServiceConfig::from_json(&format!("{}: the recorded configuration", rec.path), &text)?;
     let attachments = rec.attachments()?;
     let put = |name: &str| -> anyhow::Result<Option<PathBuf>> {
         let Some((_, data)) = attachments.iter().find(|(n, _)| n == name) else {
@@ -224,8 +243,13 @@ fn recorded_config(rec: &Recording, dir: &Path) -> anyhow::Result<ServiceConfig>
     };
     let missing = |what: &str| {
         bad_input(format!(
-            "{}: the configuration names a {what} file but the recording has no attachment of it",
-            rec.path
+            "{}: the configuration names a {what} file but the recording has no attachment of it{}",
+            rec.path,
+            if rec.finished() {
+                ""
+            } else {
+                " (the recorder did not finish the file, whose attachments are indexed at its end)"
+            }
         ))
     };
     if c.manikin.urdf.is_some() {
@@ -237,118 +261,131 @@ fn recorded_config(rec: &Recording, dir: &Path) -> anyhow::Result<ServiceConfig>
     Ok(c)
 }
 
-/// Replays `path`; the report says whether every recorded output was reproduced.
-pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
-    let rec = Recording::open(path)?;
-    let notes = Vec::new();
-    let dir = std::env::temp_dir().join(format!("manikin-replay-{}", std::process::id()));
-    let configured = recorded_config(&rec, &dir).and_then(|c| Ok(c.build()?));
-    let _ = std::fs::remove_dir_all(&dir);
-    let configured = configured?;
-    let samples = rec.raw_samples()?;
+/// How many messages a recorded command waits, in file order, before its tick is replayed: the
+/// recorder drains the five services in turn, so an input a tick consumed, or the tick's
+/// AvatarState, can land a drain pass after the tick's command (a few ms: here ~0.3 s of a
+/// session's messages).
+const LAG_MESSAGES: usize = 2000;
+/// The inputs of each kind kept for the ticks still to come (seconds of them at 1 kHz): the
+/// replay's memory is bounded for any length of file.
+const KEEP_INPUTS: usize = 4096;
 
-    let mut devices: HashMap<(u64, u64), DeviceState> = HashMap::new();
-    let mut mocap: HashMap<(u64, u64), MocapFrame> = HashMap::new();
-    let mut commands: Vec<WrenchCommand> = Vec::new();
-    let mut avatars: Vec<(u64, u64, usize)> = Vec::new();
-    let mut counts = std::collections::BTreeMap::new();
-    for (i, s) in samples.iter().enumerate() {
-        *counts.entry(s.service.name()).or_insert(0u64) += 1;
-        match s.service {
-            Service::Device => {
-                let d: DeviceState = rec.decode(s, i)?;
-                devices.insert((d.session, d.seq), d);
-            }
-            Service::Mocap => {
-                let m: MocapFrame = rec.decode(s, i)?;
-                mocap.insert((m.session, m.seq), m);
-            }
-            Service::Command => commands.push(rec.decode(s, i)?),
-            Service::Avatar => {
-                let a: AvatarState = rec.decode(s, i)?;
-                avatars.push((a.session, a.seq, i));
-            }
-            Service::Diagnostics => {}
+/// The last [`KEEP_INPUTS`] samples of one input, by `(session, seq)`.
+struct Window<T> {
+    by_id: HashMap<(u64, u64), T>,
+    order: std::collections::VecDeque<(u64, u64)>,
+}
+
+impl<T> Window<T> {
+    fn new() -> Self {
+        Window {
+            by_id: HashMap::with_capacity(KEEP_INPUTS + 1),
+            order: std::collections::VecDeque::with_capacity(KEEP_INPUTS + 1),
         }
     }
-    let mut report = McapReplayReport {
-        file: rec.path.clone(),
-        verdict: "not_replayable",
-        reason: None,
-        session: 0,
-        ticks: 0,
-        commands_compared: 0,
-        avatars_compared: 0,
-        avatars_missing: 0,
-        first_difference: None,
-        samples: counts,
-        recorded_s: 0.0,
-        replay_s: 0.0,
-        notes,
-    };
-    let Some(first) = commands.first().copied() else {
-        report.reason = Some("the recording holds no WrenchCommand: no tick to replay".into());
-        return Ok(report);
-    };
-    let session = first.session;
-    report.session = session;
-    let sessions = {
-        let mut s: Vec<u64> = commands.iter().map(|c| c.session).collect();
-        s.dedup();
-        s.len()
-    };
-    if sessions > 1 {
-        report.notes.push(format!(
-            "the recording holds {sessions} service sessions; the first ({session}) is replayed"
-        ));
+
+    fn insert(&mut self, id: (u64, u64), v: T) {
+        if self.by_id.insert(id, v).is_none() {
+            self.order.push_back(id);
+        }
+        if self.order.len() > KEEP_INPUTS {
+            if let Some(old) = self.order.pop_front() {
+                self.by_id.remove(&old);
+            }
+        }
     }
-    commands.retain(|c| c.session == session);
-    commands.sort_by_key(|c| c.seq);
-    avatars.retain(|a| a.0 == session);
-    avatars.sort_by_key(|a| a.1);
-    if first.seq != 1 {
-        report.reason = Some(format!(
-            "recorded mid-session: the first command of service session {session} in the file is \
-             seq {} (the replay starts from the service's initial state, so it needs the session \
-             from seq 1: start `manikin record` before `manikin serve`). Nothing of this \
-             recording is reproducible tick by tick: the manikin's state when it starts is not \
-             in it",
-            first.seq
-        ));
-        return Ok(report);
-    }
-    let timing = engine::mocap_targets::MocapTiming {
-        timeout_ns: configured.run.mocap_timeout.as_nanos() as u64,
-        fade_ns: configured.run.mocap_fade.as_nanos() as u64,
-    };
-    let mut tick = Tick::new(
-        configured.controller,
-        configured.run.haptic,
-        timing,
-        session,
-    )?;
-    if configured.run.clock == service::runloop::ClockMode::Device {
-        tick.set_clock_reanchor_ns(
-            configured
-                .run
-                .haptic
-                .guard
-                .stale_ns
-                .max(MIN_DEVICE_PERIOD_NS),
-        );
-    }
-    let started = std::time::Instant::now();
-    let mut next_avatar = 0usize;
-    let mut avatar = Box::<AvatarState>::default();
-    for (expected_seq, c) in (1u64..).zip(commands.iter()) {
+}
+
+/// The replay's state between recorded commands.
+struct Replayer {
+    tick: Option<Tick>,
+    /// Built from the configuration, taken by the first command.
+    configured: Option<service::config::Configured>,
+    devices: Window<DeviceState>,
+    mocap: Window<MocapFrame>,
+    /// The recorded AvatarStates not yet compared, by seq (of the replayed session once known).
+    avatars: std::collections::BTreeMap<u64, Box<AvatarState>>,
+    session: Option<u64>,
+    expected_seq: u64,
+    sessions: std::collections::BTreeSet<u64>,
+    avatar: Box<AvatarState>,
+    first_now_ns: Option<u64>,
+    last_now_ns: u64,
+    report: McapReplayReport,
+    /// The replay stopped (a difference, or a tick it cannot make).
+    done: bool,
+}
+
+impl Replayer {
+    /// Replays the tick of the recorded command `c`.
+    fn command(&mut self, c: &WrenchCommand) -> anyhow::Result<()> {
+        self.sessions.insert(c.session);
+        if self.done {
+            return Ok(());
+        }
+        let session = *self.session.get_or_insert(c.session);
+        if c.session != session {
+            return Ok(());
+        }
+        if self.tick.is_none() {
+            self.report.session = session;
+            self.avatars.retain(|_, a| a.session == session);
+            if c.seq != 1 {
+                self.report.reason = Some(format!(
+                    "recorded mid-session: the first command of service session {session} in the \
+                     file is seq {} (the replay starts from the service's initial state, so it \
+                     needs the session from seq 1: start `manikin record` before `manikin \
+                     serve`). Nothing of this recording is reproducible tick by tick: the \
+                     manikin's state when it starts is not in it",
+                    c.seq
+                ));
+                self.done = true;
+                return Ok(());
+            }
+            let Some(configured) = self.configured.take() else {
+                self.done = true;
+                return Ok(());
+            };
+            let timing = engine::mocap_targets::MocapTiming {
+                timeout_ns: configured.run.mocap_timeout.as_nanos() as u64,
+                fade_ns: configured.run.mocap_fade.as_nanos() as u64,
+            };
+            let mut tick = Tick::new(
+                configured.controller,
+                configured.run.haptic,
+                timing,
+                session,
+            )?;
+            if configured.run.clock == service::runloop::ClockMode::Device {
+                tick.set_clock_reanchor_ns(
+                    configured
+                        .run
+                        .haptic
+                        .guard
+                        .stale_ns
+                        .max(MIN_DEVICE_PERIOD_NS),
+                );
+            }
+            self.tick = Some(tick);
+        }
+        let Some(tick) = self.tick.as_mut() else {
+            return Ok(());
+        };
+        let expected_seq = self.expected_seq;
         if c.seq != expected_seq {
-            report.reason = Some(format!(
+            self.report.reason = Some(format!(
                 "the recorder lost commands {expected_seq}..{} of session {session}: their ticks' \
                  inputs are unknown, so the replay stops after tick {}",
-                c.seq - 1,
+                c.seq.saturating_sub(1),
                 expected_seq - 1
             ));
-            break;
+            self.done = true;
+            return Ok(());
+        }
+        self.expected_seq += 1;
+        if c.inputs.now_ns > 0 {
+            self.first_now_ns.get_or_insert(c.inputs.now_ns);
+            self.last_now_ns = c.inputs.now_ns;
         }
         let mut stepped = 0;
         let made = if c.flags & command_flags::SAFE_STOP != 0 {
@@ -357,24 +394,26 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
             let i = c.inputs;
             let mut rejected = false;
             if i.flags & tick_input_flags::DEVICE != 0 {
-                let Some(s) = devices.get(&(i.device_session, i.device_seq)) else {
-                    report.reason = Some(format!(
+                let Some(s) = self.devices.by_id.get(&(i.device_session, i.device_seq)) else {
+                    self.report.reason = Some(format!(
                         "tick {}: its DeviceState (session {}, seq {}) is not in the recording \
                          (lost by the recorder); the replay stops there",
                         c.seq, i.device_session, i.device_seq
                     ));
-                    break;
+                    self.done = true;
+                    return Ok(());
                 };
                 rejected = !tick.accept_device(s, i.now_ns);
             }
             if i.flags & tick_input_flags::MOCAP != 0 {
-                let Some(m) = mocap.get(&(i.mocap_session, i.mocap_seq)) else {
-                    report.reason = Some(format!(
+                let Some(m) = self.mocap.by_id.get(&(i.mocap_session, i.mocap_seq)) else {
+                    self.report.reason = Some(format!(
                         "tick {}: its MocapFrame (session {}, seq {}) is not in the recording \
                          (lost by the recorder); the replay stops there",
                         c.seq, i.mocap_session, i.mocap_seq
                     ));
-                    break;
+                    self.done = true;
+                    return Ok(());
                 };
                 tick.accept_mocap(m, i.now_ns);
             }
@@ -383,8 +422,8 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
             stepped = tick.answer(i.now_ns, i.clock_ns, i.max_steps, rejected, |c| made = *c);
             made
         };
-        report.ticks += 1;
-        report.commands_compared += 1;
+        self.report.ticks += 1;
+        self.report.commands_compared += 1;
         if let Some(d) = first_difference(
             "WrenchCommand",
             c.seq,
@@ -392,45 +431,149 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
             command_fields(c),
             command_fields(&made),
         ) {
-            report.first_difference = Some(d);
-            break;
+            self.report.first_difference = Some(d);
+            self.done = true;
+            return Ok(());
         }
-        if c.flags & command_flags::SAFE_STOP != 0 {
-            continue;
+        if c.flags & command_flags::SAFE_STOP != 0 || stepped == 0 {
+            return Ok(());
         }
-        let i = c.inputs;
-        if stepped > 0 {
-            // As the service's shell does: a default sample, filled in place.
-            *avatar = AvatarState::default();
-            tick.fill_avatar(&mut avatar, i.now_ns);
-            while next_avatar < avatars.len() && avatars[next_avatar].1 < avatar.seq {
-                next_avatar += 1;
+        // As the service's shell does: a default sample, filled in place.
+        *self.avatar = AvatarState::default();
+        tick.fill_avatar(&mut self.avatar, c.inputs.now_ns);
+        let seq = self.avatar.seq;
+        // Recorded states older than this one were never made by a tick that stepped: gone.
+        while self
+            .avatars
+            .first_key_value()
+            .is_some_and(|(k, _)| *k < seq)
+        {
+            self.avatars.pop_first();
+        }
+        match self.avatars.remove(&seq) {
+            Some(recorded) => {
+                self.report.avatars_compared += 1;
+                if let Some(d) = first_difference(
+                    "AvatarState",
+                    c.seq,
+                    seq,
+                    avatar_fields(&recorded),
+                    avatar_fields(&self.avatar),
+                ) {
+                    self.report.first_difference = Some(d);
+                    self.done = true;
+                }
             }
-            match avatars.get(next_avatar) {
-                Some(&(_, seq, index)) if seq == avatar.seq => {
-                    let recorded: AvatarState = rec.decode(&samples[index], index)?;
-                    report.avatars_compared += 1;
-                    if let Some(d) = first_difference(
-                        "AvatarState",
-                        c.seq,
-                        seq,
-                        avatar_fields(&recorded),
-                        avatar_fields(&avatar),
-                    ) {
-                        report.first_difference = Some(d);
-                        break;
+            None => self.report.avatars_missing += 1,
+        }
+        Ok(())
+    }
+}
+
+/// Replays `path`; the report says whether every recorded output was reproduced. The file is
+/// streamed: memory is bounded whatever its length.
+pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
+    let rec = Recording::open(path)?;
+    let dir = std::env::temp_dir().join(format!("manikin-replay-{}", std::process::id()));
+    let configured = recorded_config(&rec, &dir).and_then(|c| Ok(c.build()?));
+    let _ = std::fs::remove_dir_all(&dir);
+    let configured = configured?;
+    let mut r = Replayer {
+        tick: None,
+        configured: Some(configured),
+        devices: Window::new(),
+        mocap: Window::new(),
+        avatars: std::collections::BTreeMap::new(),
+        session: None,
+        expected_seq: 1,
+        sessions: std::collections::BTreeSet::new(),
+        avatar: Box::default(),
+        first_now_ns: None,
+        last_now_ns: 0,
+        report: McapReplayReport {
+            file: rec.path.clone(),
+            verdict: "not_replayable",
+            reason: None,
+            session: 0,
+            ticks: 0,
+            commands_compared: 0,
+            avatars_compared: 0,
+            avatars_missing: 0,
+            first_difference: None,
+            samples: std::collections::BTreeMap::new(),
+            recorded_s: 0.0,
+            replay_s: 0.0,
+            notes: Vec::new(),
+        },
+        done: false,
+    };
+    let started = std::time::Instant::now();
+    let mut items = rec.items()?;
+    // Commands waiting for the inputs and states the recorder may write after them.
+    let mut pending: std::collections::VecDeque<(usize, WrenchCommand)> =
+        std::collections::VecDeque::new();
+    let mut i = 0usize;
+    for item in items.by_ref() {
+        let recording::Item::Raw(s) = item? else {
+            continue;
+        };
+        *r.report.samples.entry(s.service.name()).or_insert(0u64) += 1;
+        match s.service {
+            Service::Device => {
+                let d: DeviceState = rec.decode(&s, i)?;
+                r.devices.insert((d.session, d.seq), d);
+            }
+            Service::Mocap => {
+                let m: MocapFrame = rec.decode(&s, i)?;
+                r.mocap.insert((m.session, m.seq), m);
+            }
+            Service::Command => pending.push_back((i, rec.decode(&s, i)?)),
+            Service::Avatar => {
+                if !r.done {
+                    let a: AvatarState = rec.decode(&s, i)?;
+                    if r.session.is_none_or(|session| a.session == session) {
+                        r.avatars.insert(a.seq, Box::new(a));
                     }
                 }
-                _ => report.avatars_missing += 1,
+            }
+            Service::Diagnostics => {}
+        }
+        while pending
+            .front()
+            .is_some_and(|(at, _)| i - at >= LAG_MESSAGES)
+        {
+            if let Some((_, c)) = pending.pop_front() {
+                r.command(&c)?;
             }
         }
+        i += 1;
     }
+    for (_, c) in pending.drain(..) {
+        r.command(&c)?;
+    }
+    let mut report = r.report;
     report.replay_s = started.elapsed().as_secs_f64();
-    if let (Some(a), Some(b)) = (
-        commands.first(),
-        commands.iter().rev().find(|c| c.inputs.now_ns > 0),
-    ) {
-        report.recorded_s = b.inputs.now_ns.saturating_sub(a.inputs.now_ns) as f64 * 1e-9;
+    if let Some(first) = r.first_now_ns {
+        report.recorded_s = r.last_now_ns.saturating_sub(first) as f64 * 1e-9;
+    }
+    if r.sessions.len() > 1 {
+        report.notes.push(format!(
+            "the recording holds {} service sessions; the first ({}) is replayed",
+            r.sessions.len(),
+            report.session
+        ));
+    }
+    if items.ended_early() {
+        report.notes.push(format!(
+            "the recorder did not finish the file (killed?): it ends inside a record after {} \
+             messages; every complete chunk before was read and replayed",
+            items.messages_read()
+        ));
+    } else if !rec.finished() {
+        report.notes.push("the recorder did not finish the file (no summary or closing magic); its messages were read to its end".into());
+    }
+    if report.commands_compared == 0 && report.reason.is_none() {
+        report.reason = Some("the recording holds no WrenchCommand: no tick to replay".into());
     }
     report.verdict = if report.first_difference.is_some() {
         "different"

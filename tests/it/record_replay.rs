@@ -143,9 +143,10 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
             "{view}"
         );
     }
-    // The five services' raw and JSON channels, and Foxglove's 3-D view (the links' transforms,
-    // the skins and the scene).
-    assert_eq!(topics.len(), 12, "{topics:?}");
+    // The five services' raw and JSON channels, the service's configuration, and Foxglove's 3-D
+    // view (the links' transforms, the skins and the scene).
+    assert_eq!(topics.len(), 13, "{topics:?}");
+    assert_eq!(topics["/manikin/service_config"].1, "manikin.ServiceConfig");
     assert_eq!(
         topics["/manikin/foxglove/tf"].1, "foxglove.FrameTransforms",
         "{topics:?}"
@@ -155,7 +156,9 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
     let mut view_counts: BTreeMap<String, u64> = BTreeMap::new();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
-        if m.channel.topic.starts_with("/manikin/foxglove/") {
+        if m.channel.topic.starts_with("/manikin/foxglove/")
+            || m.channel.topic == "/manikin/service_config"
+        {
             continue;
         }
         if m.channel.message_encoding == "json" {
@@ -211,7 +214,7 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
             "{topic}"
         );
         assert_eq!(c["count"], theirs["counted"][topic], "{topic}: statistics");
-        if topic.contains("/foxglove/") {
+        if topic.contains("/foxglove/") || topic.ends_with("/service_config") {
             continue;
         }
         let name = topic.rsplit('/').next().unwrap();
@@ -236,6 +239,7 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
     assert!(first("/manikin/device_state")["pose"].is_object());
     assert!(first("/manikin/mocap_frame")["seq"].as_u64().is_some());
     assert!(first("/manikin/diagnostics")["ticks"].as_u64().is_some());
+    assert_eq!(first("/manikin/service_config")["clock"], "timer");
     // Foxglove's 3-D view: the links' transforms at 50 Hz of the ticks (from the moment the
     // configuration arrived), world to every link, unit rotations; one scene update with the
     // skins in their links' frames and the scene in `world`.
@@ -325,15 +329,34 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
         assert!(!err.contains("panicked"), "{err}");
     };
     let truncated = dir.join("truncated.mcap");
-    for cut in [0, 5, 100, bytes.len() / 3, bytes.len() / 2, bytes.len() - 1] {
+    for cut in [0, 5] {
         std::fs::write(&truncated, &bytes[..cut]).unwrap();
-        refused(
-            &truncated,
-            if cut < 8 {
-                "not an MCAP file"
-            } else {
-                "truncated"
-            },
+        refused(&truncated, "not an MCAP file");
+    }
+    // Cut before any chunk: nothing holds the configuration.
+    std::fs::write(&truncated, &bytes[..100]).unwrap();
+    refused(&truncated, "did not finish");
+    // Cut anywhere later, as a killed recorder leaves it: every complete chunk replays, bit for
+    // bit, and the report says where the file stopped.
+    let whole = summary["channels"]["wrench_command"]["samples"]
+        .as_u64()
+        .unwrap();
+    for cut in [bytes.len() / 3, bytes.len() / 2, bytes.len() - 1] {
+        std::fs::write(&truncated, &bytes[..cut]).unwrap();
+        let report = dir.join("truncated.json");
+        let (code, _, err) = replay(&truncated, &report);
+        assert_eq!(code, Some(0), "cut at {cut}: {err}");
+        let t: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+        assert_eq!(t["verdict"], "identical", "cut at {cut}: {t:#}");
+        let n = t["commands_compared"].as_u64().unwrap();
+        assert!(n > 0 && n <= whole, "cut at {cut}: {n} of {whole} commands");
+        if cut < bytes.len() / 2 + 1 {
+            assert!(n < whole, "cut at {cut}: all {whole} commands");
+        }
+        assert!(
+            t["notes"].to_string().contains("did not finish"),
+            "cut at {cut}: {t:#}"
         );
     }
     let corrupt = dir.join("corrupt.mcap");
@@ -457,4 +480,42 @@ print(json.dumps(out))
         String::from_utf8_lossy(&out.stderr)
     );
     serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// The recorder SIGKILLed two seconds into a session: the file it leaves has no summary, but its
+/// complete chunks hold the service's configuration (written as a message when it arrived) and
+/// the ticks so far, which replay bit for bit, the report saying the file was not finished.
+#[test]
+fn a_killed_recorders_file_replays_up_to_its_last_complete_chunk() {
+    let _g = serial();
+    let dir = out_dir("reckill");
+    let file = dir.join("run.mcap");
+    let inst = Instance::new("reckill", Duration::from_secs(120));
+    let rec = inst.spawn("record", &["record", "--out", file.to_str().unwrap()]);
+    wait_for("the recorder's file", Duration::from_secs(20), || {
+        std::fs::metadata(&file).ok().filter(|m| m.len() > 0)
+    });
+    let serve = inst.spawn("serve", &["serve", "--clock", "timer"]);
+    let mocap = inst.spawn("mocap", &["mocap", "tests/data/mocapbank.bvh", "--loop"]);
+    let device = inst.spawn("device-sim", &["device-sim"]);
+    let mut diag = Reader::<Diagnostics>::diagnostics(&inst.domain()).unwrap();
+    diagnostics_until(&mut diag, "2 s of ticks", Duration::from_secs(60), |d| {
+        d.ticks >= 2000 && d.device_seq > 0 && d.mocap_seq > 0
+    });
+    drop(diag);
+    inst.signal(rec, libc::SIGKILL);
+    let _ = inst.finish(rec, Duration::from_secs(10));
+    let (st, _, err) = inst.stop(serve);
+    assert!(st.success(), "serve: {err}");
+    let _ = inst.stop(device);
+    let _ = inst.stop(mocap);
+    let report = dir.join("replay.json");
+    let (code, _, err) = replay(&file, &report);
+    assert_eq!(code, Some(0), "{err}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(r["verdict"], "identical", "{r:#}");
+    assert!(r["commands_compared"].as_u64().unwrap() >= 500, "{r:#}");
+    assert!(r["notes"].to_string().contains("did not finish"), "{r:#}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
