@@ -306,7 +306,8 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
 
     // Broken on purpose: one recorded device state that a tick consumed, moved by 1 nm. The
     // replay must name the first tick that consumed it.
-    let (perturbed, tick) = perturb_one_consumed_device_state(&bytes, &dir.join("perturbed.mcap"));
+    let (perturbed, tick) =
+        perturb_one_consumed_device_state(&bytes, &dir.join("perturbed.mcap"), Edit::Nudge);
     let (code, _, err) = replay(&perturbed, &dir.join("perturbed.json"));
     assert_eq!(code, Some(1), "{err}");
     let r: serde_json::Value =
@@ -316,6 +317,22 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
     let d = &r["first_difference"];
     assert!(d["tick"].as_u64().unwrap() >= tick, "{d}");
     assert!(err.contains("differs"), "{err}");
+
+    // The same sample lost by the recorder: the replay stops before the tick that consumed it,
+    // and says so (exit 2, not a mismatch).
+    let (lost, tick) =
+        perturb_one_consumed_device_state(&bytes, &dir.join("lost.mcap"), Edit::Drop);
+    let (code, _, err) = replay(&lost, &dir.join("lost.json"));
+    assert_eq!(code, Some(2), "{err}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("lost.json")).unwrap()).unwrap();
+    assert_eq!(r["verdict"], "not_replayable", "{r:#}");
+    let reason = r["reason"].as_str().unwrap();
+    assert!(
+        reason.contains(&format!("tick {tick}:")) && reason.contains("lost by the recorder"),
+        "{reason}"
+    );
+    assert_eq!(r["ticks"].as_u64().unwrap(), tick - 1, "{r:#}");
 
     // Bad files: exit 2 with a message naming the file and what is wrong, never a panic.
     let refused = |path: &Path, what: &str| {
@@ -398,9 +415,18 @@ fn a_worn_device_session_replays_bit_for_bit() {
     let _ = std::fs::remove_dir_all(file.parent().unwrap());
 }
 
+/// What [`perturb_one_consumed_device_state`] does to the sample.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Edit {
+    /// 1 nm off.
+    Nudge,
+    /// Left out, as a recorder that lost it.
+    Drop,
+}
+
 /// A copy of the recording (rewritten with the mcap crate) in which the DeviceState consumed by
-/// the 1000th tick that consumed one is 1 nm off; returns the file and that tick.
-fn perturb_one_consumed_device_state(bytes: &[u8], out: &Path) -> (PathBuf, u64) {
+/// the 1000th tick that consumed one is 1 nm off, or missing; returns the file and that tick.
+fn perturb_one_consumed_device_state(bytes: &[u8], out: &Path, edit: Edit) -> (PathBuf, u64) {
     // The ticks' copperlists: the device state each command's tick consumed.
     let mut consumed = Vec::new();
     for m in mcap::MessageStream::new(bytes).unwrap() {
@@ -435,6 +461,9 @@ fn perturb_one_consumed_device_state(bytes: &[u8], out: &Path) -> (PathBuf, u64)
         let mut m = m.unwrap();
         if m.channel.topic == "/manikin/raw/device_state" && seq_session(&m.data) == (seq, session)
         {
+            if edit == Edit::Drop {
+                continue;
+            }
             let mut d = m.data.into_owned();
             let x = f64::from_le_bytes(d[pose_x..pose_x + 8].try_into().unwrap()) + 1e-9;
             d[pose_x..pose_x + 8].copy_from_slice(&x.to_le_bytes());
@@ -517,5 +546,56 @@ fn a_killed_recorders_file_replays_up_to_its_last_complete_chunk() {
     assert_eq!(r["verdict"], "identical", "{r:#}");
     assert!(r["commands_compared"].as_u64().unwrap() >= 500, "{r:#}");
     assert!(r["notes"].to_string().contains("did not finish"), "{r:#}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A recorder started a second into a running session: its file is refused as not replayable tick
+/// by tick (the manikin's state when it starts is not in it), said as such, exit 2.
+#[test]
+fn a_recording_started_mid_session_is_refused_as_such() {
+    let _g = serial();
+    let dir = out_dir("recmid");
+    let file = dir.join("run.mcap");
+    let inst = Instance::new("recmid", Duration::from_secs(120));
+    // The configuration published every 200 ms, so the late recorder gets it.
+    let serve = inst.spawn(
+        "serve",
+        &["serve", "--clock", "timer", "--cleanup-interval-ms", "200"],
+    );
+    let device = inst.spawn("device-sim", &["device-sim"]);
+    let mut diag = Reader::<Diagnostics>::diagnostics(&inst.domain()).unwrap();
+    diagnostics_until(&mut diag, "1 s of ticks", Duration::from_secs(60), |d| {
+        d.ticks >= 1000
+    });
+    let rec = inst.spawn("record", &["record", "--out", file.to_str().unwrap()]);
+    wait_for("the recorder's file", Duration::from_secs(20), || {
+        std::fs::metadata(&file).ok().filter(|m| m.len() > 0)
+    });
+    let ticks = diagnostics_until(&mut diag, "a tick", Duration::from_secs(60), |_| true).ticks;
+    diagnostics_until(&mut diag, "1 s more", Duration::from_secs(60), |d| {
+        d.ticks >= ticks + 1000
+    });
+    drop(diag);
+    let (st, _, err) = inst.stop(rec);
+    assert!(st.success(), "record: {err}");
+    let _ = inst.stop(device);
+    let (st, _, err) = inst.stop(serve);
+    assert!(st.success(), "serve: {err}");
+    let report = dir.join("replay.json");
+    let (code, _, err) = replay(&file, &report);
+    assert_eq!(code, Some(2), "{err}");
+    let r: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&report).unwrap_or_else(|e| panic!("{e}: {err}")),
+    )
+    .unwrap();
+    assert_eq!(r["verdict"], "not_replayable", "{r:#}");
+    assert!(
+        r["reason"]
+            .as_str()
+            .unwrap()
+            .contains("recorded mid-session"),
+        "{r:#}"
+    );
+    assert_eq!(r["ticks"], 0);
     let _ = std::fs::remove_dir_all(&dir);
 }
