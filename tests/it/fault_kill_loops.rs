@@ -1,6 +1,9 @@
 //! Fault campaign, kill loops (issue 16), with real processes: `serve`, a `device-sim` driver, a
-//! looping `mocap` clip, a `watch` and a `view`, and 20 rounds of SIGKILL at random moments of one
-//! of them (the service every fourth round), each victim restarted.
+//! looping `mocap` clip, a `watch`, a `view` and a `record`, and 20 rounds of SIGKILL at random
+//! moments of one of them (the service every fourth round), each victim restarted. The file a
+//! killed recorder leaves is read by `replay --mcap` before the next recorder replaces it: it is
+//! replays, or is refused for what it is (recorded mid-session, killed before the configuration or
+//! its first bytes reached it), never as corrupt and never with a panic.
 //!
 //! Checked all along by this test, reading every DeviceState and WrenchCommand (buffered readers:
 //! a descheduled checker catches up on the samples' own seqs and timestamps, and a lost one
@@ -160,16 +163,22 @@ fn twenty_rounds_of_sigkill_leave_no_wrong_command_and_nothing_behind() {
     let inst = Instance::new("kill_loops", Duration::from_secs(300));
     let clip = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/mocapbank.bvh");
     let serve_args = ["serve", "--cleanup-interval-ms", "200"];
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("kill_loops");
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let recording = dir.join("run.mcap").display().to_string();
     let mut serve = inst.spawn("serve", &serve_args);
     let domain = inst.domain();
     let mut diag = Reader::<Diagnostics>::diagnostics(&domain).unwrap();
     diagnostics_until(&mut diag, "the service running", BOUND, |_| true);
-    let roles: [(&str, Vec<&str>); 4] = [
+    let roles: [(&str, Vec<&str>); 5] = [
         ("device-sim", vec!["device-sim"]),
         ("mocap", vec!["mocap", clip, "--loop"]),
         ("watch", vec!["watch", "--interval-ms", "1000"]),
         ("view", vec!["view", "--bind", "127.0.0.1:0"]),
+        ("record", vec!["record", "--out", &recording]),
     ];
+    let mut killed_recordings = Vec::new();
     let mut procs: Vec<usize> = roles.iter().map(|(n, a)| inst.spawn(n, a)).collect();
     std::thread::sleep(Duration::from_secs(3));
     for (i, p) in procs.iter().enumerate() {
@@ -229,6 +238,9 @@ fn twenty_rounds_of_sigkill_leave_no_wrong_command_and_nothing_behind() {
             let k = (rng.next() % roles.len() as u64) as usize;
             inst.signal(procs[k], libc::SIGKILL);
             let _ = inst.finish(procs[k], BOUND);
+            if roles[k].0 == "record" {
+                killed_recordings.push(replay_killed(&recording, &dir));
+            }
             procs[k] = inst.spawn(roles[k].0, &roles[k].1);
             if k < 2 {
                 diagnostics_until(&mut diag, "the restarted input connected", BOUND, |d| {
@@ -262,6 +274,26 @@ fn twenty_rounds_of_sigkill_leave_no_wrong_command_and_nothing_behind() {
         seen.wrong,
         seen.sessions.len()
     );
+    println!("killed recorders' files through replay --mcap: {killed_recordings:?}");
+    for (code, err) in &killed_recordings {
+        // Replayed, or refused clearly for what it is: started mid-session, killed before the
+        // configuration reached it, or before it wrote its first bytes.
+        let clear = [
+            "recorded mid-session",
+            "no service configuration",
+            "not an MCAP file",
+            "cannot read",
+        ];
+        assert!(
+            *code == Some(0) || (*code == Some(2) && clear.iter().any(|c| err.contains(c))),
+            "a killed recorder's file: exit {code:?}: {err}"
+        );
+        assert!(
+            !err.contains("panicked") && !err.contains("corrupt"),
+            "{err}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
     assert_eq!(seen.wrong, 0, "first wrong output: {:?}", seen.first_wrong);
     // Every command and state of a session was read (none lost to a descheduled checker), and
     // each restarted service's from its first on: the engage checks below saw all of its window.
@@ -302,4 +334,17 @@ fn twenty_rounds_of_sigkill_leave_no_wrong_command_and_nothing_behind() {
     // Everything of the domain is gone, the management segment included.
     let left = client::domain::instance_files(&inst.prefix);
     assert!(left.is_empty(), "left behind: {left:?}");
+}
+
+/// `manikin replay --mcap` of the file a killed recorder left: its exit code and standard error.
+fn replay_killed(recording: &str, dir: &std::path::Path) -> (Option<i32>, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_manikin"))
+        .args(["replay", "--mcap", recording, "--report"])
+        .arg(dir.join("replay.json"))
+        .output()
+        .unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
