@@ -346,6 +346,31 @@ pub struct RawSample<'a> {
     pub data: Cow<'a, [u8]>,
 }
 
+/// The AvatarState digests' channel: every tick's `(seq, timestamp_ns, session, xxh3)`, four
+/// little-endian u64 (message encoding [`RAW_ENCODING`], schema [`DIGEST_SCHEMA`]), where the
+/// AvatarState itself is recorded every `record --avatar-every`th tick only.
+pub const DIGEST_TOPIC: &str = "/manikin/raw/avatar_digest";
+/// The digest's schema name.
+pub const DIGEST_SCHEMA: &str = "manikin.AvatarDigest.v1";
+
+/// The digest of a sample: XXH3-64 of its recorded bytes ([`to_raw`]): a replayed AvatarState
+/// whose digest matches is, but with probability 2⁻⁶⁴, the recorded one bit for bit.
+pub fn digest(bytes: &[u8]) -> u64 {
+    twox_hash::xxh3::hash64(bytes)
+}
+
+/// The digest message of `a`: `(seq, timestamp_ns, session, xxh3)`.
+pub fn digest_message(a: &AvatarState) -> [u8; 32] {
+    let mut m = [0u8; 32];
+    for (i, w) in [a.seq, a.timestamp_ns, a.session, digest(to_raw(a))]
+        .into_iter()
+        .enumerate()
+    {
+        m[8 * i..8 * i + 8].copy_from_slice(&w.to_le_bytes());
+    }
+    m
+}
+
 /// The channel of the service's configuration as a message (`manikin.ServiceConfig`, JSON), written
 /// when it arrives, so that a file the recorder did not finish still holds it.
 pub const CONFIG_TOPIC: &str = "/manikin/service_config";
@@ -366,6 +391,15 @@ pub enum Item {
     Raw(RawSample<'static>),
     /// The service's configuration (the [`CONFIG_TOPIC`] message's JSON).
     Config(String),
+    /// An AvatarState's digest ([`DIGEST_TOPIC`]): its session, seq and xxh3.
+    Digest {
+        /// The state's service session.
+        session: u64,
+        /// Its seq.
+        seq: u64,
+        /// [`digest`] of its bytes.
+        xxh3: u64,
+    },
 }
 
 /// Why a file is not a readable recording: the message names the file and what is wrong.
@@ -606,6 +640,27 @@ impl Iterator for Items {
             }
             if m.channel.message_encoding != RAW_ENCODING {
                 continue;
+            }
+            if m.channel.topic == DIGEST_TOPIC {
+                let w = |i: usize| {
+                    m.data
+                        .get(8 * i..8 * i + 8)
+                        .and_then(|b| b.try_into().ok())
+                        .map(u64::from_le_bytes)
+                };
+                return Some(match (w(0), w(2), w(3)) {
+                    (Some(seq), Some(session), Some(xxh3)) if m.data.len() == 32 => {
+                        Ok(Item::Digest { session, seq, xxh3 })
+                    }
+                    _ => Err(refuse(
+                        &self.path,
+                        format_args!(
+                            "message {} on {DIGEST_TOPIC}: {} bytes, not a digest's 32",
+                            self.read,
+                            m.data.len()
+                        ),
+                    )),
+                });
             }
             let Some(service) = Service::of_raw_topic(&m.channel.topic) else {
                 return Some(Err(refuse(

@@ -49,6 +49,12 @@ pub struct Options {
     pub quiet: bool,
     /// How the file's chunks are compressed.
     pub compression: Compression,
+    /// AvatarState whole every this many ticks (its seq 1, 1 + N, ...), and every tick's digest
+    /// (`layout::DIGEST_TOPIC`); 1: every one whole.
+    pub avatar_every: u64,
+    /// The JSON views of the 1 kHz DeviceState and WrenchCommand every this many samples (their
+    /// raw channels keep every one); 1: every one.
+    pub view_every: u64,
 }
 
 /// `record --compression`: the MCAP chunks' compression.
@@ -76,6 +82,9 @@ pub struct ChannelCounts {
     pub first_seq: u64,
     /// Bytes of the raw messages.
     pub raw_bytes: u64,
+    /// Samples written whole (raw and JSON): all of them, but for AvatarState every
+    /// `--avatar-every`th (each of the others is on its digest channel).
+    pub written: u64,
     #[serde(skip)]
     last: Option<(u64, u64)>,
 }
@@ -122,6 +131,9 @@ struct Channel<T: Raw + core::fmt::Debug + ZeroCopySend + 'static> {
     view: fn(&T) -> serde_json::Value,
     ids: fn(&T) -> (u64, u64, u64),
     counts: ChannelCounts,
+    /// Whole every this many seqs, and the JSON view every `view_every`th of those.
+    every: u64,
+    view_every: u64,
 }
 
 impl<T: Raw + core::fmt::Debug + ZeroCopySend + 'static> Channel<T> {
@@ -167,6 +179,8 @@ impl<T: Raw + core::fmt::Debug + ZeroCopySend + 'static> Channel<T> {
             view,
             ids,
             counts: ChannelCounts::default(),
+            every: 1,
+            view_every: 1,
         })
     }
 
@@ -194,6 +208,12 @@ impl<T: Raw + core::fmt::Debug + ZeroCopySend + 'static> Channel<T> {
             let (session, seq, timestamp) = (self.ids)(&v);
             let raw = recording::to_raw(&v);
             self.counts.count(session, seq, raw.len());
+            if self.every > 1 && seq.saturating_sub(1) % self.every != 0 {
+                also(writer, &v, log_time)?;
+                n += 1;
+                continue;
+            }
+            self.counts.written += 1;
             let header = mcap::records::MessageHeader {
                 channel_id: self.raw_id,
                 sequence: seq as u32,
@@ -201,14 +221,16 @@ impl<T: Raw + core::fmt::Debug + ZeroCopySend + 'static> Channel<T> {
                 publish_time: timestamp,
             };
             writer.write_to_known_channel(&header, raw)?;
-            let view = serde_json::to_vec(&(self.view)(&v))?;
-            writer.write_to_known_channel(
-                &mcap::records::MessageHeader {
-                    channel_id: self.view_id,
-                    ..header
-                },
-                &view,
-            )?;
+            if seq.saturating_sub(1) % self.view_every == 0 {
+                let view = serde_json::to_vec(&(self.view)(&v))?;
+                writer.write_to_known_channel(
+                    &mcap::records::MessageHeader {
+                        channel_id: self.view_id,
+                        ..header
+                    },
+                    &view,
+                )?;
+            }
             also(writer, &v, log_time)?;
             n += 1;
         }
@@ -476,6 +498,25 @@ pub fn record(a: &Options) -> anyhow::Result<RecordSummary> {
         recording::avatar_json,
         |a| (a.session, a.seq, a.timestamp_ns),
     )?;
+    avatar.every = a.avatar_every.max(1);
+    device.view_every = a.view_every.max(1);
+    command.view_every = a.view_every.max(1);
+    let digest_id = if avatar.every > 1 {
+        let schema = writer.add_schema(
+            recording::DIGEST_SCHEMA,
+            recording::RAW_SCHEMA_ENCODING,
+            b"AvatarDigest: u64 seq, u64 timestamp_ns, u64 session, u64 xxh3 (XXH3-64 of the \
+              AvatarState's recorded bytes), little-endian",
+        )?;
+        Some(writer.add_channel(
+            schema,
+            recording::DIGEST_TOPIC,
+            recording::RAW_ENCODING,
+            &BTreeMap::new(),
+        )?)
+    } else {
+        None
+    };
     let mut diagnostics = Channel::<Diagnostics>::open(
         &domain,
         &node,
@@ -504,6 +545,17 @@ pub fn record(a: &Options) -> anyhow::Result<RecordSummary> {
             + device.drain(&mut writer)?
             + command.drain(&mut writer)?
             + avatar.drain_with(&mut writer, |w, a, log_time| {
+                if let Some(id) = digest_id {
+                    w.write_to_known_channel(
+                        &mcap::records::MessageHeader {
+                            channel_id: id,
+                            sequence: a.seq as u32,
+                            log_time,
+                            publish_time: a.timestamp_ns,
+                        },
+                        &recording::digest_message(a),
+                    )?;
+                }
                 match config.as_ref().and_then(|c| c.scene3d.as_ref()) {
                     Some(s) => s.write(w, a, log_time),
                     None => Ok(()),

@@ -60,8 +60,11 @@ pub struct McapReplayReport {
     pub ticks: u64,
     /// Commands compared bit for bit.
     pub commands_compared: u64,
-    /// AvatarStates compared bit for bit.
+    /// AvatarStates compared bit for bit: field by field where the recording holds the state
+    /// whole, else by its digest (`record --avatar-every`).
     pub avatars_compared: u64,
+    /// Of those, the ones compared by their digest (XXH3-64 of the sample's bytes).
+    pub avatars_by_digest: u64,
     /// AvatarStates the replay made that the recording does not hold (the recorder lost them).
     pub avatars_missing: u64,
     /// The first difference, if any.
@@ -303,8 +306,10 @@ struct Replayer {
     configured: Option<service::config::Configured>,
     devices: Window<DeviceState>,
     mocap: Window<MocapFrame>,
-    /// The recorded AvatarStates not yet compared, by seq (of the replayed session once known).
+    /// The recorded AvatarStates not yet compared, by seq (of the replayed session once known),
+    /// and the recorded digests.
     avatars: std::collections::BTreeMap<u64, Box<AvatarState>>,
+    digests: std::collections::BTreeMap<u64, (u64, u64)>,
     session: Option<u64>,
     expected_seq: u64,
     sessions: std::collections::BTreeSet<u64>,
@@ -330,6 +335,7 @@ impl Replayer {
         if self.tick.is_none() {
             self.report.session = session;
             self.avatars.retain(|_, a| a.session == session);
+            self.digests.retain(|_, (s, _)| *s == session);
             if c.seq != 1 {
                 self.report.reason = Some(format!(
                     "recorded mid-session: the first command of service session {session} in the \
@@ -450,8 +456,16 @@ impl Replayer {
         {
             self.avatars.pop_first();
         }
-        match self.avatars.remove(&seq) {
-            Some(recorded) => {
+        while self
+            .digests
+            .first_key_value()
+            .is_some_and(|(k, _)| *k < seq)
+        {
+            self.digests.pop_first();
+        }
+        let digest = self.digests.remove(&seq).map(|(_, d)| d);
+        match (self.avatars.remove(&seq), digest) {
+            (Some(recorded), _) => {
                 self.report.avatars_compared += 1;
                 if let Some(d) = first_difference(
                     "AvatarState",
@@ -464,7 +478,27 @@ impl Replayer {
                     self.done = true;
                 }
             }
-            None => self.report.avatars_missing += 1,
+            (None, Some(recorded)) => {
+                self.report.avatars_compared += 1;
+                self.report.avatars_by_digest += 1;
+                let replayed = recording::digest(recording::to_raw(&*self.avatar));
+                if replayed != recorded {
+                    self.report.first_difference = Some(Difference {
+                        message: "AvatarState",
+                        tick: c.seq,
+                        seq,
+                        field: "xxh3 (the digest of the sample's bytes; the state itself is \
+                                recorded every --avatar-every ticks)"
+                            .into(),
+                        recorded_bits: recorded,
+                        replayed_bits: replayed,
+                        recorded: format!("{recorded:#018x}"),
+                        replayed: format!("{replayed:#018x}"),
+                    });
+                    self.done = true;
+                }
+            }
+            (None, None) => self.report.avatars_missing += 1,
         }
         Ok(())
     }
@@ -484,6 +518,7 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
         devices: Window::new(),
         mocap: Window::new(),
         avatars: std::collections::BTreeMap::new(),
+        digests: std::collections::BTreeMap::new(),
         session: None,
         expected_seq: 1,
         sessions: std::collections::BTreeSet::new(),
@@ -498,6 +533,7 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
             ticks: 0,
             commands_compared: 0,
             avatars_compared: 0,
+            avatars_by_digest: 0,
             avatars_missing: 0,
             first_difference: None,
             samples: std::collections::BTreeMap::new(),
@@ -514,8 +550,15 @@ pub fn replay(path: &Path) -> anyhow::Result<McapReplayReport> {
         std::collections::VecDeque::new();
     let mut i = 0usize;
     for item in items.by_ref() {
-        let recording::Item::Raw(s) = item? else {
-            continue;
+        let s = match item? {
+            recording::Item::Raw(s) => s,
+            recording::Item::Digest { session, seq, xxh3 } => {
+                if !r.done && r.session.is_none_or(|s| s == session) {
+                    r.digests.insert(seq, (session, xxh3));
+                }
+                continue;
+            }
+            recording::Item::Config(_) => continue,
         };
         *r.report.samples.entry(s.service.name()).or_insert(0u64) += 1;
         match s.service {

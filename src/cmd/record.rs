@@ -27,6 +27,14 @@ pub struct Args {
     /// The chunks' compression: zstd (default) or none.
     #[arg(long, value_enum, default_value_t = recorder::Compression::Zstd)]
     pub compression: recorder::Compression,
+    /// AvatarState whole (raw and JSON) every N ticks, and every tick's digest (XXH3-64 of its
+    /// bytes), which `replay --mcap` checks bit for bit; 1: every AvatarState whole.
+    #[arg(long, value_name = "N", default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=1000))]
+    pub avatar_every: u64,
+    /// The JSON views (for Foxglove's plots) of the 1 kHz DeviceState and WrenchCommand every N
+    /// samples; their raw channels, which the replay reads, keep every one.
+    #[arg(long, value_name = "N", default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=1000))]
+    pub view_every: u64,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -37,6 +45,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         prefix: a.prefix,
         quiet: a.quiet,
         compression: a.compression,
+        avatar_every: a.avatar_every,
+        view_every: a.view_every,
     })?;
     let text = serde_json::to_string_pretty(&summary)?;
     if let Some(path) = &a.summary {

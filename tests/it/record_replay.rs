@@ -19,6 +19,9 @@ use shm_types::{tick_input_flags, Diagnostics};
 /// Ticks of the service to record (3 s at 1 kHz).
 const TICKS: u64 = 3000;
 
+/// The AvatarStates' digests (every tick's; the states themselves every 10th).
+const DIGEST: &str = "/manikin/raw/avatar_digest";
+
 const RAW: [(&str, &str); 5] = [
     ("/manikin/raw/mocap_frame", "manikin.MocapFrame.v1"),
     ("/manikin/raw/device_state", "manikin.DeviceState.v1"),
@@ -143,9 +146,10 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
             "{view}"
         );
     }
-    // The five services' raw and JSON channels, the service's configuration, and Foxglove's 3-D
-    // view (the links' transforms, the skins and the scene).
-    assert_eq!(topics.len(), 13, "{topics:?}");
+    // The five services' raw and JSON channels, the AvatarStates' digests, the service's
+    // configuration, and Foxglove's 3-D view (the links' transforms, the skins and the scene).
+    assert_eq!(topics.len(), 14, "{topics:?}");
+    assert_eq!(topics[DIGEST].1, "manikin.AvatarDigest.v1", "{topics:?}");
     assert_eq!(topics["/manikin/service_config"].1, "manikin.ServiceConfig");
     assert_eq!(
         topics["/manikin/foxglove/tf"].1, "foxglove.FrameTransforms",
@@ -177,19 +181,45 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
     for (topic, _) in RAW {
         let s = &seqs[topic];
         let name = topic.rsplit('/').next().unwrap();
+        let c = &summary["channels"][name];
+        assert_eq!(s.len() as u64, c["written"].as_u64().unwrap(), "{topic}");
+        // The JSON views of the 1 kHz device states and commands every 10th (`record
+        // --view-every`), of the others with every sample written whole.
+        let views = if name == "device_state" || name == "wrench_command" {
+            s.iter().filter(|x| (x.1 - 1) % 10 == 0).count()
+        } else {
+            s.len()
+        };
         assert_eq!(
-            s.len() as u64,
-            summary["channels"][name]["samples"].as_u64().unwrap(),
+            view_counts[&topic.replace("/raw", "")],
+            views as u64,
             "{topic}"
         );
-        assert_eq!(view_counts[&topic.replace("/raw", "")], s.len() as u64);
         let sessions: BTreeSet<u64> = s.iter().map(|x| x.0).collect();
         assert_eq!(sessions.len(), 1, "{topic}: one publisher session");
+        // AvatarState whole every 10th tick (`record --avatar-every`, default 10), every other
+        // sample whole.
+        let every = if name == "avatar_state" { 10 } else { 1 };
+        assert_eq!(s[0].1, 1, "{topic}");
         for w in s.windows(2) {
-            assert_eq!(w[1].1, w[0].1 + 1, "{topic}: a seq gap");
+            assert_eq!(w[1].1, w[0].1 + every, "{topic}: a seq gap");
+        }
+        if every == 1 {
+            assert_eq!(c["written"], c["samples"], "{topic}");
         }
     }
-    assert!(seqs["/manikin/raw/avatar_state"].len() as u64 >= TICKS);
+    // Every AvatarState's digest, without a gap.
+    let d = &seqs[DIGEST];
+    assert_eq!(
+        d.len() as u64,
+        summary["channels"]["avatar_state"]["samples"]
+            .as_u64()
+            .unwrap()
+    );
+    for w in d.windows(2) {
+        assert_eq!(w[1].1, w[0].1 + 1, "{DIGEST}: a seq gap");
+    }
+    assert!(d.len() as u64 >= TICKS);
 
     // Read back by a reader this project did not write: Foxglove's Python `mcap` package (with
     // `zstandard` for the compressed chunks; `.ci/run` installs it). The same channels, schemas and
@@ -214,11 +244,15 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
             "{topic}"
         );
         assert_eq!(c["count"], theirs["counted"][topic], "{topic}: statistics");
-        if topic.contains("/foxglove/") || topic.ends_with("/service_config") {
+        if topic.contains("/foxglove/") || topic.ends_with("/service_config") || topic == DIGEST {
             continue;
         }
         let name = topic.rsplit('/').next().unwrap();
-        let samples = summary["channels"][name]["samples"].as_u64().unwrap();
+        let samples = if topic.contains("/raw/") {
+            summary["channels"][name]["written"].as_u64().unwrap()
+        } else {
+            view_counts[topic]
+        };
         assert_eq!(c["count"].as_u64(), Some(samples), "{topic}: statistics");
         assert_eq!(theirs["counted"][topic].as_u64(), Some(samples), "{topic}");
         let first = &theirs["first"][topic];
@@ -298,9 +332,10 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
         r["commands_compared"],
         seqs["/manikin/raw/wrench_command"].len() as u64
     );
+    assert_eq!(r["avatars_compared"], seqs[DIGEST].len() as u64);
     assert_eq!(
-        r["avatars_compared"],
-        seqs["/manikin/raw/avatar_state"].len() as u64
+        r["avatars_by_digest"],
+        (seqs[DIGEST].len() - seqs["/manikin/raw/avatar_state"].len()) as u64
     );
     assert_eq!(r["avatars_missing"], 0);
 
@@ -333,6 +368,24 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
         "{reason}"
     );
     assert_eq!(r["ticks"].as_u64().unwrap(), tick - 1, "{r:#}");
+
+    // One bit of the digest of AvatarState 1234, which is recorded by its digest only: the
+    // replay names that state and its digest.
+    let flipped = dir.join("digest.mcap");
+    rewrite(&bytes, &flipped, |topic, data| {
+        if topic == DIGEST && seq_session(data).0 == 1234 {
+            data[24] ^= 1;
+        }
+        true
+    });
+    let (code, _, err) = replay(&flipped, &dir.join("digest.json"));
+    assert_eq!(code, Some(1), "{err}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("digest.json")).unwrap()).unwrap();
+    let d = &r["first_difference"];
+    assert_eq!(d["message"], "AvatarState", "{r:#}");
+    assert_eq!(d["seq"], 1234, "{r:#}");
+    assert!(d["field"].as_str().unwrap().starts_with("xxh3"), "{d}");
 
     // Bad files: exit 2 with a message naming the file and what is wrong, never a panic.
     let refused = |path: &Path, what: &str| {
@@ -376,8 +429,17 @@ fn a_recorded_session_reads_back_whole_and_replays_bit_for_bit() {
             "cut at {cut}: {t:#}"
         );
     }
+    // A byte flipped inside a chunk (the first, a middle one, the last): its CRC refuses it. (A
+    // byte of the message indexes between chunks, which a linear read does not use, changes
+    // nothing the replay reads.)
     let corrupt = dir.join("corrupt.mcap");
-    for at in [bytes.len() / 4, bytes.len() / 2, 3 * bytes.len() / 4] {
+    let chunks = mcap::Summary::read(&bytes).unwrap().unwrap().chunk_indexes;
+    let mid = |c: &mcap::records::ChunkIndex| (c.chunk_start_offset + c.chunk_length / 2) as usize;
+    for at in [
+        mid(&chunks[0]),
+        mid(&chunks[chunks.len() / 2]),
+        mid(&chunks[chunks.len() - 1]),
+    ] {
         let mut b = bytes.clone();
         b[at] ^= 0x5a;
         std::fs::write(&corrupt, &b).unwrap();
@@ -443,35 +505,18 @@ fn perturb_one_consumed_device_state(bytes: &[u8], out: &Path, edit: Edit) -> (P
         }
     }
     let (tick, session, seq) = consumed[1000.min(consumed.len() - 1)];
-    let summary = mcap::Summary::read(bytes).unwrap().unwrap();
-    let mut w = mcap::WriteOptions::new()
-        .compression(None)
-        .create(std::io::BufWriter::new(std::fs::File::create(out).unwrap()))
-        .unwrap();
-    for index in &summary.metadata_indexes {
-        w.write_metadata(&mcap::read::metadata(bytes, index).unwrap())
-            .unwrap();
-    }
-    for index in &summary.attachment_indexes {
-        w.attach(&mcap::read::attachment(bytes, index).unwrap())
-            .unwrap();
-    }
     let pose_x = core::mem::offset_of!(shm_types::DeviceState, pose);
-    for m in mcap::MessageStream::new(bytes).unwrap() {
-        let mut m = m.unwrap();
-        if m.channel.topic == "/manikin/raw/device_state" && seq_session(&m.data) == (seq, session)
-        {
-            if edit == Edit::Drop {
-                continue;
-            }
-            let mut d = m.data.into_owned();
-            let x = f64::from_le_bytes(d[pose_x..pose_x + 8].try_into().unwrap()) + 1e-9;
-            d[pose_x..pose_x + 8].copy_from_slice(&x.to_le_bytes());
-            m.data = d.into();
+    rewrite(bytes, out, |topic, d| {
+        if topic != "/manikin/raw/device_state" || seq_session(d) != (seq, session) {
+            return true;
         }
-        w.write(&m).unwrap();
-    }
-    w.finish().unwrap();
+        if edit == Edit::Drop {
+            return false;
+        }
+        let x = f64::from_le_bytes(d[pose_x..pose_x + 8].try_into().unwrap()) + 1e-9;
+        d[pose_x..pose_x + 8].copy_from_slice(&x.to_le_bytes());
+        true
+    });
     (out.to_path_buf(), tick)
 }
 
@@ -598,4 +643,31 @@ fn a_recording_started_mid_session_is_refused_as_such() {
     );
     assert_eq!(r["ticks"], 0);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A copy of the recording (rewritten with the mcap crate) with `edit(topic, bytes)` applied to
+/// every message, which it keeps when `edit` returns true.
+fn rewrite(bytes: &[u8], out: &Path, mut edit: impl FnMut(&str, &mut Vec<u8>) -> bool) {
+    let summary = mcap::Summary::read(bytes).unwrap().unwrap();
+    let mut w = mcap::WriteOptions::new()
+        .compression(None)
+        .create(std::io::BufWriter::new(std::fs::File::create(out).unwrap()))
+        .unwrap();
+    for index in &summary.metadata_indexes {
+        w.write_metadata(&mcap::read::metadata(bytes, index).unwrap())
+            .unwrap();
+    }
+    for index in &summary.attachment_indexes {
+        w.attach(&mcap::read::attachment(bytes, index).unwrap())
+            .unwrap();
+    }
+    for m in mcap::MessageStream::new(bytes).unwrap() {
+        let mut m = m.unwrap();
+        let mut d = m.data.into_owned();
+        if edit(&m.channel.topic, &mut d) {
+            m.data = d.into();
+            w.write(&m).unwrap();
+        }
+    }
+    w.finish().unwrap();
 }
