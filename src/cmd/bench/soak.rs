@@ -456,6 +456,21 @@ pub(super) fn soak_markdown(s: &Soak) -> String {
 
 /// `manikin bench --soak`: runs the soak, writes `soak.json` and `soak.md` into `out`, prints the
 /// one-line figures.
+/// The recorder's and the replay's figures of a soak, the README's table of recordings.
+fn soak_headline(s: &Soak) -> String {
+    let r = &s.recorder;
+    format!(
+        "| a recorded session of {:.0} s (`bench --soak`) | |\n|---|---|\n| samples recorded / lost | {} / {} |\n| file size, per minute (zstd chunks, AvatarState whole every 10th tick and every tick's digest) | {:.1} MB |\n| `replay --mcap`: verdict | {} |\n| `replay --mcap`: speed, highest resident memory | {:.1}× real time, {:.0} MB |\n",
+        s.seconds,
+        r.samples,
+        r.lost,
+        r.bytes as f64 / 1e6 * 60.0 / s.seconds.max(1e-9),
+        r.replay_verdict,
+        s.seconds / r.replay_s.max(1e-9),
+        r.replay_rss_max_kb as f64 / 1024.0,
+    )
+}
+
 pub(super) fn run_soak(
     root: &str,
     out: &Path,
@@ -473,6 +488,8 @@ pub(super) fn run_soak(
         .with_context(|| format!("writing {}", out.join("soak.json").display()))?;
     std::fs::write(out.join("soak.md"), soak_markdown(&s))
         .with_context(|| format!("writing {}", out.join("soak.md").display()))?;
+    std::fs::write(out.join("soak-headline.md"), soak_headline(&s))
+        .with_context(|| format!("writing {}", out.join("soak-headline.md").display()))?;
     let growth = s
         .processes
         .iter()
