@@ -279,35 +279,17 @@ impl PriorityStage {
                 }
             }
         }
-        let w = &mut self.w_first;
-        for (c, &q) in first.iter().enumerate() {
-            let wt = targets.get(q).map_or(0.0, |t| t.weight);
-            let cp = &points[q];
-            let (k, b) = (cp.spec.stiffness * wt, cp.spec.coupling_damping * wt);
-            let on = wt > 0.0;
-            let v = cp.jacobian.twist(nu);
-            for r in 0..6 {
-                let row = 6 * c + r;
-                for col in 0..width {
-                    let s = self.lu[row * width + col];
-                    self.lu[row * width + col] =
-                        if on { b[r] * s } else { 0.0 } + if row == col { 1.0 } else { 0.0 };
-                }
-                w[row] = if on {
-                    k[r] * states[q].error[r] + b[r] * (targets[q].twist[r] - v[r])
-                } else {
-                    0.0
-                };
-            }
-        }
-        if !lu_factor(
+        solve_level(
+            first,
+            points,
+            targets,
+            states,
+            nu,
             &mut self.lu[..width * width],
             &mut self.perm[..width],
-            width,
-        ) {
-            return Err(SolveError::NonFinite);
-        }
-        lu_solve(&self.lu, &self.perm, width, w, &mut self.zcol[..width]);
+            &mut self.w_first,
+            &mut self.zcol[..width],
+        )?;
         self.col.fill(0.0);
         for (c, &q) in first.iter().enumerate() {
             if active(q) {
@@ -422,40 +404,28 @@ impl PriorityStage {
                         self.c[a * width + col] = self.zcol[a];
                     }
                 }
-                // I + B_ℓ(S − E Z), and its right side K_ℓe_ℓ + B_ℓ(v_ℓ_d − J_ℓν_<ℓ).
-                let w = &mut self.w[lvl - 1];
-                for (c, &q) in level.iter().enumerate() {
-                    let wt = targets.get(q).map_or(0.0, |t| t.weight);
-                    let cp = &points[q];
-                    let (k, b) = (cp.spec.stiffness * wt, cp.spec.coupling_damping * wt);
-                    let on = wt > 0.0;
-                    let v = cp.jacobian.twist(nu);
-                    for r in 0..6 {
-                        let row = 6 * c + r;
-                        for col in 0..width {
-                            let mut ez = 0.0;
-                            for a in 0..above {
-                                ez += self.e[row * above + a] * self.c[a * width + col];
-                            }
-                            let s = self.lu[row * width + col] - ez;
-                            self.lu[row * width + col] = if on { b[r] * s } else { 0.0 }
-                                + if row == col { 1.0 } else { 0.0 };
+                // The projected mobility S − E Z, then the level's system.
+                for row in 0..width {
+                    for col in 0..width {
+                        let mut ez = 0.0;
+                        for a in 0..above {
+                            ez += self.e[row * above + a] * self.c[a * width + col];
                         }
-                        w[row] = if on {
-                            k[r] * states[q].error[r] + b[r] * (targets[q].twist[r] - v[r])
-                        } else {
-                            0.0
-                        };
+                        self.lu[row * width + col] -= ez;
                     }
                 }
-                if !lu_factor(
+                let w = &mut self.w[lvl - 1];
+                solve_level(
+                    level,
+                    points,
+                    targets,
+                    states,
+                    nu,
                     &mut self.lu[..width * width],
                     &mut self.perm[..width],
-                    width,
-                ) {
-                    return Err(SolveError::NonFinite);
-                }
-                lu_solve(&self.lu, &self.perm, width, w, &mut self.zcol[..width]);
+                    w,
+                    &mut self.zcol[..width],
+                )?;
                 w.copy_from_slice(&self.zcol[..width]);
                 // z = Z W_ℓ; the level's increment B⁻¹J_ℓᵀW_ℓ − D J_<ℓᵀ z, and its share of the
                 // projection's force, −B_a D J_<ℓᵀ z.
@@ -598,35 +568,18 @@ impl PriorityStage {
                 self.lu[col * width + row] = s;
             }
         }
-        // I + B_ℓ(S − YᵀY), and its right side K_ℓe_ℓ + B_ℓ(v_ℓ_d − J_ℓν_<ℓ).
         let w = &mut self.w[lvl - 1];
-        for (c, &q) in self.levels[lvl].iter().enumerate() {
-            let wt = targets.get(q).map_or(0.0, |t| t.weight);
-            let cp = &points[q];
-            let (k, b) = (cp.spec.stiffness * wt, cp.spec.coupling_damping * wt);
-            let on = wt > 0.0;
-            let v = cp.jacobian.twist(nu);
-            for r in 0..6 {
-                let row = 6 * c + r;
-                let lu_row = &mut self.lu[row * width..(row + 1) * width];
-                for (col, x) in lu_row.iter_mut().enumerate() {
-                    *x = if on { b[r] * *x } else { 0.0 } + if row == col { 1.0 } else { 0.0 };
-                }
-                w[row] = if on {
-                    k[r] * states[q].error[r] + b[r] * (targets[q].twist[r] - v[r])
-                } else {
-                    0.0
-                };
-            }
-        }
-        if !lu_factor(
+        solve_level(
+            &self.levels[lvl],
+            points,
+            targets,
+            states,
+            nu,
             &mut self.lu[..width * width],
             &mut self.perm[..width],
-            width,
-        ) {
-            return Err(SolveError::NonFinite);
-        }
-        lu_solve(&self.lu, &self.perm, width, w, &mut self.zcol[..width]);
+            w,
+            &mut self.zcol[..width],
+        )?;
         w.copy_from_slice(&self.zcol[..width]);
         let zw = &mut self.zw[..r0];
         zw.fill(0.0);
@@ -638,6 +591,48 @@ impl PriorityStage {
         backward_leading_in_place(&self.a, upper, r0, zw);
         Ok(())
     }
+}
+
+/// A level's wrenches: with the level's projected mobility `M` in `lu` (width², row-major), its
+/// system `(I + B_ℓM) W_ℓ = K_ℓe_ℓ + B_ℓ(v_ℓ_d − J_ℓν)` (an inactive point's rows the identity's
+/// and its right side zero, so its wrench is zero), solved by LU with partial pivoting: the right
+/// side into `rhs`, `W_ℓ` into `out`.
+#[allow(clippy::too_many_arguments)]
+fn solve_level(
+    level: &[usize],
+    points: &[ControlPoint],
+    targets: &[Target],
+    states: &[PointState],
+    nu: &[f64],
+    lu: &mut [f64],
+    perm: &mut [usize],
+    rhs: &mut [f64],
+    out: &mut [f64],
+) -> Result<(), SolveError> {
+    let width = rhs.len();
+    for (c, &q) in level.iter().enumerate() {
+        let wt = targets.get(q).map_or(0.0, |t| t.weight);
+        let cp = &points[q];
+        let (k, b) = (cp.spec.stiffness * wt, cp.spec.coupling_damping * wt);
+        let on = wt > 0.0;
+        let v = cp.jacobian.twist(nu);
+        for r in 0..6 {
+            let row = 6 * c + r;
+            for (col, x) in lu[row * width..(row + 1) * width].iter_mut().enumerate() {
+                *x = if on { b[r] * *x } else { 0.0 } + if row == col { 1.0 } else { 0.0 };
+            }
+            rhs[row] = if on {
+                k[r] * states[q].error[r] + b[r] * (targets[q].twist[r] - v[r])
+            } else {
+                0.0
+            };
+        }
+    }
+    if !lu_factor(lu, perm, width) {
+        return Err(SolveError::NonFinite);
+    }
+    lu_solve(lu, perm, width, rhs, out);
+    Ok(())
 }
 
 /// Adds `J_p diag(w) J_qᵀ` (6 x 6) into the row-major `out` (row stride `stride`) at `(r0, c0)`:
