@@ -523,6 +523,25 @@ fn port_map_min_eig(ports: &[&str], projector: Option<Projector>, omega: f64) ->
     min_symmetric_eigen(h.as_ref())
 }
 
+/// Entry `i` of the stacked port wrenches `a Re(w e^{jωt})` at `t`, from the eigenvector
+/// `w = (re, im)` of [`port_map_min_eig`].
+fn periodic(w: &[f64], omega: f64, a: f64, t: f64, i: usize) -> f64 {
+    let (c, s) = ((omega * t).cos(), (omega * t).sin());
+    a * (w[i] * c - w[w.len() / 2 + i] * s)
+}
+
+/// The standing posture 0.02 rad from rest on every scalar joint, so the rest potential has
+/// energy to give back.
+fn off_rest(m: &Model, q_rest: &[f64]) -> Vec<f64> {
+    let mut q0 = q_rest.to_vec();
+    for jt in &m.joints {
+        if jt.kind.is_scalar() {
+            q0[jt.q_index] += 0.02;
+        }
+    }
+    q0
+}
+
 /// Eq. 12-14 with two ports: the right hand (J₁, which defines Π₁) and the left hand (outside J₁).
 /// The port map linearised at the standing configuration is positive real (passive) without the
 /// projection, and with eq. 14 as printed from 0.1 to 10 rad/s; with the weighted projector it is
@@ -567,18 +586,10 @@ fn eq12_14_projected_potential_is_not_passive_at_a_second_port() {
     let amp = 0.2;
     let period = 2.0 * std::f64::consts::PI / omega;
     let predicted = 0.5 * lam * amp * amp * period;
-    let wrench = |t: f64| {
-        let (c, s) = ((omega * t).cos(), (omega * t).sin());
-        Mat::from_fn(12, 1, |i, _| amp * (w[i] * c - w[12 + i] * s))
-    };
+    let wrench = |t: f64| Mat::from_fn(12, 1, |i, _| periodic(&w, omega, amp, t, i));
     // Start 0.02 rad from rest on every scalar joint, so the potential has U(0) to give back.
     let (m, q_rest, _) = manikin();
-    let mut q0 = q_rest.clone();
-    for jt in &m.joints {
-        if jt.kind.is_scalar() {
-            q0[jt.q_index] += 0.02;
-        }
-    }
+    let q0 = off_rest(&m, &q_rest);
     let u0 = potential(&m, &q0, &q_rest, 20.0);
     let (h, cycles) = (2e-3, 5);
     let per_cycle = (period / h).round() as usize;
@@ -659,17 +670,10 @@ fn eq12_14_the_rest_posture_tank_keeps_the_second_port_passive_in_the_tick() {
     let (_, w) = port_map_min_eig(&ports, Some(Projector::Weighted), omega);
     let amp = 0.5;
     let period = 2.0 * std::f64::consts::PI / omega;
-    let wrench = |t: f64, port: usize| {
-        let (c, s) = ((omega * t).cos(), (omega * t).sin());
-        Vec6::from_fn(|i, _| amp * (w[6 * port + i] * c - w[12 + 6 * port + i] * s))
-    };
+    let wrench =
+        |t: f64, port: usize| Vec6::from_fn(|i, _| periodic(&w, omega, amp, t, 6 * port + i));
     let (m, q_rest, _) = manikin();
-    let mut q0 = q_rest.clone();
-    for jt in &m.joints {
-        if jt.kind.is_scalar() {
-            q0[jt.q_index] += 0.02;
-        }
-    }
+    let q0 = off_rest(&m, &q_rest);
     let u0 = potential(&m, &q0, &q_rest, 20.0);
     const K: f64 = 100.0;
     let cycles = 20;

@@ -3,15 +3,13 @@
 //! scene as one `foxglove.SceneUpdate` (a capsule as a cylinder between two spheres, locked to its
 //! link's frame; the scene's boxes and floor in `world`). JSON-encoded channels: Foxglove knows a
 //! message by its schema's name (`foxglove.FrameTransforms`, `foxglove.SceneUpdate`), and the
-//! schema text is the shape of the messages written (`layout::schema_of`).
+//! schema text is the shape of the messages written (`layout::titled_schema`).
 
 use engine::contact::scene::Scene;
 use engine::model::{Model, SkinShape};
 use nalgebra::{UnitQuaternion, Vector3};
 use serde_json::{json, Value};
 use shm_types::AvatarState;
-
-use crate::layout::schema_of;
 
 /// The links' transforms (`foxglove.FrameTransforms`).
 pub const TF_TOPIC: &str = "/manikin/foxglove/tf";
@@ -165,19 +163,6 @@ pub fn scene_update(model: &Model, scene: Option<&Scene>, t_ns: u64) -> Value {
         ));
     }
     json!({ "deletions": [], "entities": entities })
-}
-
-/// The schema of `example` (its shape), titled `name`.
-pub fn schema(name: &str, example: &Value) -> Value {
-    let mut s = schema_of(example);
-    if let Some(o) = s.as_object_mut() {
-        o.insert(
-            "$schema".into(),
-            "https://json-schema.org/draft/2020-12/schema".into(),
-        );
-        o.insert("title".into(), name.into());
-    }
-    s
 }
 
 #[cfg(test)]

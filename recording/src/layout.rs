@@ -299,9 +299,22 @@ pub fn schema_of(v: &Value) -> Value {
     }
 }
 
+/// [`schema_of`] `example`, titled `name` (the schema's name Foxglove reads), draft 2020-12.
+pub fn titled_schema(name: &str, example: &Value) -> Value {
+    let mut schema = schema_of(example);
+    if let Some(o) = schema.as_object_mut() {
+        o.insert(
+            "$schema".into(),
+            "https://json-schema.org/draft/2020-12/schema".into(),
+        );
+        o.insert("title".into(), name.into());
+    }
+    schema
+}
+
 /// The JSON view's schema of a service, from a default sample (arrays with one entry).
 pub fn view_schema(s: Service) -> Value {
-    let mut schema = schema_of(&match s {
+    let example = match s {
         Service::Mocap => mocap_json(&MocapFrame {
             count: 1,
             ..MocapFrame::default()
@@ -324,15 +337,8 @@ pub fn view_schema(s: Service) -> Value {
             avatar_json(&a)
         }
         Service::Diagnostics => diagnostics_json(&Diagnostics::default()),
-    });
-    if let Some(o) = schema.as_object_mut() {
-        o.insert(
-            "$schema".into(),
-            "https://json-schema.org/draft/2020-12/schema".into(),
-        );
-        o.insert("title".into(), s.type_name().into());
-    }
-    schema
+    };
+    titled_schema(s.type_name(), &example)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -572,22 +578,18 @@ impl Recording {
 
     /// Decodes a raw sample of type `T` (message `i` for the error).
     pub fn decode<T: Raw>(&self, s: &RawSample<'_>, i: usize) -> anyhow::Result<T> {
-        decode(&self.path, s, i)
+        from_raw::<T>(&s.data).ok_or_else(|| {
+            refuse(
+                &self.path,
+                format_args!(
+                    "message {i} on {}: {} bytes do not make a {}",
+                    s.service.raw_topic(),
+                    s.data.len(),
+                    s.service.type_name()
+                ),
+            )
+        })
     }
-}
-
-fn decode<T: Raw>(path: &str, s: &RawSample<'_>, i: usize) -> anyhow::Result<T> {
-    from_raw::<T>(&s.data).ok_or_else(|| {
-        refuse(
-            path,
-            format_args!(
-                "message {i} on {}: {} bytes do not make a {}",
-                s.service.raw_topic(),
-                s.data.len(),
-                s.service.type_name()
-            ),
-        )
-    })
 }
 
 /// The stream of [`Recording::items`].

@@ -208,28 +208,28 @@ impl<T: Raw + core::fmt::Debug + ZeroCopySend + 'static> Channel<T> {
             let (session, seq, timestamp) = (self.ids)(&v);
             let raw = recording::to_raw(&v);
             self.counts.count(session, seq, raw.len());
-            if self.every > 1 && seq.saturating_sub(1) % self.every != 0 {
-                also(writer, &v, log_time)?;
-                n += 1;
-                continue;
-            }
-            self.counts.written += 1;
-            let header = mcap::records::MessageHeader {
-                channel_id: self.raw_id,
-                sequence: seq as u32,
-                log_time,
-                publish_time: timestamp,
-            };
-            writer.write_to_known_channel(&header, raw)?;
-            if seq.saturating_sub(1) % self.view_every == 0 {
-                let view = serde_json::to_vec(&(self.view)(&v))?;
-                writer.write_to_known_channel(
-                    &mcap::records::MessageHeader {
-                        channel_id: self.view_id,
-                        ..header
-                    },
-                    &view,
-                )?;
+            // Whole every `every`th seq (its JSON view every `view_every`th), then what the
+            // channel adds (the digest, the 3-D view's transforms) for every sample.
+            let k = seq.saturating_sub(1);
+            if k % self.every == 0 {
+                self.counts.written += 1;
+                let header = mcap::records::MessageHeader {
+                    channel_id: self.raw_id,
+                    sequence: seq as u32,
+                    log_time,
+                    publish_time: timestamp,
+                };
+                writer.write_to_known_channel(&header, raw)?;
+                if k % self.view_every == 0 {
+                    let view = serde_json::to_vec(&(self.view)(&v))?;
+                    writer.write_to_known_channel(
+                        &mcap::records::MessageHeader {
+                            channel_id: self.view_id,
+                            ..header
+                        },
+                        &view,
+                    )?;
+                }
             }
             also(writer, &v, log_time)?;
             n += 1;
@@ -293,6 +293,43 @@ struct Recorded {
     scene3d: Option<Scene3d>,
 }
 
+/// A JSON channel `topic` whose schema, named `name`, is the shape of `example`
+/// (`layout::titled_schema`).
+fn json_channel<W: Write + Seek>(
+    writer: &mut mcap::Writer<W>,
+    topic: &str,
+    name: &str,
+    example: &serde_json::Value,
+) -> anyhow::Result<u16> {
+    let schema = writer.add_schema(
+        name,
+        "jsonschema",
+        recording::titled_schema(name, example)
+            .to_string()
+            .as_bytes(),
+    )?;
+    Ok(writer.add_channel(schema, topic, "json", &BTreeMap::new())?)
+}
+
+/// The one message of channel `id`, stamped now.
+fn write_now<W: Write + Seek>(
+    writer: &mut mcap::Writer<W>,
+    id: u16,
+    data: &[u8],
+) -> anyhow::Result<()> {
+    let now = monotonic_ns();
+    writer.write_to_known_channel(
+        &mcap::records::MessageHeader {
+            channel_id: id,
+            sequence: 1,
+            log_time: now,
+            publish_time: now,
+        },
+        data,
+    )?;
+    Ok(())
+}
+
 /// The links Foxglove's 3-D panel draws, and their transforms' channel.
 struct Scene3d {
     links: Vec<String>,
@@ -313,42 +350,25 @@ impl Scene3d {
         let ctl = &built.controller;
         let model = ctl.model();
         let scene = ctl.config().constraints.as_ref().map(|cc| &cc.scene);
-        let now = monotonic_ns();
-        let update = foxglove::scene_update(model, scene, now);
-        let schema = writer.add_schema(
+        let update = foxglove::scene_update(model, scene, monotonic_ns());
+        let scene_id = json_channel(
+            writer,
+            foxglove::SCENE_TOPIC,
             "foxglove.SceneUpdate",
-            "jsonschema",
-            foxglove::schema("foxglove.SceneUpdate", &update)
-                .to_string()
-                .as_bytes(),
+            &update,
         )?;
-        let scene_id =
-            writer.add_channel(schema, foxglove::SCENE_TOPIC, "json", &BTreeMap::new())?;
-        writer.write_to_known_channel(
-            &mcap::records::MessageHeader {
-                channel_id: scene_id,
-                sequence: 1,
-                log_time: now,
-                publish_time: now,
-            },
-            &serde_json::to_vec(&update)?,
-        )?;
+        write_now(writer, scene_id, &serde_json::to_vec(&update)?)?;
         let links: Vec<String> = model.links.iter().map(|l| l.name.clone()).collect();
         let example = AvatarState {
             link_count: 1,
             ..AvatarState::default()
         };
-        let tf_schema = writer.add_schema(
+        let tf_id = json_channel(
+            writer,
+            foxglove::TF_TOPIC,
             "foxglove.FrameTransforms",
-            "jsonschema",
-            foxglove::schema(
-                "foxglove.FrameTransforms",
-                &foxglove::frame_transforms(&example, &links),
-            )
-            .to_string()
-            .as_bytes(),
+            &foxglove::frame_transforms(&example, &links),
         )?;
-        let tf_id = writer.add_channel(tf_schema, foxglove::TF_TOPIC, "json", &BTreeMap::new())?;
         Ok(Ok(Scene3d { links, tf_id }))
     }
 
@@ -392,27 +412,13 @@ fn first_configuration<W: Write + Seek>(
         // As a message too, now: a file the recorder does not finish still holds it (the
         // metadata is written at the end).
         let value: serde_json::Value = serde_json::from_str(text).unwrap_or_default();
-        let mut schema = recording::schema_of(&value);
-        if let Some(o) = schema.as_object_mut() {
-            o.insert("title".into(), "manikin.ServiceConfig".into());
-        }
-        let schema_id = writer.add_schema(
+        let id = json_channel(
+            writer,
+            recording::CONFIG_TOPIC,
             "manikin.ServiceConfig",
-            "jsonschema",
-            schema.to_string().as_bytes(),
+            &value,
         )?;
-        let id =
-            writer.add_channel(schema_id, recording::CONFIG_TOPIC, "json", &BTreeMap::new())?;
-        let now = monotonic_ns();
-        writer.write_to_known_channel(
-            &mcap::records::MessageHeader {
-                channel_id: id,
-                sequence: 1,
-                log_time: now,
-                publish_time: now,
-            },
-            text.as_bytes(),
-        )?;
+        write_now(writer, id, text.as_bytes())?;
     }
     match r.text.as_deref() {
         None => r

@@ -146,15 +146,14 @@ impl Eq10Solver {
         states: &mut [PointState],
         extra_tau: Option<&[f64]>,
     ) -> &[f64] {
-        for ((cp, tg), st) in points.iter_mut().zip(targets).zip(states.iter_mut()) {
-            let pose = kin.link_poses[cp.link] * cp.spec.offset;
-            let x = pose.translation.vector;
-            cp.update_jacobian(model, kin, &x);
-            let (x_d, r_d) = tg.advanced(tau);
-            st.pose = pose;
-            st.error = pose_error(&x, &pose.rotation, &x_d, &r_d);
-        }
+        point_states(model, kin, points, targets, tau, states);
         self.rhs.fill(0.0);
+        self.add_internal(model, kin, extra_tau);
+        &self.rhs
+    }
+
+    /// Adds `Γ_g + extra_tau` (gravity, the internal torque) to the right side.
+    fn add_internal(&mut self, model: &Model, kin: &Kinematics, extra_tau: Option<&[f64]>) {
         if let Some(g) = self.gravity {
             self.add_gravity(model, kin, &g);
         }
@@ -163,7 +162,6 @@ impl Eq10Solver {
                 *r += x;
             }
         }
-        &self.rhs
     }
 
     /// [`Self::solve`] up to its last triangular solve, for the constraint stage. With the tree
@@ -190,13 +188,8 @@ impl Eq10Solver {
         for i in 0..n {
             self.tree.add(i, i, self.joint_damping[i]);
         }
-        for ((cp, tg), st) in points.iter_mut().zip(targets).zip(states.iter_mut()) {
-            let pose = kin.link_poses[cp.link] * cp.spec.offset;
-            let x = pose.translation.vector;
-            cp.update_jacobian(model, kin, &x);
-            let (x_d, r_d) = tg.advanced(tau);
-            st.pose = pose;
-            st.error = pose_error(&x, &pose.rotation, &x_d, &r_d);
+        point_states(model, kin, points, targets, tau, states);
+        for ((cp, tg), st) in points.iter().zip(targets).zip(states.iter()) {
             if tg.weight <= 0.0 {
                 continue;
             }
@@ -224,14 +217,7 @@ impl Eq10Solver {
             let f = k.component_mul(&st.error) + b.component_mul(&tg.twist);
             jac.add_transpose_times(&f, &mut self.rhs);
         }
-        if let Some(g) = self.gravity {
-            self.add_gravity(model, kin, &g);
-        }
-        if let Some(t) = extra_tau {
-            for (r, x) in self.rhs.iter_mut().zip(t) {
-                *r += x;
-            }
-        }
+        self.add_internal(model, kin, extra_tau);
         let Some(nu) = nu.get_mut(..n) else {
             return Err(SolveError::NonFinite);
         };
@@ -317,5 +303,25 @@ impl Eq10Solver {
             &mut self.sub_mc,
             &mut self.rhs,
         );
+    }
+}
+
+/// Each point's Jacobian (`ControlPoint::update_jacobian`), pose and error (eq. 9, to its target
+/// advanced by `tau`) into `states`: what every solve of eq. 10 starts with.
+fn point_states(
+    model: &Model,
+    kin: &Kinematics,
+    points: &mut [ControlPoint],
+    targets: &[Target],
+    tau: f64,
+    states: &mut [PointState],
+) {
+    for ((cp, tg), st) in points.iter_mut().zip(targets).zip(states.iter_mut()) {
+        let pose = kin.link_poses[cp.link] * cp.spec.offset;
+        let x = pose.translation.vector;
+        cp.update_jacobian(model, kin, &x);
+        let (x_d, r_d) = tg.advanced(tau);
+        st.pose = pose;
+        st.error = pose_error(&x, &pose.rotation, &x_d, &r_d);
     }
 }

@@ -316,28 +316,14 @@ impl PriorityStage {
                     .copy_from_slice(&self.g[i * big..i * big + i + 1]);
             }
         } else {
-            let upper_points = || {
-                self.levels[..nl - 1]
-                    .iter()
-                    .flatten()
-                    .enumerate()
-                    .map(|(k, &p)| (6 * k, p))
-            };
-            for (ra, pa) in upper_points() {
-                for (rb, pb) in upper_points().take_while(|&(rb, _)| rb <= ra) {
-                    if active(pa) && active(pb) {
-                        chain_block(
-                            &points[pa].jacobian,
-                            &points[pb].jacobian,
-                            &self.d,
-                            &mut self.a,
-                            upper,
-                            ra,
-                            rb,
-                        );
-                    }
-                }
-            }
+            gram_lower(
+                &self.levels[..nl - 1],
+                points,
+                targets,
+                &self.d,
+                &mut self.a,
+                upper,
+            );
         }
         for r in 0..upper {
             let diag = &mut self.a[r * upper + r];
@@ -506,29 +492,7 @@ impl PriorityStage {
     fn gram_all(&mut self, points: &[ControlPoint], targets: &[Target]) {
         let big = self.rows[self.levels.len()];
         self.g.fill(0.0);
-        let active = |p: usize| targets.get(p).is_some_and(|t| t.weight > 0.0);
-        let all = || {
-            self.levels
-                .iter()
-                .flatten()
-                .enumerate()
-                .map(|(k, &p)| (6 * k, p))
-        };
-        for (ra, pa) in all() {
-            for (rb, pb) in all().take_while(|&(rb, _)| rb <= ra) {
-                if active(pa) && active(pb) {
-                    chain_block(
-                        &points[pa].jacobian,
-                        &points[pb].jacobian,
-                        &self.b_inv,
-                        &mut self.g,
-                        big,
-                        ra,
-                        rb,
-                    );
-                }
-            }
-        }
+        gram_lower(&self.levels, points, targets, &self.b_inv, &mut self.g, big);
     }
 
     /// Level `lvl` ≥ 2 with the weighted projector, from `G` and the factor `A = LLᵀ` of its
@@ -590,6 +554,42 @@ impl PriorityStage {
         }
         backward_leading_in_place(&self.a, upper, r0, zw);
         Ok(())
+    }
+}
+
+/// `J W Jᵀ` over the stacked rows of `levels`' points into `out` (row-major, rows `stride` long):
+/// the lower triangle by point blocks (a diagonal block whole), for the active points only (an
+/// inactive point's rows are left as they are).
+fn gram_lower(
+    levels: &[Vec<usize>],
+    points: &[ControlPoint],
+    targets: &[Target],
+    w: &[f64],
+    out: &mut [f64],
+    stride: usize,
+) {
+    let active = |p: usize| targets.get(p).is_some_and(|t| t.weight > 0.0);
+    let rows = || {
+        levels
+            .iter()
+            .flatten()
+            .enumerate()
+            .map(|(k, &p)| (6 * k, p))
+    };
+    for (ra, pa) in rows() {
+        for (rb, pb) in rows().take_while(|&(rb, _)| rb <= ra) {
+            if active(pa) && active(pb) {
+                chain_block(
+                    &points[pa].jacobian,
+                    &points[pb].jacobian,
+                    w,
+                    out,
+                    stride,
+                    ra,
+                    rb,
+                );
+            }
+        }
     }
 }
 
