@@ -91,14 +91,26 @@ fn quick_bench_writes_its_report() {
         assert!(ins.is_null() || ins.as_f64().is_some(), "step.{i}: {ins}");
     }
     // The step-cost table: free, then each case with its constraint stage and the former one,
-    // then the three priority levels (no stage).
-    for (i, c) in [0, 0, 0, 16, 16, 64, 64, 0].iter().enumerate() {
+    // then the three priority levels (no stage), then the demo's live set-up.
+    for (i, c) in [0, 0, 0, 16, 16, 64, 64, 0, 0].iter().enumerate() {
         assert_eq!(number(&report, &format!("step.{i}.contacts")), *c as f64);
     }
     let paths: Vec<&str> = steps.iter().map(|s| s["path"].as_str().unwrap()).collect();
     assert_eq!(
         paths,
-        ["current", "current", "former", "current", "former", "current", "former", "current"]
+        [
+            "current", "current", "former", "current", "former", "current", "former", "current",
+            "current"
+        ]
+    );
+    assert_eq!(
+        steps[8]["case"],
+        "the demo's live set-up (`serve --contacts`)"
+    );
+    assert!(
+        number(&report, "step.8.contacts_mean") > 0.0,
+        "the live set-up stands on the floor: {}",
+        steps[8]
     );
     assert_eq!(steps[1]["case"], "stage on, nothing near");
     assert_eq!(
@@ -125,6 +137,8 @@ fn quick_bench_writes_its_report() {
         number(t, "ratio_p50_vs_poll_floor");
         number(t, "minus_raw_p50_us");
         number(t, "ratio_p99_vs_raw_p99");
+        number(t, "minus_poll_floor_p50_us");
+        number(t, "ratio_p99_vs_poll_floor_p99");
         number(t, "raw_round_trip_us.p50");
     }
     // The C driver's round trip (the C ABI) next to device-sim's: it was answered.
@@ -155,6 +169,11 @@ fn quick_bench_writes_its_report() {
     assert!(report["scaling"]["dof"].as_array().unwrap().len() >= 5);
     number(&report, "memory.service_rss_max_growth_kb");
     number(&report, "memory.service_loop_allocations_total");
+    // Each run's service maps its ports' segments from /dev/shm and has touched some of them.
+    for r in report["memory"]["runs"].as_array().unwrap() {
+        assert!(number(r, "service_rss.shm_mapped_max_kb") > 0.0, "{r}");
+        assert!(number(r, "service_rss.shm_resident_max_kb") > 0.0, "{r}");
+    }
     let zw = report["zwidth"]["rows"].as_array().unwrap();
     let delays: Vec<f64> = zw.iter().map(|r| number(r, "delay_ms")).collect();
     assert_eq!(delays, [0.0, 1.0, 2.0, 5.0]);

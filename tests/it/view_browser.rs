@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use crate::support::{diagnostics_until, serial, wait_for, Instance, BOUND};
 use client::Reader;
@@ -536,9 +536,20 @@ fn a_viewer_that_stops_reading_or_is_killed_mid_stream_leaves_the_service_at_its
     );
     // The service's housekeeping (every 200 ms here) and the driver's (every second) both remove
     // dead nodes, whichever comes first: the claim is that nothing of the viewer stays listed.
-    let after = wait_for("the dead viewer's nodes removed", BOUND, || {
-        client::domain::node_census(domain.prefix()).filter(|c| *c == before)
-    });
+    // (Not `wait_for`: the message says what stayed, nodes dead or in neither state.)
+    let removed = Instant::now();
+    let after = loop {
+        let now = client::domain::node_census(domain.prefix());
+        if now == Some(before) {
+            break before;
+        }
+        assert!(
+            removed.elapsed() < BOUND,
+            "the dead viewer's nodes not removed within {BOUND:?}: before the viewer {before:?}, \
+             viewing {viewing:?}, now {now:?}"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    };
     let d = diagnostics_until(&mut diag, "diagnostics", BOUND, |_| true);
     rt.block_on(async { c.close().await.unwrap() });
     drop(driver);

@@ -21,8 +21,7 @@ pub fn prepare_realtime(config: &RunConfig) -> RealtimeReport {
         // SAFETY: valid out-pointer.
         let unlimited = unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut lim) } == 0
             && lim.rlim_cur == libc::RLIM_INFINITY;
-        // SAFETY: geteuid has no preconditions.
-        let root = unsafe { libc::geteuid() } == 0;
+        let root = shm_types::ipc::settings::euid() == 0;
         // MCL_ONFAULT (Linux 4.4): lock the pages that are resident and each other page when it is
         // first touched, instead of populating every mapping now. The ports are open by now, and
         // each publisher's data segment is sized for every subscriber's largest buffer (the

@@ -76,7 +76,7 @@ pub fn root_path() -> String {
 }
 
 /// This process's effective uid.
-fn euid() -> u32 {
+pub fn euid() -> u32 {
     // SAFETY: geteuid has no preconditions.
     unsafe { libc::geteuid() }
 }

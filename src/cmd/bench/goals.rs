@@ -19,34 +19,27 @@ pub(super) fn goals_of(
     let (trips, services, bare) = (&ipc.round_trip, &jitter.service, &jitter.bare);
     let loop_allocs = memory.service_loop_allocations_total;
     let mut goals = step_goals(steps, mujoco);
+    // The operator feels the absolute latency: every wake-up is judged against the raw poll
+    // ping-pong of the same run (its own wake-up's raw floor is in the round-trip table).
     for t in trips {
         goals.push(Goal::new(
-            format!(
-                "round trip − raw {} round trip, p50, --wake {}",
-                t.raw_mode, t.wake
-            ),
-            t.minus_raw_p50_us,
+            format!("round trip − raw poll floor, p50, --wake {}", t.wake),
+            t.minus_poll_floor_p50_us,
             5.0,
             "µs",
             format!(
-                "p50 {:.1} µs against the raw {:.1} µs (same run)",
+                "p50 {:.1} µs against the raw poll {:.1} µs (same run)",
                 t.p50(),
-                t.raw_round_trip_us.p50
+                t.p50() - t.minus_poll_floor_p50_us
             ),
         ));
-        if t.wake == "block" {
-            goals.push(Goal::new(
-                format!("round trip p99 vs raw {} p99, --wake block", t.raw_mode),
-                t.ratio_p99_vs_raw_p99,
-                2.0,
-                "×",
-                format!(
-                    "p99 {:.1} µs against the raw {:.1} µs",
-                    t.round_trip_us.map_or(0.0, |p| p.p99),
-                    t.raw_round_trip_us.p99
-                ),
-            ));
-        }
+        goals.push(Goal::new(
+            format!("round trip p99 vs raw poll floor p99, --wake {}", t.wake),
+            t.ratio_p99_vs_poll_floor_p99,
+            2.0,
+            "×",
+            format!("p99 {:.1} µs", t.round_trip_us.map_or(0.0, |p| p.p99),),
+        ));
         goals.push(Goal::new(
             format!("service CPU outside its steps, --wake {}", t.wake),
             t.service_cpu_share_outside_steps,
@@ -237,5 +230,18 @@ fn step_goals(steps: &[report::StepCost], mujoco: Option<&MujocoStep>) -> Vec<Go
         "µs",
         note,
     ));
+    // Issue 36: the configuration users run, built as `serve --contacts` builds it.
+    if let Some(live) = row(StepCase::Live, StagePath::Current) {
+        goals.push(Goal::new(
+            "step p50, the demo's live set-up (scene, joint limits, self-collision)".into(),
+            live.time_us.p50,
+            40.0,
+            "µs",
+            format!(
+                "p99 {:.1} µs, {:.1} contacts on average; the free step {:.1} µs in the same run",
+                live.time_us.p99, live.contacts_mean, free_p50
+            ),
+        ));
+    }
     goals
 }

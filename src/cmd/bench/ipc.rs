@@ -303,7 +303,7 @@ pub(super) fn round_trip(
         .find(|f| f.mode == raw_mode)
         .map(|f| f.round_trip_us)
         .unwrap_or_default();
-    let poll_floor = floors.first().map_or(0.0, |f| f.round_trip_us.p50);
+    let poll_floor = floors.first().map(|f| f.round_trip_us).unwrap_or_default();
     let inst = Instance::new(root, &format!("r{}", wake.replace('-', "")));
     let serve_json = out.join(format!("rt-{wake}-serve.json"));
     let device_json = out.join(format!("rt-{wake}-device.json"));
@@ -390,6 +390,8 @@ pub(super) fn round_trip(
         raw_round_trip_us: raw,
         minus_raw_p50_us: p50 - raw.p50,
         ratio_p99_vs_raw_p99: ratio(p99, raw.p99),
-        ratio_p50_vs_poll_floor: ratio(p50, poll_floor),
+        ratio_p50_vs_poll_floor: ratio(p50, poll_floor.p50),
+        minus_poll_floor_p50_us: p50 - poll_floor.p50,
+        ratio_p99_vs_poll_floor_p99: ratio(p99, poll_floor.p99),
     })
 }

@@ -262,19 +262,21 @@ pub(super) fn markdown(r: &Report) -> String {
     let _ = writeln!(m, "\n**Memory and allocations**\n");
     let _ = writeln!(
         m,
-        "| run | pool | service RSS first → last (max) kB | loop's calls to the system allocator | pool allocations (high water, B) | pool exhausted | tick p99 / p99.9 µs |"
+        "| run | pool | service RSS first → last (max) kB | shared memory mapped (resident) MB | loop's calls to the system allocator | pool allocations (high water, B) | pool exhausted | tick p99 / p99.9 µs |"
     );
-    let _ = writeln!(m, "|---|:---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(m, "|---|:---:|---:|---:|---:|---:|---:|---:|");
     for x in &r.memory.runs {
         let rs = &x.service_rss;
         let _ = writeln!(
             m,
-            "| {} | {} | {} → {} ({}) | {} | {} ({}) | {} | {} |",
+            "| {} | {} | {} → {} ({}) | {:.1} ({:.1}) | {} | {} ({}) | {} | {} |",
             x.run,
             if x.pool { "on" } else { "off" },
             rs.first_kb,
             rs.last_kb,
             rs.max_kb,
+            rs.shm_mapped_max_kb as f64 / 1024.0,
+            rs.shm_resident_max_kb as f64 / 1024.0,
             count(x.allocations),
             count(x.pool_allocations),
             count(x.pool_high_water_bytes),

@@ -397,6 +397,7 @@ fn measure_steps(
         (StepCase::Contacts(64), StagePath::Current),
         (StepCase::Contacts(64), StagePath::Former),
         (StepCase::Priority, StagePath::Current),
+        (StepCase::Live, StagePath::Current),
     ];
     for (case, path) in cases {
         progress(&format!(

@@ -207,6 +207,10 @@ pub(super) struct RoundTrip {
     /// Round trip p99 over the raw one's.
     pub ratio_p99_vs_raw_p99: f64,
     pub ratio_p50_vs_poll_floor: f64,
+    /// The raw poll ping-pong of the same run (the floor the operator's latency is judged
+    /// against, whatever the wake-up): the round trip p50 minus its p50, µs, and the p99s' ratio.
+    pub minus_poll_floor_p50_us: f64,
+    pub ratio_p99_vs_poll_floor_p99: f64,
 }
 
 impl RoundTrip {
@@ -336,6 +340,10 @@ pub(super) struct Rss {
     pub last_kb: u64,
     pub max_kb: u64,
     pub growth_kb: f64,
+    /// The largest shared memory mapped (its /dev/shm mappings' sizes) and resident (`RssShmem`,
+    /// part of the resident set) over the samples, kB.
+    pub shm_mapped_max_kb: u64,
+    pub shm_resident_max_kb: u64,
 }
 
 /// One goal and how this run fares against it.

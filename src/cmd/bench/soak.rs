@@ -458,17 +458,19 @@ pub(super) fn soak(
 pub(super) fn soak_markdown(s: &Soak) -> String {
     let opt = |v: Option<u64>| v.map_or("?".to_string(), |v| v.to_string());
     let mut m = format!(
-        "# manikin soak\n\n`{}`: {:.0} s.\n\n| process | RSS first / last / max (MB) | growth (MB) | exit |\n|---|---|---|---|\n",
+        "# manikin soak\n\n`{}`: {:.0} s.\n\n| process | RSS first / last / max (MB) | growth (MB) | shared memory mapped (resident) MB | exit |\n|---|---|---|---|---|\n",
         s.command, s.seconds
     );
     for p in &s.processes {
         m += &format!(
-            "| {} | {:.1} / {:.1} / {:.1} | {:+.2} | {} |\n",
+            "| {} | {:.1} / {:.1} / {:.1} | {:+.2} | {:.1} ({:.1}) | {} |\n",
             p.name,
             p.rss_kb.first_kb as f64 / 1024.0,
             p.rss_kb.last_kb as f64 / 1024.0,
             p.rss_kb.max_kb as f64 / 1024.0,
             p.rss_kb.growth_kb / 1024.0,
+            p.rss_kb.shm_mapped_max_kb as f64 / 1024.0,
+            p.rss_kb.shm_resident_max_kb as f64 / 1024.0,
             p.exit_code.map_or("?".to_string(), |c| c.to_string()),
         );
     }

@@ -57,6 +57,10 @@ pub(super) enum StepCase {
     /// No constraint stage, eq. 3 with three levels (the left foot, then the pelvis and the head,
     /// then the hands) and its energy tank.
     Priority,
+    /// The demo's live service, built as `serve --contacts` builds it on its defaults: the
+    /// workshop scene (floor, table, wall), joint limits, self-collision, six control points, the
+    /// haptic joint damping.
+    Live,
 }
 
 impl StepCase {
@@ -67,6 +71,7 @@ impl StepCase {
             StepCase::Free => 0,
             StepCase::Clear => usize::MAX,
             StepCase::Priority => usize::MAX - 1,
+            StepCase::Live => usize::MAX - 2,
             StepCase::Contacts(n) => n,
         }
     }
@@ -76,6 +81,7 @@ impl StepCase {
             0 => StepCase::Free,
             usize::MAX => StepCase::Clear,
             c if c == usize::MAX - 1 => StepCase::Priority,
+            c if c == usize::MAX - 2 => StepCase::Live,
             n => StepCase::Contacts(n),
         }
     }
@@ -86,6 +92,7 @@ impl StepCase {
             StepCase::Clear => "stage on, nothing near".into(),
             StepCase::Contacts(n) => format!("{n} contacts"),
             StepCase::Priority => "three priority levels, tank (no stage)".into(),
+            StepCase::Live => "the demo's live set-up (`serve --contacts`)".into(),
         }
     }
 }
@@ -106,13 +113,27 @@ pub(super) fn case_controller(
     case: StepCase,
     path: StagePath,
 ) -> anyhow::Result<(Controller, f64)> {
+    if case == StepCase::Live {
+        if path == StagePath::Former {
+            anyhow::bail!("the live set-up is timed with the current stage only");
+        }
+        let config = service::config::ServiceConfig {
+            contacts: true,
+            ..Default::default()
+        };
+        let c = config
+            .build()
+            .map_err(|e| anyhow!("the live set-up: {e}"))?
+            .controller;
+        return Ok((c, 0.0));
+    }
     let build = |margin: f64| -> anyhow::Result<Controller> {
         let model = default_manikin(1.75, 75.0).map_err(|e| anyhow!("default manikin: {e}"))?;
         let mut cfg = StepConfig::default_for(&model);
         cfg.control_points.truncate(5);
         let mut q0 = standing_configuration(&model, 1.75);
         match case {
-            StepCase::Free => {}
+            StepCase::Free | StepCase::Live => {}
             StepCase::Priority => {
                 cfg.priority = Some(engine::control::TaskPriority {
                     levels: vec![
@@ -144,7 +165,7 @@ pub(super) fn case_controller(
         Controller::new(model, cfg).context("building the benchmark controller")
     };
     let contacts = match case {
-        StepCase::Free | StepCase::Priority => return Ok((build(0.0)?, 0.0)),
+        StepCase::Free | StepCase::Priority | StepCase::Live => return Ok((build(0.0)?, 0.0)),
         StepCase::Clear => return Ok((build(CLEAR_MARGIN)?, CLEAR_MARGIN)),
         StepCase::Contacts(n) => n,
     };

@@ -1,5 +1,5 @@
-//! What the benchmark asks of the machine: CPU count and affinity, and a process's CPU time and
-//! resident memory from /proc.
+//! What the benchmark asks of the machine: CPU count and affinity, and a process's CPU time,
+//! resident memory and shared memory from /proc.
 
 use super::report::Rss;
 
@@ -53,16 +53,52 @@ pub(super) fn proc_rss_kb(pid: u32) -> Option<u64> {
     Some(pages * page / 1024)
 }
 
-/// Resident memory samples of one process over a run.
+/// Shared memory of process `pid`, kB: mapped (the sizes of its mappings of files under
+/// /dev/shm, from /proc/PID/maps: iceoryx2's segments, reserved whole) and resident (`RssShmem`
+/// of /proc/PID/status: the pages of shared memory it has touched, part of its resident set).
+pub(super) fn proc_shm_kb(pid: u32) -> Option<(u64, u64)> {
+    let maps = std::fs::read_to_string(format!("/proc/{pid}/maps")).ok()?;
+    let mapped: u64 = maps
+        .lines()
+        .filter(|l| {
+            l.split_whitespace()
+                .nth(5)
+                .is_some_and(|p| p.starts_with("/dev/shm/"))
+        })
+        .filter_map(|l| {
+            let (a, b) = l.split_whitespace().next()?.split_once('-')?;
+            let (a, b) = (
+                u64::from_str_radix(a, 16).ok()?,
+                u64::from_str_radix(b, 16).ok()?,
+            );
+            Some(b.saturating_sub(a) / 1024)
+        })
+        .sum();
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let resident = status
+        .lines()
+        .find_map(|l| l.strip_prefix("RssShmem:"))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+        .unwrap_or(0);
+    Some((mapped, resident))
+}
+
+/// Resident memory samples of one process over a run, and its largest shared memory.
 #[derive(Default)]
 pub(super) struct RssTrack {
     samples: Vec<(f64, u64)>,
+    shm_mapped_max_kb: u64,
+    shm_resident_max_kb: u64,
 }
 
 impl RssTrack {
     pub(super) fn sample(&mut self, pid: u32, t_s: f64) {
         if let Some(kb) = proc_rss_kb(pid) {
             self.samples.push((t_s, kb));
+        }
+        if let Some((mapped, resident)) = proc_shm_kb(pid) {
+            self.shm_mapped_max_kb = self.shm_mapped_max_kb.max(mapped);
+            self.shm_resident_max_kb = self.shm_resident_max_kb.max(resident);
         }
     }
 
@@ -77,6 +113,8 @@ impl RssTrack {
             last_kb: last,
             max_kb: max,
             growth_kb: last as f64 - first as f64,
+            shm_mapped_max_kb: self.shm_mapped_max_kb,
+            shm_resident_max_kb: self.shm_resident_max_kb,
         }
     }
 }
