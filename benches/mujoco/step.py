@@ -35,7 +35,7 @@ try:
     import numpy as np
     import mujoco
 except ImportError as e:  # pragma: no cover
-    sys.stderr.write(f"step.py: needs numpy and mujoco (pip install mujoco==4.0.1): {e}\n")
+    sys.stderr.write(f"step.py: needs numpy and mujoco (pip install mujoco): {e}\n")
     sys.exit(2)
 
 # The control points of the benchmark: the first five of shm_types::point::NAMES, each the frame of

@@ -28,7 +28,7 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use crate::bridge_zenoh::{
-    carried, every_step, free_port, held_then_faded, left_hand_of, tracking,
+    carried, every_step, free_port, held_then_faded, left_hand_of, tracking, Ending,
 };
 use crate::support::{command_wrong, diagnostics_until, serial, wait_for, Instance, BOUND};
 use client::Reader;
@@ -593,26 +593,6 @@ fn first_fresh(
     }
 }
 
-/// Reads every step of `r` until the left hand is inactive (faded); returns its last frame.
-fn faded(r: &mut Reader<shm_types::AvatarState>, what: &str) -> u64 {
-    let end = Instant::now() + BOUND;
-    loop {
-        assert!(
-            Instant::now() < end,
-            "{what}: the hand did not fade within {BOUND:?}"
-        );
-        let Some(a) = r.oldest().unwrap() else {
-            std::thread::sleep(Duration::from_micros(200));
-            continue;
-        };
-        if let Some((f, seq)) = left_hand_of(&a) {
-            if f & point_flags::ACTIVE == 0 {
-                return seq;
-            }
-        }
-    }
-}
-
 #[test]
 fn network_faults_hold_then_fade_never_replay_a_backlog_and_the_bridges_reconnect() {
     let _g = serial();
@@ -743,11 +723,12 @@ fn network_faults_hold_then_fade_never_replay_a_backlog_and_the_bridges_reconnec
         // Throttled, late frames still trickle in while the hand is held (each fresh within the
         // age bound, behind the service's latency estimate) until the queue makes them stale: the
         // hand fades, on the last frame it had.
-        let held = if name == "throttle" {
-            faded(&mut every, name)
+        let ending = if name == "throttle" {
+            Ending::Trickle
         } else {
-            held_then_faded(&mut every, name)
+            Ending::Stop
         };
+        let held = held_then_faded(&mut every, name, ending);
         assert!(held >= seq, "{name}: held on {held}, after {seq}");
         let faded_after = start.elapsed();
         let heal_at = start + Duration::from_secs_f64(outage_s);

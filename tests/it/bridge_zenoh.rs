@@ -357,10 +357,21 @@ pub(crate) fn tracking(r: &mut Reader<AvatarState>, after: u64, what: &str) -> u
     }
 }
 
-/// After the frames stop: the hand is held (flag HELD) on the last frame, then faded out
-/// (inactive), the frame not moving. Every step is read (`r` is [`every_step`]'s; none may be
-/// lost), so a descheduled test cannot miss the hold. Returns the last frame's seq.
-pub(crate) fn held_then_faded(r: &mut Reader<AvatarState>, what: &str) -> u64 {
+/// How the frames end before the hand fades.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Ending {
+    /// They stop: the hand is held on the last one, then fades, the frame not moving.
+    Stop,
+    /// They trickle in late (a throttled link) until they are stale: the hand fades on the last
+    /// one it had, held or not meanwhile.
+    Trickle,
+}
+
+/// After the frames stop ([`Ending::Stop`]): the hand is held (flag HELD) on the last frame, then
+/// faded out (inactive), the frame not moving; or ([`Ending::Trickle`]) faded out. Every step is
+/// read (`r` is [`every_step`]'s; none may be lost), so a descheduled test cannot miss the hold.
+/// Returns the last frame's seq.
+pub(crate) fn held_then_faded(r: &mut Reader<AvatarState>, what: &str, ending: Ending) -> u64 {
     // The hand's (flags, frame) as they change, for the failure message.
     let mut seen: Vec<(u32, u64)> = Vec::new();
     let mut held_seq = None;
@@ -401,9 +412,11 @@ pub(crate) fn held_then_faded(r: &mut Reader<AvatarState>, what: &str) -> u64 {
                 held_seq = None;
             }
             if f & point_flags::ACTIVE == 0 {
-                let held =
-                    held_seq.unwrap_or_else(|| panic!("{what}: faded without a hold: {seen:?}"));
-                assert_eq!(held, seq, "{what}: no frame arrived while held: {seen:?}");
+                if ending == Ending::Stop {
+                    let held = held_seq
+                        .unwrap_or_else(|| panic!("{what}: faded without a hold: {seen:?}"));
+                    assert_eq!(held, seq, "{what}: no frame arrived while held: {seen:?}");
+                }
                 return seq;
             }
         }
@@ -436,7 +449,7 @@ fn a_lost_bridge_holds_then_fades_the_points_and_reconnection_resumes_them() {
     // The mocap room's bridge dies: B's service holds, then fades, as for a silent local bridge.
     a.signal(bridge_a, libc::SIGKILL);
     let _ = a.finish(bridge_a, BOUND);
-    let last = held_then_faded(&mut avatar, "bridge A killed");
+    let last = held_then_faded(&mut avatar, "bridge A killed", Ending::Stop);
     assert!(last >= seq);
     // Restarted, it resumes the same source's frames (the seq goes on: none refused).
     let bridge_a = remote_bridge(&a, port, &key);
@@ -446,7 +459,7 @@ fn a_lost_bridge_holds_then_fades_the_points_and_reconnection_resumes_them() {
     // on the same port, bridge A (not restarted) reconnects by itself.
     b.signal(bridge_b, libc::SIGKILL);
     let _ = b.finish(bridge_b, BOUND);
-    let last = held_then_faded(&mut avatar, "bridge B killed");
+    let last = held_then_faded(&mut avatar, "bridge B killed", Ending::Stop);
     assert!(last >= seq);
     let bridge_b = service_bridge(&b, port, &key);
     tracking(

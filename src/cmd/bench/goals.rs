@@ -97,11 +97,16 @@ pub(super) fn goals_of(
     goals
 }
 
-/// MuJoCo's Euler step with floor contacts on the same manikin, from `benches/mujoco/step.py`'s JSON.
+/// MuJoCo's Euler step on the same manikin, with floor contacts and without, from
+/// `benches/mujoco/step.py`'s JSON.
 #[derive(Debug, Clone, PartialEq)]
 pub(super) struct MujocoStep {
-    /// Its p50 per step (µs).
+    /// Its p50 per step with contacts (µs).
     pub p50_us: f64,
+    /// Its p50 per step with contacts disabled (µs), when the file has that case.
+    pub free_p50_us: Option<f64>,
+    /// MuJoCo's version, as the script read it (`?` when the file does not say).
+    pub version: String,
     /// Where it came from, for the report.
     pub source: String,
 }
@@ -110,39 +115,53 @@ impl MujocoStep {
     pub(super) fn read(path: &std::path::Path) -> anyhow::Result<MujocoStep> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| bad_input(format!("--mujoco {}: {e}", path.display())))?;
-        MujocoStep::parse(&text)
-            .map(|p50_us| MujocoStep {
-                p50_us,
-                source: path.display().to_string(),
-            })
-            .map_err(|e| bad_input(format!("--mujoco {}: {e}", path.display())))
+        let p50_us = MujocoStep::parse(&text)
+            .map_err(|e| bad_input(format!("--mujoco {}: {e}", path.display())))?;
+        let version = serde_json::from_str::<serde_json::Value>(&text)
+            .ok()
+            .and_then(|v| Some(v.get("mujoco_version")?.as_str()?.to_string()))
+            .unwrap_or_else(|| "?".into());
+        Ok(MujocoStep {
+            p50_us,
+            free_p50_us: euler_p50(&text, |c| c.starts_with("disabled")).ok(),
+            version,
+            source: path.display().to_string(),
+        })
     }
 
     /// The p50 (µs) of the case with integrator `euler`, contacts `on` and no widened pair gap.
     pub(super) fn parse(text: &str) -> Result<f64, String> {
-        let v: serde_json::Value = serde_json::from_str(text)
-            .map_err(|e| format!("not JSON at line {}, column {}: {e}", e.line(), e.column()))?;
-        let cases = v
-            .get("cases")
-            .and_then(|c| c.as_array())
-            .ok_or("no `cases` array (is it the output of benches/mujoco/step.py?)")?;
-        let case = cases
-            .iter()
-            .find(|c| {
-                c.get("integrator").and_then(|x| x.as_str()) == Some("euler")
-                    && c.get("contacts").and_then(|x| x.as_str()) == Some("on")
-                    && c.get("pair_gap_m").and_then(|x| x.as_f64()) == Some(0.0)
-            })
-            .ok_or("no case with integrator \"euler\", contacts \"on\" and pair_gap_m 0")?;
-        let p50 = case
-            .pointer("/time_us_per_step/p50")
-            .and_then(|x| x.as_f64())
-            .ok_or("the Euler case has no time_us_per_step.p50")?;
-        if !(p50.is_finite() && p50 > 0.0) {
-            return Err(format!("the Euler case's p50 {p50} is not a positive time"));
-        }
-        Ok(p50)
+        euler_p50(text, |c| c == "on")
     }
+}
+
+/// The p50 (µs) of the case with integrator `euler`, its `contacts` as `contacts` says, and no
+/// widened pair gap.
+fn euler_p50(text: &str, contacts: impl Fn(&str) -> bool) -> Result<f64, String> {
+    let v: serde_json::Value = serde_json::from_str(text)
+        .map_err(|e| format!("not JSON at line {}, column {}: {e}", e.line(), e.column()))?;
+    let cases = v
+        .get("cases")
+        .and_then(|c| c.as_array())
+        .ok_or("no `cases` array (is it the output of benches/mujoco/step.py?)")?;
+    let case = cases
+        .iter()
+        .find(|c| {
+            c.get("integrator").and_then(|x| x.as_str()) == Some("euler")
+                && c.get("contacts")
+                    .and_then(|x| x.as_str())
+                    .is_some_and(&contacts)
+                && c.get("pair_gap_m").and_then(|x| x.as_f64()) == Some(0.0)
+        })
+        .ok_or("no case with integrator \"euler\", contacts \"on\" and pair_gap_m 0")?;
+    let p50 = case
+        .pointer("/time_us_per_step/p50")
+        .and_then(|x| x.as_f64())
+        .ok_or("the Euler case has no time_us_per_step.p50")?;
+    if !(p50.is_finite() && p50 > 0.0) {
+        return Err(format!("the Euler case's p50 {p50} is not a positive time"));
+    }
+    Ok(p50)
 }
 
 /// Issue 19's goals from the step-cost rows of this run: instructions with 16 and 64 contacts
@@ -208,18 +227,21 @@ fn step_goals(steps: &[report::StepCost], mujoco: Option<&MujocoStep>) -> Vec<Go
             clear(StagePath::Former)
         ),
     ));
+    // Issue 36: half of MuJoCo's Euler step on the same model in the same sitting, with floor
+    // contacts (our 16 against its own few) and without.
     let (limit, note) = match mujoco {
         Some(m) => (
-            m.p50_us,
+            0.5 * m.p50_us,
             format!(
-                "MuJoCo's Euler step with floor contacts on the same manikin, this sitting ({})",
-                m.source
+                "half of MuJoCo {}'s Euler step with floor contacts on the same manikin, this \
+                 sitting: {:.1} µs ({})",
+                m.version, m.p50_us, m.source
             ),
         ),
         None => (
-            32.0,
-            "MuJoCo 4.0.1's Euler step with floor contacts on the same model (32 µs, another \
-             sitting's figure; --mujoco for this one's)"
+            16.0,
+            "half of MuJoCo 4.0.1's Euler step with floor contacts on the same model (32 µs, \
+             another sitting's figure; --mujoco for this one's)"
                 .into(),
         ),
     };
@@ -230,6 +252,19 @@ fn step_goals(steps: &[report::StepCost], mujoco: Option<&MujocoStep>) -> Vec<Go
         "µs",
         note,
     ));
+    if let Some((m, free_mj)) = mujoco.and_then(|m| Some((m, m.free_p50_us?))) {
+        goals.push(Goal::new(
+            "free step p50".into(),
+            free_p50,
+            0.5 * free_mj,
+            "µs",
+            format!(
+                "half of MuJoCo {}'s Euler step without contacts on the same manikin, this \
+                 sitting: {free_mj:.1} µs",
+                m.version
+            ),
+        ));
+    }
     // Issue 36: the configuration users run, built as `serve --contacts` builds it.
     if let Some(live) = row(StepCase::Live, StagePath::Current) {
         goals.push(Goal::new(
