@@ -80,7 +80,7 @@ fn quick_bench_writes_its_report() {
     all_finite(&report, "bench");
     assert_eq!(report["quick"], Value::Bool(true));
     let steps = report["step"].as_array().unwrap();
-    assert_eq!(steps.len(), 8);
+    assert_eq!(steps.len(), 9);
     for (i, s) in steps.iter().enumerate() {
         for k in ["p50", "p99", "max"] {
             number(s, &format!("time_us.{k}"));
