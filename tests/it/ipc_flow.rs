@@ -104,6 +104,78 @@ fn round_trip_echoes_sequence_numbers_device_clock() {
     round_trip("device");
 }
 
+/// Pairs of states the second-state test publishes per wake-up strategy.
+const PAIRS: u64 = 100;
+/// A second state answered later than this is counted late: an answer comes within a period or
+/// two, a notification the service consumed with the first state's would leave the second
+/// unanswered until the loop's 50 ms idle timeout. Stalls of a shared VM make a few late.
+const PAIR_LATE: Duration = Duration::from_millis(25);
+
+/// A state that arrives while the service answers the one before it (its notification consumed
+/// with that one's, after the tick) is answered at once, under every wake-up strategy of the
+/// device clock: the loop looks at the subscriber's buffer before it blocks.
+#[test]
+fn a_state_arriving_during_the_answer_to_the_last_is_answered_under_every_wake() {
+    let _g = serial();
+    for wake in ["block", "poll", "spin-window", "hybrid"] {
+        let inst = Instance::new(
+            &format!("pair{}", wake.replace('-', "")),
+            Duration::from_secs(90),
+        );
+        let serve = inst.spawn(
+            "serve",
+            &[
+                "serve",
+                "--clock",
+                "device",
+                "--wake",
+                wake,
+                "--device-stale-ms",
+                DEVICE_STALE_MS,
+            ],
+        );
+        let domain = inst.domain();
+        let mut diag = Reader::<Diagnostics>::diagnostics(&domain).unwrap();
+        diagnostics_until(&mut diag, "the service's first Diagnostics", START, |_| {
+            true
+        });
+        let mut link = DeviceLink::attach(&domain, DeviceLinkConfig::default()).unwrap();
+        let none = client::Command {
+            wrench: [0.0; 6],
+            source: CommandSource::None,
+            command: None,
+            age_ns: u64::MAX,
+        };
+        let mut late = 0;
+        for _ in 0..PAIRS {
+            // The second state as soon as the first is answered: while the service steps, after
+            // the command and before its notifications are consumed.
+            let first = link.publish(&measurement(), &none).unwrap();
+            let answered = link.wait_reply(first, BOUND, true).unwrap();
+            assert!(
+                answered.is_some(),
+                "--wake {wake}: state {first} never answered"
+            );
+            let second = link.publish(&measurement(), &none).unwrap();
+            if link.wait_reply(second, PAIR_LATE, true).unwrap().is_none() {
+                late += 1;
+                let answered = link.wait_reply(second, BOUND, false).unwrap();
+                assert!(
+                    answered.is_some(),
+                    "--wake {wake}: state {second} never answered"
+                );
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let (status, _, err) = inst.stop(serve);
+        assert!(status.success(), "serve --wake {wake} failed: {err}");
+        assert!(
+            late <= PAIRS / 10,
+            "--wake {wake}: {late} of {PAIRS} second states answered later than {PAIR_LATE:?}"
+        );
+    }
+}
+
 /// Reads of the slow reader.
 const SLOW_READS: usize = 100;
 /// The slow reader's pause between reads.

@@ -17,6 +17,11 @@ pub struct TreeLtl {
     depth: Vec<usize>,
     /// Start of each dof's row in `data`.
     offset: Vec<usize>,
+    /// In `data`'s layout: at `offset[k] + p` (`p` in `1..=depth[k]`), the start of the row of
+    /// `k`'s ancestor at distance `p`, the row [`Self::factor`] updates from entry `p` of row `k`
+    /// (at `offset[k]`, unused). Walking `parent` and `offset` per entry cost as much as the
+    /// arithmetic.
+    ancestor_row: Vec<usize>,
     data: Vec<f64>,
     /// True when every parent dof precedes its children (the factorisation needs it).
     pub(crate) ordered: bool,
@@ -57,10 +62,20 @@ impl TreeLtl {
             offset[i] = len;
             len += depth[i] + 1;
         }
+        let mut ancestor_row = vec![0; len];
+        for k in 0..n {
+            ancestor_row[offset[k]] = offset[k];
+            let mut i = parent[k];
+            for p in 1..=depth[k] {
+                ancestor_row[offset[k] + p] = offset[i];
+                i = parent[i];
+            }
+        }
         TreeLtl {
             parent,
             depth,
             offset,
+            ancestor_row,
             data: vec![0.0; len],
             ordered,
         }
@@ -141,18 +156,15 @@ impl TreeLtl {
                 *x *= inv;
             }
             // H_ij -= L_ki L_kj for i an ancestor of k at distance p and j = i or an ancestor of i:
-            // row i holds exactly the tail of row k from p on, so the update is one contiguous axpy.
-            // Short loops (mean length d/2): plain indexed loops, no iterator set-up.
-            let mut i = self.parent[k];
-            for p in 1..=d {
+            // row i holds exactly the tail of row k from p on, so the update is one contiguous axpy
+            // (each entry updated in the same order as before: the factor is bit for bit the same).
+            let rows = &self.ancestor_row[start + 1..=start + d];
+            for (p, &ri) in (1..=d).zip(rows) {
                 let tail = &row_k[p..];
                 let a = tail[0];
-                let ri = self.offset[i];
-                let row_i = &mut before[ri..ri + tail.len()];
-                for q in 0..tail.len() {
-                    row_i[q] -= a * tail[q];
+                for (x, t) in before[ri..ri + tail.len()].iter_mut().zip(tail) {
+                    *x -= a * t;
                 }
-                i = self.parent[i];
             }
         }
         Ok(())

@@ -602,7 +602,13 @@ impl<C: Clock> Loop<C> {
         }
         while !self.should_stop(end_ns) {
             match self.config.wake {
-                WakeStrategy::Block => self.wait_event(idle),
+                // A state that came while the last one was answered had its notification
+                // consumed with that one's (after the tick): look at the buffer before blocking.
+                WakeStrategy::Block => {
+                    if !self.ports.device_pending() {
+                        self.wait_event(idle);
+                    }
+                }
                 WakeStrategy::Poll => {
                     let give_up = self.clock.now_ns() + idle.as_nanos() as u64;
                     while !self.ports.device_pending() && self.clock.now_ns() < give_up {
@@ -653,7 +659,6 @@ impl<C: Clock> Loop<C> {
             let mut woke = self.clock.now_ns();
             match self.ports.take_device() {
                 Ok(Some(mut s)) => {
-                    let _ = self.ports.drain_device_events();
                     // The rate limit: an early state (a flood, or a device faster than its
                     // declared period) waits to its allowed time; the newest state then is
                     // answered. Time of a state: its timestamp, or its arrival if later.
@@ -687,6 +692,9 @@ impl<C: Clock> Loop<C> {
                     // steps the manikin every fourth state, a 250 Hz one four times a state.
                     let max_steps = period.div_ceil(self.tick.clock().dt_ns()) as u32 + 1;
                     self.tick(woke, t, max_steps, !accepted);
+                    // The state's notifications, consumed once it is answered: two system calls
+                    // (the last one finds the socket empty) kept off the answer's path.
+                    let _ = self.ports.drain_device_events();
                 }
                 Ok(None) => {}
                 Err(_) => self.port_errors += 1,

@@ -113,47 +113,62 @@ pub(super) struct MujocoStep {
 
 impl MujocoStep {
     pub(super) fn read(path: &std::path::Path) -> anyhow::Result<MujocoStep> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| bad_input(format!("--mujoco {}: {e}", path.display())))?;
-        let p50_us = MujocoStep::parse(&text)
-            .map_err(|e| bad_input(format!("--mujoco {}: {e}", path.display())))?;
-        let version = serde_json::from_str::<serde_json::Value>(&text)
-            .ok()
-            .and_then(|v| Some(v.get("mujoco_version")?.as_str()?.to_string()))
-            .unwrap_or_else(|| "?".into());
-        Ok(MujocoStep {
-            p50_us,
-            free_p50_us: euler_p50(&text, |c| c.starts_with("disabled")).ok(),
-            version,
-            source: path.display().to_string(),
-        })
+        let bad = |e: String| bad_input(format!("--mujoco {}: {e}", path.display()));
+        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+        MujocoStep::parse(&text, path.display().to_string()).map_err(bad)
     }
 
-    /// The p50 (µs) of the case with integrator `euler`, contacts `on` and no widened pair gap.
-    pub(super) fn parse(text: &str) -> Result<f64, String> {
-        euler_p50(text, |c| c == "on")
+    /// The JSON of `benches/mujoco/step.py`, parsed once: the Euler case with floor contacts
+    /// (required), the one with contacts disabled (when there), MuJoCo's version.
+    pub(super) fn parse(text: &str, source: String) -> Result<MujocoStep, String> {
+        let v: serde_json::Value = serde_json::from_str(text)
+            .map_err(|e| format!("not JSON at line {}, column {}: {e}", e.line(), e.column()))?;
+        let version = v
+            .get("mujoco_version")
+            .and_then(|x| x.as_str())
+            .unwrap_or("?")
+            .to_string();
+        Ok(MujocoStep {
+            p50_us: euler_p50(&v, Contacts::On)?,
+            free_p50_us: euler_p50(&v, Contacts::Disabled).ok(),
+            version,
+            source,
+        })
     }
 }
 
-/// The p50 (µs) of the case with integrator `euler`, its `contacts` as `contacts` says, and no
+/// Which of step.py's Euler cases.
+#[derive(Clone, Copy)]
+enum Contacts {
+    /// `"contacts": "on"`.
+    On,
+    /// `"contacts": "disabled (mjDSBL_CONTACT)"`.
+    Disabled,
+}
+
+/// The p50 (µs) of the case with integrator `euler`, its contacts as `contacts` says, and no
 /// widened pair gap.
-fn euler_p50(text: &str, contacts: impl Fn(&str) -> bool) -> Result<f64, String> {
-    let v: serde_json::Value = serde_json::from_str(text)
-        .map_err(|e| format!("not JSON at line {}, column {}: {e}", e.line(), e.column()))?;
+fn euler_p50(v: &serde_json::Value, contacts: Contacts) -> Result<f64, String> {
     let cases = v
         .get("cases")
         .and_then(|c| c.as_array())
         .ok_or("no `cases` array (is it the output of benches/mujoco/step.py?)")?;
+    let (matches, named): (fn(&str) -> bool, &str) = match contacts {
+        Contacts::On => (|c| c == "on", "on"),
+        Contacts::Disabled => (|c| c.starts_with("disabled"), "disabled"),
+    };
     let case = cases
         .iter()
         .find(|c| {
             c.get("integrator").and_then(|x| x.as_str()) == Some("euler")
                 && c.get("contacts")
                     .and_then(|x| x.as_str())
-                    .is_some_and(&contacts)
+                    .is_some_and(matches)
                 && c.get("pair_gap_m").and_then(|x| x.as_f64()) == Some(0.0)
         })
-        .ok_or("no case with integrator \"euler\", contacts \"on\" and pair_gap_m 0")?;
+        .ok_or(format!(
+            "no case with integrator \"euler\", contacts \"{named}\" and pair_gap_m 0"
+        ))?;
     let p50 = case
         .pointer("/time_us_per_step/p50")
         .and_then(|x| x.as_f64())

@@ -642,15 +642,23 @@ mod tests {
             )
         };
         let doc = format!(
-            r#"{{"mujoco_version": "4.0.1", "cases": [{}, {}, {}, {}]}}"#,
+            r#"{{"mujoco_version": "4.0.1", "cases": [{}, {}, {}, {}, {}]}}"#,
             case("euler", "off", 0.0, 30.5),
+            case("euler", "disabled (mjDSBL_CONTACT)", 0.0, 28.25),
             case("rk4", "on", 0.0, 159.0),
             case("euler", "on", 0.05, 46.6),
             case("euler", "on", 0.0, 42.45)
         );
-        assert_eq!(MujocoStep::parse(&doc), Ok(42.45));
+        let parse = |t: &str| MujocoStep::parse(t, "test".into());
+        let m = parse(&doc).unwrap();
+        assert_eq!((m.p50_us, m.free_p50_us), (42.45, Some(28.25)));
+        assert_eq!(m.version, "4.0.1");
+        // Without the contacts-disabled case (`step.py --no-free`) or a version: still read.
+        let only_on = format!(r#"{{"cases": [{}]}}"#, case("euler", "on", 0.0, 42.45));
+        let m = parse(&only_on).unwrap();
+        assert_eq!((m.free_p50_us, m.version.as_str()), (None, "?"));
         // What is wrong, said.
-        let err = |t: &str| MujocoStep::parse(t).unwrap_err();
+        let err = |t: &str| parse(t).unwrap_err();
         assert!(err("{\"cases\": [").contains("not JSON at line 1"));
         assert!(err("{}").contains("no `cases` array"));
         let no_euler = format!(r#"{{"cases": [{}]}}"#, case("rk4", "on", 0.0, 1.0));
