@@ -237,6 +237,7 @@ pub fn summary_json(
                 "reanchors": c.reanchors,
                 "lost_ms": c.lost_ms,
                 "rate_limited_states": c.rate_limited_states,
+                "states_during_sleep": c.states_during_sleep,
                 "engages": c.engages,
                 "command_latency_us": {
                     "p50": c.command_latency_us.p50,

@@ -209,6 +209,9 @@ pub struct ClockSummary {
     pub rate_limited_states: u64,
     /// From the wake-up to the command published, µs.
     pub command_latency_us: Percentiles,
+    /// Device states already waiting when the hybrid's sleep ended (`--wake hybrid`): each was
+    /// answered late by the rest of the sleep, as with `--wake block`.
+    pub states_during_sleep: u64,
     /// Soft engage ramps begun (attach, reattach, return from a zero-force command).
     pub engages: u64,
 }
@@ -268,6 +271,8 @@ struct Loop<C: Clock> {
     late_hist: Histogram<u64>,
     /// From the wake-up to the command published (the force before the step), ns.
     command_hist: Histogram<u64>,
+    /// See [`ClockSummary::states_during_sleep`].
+    states_during_sleep: u64,
     /// The device clock's rate limit.
     gate: RateGate,
     session: u64,
@@ -333,6 +338,7 @@ impl<C: Clock> Loop<C> {
             step_hist: hist()?,
             late_hist: hist()?,
             command_hist: hist()?,
+            states_during_sleep: 0,
             gate: RateGate::default(),
             session,
             diagnostics_seq: 0,
@@ -592,8 +598,10 @@ impl<C: Clock> Loop<C> {
         let idle = Duration::from_millis(50);
         // The next state's expected time and the device's period, ns.
         let mut expected_ns: Option<(u64, u64)> = None;
-        // The hybrid's estimate of how late a sleep on the clock wakes, ns.
-        let mut oversleep_ns = 0u64;
+        // The hybrid's estimate of how late a sleep on the clock wakes, ns: its 90th percentile,
+        // so that the sample is rarely there before the loop spins (the mean woke too late for
+        // one state in twenty on a shared VM).
+        let mut oversleep = OversleepQuantile::default();
         if self.config.wake == WakeStrategy::Hybrid {
             // The hybrid sleeps on the clock: the kernel's default 50 µs timer slack would make
             // each sleep that much later (the loop thread only).
@@ -636,14 +644,15 @@ impl<C: Clock> Loop<C> {
                     Some((expected, period)) => {
                         let now = self.clock.now_ns();
                         // Wake `spin_us` plus the sleep's usual overshoot before the sample.
-                        let lead = (spin_ns + oversleep_ns).min(period / 2);
+                        let lead = (spin_ns + oversleep.ns).min(period / 2);
                         let open = expected.saturating_sub(lead);
                         if now < open && !self.ports.device_pending() {
                             let until = open.min(now + idle.as_nanos() as u64);
                             sleep_until_ns(until);
-                            let late = self.clock.now_ns().saturating_sub(until);
-                            // An average over about 16 sleeps (ns).
-                            oversleep_ns = oversleep_ns - oversleep_ns / 16 + late / 16;
+                            oversleep.record(self.clock.now_ns().saturating_sub(until));
+                            if self.ports.device_pending() {
+                                self.states_during_sleep += 1;
+                            }
                         }
                         let give_up = expected + period / 2;
                         while !self.ports.device_pending() && self.clock.now_ns() < give_up {
@@ -722,6 +731,29 @@ impl<C: Clock> Loop<C> {
             self.port_errors += 1;
         }
         self.publish_diagnostics(self.clock.now_ns());
+    }
+}
+
+/// A running estimate of the 90th percentile of how late a sleep wakes (the hybrid's lead): each
+/// sleep later than the estimate raises it by nine steps, each other lowers it by one, so it
+/// settles where one sleep in ten is later (a stochastic quantile estimate; no history kept).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+struct OversleepQuantile {
+    ns: u64,
+}
+
+impl OversleepQuantile {
+    /// One step of the estimate, ns.
+    const STEP_NS: u64 = 1_000;
+    /// It never exceeds this (a stall is not a sleep's lateness), ns.
+    const MAX_NS: u64 = 500_000;
+
+    fn record(&mut self, late_ns: u64) {
+        self.ns = if late_ns > self.ns {
+            (self.ns + 9 * Self::STEP_NS).min(Self::MAX_NS)
+        } else {
+            self.ns.saturating_sub(Self::STEP_NS)
+        };
     }
 }
 
@@ -866,10 +898,45 @@ impl Prepared {
                 lost_ms: clock.lost_ns as f64 * 1e-6,
                 rate_limited_states: l.gate.limited,
                 command_latency_us: percentiles(&l.command_hist),
+                states_during_sleep: l.states_during_sleep,
                 engages: l.tick.port().stats.engages,
             },
         };
         drop(l);
         summary
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::OversleepQuantile;
+
+    /// Lateness uniform on 0..100 µs (a fixed linear congruential sequence): the estimate settles
+    /// at the 90th percentile, 90 µs, not at the mean (50 µs) the hybrid used before.
+    #[test]
+    fn the_hybrids_lead_settles_at_the_90th_percentile_of_the_oversleep() {
+        let mut q = OversleepQuantile::default();
+        let mut x: u64 = 12345;
+        let mut sum = 0.0;
+        let n = 20_000;
+        for i in 0..n {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            q.record((x >> 33) % 100_000);
+            if i >= n / 2 {
+                sum += q.ns as f64;
+            }
+        }
+        let settled_us = sum / (n / 2) as f64 / 1000.0;
+        assert!(
+            (85.0..=95.0).contains(&settled_us),
+            "settled at {settled_us:.1} µs, not the 90th percentile (90 µs)"
+        );
+        // A stall is not a sleep's lateness: bounded.
+        for _ in 0..1000 {
+            q.record(u64::MAX / 2);
+        }
+        assert_eq!(q.ns, OversleepQuantile::MAX_NS);
     }
 }
