@@ -140,8 +140,10 @@ pub struct ServiceConfig {
     /// What drives the loop.
     #[arg(long, value_enum, default_value_t = Clock::Timer)]
     pub clock: Clock,
-    /// How the loop waits for its deadline or its input.
-    #[arg(long, value_enum, default_value_t = Wake::Block)]
+    /// How the loop waits for its deadline or its input (the timer clock sleeps then spins
+    /// under every mode but `poll`; the device clock's default, `hybrid`, answers within a few
+    /// µs of the shared-memory poll floor at a fraction of a core).
+    #[arg(long, value_enum, default_value_t = Wake::Hybrid)]
     pub wake: Wake,
     /// Tick rate of the timer clock, Hz: each tick answers the newest device state with a
     /// command; the manikin keeps its own 1 ms step and steps as often as real time demands

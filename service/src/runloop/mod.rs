@@ -127,7 +127,7 @@ impl Default for RunConfig {
         RunConfig {
             prefix: shm_types::topology::DEFAULT_PREFIX.to_string(),
             clock: ClockMode::Timer,
-            wake: WakeStrategy::Block,
+            wake: WakeStrategy::Hybrid,
             rate_hz: 1000.0,
             spin_us: 50,
             haptic: PortConfig::default(),

@@ -43,8 +43,8 @@ pub struct Args {
     /// Clocking of the service: timer or device.
     #[arg(long, value_name = "MODE", default_value = "timer")]
     pub clock: String,
-    /// Wake-up strategy of the service: block, poll, spin-window or hybrid.
-    #[arg(long, value_name = "MODE", default_value = "block")]
+    /// Wake-up strategy of the service: hybrid, block, poll or spin-window (`serve --wake`).
+    #[arg(long, value_name = "MODE", default_value = "hybrid")]
     pub wake: String,
     /// No live status line.
     #[arg(long)]
