@@ -51,7 +51,7 @@ pub(super) fn headline(r: &Report) -> String {
         .step
         .iter()
         .find(|s| s.case == "free step (no stage)" && s.path == "current");
-    let block = r.ipc.round_trip.iter().find(|t| t.wake == "block");
+    let hybrid = r.ipc.round_trip.iter().find(|t| t.wake == "hybrid");
     let pinned = r.jitter.service.iter().find(|v| v.pinned);
     let wall = r.zwidth.rows.iter().find(|w| w.delay_ms == 2);
     let num = |x: Option<f64>, digits: usize| {
@@ -68,8 +68,15 @@ pub(super) fn headline(r: &Report) -> String {
             num(free.and_then(|s| s.instructions_per_step), 0),
         ),
         (
-            "device round trip through the service, p50, --wake block",
-            format!("{} µs", num(block.map(|t| t.p50()), 1)),
+            "device round trip through the service, p50, --wake hybrid (serve's default)",
+            format!("{} µs", num(hybrid.map(|t| t.p50()), 1)),
+        ),
+        (
+            "the same, above the raw iceoryx2 poll floor, p50",
+            format!(
+                "{} µs",
+                num(hybrid.map(|t| t.minus_poll_floor_p50_us), 1)
+            ),
         ),
         (
             "timer lateness p99 against a bare 1 kHz loop, pinned",
