@@ -44,30 +44,31 @@ const ROUND_TRIP_STATES: u64 = 300;
 /// and the malformed-samples test allow a minute, so that every state must be answered or used.
 const DEVICE_STALE_MS: &str = "60000";
 
-fn round_trip(clock: &str) {
-    let inst = Instance::new(&format!("rt{clock}"), Duration::from_secs(90));
-    let serve = inst.spawn(
-        "serve",
-        &[
-            "serve",
-            "--clock",
-            clock,
-            "--device-stale-ms",
-            DEVICE_STALE_MS,
-        ],
-    );
+/// `serve` with `flags` and the minute's staleness in an instance of its own (tag `tag`), its
+/// first Diagnostics read, and a device link attached; with the "no command yet" a driver sends.
+fn serve_and_link(tag: &str, flags: &[&str]) -> (Instance, usize, DeviceLink, client::Command) {
+    let inst = Instance::new(tag, Duration::from_secs(90));
+    let mut args = vec!["serve"];
+    args.extend_from_slice(flags);
+    args.extend_from_slice(&["--device-stale-ms", DEVICE_STALE_MS]);
+    let serve = inst.spawn("serve", &args);
     let domain = inst.domain();
     let mut diag = Reader::<Diagnostics>::diagnostics(&domain).unwrap();
     diagnostics_until(&mut diag, "the service's first Diagnostics", START, |_| {
         true
     });
-    let mut link = DeviceLink::attach(&domain, DeviceLinkConfig::default()).unwrap();
+    let link = DeviceLink::attach(&domain, DeviceLinkConfig::default()).unwrap();
     let none = client::Command {
         wrench: [0.0; 6],
         source: CommandSource::None,
         command: None,
         age_ns: u64::MAX,
     };
+    (inst, serve, link, none)
+}
+
+fn round_trip(clock: &str) {
+    let (inst, serve, mut link, none) = serve_and_link(&format!("rt{clock}"), &["--clock", clock]);
     for _ in 0..ROUND_TRIP_STATES {
         let seq = link.publish(&measurement(), &none).unwrap();
         // The service answers each state at its next tick; the bound only ends the wait for one
@@ -118,34 +119,10 @@ const PAIR_LATE: Duration = Duration::from_millis(25);
 fn a_state_arriving_during_the_answer_to_the_last_is_answered_under_every_wake() {
     let _g = serial();
     for wake in ["block", "poll", "spin-window", "hybrid"] {
-        let inst = Instance::new(
+        let (inst, serve, mut link, none) = serve_and_link(
             &format!("pair{}", wake.replace('-', "")),
-            Duration::from_secs(90),
+            &["--clock", "device", "--wake", wake],
         );
-        let serve = inst.spawn(
-            "serve",
-            &[
-                "serve",
-                "--clock",
-                "device",
-                "--wake",
-                wake,
-                "--device-stale-ms",
-                DEVICE_STALE_MS,
-            ],
-        );
-        let domain = inst.domain();
-        let mut diag = Reader::<Diagnostics>::diagnostics(&domain).unwrap();
-        diagnostics_until(&mut diag, "the service's first Diagnostics", START, |_| {
-            true
-        });
-        let mut link = DeviceLink::attach(&domain, DeviceLinkConfig::default()).unwrap();
-        let none = client::Command {
-            wrench: [0.0; 6],
-            source: CommandSource::None,
-            command: None,
-            age_ns: u64::MAX,
-        };
         let mut late = 0;
         for _ in 0..PAIRS {
             // The second state as soon as the first is answered: while the service steps, after

@@ -73,10 +73,7 @@ pub(super) fn headline(r: &Report) -> String {
         ),
         (
             "the same, above the raw iceoryx2 poll floor, p50",
-            format!(
-                "{} µs",
-                num(hybrid.map(|t| t.minus_poll_floor_p50_us), 1)
-            ),
+            format!("{} µs", num(hybrid.map(|t| t.minus_poll_floor_p50_us), 1)),
         ),
         (
             "timer lateness p99 against a bare 1 kHz loop, pinned",
