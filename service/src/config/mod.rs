@@ -141,8 +141,8 @@ pub struct ServiceConfig {
     #[arg(long, value_enum, default_value_t = Clock::Timer)]
     pub clock: Clock,
     /// How the loop waits for its deadline or its input (the timer clock sleeps then spins
-    /// under every mode but `poll`; the device clock's default, `hybrid`, answers within a few
-    /// µs of the shared-memory poll floor at a fraction of a core).
+    /// under every mode but `poll`; with the device clock the default, `hybrid`, takes each state
+    /// by polling, as `poll` does, for a fraction of a core: `manikin bench` measures each).
     #[arg(long, value_enum, default_value_t = Wake::Hybrid)]
     pub wake: Wake,
     /// Tick rate of the timer clock, Hz: each tick answers the newest device state with a
