@@ -156,8 +156,7 @@ impl TreeLtl {
                 *x *= inv;
             }
             // H_ij -= L_ki L_kj for i an ancestor of k at distance p and j = i or an ancestor of i:
-            // row i holds exactly the tail of row k from p on, so the update is one contiguous axpy
-            // (each entry updated in the same order as before: the factor is bit for bit the same).
+            // row i holds exactly the tail of row k from p on, so the update is one contiguous axpy.
             let rows = &self.ancestor_row[start + 1..=start + d];
             for (p, &ri) in (1..=d).zip(rows) {
                 let tail = &row_k[p..];

@@ -72,10 +72,10 @@ pub enum WakeStrategy {
     /// after it, then block again. Timer: as `Block`.
     SpinWindow,
     /// Device: sleep on the clock (not on the event; timer slack 1 ns) until `spin_us` plus the
-    /// sleeps' average overshoot before the next expected sample (the last one's timestamp plus
-    /// its declared `period_ns`), then busy-poll until it comes, at most half a period past the
-    /// expected time, then block on the event. The sample is taken by a poll, as in `Poll`,
-    /// while the CPU is spent only from shortly before it is due. Timer: as `Block`.
+    /// 90th percentile of the sleeps' overshoot before the next expected sample (the last one's
+    /// timestamp plus its declared `period_ns`), then busy-poll until it comes, at most half a
+    /// period past the expected time, then block on the event. The sample is taken by a poll, as
+    /// in `Poll`, while the CPU is spent only from shortly before it is due. Timer: as `Block`.
     Hybrid,
 }
 
@@ -643,7 +643,8 @@ impl<C: Clock> Loop<C> {
                 WakeStrategy::Hybrid => match expected_ns {
                     Some((expected, period)) => {
                         let now = self.clock.now_ns();
-                        // Wake `spin_us` plus the sleep's usual overshoot before the sample.
+                        // Wake `spin_us` plus the sleeps' 90th-percentile overshoot before the
+                        // sample.
                         let lead = (spin_ns + oversleep.ns).min(period / 2);
                         let open = expected.saturating_sub(lead);
                         if now < open && !self.ports.device_pending() {
@@ -912,7 +913,7 @@ mod tests {
     use super::OversleepQuantile;
 
     /// Lateness uniform on 0..100 µs (a fixed linear congruential sequence): the estimate settles
-    /// at the 90th percentile, 90 µs, not at the mean (50 µs) the hybrid used before.
+    /// at the 90th percentile, 90 µs, not at the mean or median (50 µs).
     #[test]
     fn the_hybrids_lead_settles_at_the_90th_percentile_of_the_oversleep() {
         let mut q = OversleepQuantile::default();

@@ -115,9 +115,9 @@ pub(super) fn session(
         s("--prefix"),
         p.clone(),
         s("--clock"),
-        a.clock.clone(),
+        flag_value(a.clock),
         s("--wake"),
-        a.wake.clone(),
+        flag_value(a.wake),
         s("--summary"),
         out.join("serve.json").display().to_string(),
         // The floor, the workshop's table and wall, self-collision and joint limits.
@@ -327,4 +327,10 @@ pub(super) fn session(
         mocap_status,
         exited,
     })
+}
+
+/// The name `serve` takes for a value of one of its flags (clap's, as it parses it back).
+fn flag_value(v: impl clap::ValueEnum) -> String {
+    v.to_possible_value()
+        .map_or_else(String::new, |p| p.get_name().to_string())
 }

@@ -23,6 +23,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use client::Domain;
 use serde_json::{json, Value};
+use service::config::{Clock, Wake};
 
 use super::bad_input;
 use crate::plot::{panels_plot, Panel, Series};
@@ -40,12 +41,12 @@ pub struct Args {
     /// Folder of the report.
     #[arg(long, value_name = "DIR", default_value = "manikin-report")]
     pub out: PathBuf,
-    /// Clocking of the service: timer or device.
-    #[arg(long, value_name = "MODE", default_value = "timer")]
-    pub clock: String,
-    /// Wake-up strategy of the service: hybrid, block, poll or spin-window (`serve --wake`).
-    #[arg(long, value_name = "MODE", default_value = "hybrid")]
-    pub wake: String,
+    /// Clocking of the service (`serve --clock`).
+    #[arg(long, value_name = "MODE", value_enum, default_value_t = Clock::Timer)]
+    pub clock: Clock,
+    /// Wake-up strategy of the service (`serve --wake`).
+    #[arg(long, value_name = "MODE", value_enum, default_value_t = Wake::Hybrid)]
+    pub wake: Wake,
     /// No live status line.
     #[arg(long)]
     pub quiet: bool,
@@ -113,18 +114,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         return Err(bad_input(format!(
             "--duration {} must be a positive number of seconds",
             a.duration
-        )));
-    }
-    if !["timer", "device"].contains(&a.clock.as_str()) {
-        return Err(bad_input(format!(
-            "--clock {:?}: expected timer or device",
-            a.clock
-        )));
-    }
-    if !["block", "poll", "spin-window", "hybrid"].contains(&a.wake.as_str()) {
-        return Err(bad_input(format!(
-            "--wake {:?}: expected block, poll, spin-window or hybrid",
-            a.wake
         )));
     }
     // The drilling scenario is read first: a bad file is refused before any process starts.
